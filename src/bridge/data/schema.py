@@ -1,0 +1,163 @@
+"""What a demonstration episode holds: per-frame keys (shape, dtype) and per-episode metadata.
+
+The key names follow UMI's ``dataset.zarr.zip`` so that UMI datasets and ours are interchangeable;
+the per-episode metadata (source, role, task, fixture, controller stiffness) is ours and lives in
+the root attributes under ``bridge_episodes``, which UMI's reader never looks at.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from bridge.errors import DataError
+
+SOURCES = ("handheld", "teleop")
+ROLES = ("base", "support", "full_teleop", "eval")
+
+# Root attribute holding the list of per-episode metadata dicts (one per episode, in order).
+EPISODES_ATTR = "bridge_episodes"
+# Root attribute with the schema version of files we write.
+VERSION_ATTR = "bridge_schema_version"
+SCHEMA_VERSION = 1
+
+# support_label value meaning "not known" (u8 storage; the sampler reports it as -1).
+SUPPORT_UNKNOWN = 255
+
+
+@dataclass(frozen=True)
+class KeySpec:
+    """Expected per-frame shape (after the time axis; None = any size) and dtype of one key."""
+
+    name: str
+    frame_shape: tuple[int | None, ...]
+    dtype: str
+    doc: str
+
+    def check(self, arr: Any) -> str | None:
+        """Return a problem description, or None if ``arr`` (T, *frame_shape) matches."""
+        shape = tuple(arr.shape)
+        if len(shape) != 1 + len(self.frame_shape):
+            return f"expected {1 + len(self.frame_shape)}-D (T,{','.join(_dim(d) for d in self.frame_shape)}), got shape {shape}"
+        for want, got in zip(self.frame_shape, shape[1:]):
+            if want is not None and want != got:
+                return f"expected shape (T,{','.join(_dim(d) for d in self.frame_shape)}), got {shape}"
+        if np.dtype(arr.dtype) != np.dtype(self.dtype):
+            return f"expected dtype {self.dtype}, got {np.dtype(arr.dtype)}"
+        return None
+
+
+def _dim(d: int | None) -> str:
+    return "*" if d is None else str(d)
+
+
+POS = "robot0_eef_pos"
+ROT = "robot0_eef_rot_axis_angle"
+GRIPPER = "robot0_gripper_width"
+START_POSE = "robot0_demo_start_pose"
+END_POSE = "robot0_demo_end_pose"
+ACTION = "action"
+FORCE = "robot0_eef_force"
+RGB = "camera0_rgb"
+SCENE = "scene_state"
+SUPPORT_LABEL = "support_label"
+TIMESTAMP = "timestamp"
+
+KEYS: dict[str, KeySpec] = {
+    s.name: s
+    for s in (
+        KeySpec(POS, (3,), "float32", "observed end-effector position (m)"),
+        KeySpec(ROT, (3,), "float32", "observed end-effector orientation, axis-angle (rad)"),
+        KeySpec(GRIPPER, (1,), "float32", "gripper width (m)"),
+        KeySpec(START_POSE, (6,), "float32", "episode's first pose, repeated on every frame (UMI)"),
+        KeySpec(END_POSE, (6,), "float32", "episode's last pose, repeated on every frame (UMI)"),
+        KeySpec(ACTION, (7,), "float32", "desired (commanded) pos3 + rotvec3 + gripper (teleop)"),
+        KeySpec(FORCE, (3,), "float32", "contact force in the EE frame (N)"),
+        KeySpec(RGB, (None, None, 3), "uint8", "wrist camera RGB, HWC"),
+        KeySpec(SCENE, (None,), "float32", "sim: low-dim scene state in the EE frame"),
+        KeySpec(SUPPORT_LABEL, (), "uint8", "ground-truth phase: 1 contact-sensitive, 0 free, 255 unknown"),
+        KeySpec(TIMESTAMP, (), "float64", "seconds since episode start"),
+    )
+}
+
+# Keys every episode of ours must have (a real UMI dataset has these too, except where noted).
+REQUIRED_KEYS = (POS, ROT, GRIPPER, START_POSE, END_POSE)
+# Keys additionally required for episodes recorded on the robot (desired actions).
+REQUIRED_BY_SOURCE = {"handheld": (), "teleop": (ACTION,)}
+# Keys that may be absent from some episodes of a mixed buffer: filled with these values.
+FILL_VALUES = {ACTION: np.nan, SUPPORT_LABEL: SUPPORT_UNKNOWN}
+
+# Plausibility limits used by validation.
+MAX_GRIPPER_WIDTH = 0.2  # m
+ROTVEC_NORM_LIMIT = math.pi + 1e-3  # rad; axis-angle of a proper rotation has |r| <= pi
+
+
+def camera_keys(keys) -> list[str]:
+    """The image keys among ``keys`` (UMI: ``camera<i>_rgb``)."""
+    return sorted(k for k in keys if k.startswith("camera") and k.endswith("_rgb"))
+
+
+def spec_for(key: str) -> KeySpec | None:
+    if key in KEYS:
+        return KEYS[key]
+    if key.startswith("camera") and key.endswith("_rgb"):
+        return KeySpec(key, (None, None, 3), "uint8", "RGB camera, HWC")
+    return None
+
+
+@dataclass
+class EpisodeMeta:
+    """Per-episode metadata (stored as JSON; UMI files without it read as handheld/base)."""
+
+    source: str = "handheld"
+    role: str = "base"
+    task: str = ""
+    fixture: str | None = None
+    fixture_offset: list[float] | None = None
+    stiffness: list[float] | None = None
+    start_time: float = 0.0
+    fps: float = 30.0
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.source not in SOURCES:
+            raise DataError(f"EpisodeMeta: source={self.source!r} is not one of {SOURCES}")
+        if self.role not in ROLES:
+            raise DataError(f"EpisodeMeta: role={self.role!r} is not one of {ROLES}")
+        if not (isinstance(self.fps, (int, float)) and self.fps > 0):
+            raise DataError(f"EpisodeMeta: fps={self.fps!r} must be a positive number")
+        if self.fixture_offset is not None:
+            self.fixture_offset = [float(x) for x in np.asarray(self.fixture_offset).reshape(-1)]
+            if len(self.fixture_offset) != 3:
+                raise DataError(f"EpisodeMeta: fixture_offset must have 3 values, got {self.fixture_offset}")
+        if self.stiffness is not None:
+            self.stiffness = [float(x) for x in np.asarray(self.stiffness).reshape(-1)]
+            if len(self.stiffness) != 6:
+                raise DataError(f"EpisodeMeta: stiffness must have 6 values, got {self.stiffness}")
+        self.fps = float(self.fps)
+        self.start_time = float(self.start_time)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "EpisodeMeta":
+        names = {f.name for f in dataclasses.fields(cls)}
+        known = {k: v for k, v in d.items() if k in names}
+        unknown = {k: v for k, v in d.items() if k not in names}
+        meta = cls(**known)
+        if unknown:
+            meta.extra = {**unknown, **meta.extra}
+        return meta
+
+    @property
+    def desired_actions_required(self) -> bool:
+        return bool(REQUIRED_BY_SOURCE.get(self.source))
+
+
+def required_keys(meta: EpisodeMeta) -> tuple[str, ...]:
+    return REQUIRED_KEYS + REQUIRED_BY_SOURCE[meta.source]

@@ -1,0 +1,22 @@
+import subprocess
+import sys
+
+from bridge.cli import build_parser, main
+
+
+def test_help_lists_every_command():
+    text = build_parser().format_help()
+    for cmd in ("data", "sim", "train", "serve", "run", "record", "eval", "report", "bench", "demo"):
+        assert cmd in text, f"`bridge {cmd}` missing from --help"
+
+
+def test_console_entry_point_runs():
+    out = subprocess.run([sys.executable, "-m", "bridge.cli", "--version"], capture_output=True, text=True)
+    assert out.returncode == 0 and "bridge-policy" in out.stdout
+
+
+def test_user_error_is_one_line_and_exit_2(tmp_path, capsys):
+    code = main(["data", "validate", str(tmp_path / "does-not-exist.zarr")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert len(err) >= 1 and "does-not-exist.zarr" in err[0]

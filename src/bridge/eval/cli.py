@@ -1,0 +1,116 @@
+"""``bridge eval | report | bench | demo``: evaluate checkpoints, run the benchmark, render reports."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("eval", help="evaluate a checkpoint on a sim task with the paper's protocol")
+    p.add_argument("ckpt", metavar="CKPT", help="BRIDGE or single-expert checkpoint folder")
+    p.add_argument("--task", required=True, choices=("pipe", "battery", "pulley"))
+    p.add_argument("--trials", type=int, default=None, help="trials per position (default: the paper's, 10 or 5)")
+    p.add_argument("--positions", default=None, help="comma-separated fixture labels (default: all of the task's)")
+    p.add_argument("--method", default="bridge", choices=("base_handheld", "naive_mix", "bridge", "base_teleop"),
+                   help="key to file the results under in results.json")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-retries", type=int, default=3, help="re-runs of a faulted trial")
+    p.add_argument("--out", default="runs/eval", help="directory for results.json and report.md")
+    p.add_argument("--logs", action="store_true", help="also save a per-step rollout log (.npz) per trial")
+    p.set_defaults(func=_eval)
+
+    p = subparsers.add_parser("report", help="re-render report.md, CSVs and figures from results.json or a run log")
+    p.add_argument("path", metavar="DIR|LOG", help="a bench/eval directory (results.json) or a `bridge run` .npz log")
+    p.add_argument("--out", default=None, help="output directory (default: beside the input)")
+    p.set_defaults(func=_report)
+
+    p = subparsers.add_parser("bench", help="reproduce the paper's experiments in the sim (resumable)")
+    p.add_argument("--task", default="all", choices=("pipe", "battery", "pulley", "all"))
+    p.add_argument("--preset", default="cpu", choices=("tiny", "demo", "cpu", "paper"))
+    p.add_argument("--out", required=True, help="bench directory (an existing one is resumed)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--study", action="append", default=[], choices=("switching",),
+                   help="optional studies: switching (hard vs smooth expert switching)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=_bench)
+
+    p = subparsers.add_parser("demo", help="the main job: a reduced bench on the battery task (~15 min on 2 cores)")
+    p.add_argument("--out", default="runs/demo", help="output directory (default runs/demo; resumed if present)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_demo)
+
+
+def _command() -> str:
+    return "bridge " + " ".join(sys.argv[1:])
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from bridge.eval import report
+    from bridge.eval.presets import PAPER_TRIALS
+    from bridge.eval.rollout import evaluate
+    from bridge.eval.stats import aggregate
+    from bridge.policy import BridgePolicy
+    from bridge.sim import make_env
+
+    policy = BridgePolicy.from_pretrained(args.ckpt)
+    env = make_env(args.task)
+    positions = args.positions.split(",") if args.positions else list(env.positions)
+    rubric = dict(env.rubric)
+    trials = args.trials or PAPER_TRIALS[args.task]
+    out = Path(args.out)
+    res = evaluate(policy, args.task, trials_per_position=trials, seed=args.seed, positions=positions,
+                   method=args.method, max_retries=args.max_retries, progress=True,
+                   log_dir=str(out / "logs") if args.logs else None)
+    results = report.load_results(out) if (out / report.RESULTS).exists() else {}
+    task = results.setdefault(args.task, {})
+    task["info"] = {"positions": positions, "rubric": rubric, "trials_per_position": trials}
+    task[args.method] = aggregate(res, positions, rubric)
+    task[args.method]["trials_detail"] = [t.to_dict() for t in res]
+    task[args.method]["checkpoint"] = str(args.ckpt)
+    results["_meta"] = {"command": _command(), "seed": args.seed, "preset": "eval"}
+    path = report.write(results, out)
+    print(report.results_table_text({args.task: task}))
+    print(f"report: {path}")
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from bridge.errors import BridgeError
+
+    path = Path(args.path)
+    if path.suffix == ".npz":
+        from bridge.eval.runlog import plot_run_log
+
+        print(f"figure: {plot_run_log(path, args.out)}")
+        return 0
+    if not path.exists():
+        raise BridgeError(f"{path}: no such file or directory")
+    from bridge.eval import report
+
+    results = report.load_results(path)
+    out = Path(args.out) if args.out else (path if path.is_dir() else path.parent)
+    md = report.render(out, results) if args.out is None else report.write(results, out)
+    print(report.results_table_text(results))
+    print(f"report: {md}")
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from bridge.eval import bench, report
+
+    results = bench.run(task=args.task, preset=args.preset, out=args.out, seed=args.seed, studies=args.study,
+                        command=_command(), progress=not args.no_progress)
+    print(report.results_table_text(results))
+    print(f"report: {args.out}/report.md")
+    return 0
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from bridge.eval.demo import run_demo
+
+    return run_demo(out=args.out, seed=args.seed, command=_command())

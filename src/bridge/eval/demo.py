@@ -1,0 +1,42 @@
+"""`bridge demo`: the whole BRIDGE pipeline on the battery task, sized for a 2-core machine.
+
+A reduced bench (preset ``demo``): generate handheld base demos, targeted support segments, a
+time-matched full-teleop set and held-out labelled episodes; train base -> support -> router and
+the two baselines; evaluate all four on the paper's L-C-R positions; write the report.  It says
+how small it is (demos, steps, trials), because numbers at this size are a smoke test of the
+pipeline, not the paper's result.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from bridge.eval.presets import get_preset
+
+TASK = "battery"
+
+
+def run_demo(out: str = "runs/demo", seed: int = 0, command: str = "bridge demo") -> int:
+    from bridge.eval import bench, report
+
+    preset = get_preset("demo")
+    n_base, n_support = preset.counts(TASK)
+    t0 = time.perf_counter()
+    print(f"bridge demo: {TASK} task, low-dim observations, preset 'demo' -> {out}\n"
+          f"  demos: {n_base} handheld base, {n_support} support, {preset.eval_demos} held-out teleop, "
+          f"full teleop time-matched (at most {preset.max_teleop})\n"
+          f"  training steps: {preset.steps}\n"
+          f"  evaluation: {preset.trials(TASK)} trials per position (paper: 10), seed {seed}\n", flush=True)
+    results = bench.run(task=TASK, preset="demo", out=out, seed=seed, command=command, progress=True)
+    elapsed = time.perf_counter() - t0
+    meta = results.get("_meta", {}).get("sizes", {}).get(TASK, {})
+    print()
+    print(report.results_table_text({TASK: results[TASK]}))
+    print(f"Sizes used: {meta.get('base')} base, {meta.get('support')} support, {meta.get('full_teleop')} full-teleop "
+          f"demos; {preset.trials(TASK)} trials x {len(results[TASK]['info']['positions'])} positions per method; "
+          f"steps {preset.steps}.")
+    print("At this size the numbers exercise the pipeline; they are not the paper's result "
+          "(see docs/experiments.md and `bridge bench --preset cpu`).")
+    print(f"report: {Path(out) / 'report.md'}\nfigures: {Path(out) / 'figures'}\ntime: {elapsed / 60:.1f} min")
+    return 0

@@ -1,0 +1,89 @@
+"""What a bench has finished, so an interrupted bench continues where it stopped.
+
+The ledger is ``DIR/ledger.json``: one entry per finished unit of work (a dataset, a training, an
+evaluation, an analysis) with its output path and duration.  A unit is written into a temporary
+path and renamed into place *before* its entry is recorded, and the ledger itself is replaced
+atomically, so after a crash at any instant every recorded entry points to a complete output, and
+an unrecorded unit is simply redone (its partial temp output is discarded).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+from bridge.errors import BridgeError
+
+LEDGER = "ledger.json"
+
+
+class Ledger:
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root)
+        self.path = self.root / LEDGER
+        self.entries: dict[str, dict] = {}
+        if self.path.exists():
+            try:
+                self.entries = json.loads(self.path.read_text())["entries"]
+            except (json.JSONDecodeError, KeyError, TypeError) as e:
+                raise BridgeError(f"{self.path}: unreadable ledger ({e}); remove it to start the bench afresh") from None
+
+    def done(self, key: str) -> bool:
+        """True when ``key`` finished and its output still exists."""
+        e = self.entries.get(key)
+        if e is None:
+            return False
+        out = e.get("output")
+        return out is None or (self.root / out).exists()
+
+    def get(self, key: str) -> dict:
+        return self.entries[key]
+
+    def output(self, key: str) -> Path | None:
+        out = self.entries[key].get("output")
+        return None if out is None else self.root / out
+
+    def record(self, key: str, output: str | os.PathLike | None = None, seconds: float = 0.0, **info) -> None:
+        rel = None if output is None else os.path.relpath(Path(output), self.root)
+        self.entries[key] = {"output": rel, "seconds": round(float(seconds), 3),
+                             "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **info}
+        self._save()
+
+    def _save(self) -> None:
+        self.root.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_name(f".{LEDGER}.tmp{os.getpid()}")
+        tmp.write_text(json.dumps({"entries": self.entries}, indent=1, sort_keys=True))
+        os.replace(tmp, self.path)
+
+
+@contextmanager
+def staged_output(final: str | os.PathLike):
+    """Yield a temporary sibling path; on success rename it to ``final`` (file or directory).
+
+    Leftovers of an earlier crashed attempt are removed first, and nothing appears at ``final``
+    unless the block finished.
+    """
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.with_name(f".{final.name}.partial")
+    _remove(tmp)
+    try:
+        yield tmp
+    except BaseException:
+        _remove(tmp)
+        raise
+    if not tmp.exists():
+        raise BridgeError(f"{final}: the stage finished without writing its output")
+    _remove(final)
+    os.replace(tmp, final)
+
+
+def _remove(p: Path) -> None:
+    if p.is_dir() and not p.is_symlink():
+        shutil.rmtree(p)
+    elif p.exists() or p.is_symlink():
+        p.unlink()

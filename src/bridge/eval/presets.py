@@ -1,0 +1,70 @@
+"""Bench sizes: the paper's Table 1 proportions scaled to what a machine can afford.
+
+Datasets keep the paper's base : support ratio per task (Table 1), the full-teleop set is sized by
+collection time (base + support time budget / mean full-teleop episode duration, as the paper
+time-matched it), and evaluation follows the paper's protocol (pulley 5 x C-L-R-T-B, pipe and
+battery 10 x L-C-R) unless a preset says fewer trials.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+from bridge.errors import ConfigError
+
+TASKS = ("pipe", "battery", "pulley")
+# Table 1: base #, support #, full-teleop # (time-matched).
+PAPER_COUNTS = {"pulley": (201, 50, 60), "pipe": (100, 81, 60), "battery": (290, 59, 100)}
+PAPER_TRIALS = {"pulley": 5, "pipe": 10, "battery": 10}
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    scale: float  # fraction of the paper's base/support counts
+    min_demos: int  # floor for each of base and support
+    eval_demos: int  # held-out full-teleop episodes with phase labels (router analysis)
+    max_teleop: int | None  # cap on the time-matched full-teleop set (None: no cap)
+    steps: dict = field(default_factory=dict)  # training steps per stage: base support router teleop mix
+    batch_size: int | None = None  # None: the training config's
+    trials_per_position: int | None = None  # None: the paper's protocol per task
+    config: str = "cpu"  # training config name (configs/<name>/)
+    max_fault_retries: int = 3  # re-runs of a faulted trial before it is given up (and reported)
+    max_episode_s: float | None = None  # rollout time limit; None: the env's own
+
+    def counts(self, task: str) -> tuple[int, int]:
+        base, support, _ = PAPER_COUNTS[task]
+        return max(self.min_demos, round(self.scale * base)), max(self.min_demos, round(self.scale * support))
+
+    def trials(self, task: str) -> int:
+        return self.trials_per_position or PAPER_TRIALS[task]
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+PRESETS: dict[str, Preset] = {
+    # unit tests: a few demos, a few steps, one trial per position
+    "tiny": Preset("tiny", scale=0.0, min_demos=3, eval_demos=2, max_teleop=3,
+                   steps={"base": 3, "support": 3, "router": 3, "teleop": 3, "mix": 3}, batch_size=8,
+                   trials_per_position=1, max_fault_retries=1, max_episode_s=4.0),
+    # `bridge demo`: battery only, about 15 minutes on 2 cores
+    "demo": Preset("demo", scale=0.1, min_demos=6, eval_demos=4, max_teleop=12,
+                   steps={"base": 600, "support": 400, "router": 300, "teleop": 600, "mix": 600},
+                   trials_per_position=2, max_fault_retries=2),
+    # `bridge bench --task all --preset cpu`: all three tasks in about two hours on 2 cores
+    "cpu": Preset("cpu", scale=0.2, min_demos=10, eval_demos=6, max_teleop=40,
+                  steps={"base": 2000, "support": 1200, "router": 600, "teleop": 2000, "mix": 2000},
+                  trials_per_position=None, max_fault_retries=3),
+    # the paper's sizes (GPU): Table 1 counts, 300 epochs-scale training
+    "paper": Preset("paper", scale=1.0, min_demos=1, eval_demos=20, max_teleop=None,
+                    steps={"base": 200_000, "support": 60_000, "router": 20_000, "teleop": 200_000, "mix": 200_000},
+                    trials_per_position=None, config="paper", max_fault_retries=5),
+}
+
+
+def get_preset(name: str) -> Preset:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ConfigError(f"unknown bench preset {name!r}; choose one of {sorted(PRESETS)}") from None

@@ -1,0 +1,478 @@
+"""Render an experiment directory: ``results.json`` -> ``report.md`` + CSV tables + PNG figures.
+
+Everything a figure needs is stored in ``results.json`` (small, subsampled arrays), so
+``bridge report DIR`` re-renders a report without the checkpoints or datasets.  Layout of
+``results.json``::
+
+    {"_meta": {...},
+     "<task>": {"base_handheld"|"naive_mix"|"bridge"|"base_teleop": <stats.aggregate(...)> + "trials_detail",
+                "info": {"positions": [...], "rubric": {label: points}, "trials_per_position": n},
+                "analysis": {"dataset": {...}, "collection_time": {...}, "router": {...},
+                             "epsilon_sweep": [...], "eta_sweep": [...], "tracking": {...},
+                             "coverage": {...}}}}
+
+Tables follow the paper's format: per-position sub-task counts ``4--5--2``, score ``11.25/30``,
+success rate ``44.0%`` plus a Wilson 95 % interval.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+from pathlib import Path
+
+from bridge.errors import BridgeError
+from bridge.eval.stats import rubric_order
+
+METHODS = ("base_handheld", "naive_mix", "bridge", "base_teleop")
+METHOD_NAMES = {
+    "base_handheld": "Base Policy (Handheld)",
+    "naive_mix": "Naive Mix",
+    "bridge": "BRIDGE (Ours)",
+    "base_teleop": "Base Policy (Teleoperated)",
+}
+TASK_NAMES = {"pulley": "NIST Pulley Routing", "pipe": "Pipe Insertion", "battery": "Battery Insertion"}
+TASK_ORDER = ("pulley", "pipe", "battery")
+RESULTS = "results.json"
+
+
+# ----------------------------------------------------------------------------------------- I/O
+
+
+def write_json_atomic(path: str | os.PathLike, obj) -> Path:
+    """Write JSON through a temp file + rename so a crash never leaves a half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, default=_json_default)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def _json_default(o):
+    try:
+        import numpy as np
+
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        if isinstance(o, np.generic):
+            return o.item()
+    except ImportError:  # pragma: no cover
+        pass
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def load_results(path: str | os.PathLike) -> dict:
+    """Read ``results.json`` (a directory holding it, or the file); one-line error if unusable."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / RESULTS
+    try:
+        with open(path) as f:
+            results = json.load(f)
+    except FileNotFoundError:
+        raise BridgeError(f"{path}: no such file (run `bridge bench` or `bridge eval` first)") from None
+    except json.JSONDecodeError as e:
+        raise BridgeError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(results, dict):
+        raise BridgeError(f"{path}: expected a JSON object of tasks")
+    for task in tasks_of(results):
+        if "info" not in results[task]:
+            raise BridgeError(f"{path}: task {task!r} has no 'info' (positions, rubric)")
+        for key in ("positions", "rubric"):
+            if key not in results[task]["info"]:
+                raise BridgeError(f"{path}: task {task!r} info lacks {key!r}")
+    return results
+
+
+def tasks_of(results: dict) -> list[str]:
+    names = [k for k in results if not k.startswith("_")]
+    return sorted(names, key=lambda t: (TASK_ORDER.index(t) if t in TASK_ORDER else 99, t))
+
+
+# ----------------------------------------------------------------------------------- formatting
+
+
+def fmt_counts(per_position: dict, positions) -> str:
+    """Per-position counts in the paper's style: ``4--5--2``."""
+    return "--".join(str(int(per_position.get(p, 0))) for p in positions)
+
+
+def fmt_score(score: float, max_score: float) -> str:
+    """``11/25`` for whole scores, ``17.25/30`` otherwise (as the paper prints them)."""
+    s = f"{score:.0f}" if abs(score - round(score)) < 1e-9 else f"{score:.2f}"
+    return f"{s}/{max_score:.0f}"
+
+
+def fmt_pct(x) -> str:
+    return "--" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100.0 * x:.1f}%"
+
+
+def fmt_num(x, digits: int = 3) -> str:
+    return "--" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
+
+
+def fmt_ci(ci) -> str:
+    return f"[{100.0 * ci[0]:.1f}, {100.0 * ci[1]:.1f}]"
+
+
+def shown_levels(rubric: dict) -> list[str]:
+    """Rubric columns of the table: all levels, except binary rubrics show only the top (pulley)."""
+    order = rubric_order(rubric)
+    return order[:1] if len(order) <= 2 else order
+
+
+def level_header(label: str, rubric: dict) -> str:
+    v = float(rubric[label])
+    pts = f"{v:.1f}" if v == round(v, 1) else f"{v:g}"
+    return f"{label.replace('_', ' ').title()} ({pts})"
+
+
+# ------------------------------------------------------------------------------------- tables
+
+
+def eval_table_rows(task_res: dict) -> tuple[list[str], list[list[str]]]:
+    """Header and rows of one task's evaluation table (Tables 2-4)."""
+    info = task_res["info"]
+    positions, rubric = info["positions"], info["rubric"]
+    levels = shown_levels(rubric)
+    header = ["Method"] + [level_header(lv, rubric) for lv in levels] + ["Score", "Success", "Wilson 95% CI", "Faults"]
+    rows = []
+    for m in METHODS:
+        r = task_res.get(m)
+        if r is None:
+            continue
+        rows.append(
+            [METHOD_NAMES[m]]
+            + [fmt_counts(r["counts"].get(lv, {}), positions) for lv in levels]
+            + [fmt_score(r["score"], r["max_score"]), fmt_pct(r["success_rate"]), fmt_ci(r["ci95"]), str(r["faults"])]
+        )
+    return header, rows
+
+
+def md_table(header, rows) -> str:
+    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    out += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(out)
+
+
+def _csv(path: Path, header, rows) -> None:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(header)
+    w.writerows(rows)
+    _write_text_atomic(path, buf.getvalue())
+
+
+def eval_csv_rows(task_res: dict):
+    info = task_res["info"]
+    positions, rubric = info["positions"], info["rubric"]
+    levels = rubric_order(rubric)
+    header = ["method"] + [f"{lv}@{p}" for lv in levels for p in positions]
+    header += ["trials", "successes", "score", "max_score", "success_rate", "ci95_lo", "ci95_hi", "faults"]
+    rows = []
+    for m in METHODS:
+        r = task_res.get(m)
+        if r is None:
+            continue
+        rows.append(
+            [m]
+            + [r["counts"].get(lv, {}).get(p, 0) for lv in levels for p in positions]
+            + [r["trials"], r["successes"], r["score"], r["max_score"], r["success_rate"], r["ci95"][0], r["ci95"][1], r["faults"]]
+        )
+    return header, rows
+
+
+def dataset_rows(results: dict):
+    header = ["Task", "Base #", "Support #", "Teleop# (time-matched)", "Support Temporal %", "Support Dist. %"]
+    rows = []
+    for task in tasks_of(results):
+        d = results[task].get("analysis", {}).get("dataset")
+        if not d:
+            continue
+        rows.append(
+            [TASK_NAMES.get(task, task), d.get("base", 0), d.get("support", 0), d.get("full_teleop", 0),
+             fmt_pct(d.get("support_temporal")), fmt_pct(d.get("support_distance"))]
+        )
+    return header, rows
+
+
+def collection_rows(results: dict):
+    header = ["Task", "Handheld (s)", "Targeted Teleoperation (s)", "Full-Task Teleoperation (s)"]
+    rows = []
+    for task in tasks_of(results):
+        c = results[task].get("analysis", {}).get("collection_time")
+        if not c:
+            continue
+
+        def ms(kind):
+            v = c.get(kind)
+            return "--" if not v else f"{v['mean']:.1f} ± {v['std']:.1f}"
+
+        rows.append([TASK_NAMES.get(task, task), ms("base"), ms("support"), ms("full_teleop")])
+    return header, rows
+
+
+def epsilon_rows(results: dict):
+    header = ["Task", "Bank features", "epsilon", "Non-support bank size", "Accuracy", "Support precision", "Support recall"]
+    rows = []
+    for task in tasks_of(results):
+        for r in results[task].get("analysis", {}).get("epsilon_sweep", []):
+            rows.append([TASK_NAMES.get(task, task), r.get("features", "latent"), f"{r['epsilon']:.2f}", r["bank_size"],
+                         fmt_pct(r.get("accuracy")), fmt_pct(r.get("precision")), fmt_pct(r.get("recall"))])
+    return header, rows
+
+
+def eta_rows(results: dict):
+    header = ["Task", "Threshold (eta)", "Accuracy", "Support precision", "Support recall", "TP/FP/TN/FN"]
+    rows = []
+    for task in tasks_of(results):
+        for r in results[task].get("analysis", {}).get("eta_sweep", []):
+            rows.append([TASK_NAMES.get(task, task), f"{r['eta']:.1f}", fmt_pct(r.get("accuracy")), fmt_pct(r.get("precision")),
+                         fmt_pct(r.get("recall")), f"{r['tp']} / {r['fp']} / {r['tn']} / {r['fn']}"])
+    return header, rows
+
+
+# ------------------------------------------------------------------------------------ figures
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> None:
+    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.png")
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    os.replace(tmp, path)
+    _plt().close(fig)
+
+
+def fig_success(task: str, task_res: dict, path: Path) -> None:
+    plt = _plt()
+    ms = [m for m in METHODS if m in task_res]
+    rates = [100 * task_res[m]["success_rate"] for m in ms]
+    lo = [100 * (task_res[m]["success_rate"] - task_res[m]["ci95"][0]) for m in ms]
+    hi = [100 * (task_res[m]["ci95"][1] - task_res[m]["success_rate"]) for m in ms]
+    score = [100 * task_res[m]["score"] / task_res[m]["max_score"] if task_res[m]["max_score"] else 0 for m in ms]
+    fig, ax = plt.subplots(figsize=(6.4, 3.2))
+    x = range(len(ms))
+    ax.bar([i - 0.2 for i in x], rates, 0.4, yerr=[lo, hi], capsize=3, label="success rate (Wilson 95% CI)")
+    ax.bar([i + 0.2 for i in x], score, 0.4, label="score / max score")
+    ax.set_xticks(list(x), [METHOD_NAMES[m].replace(" Policy", "") for m in ms], fontsize=8)
+    ax.set_ylim(0, 100)
+    ax.set_ylabel("%")
+    ax.set_title(TASK_NAMES.get(task, task))
+    ax.legend(fontsize=7)
+    _save(fig, path)
+
+
+def fig_pr(task: str, router: dict, path: Path) -> None:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(3.6, 3.2))
+    pr = router.get("pr_curve") or {}
+    if pr.get("recall"):
+        ax.plot(pr["recall"], pr["precision"], lw=1.5)
+    if router.get("recall") is not None and router.get("precision") is not None:
+        ax.plot([router["recall"]], [router["precision"]], "o", color="C3", label=f"eta={router.get('eta', 0.5)}")
+        ax.legend(fontsize=7)
+    ax.set_xlabel("support recall")
+    ax.set_ylabel("support precision")
+    ax.set_xlim(0, 1.02)
+    ax.set_ylim(0, 1.02)
+    ax.set_title(f"Router PR, {TASK_NAMES.get(task, task)}\nAP={fmt_num(router.get('average_precision'))}", fontsize=9)
+    _save(fig, path)
+
+
+def fig_tsne(task: str, router: dict, path: Path) -> None:
+    plt = _plt()
+    ts = router.get("tsne") or {}
+    fig, ax = plt.subplots(figsize=(4.2, 3.6))
+    if ts.get("xy"):
+        import numpy as np
+
+        xy = np.asarray(ts["xy"], dtype=float)
+        phase = np.asarray(ts["phase"], dtype=int)
+        fp = np.asarray(ts.get("false_positive", [0] * len(phase)), dtype=bool)
+        for v, name, c in ((0, "free space", "C0"), (1, "contact-sensitive", "C1")):
+            sel = phase == v
+            ax.scatter(xy[sel, 0], xy[sel, 1], s=5, c=c, label=name, alpha=0.6)
+        if fp.any():
+            ax.scatter(xy[fp, 0], xy[fp, 1], s=18, facecolors="none", edgecolors="k", linewidths=0.7, label="false positive")
+        ax.legend(fontsize=7, markerscale=2)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_title(f"t-SNE of base latents, {TASK_NAMES.get(task, task)}", fontsize=9)
+    _save(fig, path)
+
+
+def fig_tracking(task: str, tr: dict, path: Path) -> None:
+    import numpy as np
+
+    plt = _plt()
+    t = np.asarray(tr["t"], dtype=float)
+    xd, x = np.asarray(tr["desired"], dtype=float), np.asarray(tr["observed"], dtype=float)
+    k = float(tr.get("stiffness", 1000.0))
+    phase = np.asarray(tr.get("phase", [0] * len(t)), dtype=int)
+    axis = int(tr.get("axis", 2))
+    gap = np.linalg.norm(xd - x, axis=1) if xd.ndim == 2 else np.abs(xd - x)
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(6.4, 4.2), sharex=True)
+    yd = xd[:, axis] if xd.ndim == 2 else xd
+    yo = x[:, axis] if x.ndim == 2 else x
+    a1.plot(t, yd * 1000, label="desired $x_d$")
+    a1.plot(t, yo * 1000, label="observed $x$")
+    a1.fill_between(t, yd * 1000, yo * 1000, color="orange", alpha=0.3, label=r"$\Delta = x_d - x$")
+    for a in (a1, a2):
+        if phase.any():
+            a.fill_between(t, 0, 1, where=phase > 0, color="C1", alpha=0.08, transform=a.get_xaxis_transform())
+    a1.set_ylabel(f"{'xyz'[axis]} (mm)")
+    a1.legend(fontsize=7)
+    a2.plot(t, gap * 1000, color="C2")
+    a2.set_ylabel(r"$|\Delta|$ (mm)")
+    a2.set_xlabel("time (s)")
+    r = a2.twinx()
+    r.plot(t, gap * k, color="C2", alpha=0)
+    r.set_ylabel(rf"$K|\Delta|$ (N), K={k:.0f} N/m")
+    a1.set_title(f"Desired vs observed EE position, {TASK_NAMES.get(task, task)} ({tr.get('source', 'teleop')})", fontsize=9)
+    _save(fig, path)
+
+
+def fig_coverage(task: str, cov: dict, path: Path) -> None:
+    import numpy as np
+
+    plt = _plt()
+    fig = plt.figure(figsize=(4.4, 4.0))
+    ax = fig.add_subplot(111, projection="3d")
+    pos = np.asarray(cov["pos"], dtype=float)
+    sup = np.asarray(cov["support"], dtype=bool)
+    ax.plot(pos[:, 0], pos[:, 1], pos[:, 2], color="C0", lw=1.2, label="trajectory")
+    if sup.any():
+        p = pos.copy()
+        p[~sup] = np.nan
+        ax.plot(p[:, 0], p[:, 1], p[:, 2], color="C3", lw=2.4, label="support segment")
+    ax.scatter(*pos[0], color="k", s=20, label="start")
+    ax.scatter(*pos[-1], color="gold", marker="*", s=60, label="end")
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
+    ax.set_zlabel("z")
+    ax.legend(fontsize=6)
+    ax.set_title(f"Support coverage, {TASK_NAMES.get(task, task)}\nsupport = {100 * cov.get('distance_fraction', 0):.1f}% of path", fontsize=9)
+    _save(fig, path)
+
+
+# ------------------------------------------------------------------------------------- report
+
+
+def write(results: dict, out_dir: str | os.PathLike) -> Path:
+    """Write ``results.json`` (atomically) and render ``report.md``, CSVs and figures into out_dir."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / RESULTS, results)
+    return render(out, results)
+
+
+def render(out_dir: str | os.PathLike, results: dict | None = None) -> Path:
+    """(Re-)render ``report.md``, CSV tables and PNG figures from ``results.json``."""
+    out = Path(out_dir)
+    if results is None:
+        results = load_results(out)
+    fig_dir = out / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    meta = results.get("_meta", {})
+    md = ["# BRIDGE benchmark report", ""]
+    if meta:
+        md.append(
+            f"Preset `{meta.get('preset', '?')}`, seed {meta.get('seed', '?')}, "
+            f"bridge-policy {meta.get('version', '?')}. Command: `{meta.get('command', '')}`"
+        )
+        if meta.get("note"):
+            md += ["", meta["note"]]
+        md.append("")
+    h, rows = dataset_rows(results)
+    if rows:
+        md += ["## Dataset statistics (Table 1)", "", md_table(h, rows), ""]
+        _csv(out / "dataset_stats.csv", h, rows)
+    h, rows = collection_rows(results)
+    if rows:
+        md += ["## Demonstration duration (collection time, s, mean ± std)", "", md_table(h, rows), ""]
+        _csv(out / "collection_time.csv", h, rows)
+    for task in tasks_of(results):
+        tr = results[task]
+        info = tr["info"]
+        n = info.get("trials_per_position", "?")
+        md += [f"## {TASK_NAMES.get(task, task)}", ""]
+        md.append(
+            f"{n} trials in each of the {'-'.join(info['positions'])} positions; per-position sub-task counts "
+            f"({'--'.join(info['positions'])}); faulted trials excluded and re-run (Faults column)."
+        )
+        md.append("")
+        h, rows = eval_table_rows(tr)
+        if rows:
+            md += [md_table(h, rows), ""]
+            _csv(out / f"table_{task}.csv", *eval_csv_rows(tr))
+            fig_success(task, tr, fig_dir / f"success_{task}.png")
+            md += [f"![success {task}](figures/success_{task}.png)", ""]
+        an = tr.get("analysis", {})
+        router = an.get("router")
+        if router:
+            md += [
+                "### Router on held-out teleop episodes (ground-truth phase labels)",
+                "",
+                f"Frames: {router.get('n', '?')}, threshold eta = {router.get('eta', 0.5)}: accuracy "
+                f"{fmt_pct(router.get('accuracy'))}, support precision {fmt_pct(router.get('precision'))}, "
+                f"support recall {fmt_pct(router.get('recall'))}, average precision "
+                f"{fmt_num(router.get('average_precision'))}.",
+                "",
+            ]
+            fig_pr(task, router, fig_dir / f"pr_{task}.png")
+            fig_tsne(task, router, fig_dir / f"tsne_{task}.png")
+            md += [f"![PR {task}](figures/pr_{task}.png) ![t-SNE {task}](figures/tsne_{task}.png)", ""]
+        if an.get("tracking"):
+            fig_tracking(task, an["tracking"], fig_dir / f"tracking_{task}.png")
+            md += ["### Desired vs observed tracking", "", f"![tracking {task}](figures/tracking_{task}.png)", ""]
+        if an.get("coverage"):
+            fig_coverage(task, an["coverage"], fig_dir / f"coverage_{task}.png")
+            md += ["### Support coverage", "", f"![coverage {task}](figures/coverage_{task}.png)", ""]
+    h, rows = epsilon_rows(results)
+    if rows:
+        md += ["## kNN bank filtering (epsilon sweep)", "", md_table(h, rows), ""]
+        _csv(out / "epsilon_sweep.csv", h, rows)
+    h, rows = eta_rows(results)
+    if rows:
+        md += ["## Router threshold sweep (eta)", "", md_table(h, rows), ""]
+        _csv(out / "eta_sweep.csv", h, rows)
+    for study, body in (results.get("_studies") or {}).items():
+        md += [f"## Study: {study}", "", body.get("markdown", ""), ""]
+    path = out / "report.md"
+    _write_text_atomic(path, "\n".join(md) + "\n")
+    return path
+
+
+def results_table_text(results: dict) -> str:
+    """The evaluation tables as plain text (for the terminal)."""
+    parts = []
+    for task in tasks_of(results):
+        h, rows = eval_table_rows(results[task])
+        if not rows:
+            continue
+        widths = [max(len(str(r[i])) for r in [h] + rows) for i in range(len(h))]
+        line = lambda r: "  ".join(str(c).ljust(w) for c, w in zip(r, widths))  # noqa: E731
+        parts.append(f"{TASK_NAMES.get(task, task)} ({'-'.join(results[task]['info']['positions'])})")
+        parts += [line(h), line(["-" * w for w in widths])] + [line(r) for r in rows] + [""]
+    return "\n".join(parts)

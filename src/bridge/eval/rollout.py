@@ -1,0 +1,113 @@
+"""The paper's evaluation protocol in the sim: fixed-seed trials per fixture position.
+
+Pulley 5 trials x C-L-R-T-B, pipe and battery 10 x L-C-R (``env.positions`` gives the order).
+Trial (position p, index i) always resets the env with the same seed, and seeds the policy's
+sampling noise with it, so every method meets the same initial conditions.  A faulted trial (the
+controller's reflex fired) is not a policy outcome: it is recorded, excluded and re-run with the
+next fixed retry seed, at most ``max_retries`` times.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+
+from bridge.errors import BridgeError
+from bridge.eval.stats import TrialResult
+
+RETRY_STRIDE = 7919  # seed offset of a re-run after a fault
+
+
+def trial_seed(seed: int, position_index: int, trial: int, attempt: int = 0) -> int:
+    return int(seed) * 10_000 + position_index * 100 + trial + attempt * RETRY_STRIDE
+
+
+def _seed_everything(s: int) -> None:
+    import torch
+
+    torch.manual_seed(s)
+    np.random.seed(s % (2**32))
+
+
+def evaluate(policy, task: str, trials_per_position: int, seed: int = 0, positions: Sequence[str] | None = None,
+             method: str = "", max_retries: int = 3, done: Iterable[TrialResult] = (),
+             on_trial: Callable[[list[TrialResult]], None] | None = None, max_episode_s: float | None = None,
+             replan_period_s: float | None = None, progress: bool = False, log_dir=None) -> list[TrialResult]:
+    """Roll ``policy`` out on ``task``; returns every attempt (faulted ones included, flagged).
+
+    ``done`` holds attempts finished earlier (resume): they are kept and not re-run.  ``on_trial``
+    is called with the list so far after every attempt (the bench saves progress there).
+    """
+    from bridge.runtime.backends import SimBackend
+    from bridge.runtime.loop import LoopConfig, run_episode
+    from bridge.sim import make_env
+
+    env = make_env(task, obs_mode="lowdim", seed=seed)
+    positions = list(positions or env.positions)
+    bad = [p for p in positions if p not in env.positions]
+    if bad:
+        raise BridgeError(f"evaluate: task {task!r} has positions {list(env.positions)}, not {bad}")
+    cfg = LoopConfig()
+    if max_episode_s is not None:
+        cfg.max_duration_s = float(max_episode_s)
+    else:  # the env truncates at its task's time limit; the loop must not stop earlier
+        limit = getattr(getattr(getattr(env, "task", None), "spec", None), "time_limit", None)
+        if limit:
+            cfg.max_duration_s = float(limit) + 1.0
+    if replan_period_s is not None:
+        cfg.replan_period_s = float(replan_period_s)
+    backend = SimBackend(env)
+    results = list(done)
+    finished = {(r.position, r.trial, r.attempt): r for r in results}
+    bar = _bar(len(positions) * trials_per_position, f"{task} {method}".strip(), progress)
+    try:
+        for pi, pos in enumerate(positions):
+            for i in range(trials_per_position):
+                for attempt in range(max_retries + 1):
+                    prev = finished.get((pos, i, attempt))
+                    if prev is None:
+                        prev = _one_trial(policy, backend, run_episode, cfg, task, method, pos, pi, i, attempt, seed, log_dir)
+                        results.append(prev)
+                        finished[(pos, i, attempt)] = prev
+                        if on_trial is not None:
+                            on_trial(results)
+                    if not prev.faulted:
+                        break
+                if bar is not None:
+                    bar.update(1)
+                    ok = sum(r.success for r in results if not r.faulted)
+                    bar.set_postfix(success=ok, faults=sum(r.faulted for r in results))
+    finally:
+        if bar is not None:
+            bar.close()
+        backend.close()
+    return results
+
+
+def _one_trial(policy, backend, run_episode, cfg, task, method, pos, pi, i, attempt, seed, log_dir) -> TrialResult:
+    s = trial_seed(seed, pi, i, attempt)
+    backend.reset(seed=s, options={"fixture": pos})
+    _seed_everything(s)
+    log_path = None if log_dir is None else f"{log_dir}/{task}_{method}_{pos}{i}_a{attempt}.npz"
+    w0 = time.perf_counter()
+    summary = run_episode(policy, backend, cfg, log_path=log_path)
+    out = summary.outcome or {}
+    faulted = bool(out.get("faulted", False))
+    label = "" if faulted else str(out.get("outcome", ""))
+    return TrialResult(
+        task=task, method=method, position=pos, trial=i, seed=s, label=label,
+        score=0.0 if faulted else float(out.get("score", 0.0)), success=(not faulted) and bool(out.get("success", False)),
+        faulted=faulted, fault_reason=str(out.get("fault_reason", "")), attempt=attempt, steps=summary.policy_calls,
+        sim_time_s=summary.duration_s, wall_time_s=time.perf_counter() - w0, support_fraction=summary.support_fraction,
+        extra={"switches": summary.switches, "safety": summary.safety_counts, "mean_step_ms": summary.mean_step_ms},
+    )
+
+
+def _bar(total: int, desc: str, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, unit="trial", dynamic_ncols=True)

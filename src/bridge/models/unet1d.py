@@ -1,0 +1,201 @@
+"""ConditionalUnet1D: the temporal denoiser of Diffusion Policy, conditioned by FiLM.
+
+The action chunk (B, H, A) is treated as an A-channel 1-D signal over the horizon.  Every residual
+block is modulated by the diffusion-step embedding and the global conditioning (the flattened
+Z_latent) through FiLM: a per-channel scale and bias predicted from the conditioning vector.
+Paper defaults: down dims [128, 256, 512] (base) / [96, 192, 384] (support), kernel 5, 8 groups,
+step embedding 32.
+
+Because the global conditioning is fixed across the denoising loop, FiLM's linear map is split into a
+step part and a conditioning part; :meth:`ConditionalUnet1D.prepare_cond` computes the conditioning
+part once per control step and :meth:`forward` reuses it for all 16 DDIM calls (same maths, fewer
+FLOPs).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+import torch.nn.functional as F
+
+
+class SinusoidalStepEmbedding(nn.Module):
+    """Transformer-style sin/cos embedding of the (integer) diffusion timestep."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        if dim % 2:
+            raise ValueError(f"diffusion step embedding dim must be even, got {dim}")
+        half = dim // 2
+        freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32) / max(half - 1, 1))
+        self.register_buffer("freqs", freqs, persistent=False)
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        arg = t.float()[:, None] * self.freqs[None, :]
+        return torch.cat([arg.sin(), arg.cos()], dim=-1)
+
+    # output dtype follows the first linear after it (see ConditionalUnet1D.forward)
+
+
+class MatmulConv1d(nn.Conv1d):
+    """A stride-1 Conv1d that runs as im2col + one matmul for bf16 inputs.
+
+    At batch 1 the U-Net is bound by streaming its weights; PyTorch's CPU conv for bf16 falls back to
+    a slow kernel, while a bf16 matmul halves the bytes read (and uses AMX where present).  Same
+    parameters and result as ``nn.Conv1d``; fp32 keeps the native kernel.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dtype != torch.bfloat16 or self.stride[0] != 1 or self.groups != 1 or self.dilation[0] != 1:
+            return super().forward(x)
+        k, p = self.kernel_size[0], self.padding[0]
+        B, C, L = x.shape
+        cols = F.pad(x, (p, p)).unfold(2, k, 1)  # (B, C, L, k)
+        cols = cols.permute(0, 2, 1, 3).reshape(B, L, C * k)
+        return F.linear(cols, self.weight.reshape(self.out_channels, C * k), self.bias).transpose(1, 2)
+
+
+class Conv1dBlock(nn.Sequential):
+    """Conv1d -> GroupNorm -> Mish."""
+
+    def __init__(self, in_ch: int, out_ch: int, kernel_size: int, n_groups: int):
+        super().__init__(
+            MatmulConv1d(in_ch, out_ch, kernel_size, padding=kernel_size // 2),
+            nn.GroupNorm(n_groups, out_ch),
+            nn.Mish(),
+        )
+
+
+class FiLMResidualBlock(nn.Module):
+    """Two conv blocks; the first's output is FiLM-modulated (scale * x + bias) by the conditioning."""
+
+    def __init__(self, in_ch: int, out_ch: int, step_dim: int, cond_dim: int, kernel_size: int, n_groups: int):
+        super().__init__()
+        self.out_ch = out_ch
+        self.conv1 = Conv1dBlock(in_ch, out_ch, kernel_size, n_groups)
+        self.conv2 = Conv1dBlock(out_ch, out_ch, kernel_size, n_groups)
+        # FiLM generator: Mish then linear on [step_emb, cond]; kept as two linears (exactly the
+        # linear of the concatenation) so the cond part can be cached across denoising steps.
+        self.film_step = nn.Linear(step_dim, 2 * out_ch)
+        self.film_cond = nn.Linear(cond_dim, 2 * out_ch, bias=False) if cond_dim > 0 else None
+        self.skip = MatmulConv1d(in_ch, out_ch, 1) if in_ch != out_ch else nn.Identity()
+
+    def cond_part(self, cond: torch.Tensor | None) -> torch.Tensor | None:
+        if self.film_cond is None or cond is None:
+            return None
+        return self.film_cond(F.mish(cond))
+
+    def forward(self, x: torch.Tensor, step_emb: torch.Tensor, cond_film: torch.Tensor | None) -> torch.Tensor:
+        film = self.film_step(F.mish(step_emb))
+        if cond_film is not None:
+            film = film + cond_film
+        scale, bias = film.unsqueeze(-1).chunk(2, dim=1)
+        h = self.conv1(x)
+        h = scale * h + bias
+        h = self.conv2(h)
+        return h + self.skip(x)
+
+
+class ConditionalUnet1D(nn.Module):
+    """U-Net over the action horizon; ``forward(sample (B,H,A), timestep (B,), cond (B,C)) -> (B,H,A)``."""
+
+    def __init__(
+        self,
+        action_dim: int,
+        cond_dim: int,
+        down_dims: tuple[int, ...] = (128, 256, 512),
+        kernel_size: int = 5,
+        n_groups: int = 8,
+        step_embed_dim: int = 32,
+    ):
+        super().__init__()
+        down_dims = tuple(int(d) for d in down_dims)
+        if not down_dims:
+            raise ValueError("down_dims must not be empty")
+        for d in down_dims:
+            if d % n_groups:
+                raise ValueError(f"every down dim must be divisible by n_groups={n_groups}, got {down_dims}")
+        self.action_dim = action_dim
+        self.cond_dim = cond_dim
+        self.n_levels = len(down_dims)
+        self.step_encoder = nn.Sequential(
+            SinusoidalStepEmbedding(step_embed_dim),
+            nn.Linear(step_embed_dim, 4 * step_embed_dim),
+            nn.Mish(),
+            nn.Linear(4 * step_embed_dim, step_embed_dim),
+        )
+        block = lambda i, o: FiLMResidualBlock(i, o, step_embed_dim, cond_dim, kernel_size, n_groups)  # noqa: E731
+
+        dims = (action_dim,) + down_dims
+        self.down = nn.ModuleList()
+        for level, (d_in, d_out) in enumerate(zip(dims[:-1], dims[1:])):
+            last = level == len(down_dims) - 1
+            self.down.append(nn.ModuleList([
+                block(d_in, d_out),
+                block(d_out, d_out),
+                nn.Conv1d(d_out, d_out, 3, stride=2, padding=1) if not last else nn.Identity(),
+            ]))
+        mid = down_dims[-1]
+        self.mid = nn.ModuleList([block(mid, mid), block(mid, mid)])
+        self.up = nn.ModuleList()
+        for d_out, d_in in reversed(list(zip(down_dims[:-1], down_dims[1:]))):
+            self.up.append(nn.ModuleList([
+                block(2 * d_in, d_out),
+                block(d_out, d_out),
+                nn.ConvTranspose1d(d_out, d_out, 4, stride=2, padding=1),
+            ]))
+        self.final = nn.Sequential(
+            Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups),
+            MatmulConv1d(down_dims[0], action_dim, 1),
+        )
+
+    def _blocks(self):
+        for level in self.down:
+            yield level[0]
+            yield level[1]
+        yield from self.mid
+        for level in self.up:
+            yield level[0]
+            yield level[1]
+
+    def prepare_cond(self, cond: torch.Tensor | None) -> list[torch.Tensor | None]:
+        """Per-block FiLM contribution of the global conditioning (constant over denoising)."""
+        return [b.cond_part(cond) for b in self._blocks()]
+
+    def forward(
+        self,
+        sample: torch.Tensor,
+        timestep: torch.Tensor | int,
+        cond: torch.Tensor | None = None,
+        cond_film: list[torch.Tensor | None] | None = None,
+    ) -> torch.Tensor:
+        """Predict the noise in ``sample``; pass ``cond`` or a cached ``prepare_cond(cond)``."""
+        B, H, _ = sample.shape
+        if H % (2 ** (self.n_levels - 1)):
+            raise ValueError(f"horizon {H} must be divisible by {2 ** (self.n_levels - 1)} for {self.n_levels} U-Net levels")
+        if not torch.is_tensor(timestep):
+            timestep = torch.tensor([timestep], device=sample.device)
+        timestep = timestep.reshape(-1).to(sample.device).expand(B)
+        if cond_film is None:
+            cond_film = self.prepare_cond(cond)
+        films = iter(cond_film)
+        step_emb = self.step_encoder[1:](self.step_encoder[0](timestep).to(sample.dtype))
+
+        x = sample.transpose(1, 2)
+        skips = []
+        for res1, res2, downsample in self.down:
+            x = res1(x, step_emb, next(films))
+            x = res2(x, step_emb, next(films))
+            skips.append(x)
+            x = downsample(x)
+        for res in self.mid:
+            x = res(x, step_emb, next(films))
+        for res1, res2, upsample in self.up:
+            x = torch.cat([x, skips.pop()], dim=1)
+            x = res1(x, step_emb, next(films))
+            x = res2(x, step_emb, next(films))
+            x = upsample(x)
+        x = self.final(x)
+        return x.transpose(1, 2)

@@ -1,0 +1,234 @@
+"""Configuration of a BRIDGE policy: plain dataclasses with a JSON round trip.
+
+Every default is the paper's (appendix table; see docs/model.md).  ``mode="lowdim"`` replaces the
+DINOv2 + Perceiver path by a scene-state tokeniser for the CPU sim benchmark.  A single-expert
+baseline (teleop-only, naive mix, base-only) is a ``PolicyConfig`` with ``support=None`` and
+``router=None``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from bridge.errors import ConfigError
+
+MODES = ("rgb", "lowdim")
+
+
+@dataclass
+class EncoderConfig:
+    """Shared observation encoder: produces Z_vision (M x D)."""
+
+    dim: int = 384                              # D, the latent dimension (DINOv2 ViT-S width)
+    weights: str | None = "facebook/dinov2-small"  # hub id or local folder; None = random init
+    image_size: int = 518
+    cls_only: bool = False                       # ablation: CLS token instead of all patch tokens
+    freeze: bool = False                         # the paper fine-tunes the backbone ...
+    lr: float = 5e-5                             # ... with its own learning rate
+    dino_overrides: dict[str, Any] | None = None  # Dinov2Config fields for random init (tests)
+    n_queries: int = 16                          # M, Perceiver-IO queries
+    perceiver_blocks: int = 2
+    n_heads: int = 6
+    mlp_ratio: float = 4.0
+    # low-dim mode: scene_state (To, scene_dim) -> tokens, used directly as Z_vision
+    scene_dim: int = 0                           # 0 = no scene tokens (state tokens only)
+    scene_tokens_per_frame: int = 1
+
+
+@dataclass
+class AdapterConfig:
+    """Latent adapter phi: Z_state x Z_vision -> Z_latent (n_tokens x D)."""
+
+    n_tokens: int = 4                            # 4 x 384 = the "384 x 4" conditioning
+    n_blocks: int = 2
+    n_heads: int = 6
+    mlp_ratio: float = 4.0
+
+
+@dataclass
+class HeadConfig:
+    """ConditionalUnet1D + DDPM/DDIM schedulers."""
+
+    down_dims: list[int] = field(default_factory=lambda: [128, 256, 512])
+    kernel_size: int = 5
+    n_groups: int = 8
+    step_embed_dim: int = 32
+    num_train_timesteps: int = 50
+    num_inference_steps: int = 16
+    beta_schedule: str = "squaredcos_cap_v2"
+    beta_start: float = 1e-4
+    beta_end: float = 0.02
+    prediction_type: str = "epsilon"
+    clip_sample: bool = True
+
+
+@dataclass
+class ExpertConfig:
+    """One diffusion expert: its adapter, its head and the controller gains it is executed with."""
+
+    adapter: AdapterConfig = field(default_factory=AdapterConfig)
+    head: HeadConfig = field(default_factory=HeadConfig)
+    gains: dict[str, Any] = field(default_factory=lambda: {"profile": "teleop"})  # {"profile": name} or {"stiffness", "damping"}
+    target: str = "observed"                     # action target it was trained on: observed | desired
+    # support only: what phi_s reads. "latent": the frozen base Z_latent (Stage 2, pi_s(phi_s(Z_latent)));
+    # "raw": (Z_vision, Z_state) like phi_b (the inference equation's reading).
+    reads: str = "latent"
+
+
+def support_expert_config() -> ExpertConfig:
+    return ExpertConfig(head=HeadConfig(down_dims=[96, 192, 384]), target="desired", adapter=AdapterConfig(n_blocks=1))
+
+
+@dataclass
+class RouterConfig:
+    dim: int = 384
+    hidden: int = 384                            # = d_cond (appendix)
+    per_step: bool = True                        # g_{t:t+H}; False = one probability per chunk
+
+
+@dataclass
+class SwitchingConfig:
+    eta: float = 0.5                             # hard-switch threshold on the gate
+    debounce_s: float = 0.25                     # gate > eta continuously this long -> support
+    exit_rule: str = "debounce"                  # "debounce": gate <= eta_exit for exit_debounce_s; "hysteresis": leave at once when gate < eta_exit
+    eta_exit: float | None = None                # None: eta (debounce) or 0.3 (hysteresis)
+    exit_debounce_s: float | None = None         # None: debounce_s
+    gate_index: int = 0                          # which step of g_{t:t+H} drives the switch (0 = now)
+    ramp_s: float = 0.0                          # smooth option: gain ramp duration at a switch (0 = hard)
+    blend_s: float = 0.0                         # smooth option: action blend window at a switch (0 = hard)
+
+    def exit_threshold(self) -> float:
+        if self.eta_exit is not None:
+            return self.eta_exit
+        return 0.3 if self.exit_rule == "hysteresis" else self.eta
+
+    def exit_duration(self) -> float:
+        return self.debounce_s if self.exit_debounce_s is None else self.exit_debounce_s
+
+
+@dataclass
+class PolicyConfig:
+    mode: str = "rgb"                            # rgb | lowdim
+    fps: float = 30.0                            # frame rate of the recorded stream
+    action_horizon: int = 24
+    action_step: int = 3
+    state_horizon: int = 3
+    state_step: int = 3
+    image_horizon: int = 1
+    image_step: int = 3
+    use_force: bool = False
+    latency_steps: float = 0.0                   # frames between observation and first action
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    base: ExpertConfig = field(default_factory=ExpertConfig)
+    support: ExpertConfig | None = field(default_factory=support_expert_config)
+    router: RouterConfig | None = field(default_factory=RouterConfig)
+    switching: SwitchingConfig = field(default_factory=SwitchingConfig)
+    compute_both: bool = False                   # analysis: denoise the inactive expert too
+    precision: str = "fp32"                      # inference precision of the heads: fp32 | bf16
+    support_start_pose: str = "switch"           # "switch": support window starts at the switch pose; "episode"
+    name: str = "bridge"
+
+    @property
+    def action_dim(self) -> int:
+        return 10
+
+    @property
+    def state_dim(self) -> int:
+        return 16 + (3 if self.use_force else 0)
+
+    @property
+    def is_bridge(self) -> bool:
+        return self.support is not None
+
+    def validate(self) -> "PolicyConfig":
+        def bad(field_name: str, msg: str):
+            raise ConfigError(f"policy config: {field_name}: {msg}")
+
+        if self.mode not in MODES:
+            bad("mode", f"{self.mode!r} is not one of {MODES}")
+        if self.precision not in ("fp32", "bf16"):
+            bad("precision", f"{self.precision!r} is not fp32 or bf16")
+        if self.support_start_pose not in ("switch", "episode"):
+            bad("support_start_pose", f"{self.support_start_pose!r} is not 'switch' or 'episode'")
+        for name, ex in (("base", self.base), ("support", self.support)):
+            if ex is None:
+                continue
+            levels = len(ex.head.down_dims)
+            if self.action_horizon % (2 ** (levels - 1)):
+                bad(f"{name}.head.down_dims", f"action_horizon {self.action_horizon} must be divisible by 2^{levels - 1}")
+            if any(d % ex.head.n_groups for d in ex.head.down_dims):
+                bad(f"{name}.head.down_dims", f"{ex.head.down_dims} not divisible by n_groups={ex.head.n_groups}")
+            if ex.reads not in ("latent", "raw"):
+                bad(f"{name}.reads", f"{ex.reads!r} is not 'latent' or 'raw'")
+            if self.encoder.dim % ex.adapter.n_heads:
+                bad(f"{name}.adapter.n_heads", f"encoder.dim {self.encoder.dim} not divisible by {ex.adapter.n_heads}")
+        if self.router is not None and self.support is None:
+            bad("router", "a router needs a support expert")
+        sw = self.switching
+        if sw.exit_rule not in ("debounce", "hysteresis"):
+            bad("switching.exit_rule", f"{sw.exit_rule!r} is not 'debounce' or 'hysteresis'")
+        if not 0.0 < sw.eta < 1.0:
+            bad("switching.eta", f"{sw.eta} must be in (0, 1)")
+        if sw.exit_threshold() > sw.eta:
+            bad("switching.eta_exit", f"{sw.exit_threshold()} must not exceed eta {sw.eta}")
+        if min(sw.debounce_s, sw.exit_duration(), sw.ramp_s, sw.blend_s) < 0:
+            bad("switching", "durations must be >= 0")
+        if not 0 <= sw.gate_index < self.action_horizon:
+            bad("switching.gate_index", f"{sw.gate_index} outside the horizon {self.action_horizon}")
+        return self
+
+    # ------------------------------------------------------------------ JSON
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PolicyConfig":
+        return _build(cls, d, "policy").validate()
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+    @classmethod
+    def from_json(cls, text: str) -> "PolicyConfig":
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"policy config: not valid JSON ({exc})") from None
+        return cls.from_dict(d)
+
+    @classmethod
+    def lowdim(cls, scene_dim: int, **kw) -> "PolicyConfig":
+        """The CPU benchmark's policy: no images, scene tokens stand in for Z_vision."""
+        cfg = cls(mode="lowdim", encoder=EncoderConfig(weights=None, scene_dim=scene_dim), **kw)
+        return cfg.validate()
+
+
+_NESTED = {
+    (PolicyConfig, "encoder"): EncoderConfig,
+    (PolicyConfig, "base"): ExpertConfig,
+    (PolicyConfig, "support"): ExpertConfig,
+    (PolicyConfig, "router"): RouterConfig,
+    (PolicyConfig, "switching"): SwitchingConfig,
+    (ExpertConfig, "adapter"): AdapterConfig,
+    (ExpertConfig, "head"): HeadConfig,
+}
+
+
+def _build(cls, d, where: str):
+    if not isinstance(d, dict):
+        raise ConfigError(f"policy config: {where}: expected an object, got {type(d).__name__}")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise ConfigError(f"policy config: {where}: unknown field(s) {', '.join(unknown)}")
+    kw = {}
+    for k, v in d.items():
+        sub = _NESTED.get((cls, k))
+        kw[k] = _build(sub, v, f"{where}.{k}") if sub is not None and v is not None else v
+    try:
+        return cls(**kw)
+    except TypeError as exc:
+        raise ConfigError(f"policy config: {where}: {exc}") from None

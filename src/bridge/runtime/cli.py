@@ -1,0 +1,164 @@
+"""`bridge serve`, `bridge run`, `bridge record`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from bridge.errors import BridgeError
+
+SCRIPTED = "scripted"
+
+
+def load_policy(spec: str):
+    """A checkpoint folder -> BridgePolicy; ``scripted`` -> the built-in scripted policy."""
+    if spec in (SCRIPTED, SCRIPTED + ":"):
+        from bridge.runtime.scripted import ScriptedPolicy
+
+        return ScriptedPolicy()
+    path = Path(spec)
+    if not path.exists():
+        raise BridgeError(f"{spec}: no such checkpoint folder (or pass 'scripted' for the built-in scripted policy)")
+    try:
+        from bridge.policy import BridgePolicy
+    except ImportError as e:
+        raise BridgeError(f"cannot load {spec}: bridge.policy.BridgePolicy is not available ({e})") from None
+    return BridgePolicy.from_pretrained(path)
+
+
+def make_backend(name: str, seed: int, fixture: str | None = None, rgb: bool = False):
+    from bridge.runtime.backends import KinematicBackend, SimBackend
+
+    if name == "kinematic":
+        return KinematicBackend()
+    options = {"fixture": fixture} if fixture else None
+    try:
+        from bridge.sim import make_env
+    except ImportError as e:
+        raise BridgeError(f"the sim is not available: {e}") from None
+    try:
+        env = make_env(name, obs_mode="rgb" if rgb else "lowdim", seed=seed)
+    except (KeyError, ValueError) as e:
+        raise BridgeError(f"unknown sim task {name!r}: {e}") from None
+    return SimBackend(env, reset_seed=seed, reset_options=options)
+
+
+def _serve(args) -> int:
+    from bridge.runtime.server import PolicyServer, ServerConfig
+
+    cfg = ServerConfig(host=args.host, port=args.port, token=args.token, max_message_bytes=int(args.max_message_mb * 1024 * 1024))
+    policy = load_policy(args.checkpoint)
+    server = PolicyServer(policy, cfg, metadata={"checkpoint": str(args.checkpoint)})
+    print(f"bridge serve: {args.checkpoint} on ws://{args.host}:{args.port} (GET /healthz; token {'required' if args.token else 'off'})", flush=True)
+    server.serve_forever()
+    return 0
+
+
+def _trial_log(log: str | None, trial: int, trials: int) -> Path | None:
+    if log is None:
+        return None
+    p = Path(log)
+    if p.suffix == ".npz" and trials == 1:
+        return p
+    return p / f"trial_{trial:03d}.npz"
+
+
+def _run(args) -> int:
+    from bridge.runtime.client import RemotePolicy
+    from bridge.runtime.loop import LoopConfig, run_episode
+    from bridge.runtime.server import PolicyServer, ServerConfig
+
+    server = None
+    if args.server:
+        remote = RemotePolicy.connect(args.server, token=args.token)
+    else:  # same client/server path as a robot, on loopback
+        server = PolicyServer(load_policy(args.policy), ServerConfig(host="127.0.0.1", port=0)).start()
+        remote = RemotePolicy.connect(server.url)
+    cfg = LoopConfig(max_duration_s=args.duration, replan_period_s=args.replan_period)
+    results = []
+    try:
+        for i in range(args.trials):
+            backend = make_backend(args.sim, seed=args.seed + i, fixture=args.fixture)
+            try:
+                s = run_episode(remote, backend, cfg, log_path=_trial_log(args.log, i, args.trials),
+                                extra_meta={"task": args.sim, "seed": args.seed + i, "policy": args.policy,
+                                            "server": args.server})
+            finally:
+                backend.close()
+            results.append(s.to_dict())
+            print(f"trial {i}: frames={s.frames} calls={s.policy_calls} support={s.support_fraction:.2f} "
+                  f"switches={s.switches} safety={s.safety_counts} step={s.mean_step_ms:.1f} ms outcome={s.outcome}", flush=True)
+    finally:
+        remote.close()
+        if server is not None:
+            server.stop()
+    if args.json:
+        print(json.dumps(results, default=str))
+    return 0
+
+
+def _record(args) -> int:
+    from bridge.control.gains import profile
+    from bridge.data.schema import EpisodeMeta
+    from bridge.runtime.teleop import ScriptedDevice, record_episode, record_to_buffer
+
+    if args.device != "scripted":
+        raise BridgeError(f"device {args.device!r}: only 'scripted' is built in; a real device implements "
+                          "bridge.runtime.teleop.PoseDevice.read(t)")
+    gains = profile(args.stiffness)
+    out = Path(args.out)
+    episodes, metas = [], []
+    for i in range(args.episodes):
+        backend = make_backend(args.backend if args.backend != "sim" else args.task, seed=args.seed + i,
+                               fixture=args.fixture, rgb=args.rgb)
+        try:
+            device = ScriptedDevice.demo_pattern(duration=args.duration)
+            ep = record_episode(backend, device, args.duration, gains=gains)
+        finally:
+            backend.close()
+        episodes.append(ep)
+        metas.append(EpisodeMeta(source="teleop", role=args.role, task=args.task, fixture=args.fixture,
+                                 stiffness=gains.stiffness, fps=round(1.0 / backend.frame_dt, 6),
+                                 extra={"device": args.device, "seed": args.seed + i, "backend": args.backend}))
+    n = record_to_buffer(out, episodes, metas)
+    print(f"bridge record: wrote {len(episodes)} episode(s) to {out} ({n} in total)")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("serve", help="serve a policy over openpi's websocket protocol")
+    p.add_argument("checkpoint", help="checkpoint folder, or 'scripted' for the built-in scripted policy")
+    p.add_argument("--host", default="127.0.0.1", help="bind address (non-loopback requires --token)")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--token", default=None, help="clients must send 'Authorization: Api-Key <token>'")
+    p.add_argument("--max-message-mb", type=float, default=8.0)
+    p.set_defaults(func=_serve)
+
+    r = subparsers.add_parser("run", help="closed loop in the sim through the client/server path")
+    r.add_argument("--sim", required=True, help="sim task (battery, pipe, pulley) or 'kinematic' for a dry run")
+    r.add_argument("--policy", default=SCRIPTED, help="checkpoint folder (ignored with --server)")
+    r.add_argument("--server", default=None, help="ws://host:port of a running `bridge serve`")
+    r.add_argument("--token", default=None)
+    r.add_argument("--trials", type=int, default=1)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--fixture", default=None)
+    r.add_argument("--duration", type=float, default=30.0, help="max episode length (s)")
+    r.add_argument("--replan-period", type=float, default=0.2, help="seconds between policy steps")
+    r.add_argument("--log", default=None, help="rollout log .npz (one trial) or folder (trial_XXX.npz)")
+    r.add_argument("--json", action="store_true", help="print the summaries as JSON")
+    r.set_defaults(func=_run)
+
+    c = subparsers.add_parser("record", help="record teleoperated episodes (desired + observed) into a dataset")
+    c.add_argument("--backend", default="sim", choices=["sim", "kinematic"])
+    c.add_argument("--task", required=True)
+    c.add_argument("--out", required=True, help="replay buffer (.zarr dir or .zarr.zip); appended if it exists")
+    c.add_argument("--device", default="scripted")
+    c.add_argument("--episodes", type=int, default=1)
+    c.add_argument("--duration", type=float, default=6.0)
+    c.add_argument("--role", default="support", choices=["support", "full_teleop"])
+    c.add_argument("--stiffness", default="teleop", help="gain profile: low | teleop | high")
+    c.add_argument("--fixture", default=None)
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--rgb", action="store_true", help="record camera0_rgb")
+    c.set_defaults(func=_record)

@@ -1,0 +1,133 @@
+"""The wire format of `bridge serve`: openpi's websocket + msgpack-numpy protocol.
+
+Every binary frame is one msgpack object.  numpy arrays travel as maps
+``{"__ndarray__": True, "data": <raw bytes, C order>, "dtype": <numpy dtype.str, e.g. "<f4">,
+"shape": [..]}`` and numpy scalars as ``{"__npgeneric__": True, "data": <python value>,
+"dtype": <str>}`` (map keys are msgpack *bytes*, as openpi's client writes them; we accept str keys
+too).  The server sends its metadata map first, then answers each observation map with an action
+map; an error is a *text* frame (openpi's client raises on text).  Object, void and complex dtypes
+are refused both ways: nothing on the wire can make the server build Python objects.
+
+This module is written from the protocol description; it depends only on msgpack and numpy so
+that a robot PC needs nothing else.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import msgpack
+import numpy as np
+
+from bridge.errors import DataError
+
+_ND, _NG = b"__ndarray__", b"__npgeneric__"
+_REFUSED_KINDS = ("V", "O", "c")
+
+
+def _encode(obj):
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.kind in _REFUSED_KINDS:
+            raise TypeError(f"cannot send arrays of dtype {obj.dtype}")
+        return {_ND: True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str, b"shape": list(obj.shape)}
+    if isinstance(obj, np.generic):
+        if obj.dtype.kind in _REFUSED_KINDS:
+            raise TypeError(f"cannot send scalars of dtype {obj.dtype}")
+        return {_NG: True, b"data": obj.item(), b"dtype": obj.dtype.str}
+    raise TypeError(f"cannot send objects of type {type(obj).__name__}")
+
+
+def _get(obj: dict, key: bytes):
+    if key in obj:
+        return obj[key]
+    return obj.get(key.decode())
+
+
+def _decode(obj: dict):
+    if _get(obj, _ND) is not None:
+        dtype = np.dtype(_get(obj, b"dtype"))
+        if dtype.kind in _REFUSED_KINDS:
+            raise DataError(f"array dtype {dtype} is not accepted")
+        shape = tuple(int(d) for d in _get(obj, b"shape"))
+        data = _get(obj, b"data")
+        if not isinstance(data, (bytes, bytearray)):
+            raise DataError("array data must be bytes")
+        if int(np.prod(shape, dtype=np.int64)) * dtype.itemsize != len(data):
+            raise DataError(f"array of shape {shape} dtype {dtype} needs {int(np.prod(shape)) * dtype.itemsize} bytes, got {len(data)}")
+        return np.frombuffer(data, dtype=dtype).reshape(shape)
+    if _get(obj, _NG) is not None:
+        dtype = np.dtype(_get(obj, b"dtype"))
+        if dtype.kind in _REFUSED_KINDS:
+            raise DataError(f"scalar dtype {dtype} is not accepted")
+        return dtype.type(_get(obj, b"data"))
+    return obj
+
+
+def packb(obj) -> bytes:
+    return msgpack.packb(obj, default=_encode, use_bin_type=True)
+
+
+def unpackb(data: bytes, max_bytes: int | None = None):
+    """Decode one frame; raise DataError (one line) on anything that is not valid msgpack-numpy."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise DataError("expected a binary msgpack frame, got text")
+    if max_bytes is not None and len(data) > max_bytes:
+        raise DataError(f"message of {len(data)} bytes exceeds the limit of {max_bytes} bytes")
+    try:
+        return msgpack.unpackb(bytes(data), object_hook=_decode, raw=False, strict_map_key=False)
+    except DataError:
+        raise
+    except Exception as e:  # msgpack's ExtraData/FormatError/ValueError/TypeError...
+        raise DataError(f"malformed msgpack message: {type(e).__name__}: {e}") from None
+
+
+def keys_to_str(d: dict) -> dict:
+    """openpi's client packs str keys; tolerate bytes keys from other msgpack writers."""
+    return {(k.decode() if isinstance(k, bytes) else k): v for k, v in d.items()}
+
+
+@dataclass
+class StepOutput:
+    """What a policy step returns (the fields of `bridge.policy.PolicyOutput`)."""
+
+    actions: np.ndarray  # (H, 7) absolute pos3 + rotvec3 + gripper
+    timestamps: np.ndarray  # (H,)
+    expert: str = "base"
+    gate: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.float32))
+    mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    gains: object = None  # bridge.control.gains.Gains
+
+
+def output_to_reply(out, infer_ms: float | None = None) -> dict:
+    """Policy output -> the action map sent to clients (openpi's ``actions`` + BRIDGE's extras)."""
+    gains = getattr(out, "gains", None)
+    reply = {
+        "actions": np.asarray(out.actions, dtype=np.float32),
+        "timestamps": np.asarray(out.timestamps, dtype=np.float64),
+        "expert": str(out.expert),
+        "gate": np.asarray(getattr(out, "gate", np.zeros(0)), dtype=np.float32),
+        "mask": np.asarray(getattr(out, "mask", np.zeros(0)), dtype=bool),
+    }
+    if gains is not None:
+        reply["stiffness"] = np.asarray(gains.stiffness, dtype=np.float64)
+        reply["damping"] = np.asarray(gains.damping, dtype=np.float64)
+    if infer_ms is not None:
+        reply["server_timing"] = {"infer_ms": float(infer_ms)}
+    return reply
+
+
+def reply_to_output(reply: dict) -> StepOutput:
+    """The inverse of :func:`output_to_reply` (client side)."""
+    from bridge.control.gains import Gains
+
+    reply = keys_to_str(reply)
+    if "actions" not in reply:
+        raise DataError(f"server reply has no 'actions' (keys: {sorted(reply)})")
+    gains = None
+    if "stiffness" in reply:
+        gains = Gains(stiffness=np.asarray(reply["stiffness"]).tolist(),
+                      damping=np.asarray(reply["damping"]).tolist() if "damping" in reply else None)
+    actions = np.asarray(reply["actions"], dtype=np.float64)
+    ts = np.asarray(reply.get("timestamps", np.zeros(len(actions))), dtype=np.float64)
+    return StepOutput(actions, ts, str(reply.get("expert", "base")), np.asarray(reply.get("gate", np.zeros(0))),
+                      np.asarray(reply.get("mask", np.zeros(0)), dtype=bool), gains)

@@ -1,0 +1,536 @@
+"""The simulated robot: floating gripper under Cartesian impedance control, with a reflex model.
+
+Control path (as on a Franka with a trajectory generator): a policy sends timestamped chunks of
+absolute EE poses + gripper widths (env clock); they are interpolated once per chunk to a 100 Hz
+reference stream (linear position, slerp rotation); between reference updates MuJoCo runs 10
+physics steps at 1 kHz in one call, the impedance law F = K (x_d - x) + D (v_d - v) being the
+position actuators' own.  After each batch the contact wrench on the gripper (and a held object)
+is checked against the task's reflex thresholds (-> *faulted*), and the state against NaN,
+solver warnings and deep penetration (-> *error*); neither is ever silently continued.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from bridge.control.gains import Gains, profile
+from bridge.data import poses as P
+from bridge.errors import ConfigError
+from bridge.sim import model as M
+from bridge.sim.config import SimConfig
+from bridge.sim.tasks import TASKS
+from bridge.sim.tasks.base import Outcome
+
+GRIPPER_BODIES = ("gripper", "finger_l", "finger_r", "pad_l", "pad_r")
+DEVICES = ("robot", "handheld")
+
+
+def quat_wxyz_from_rotvec(rv: np.ndarray) -> np.ndarray:
+    rv = np.asarray(rv, dtype=np.float64)
+    a = float(np.linalg.norm(rv))
+    if a < 1e-12:
+        return np.array([1.0, 0.0, 0.0, 0.0])
+    return np.r_[math.cos(a / 2), rv / a * math.sin(a / 2)]
+
+
+def mat_to_rotvec(R: np.ndarray) -> np.ndarray:
+    """Fast single-matrix version of poses.mat_to_rotvec (scipy costs ~0.3 ms per call)."""
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=np.float64).reshape(9))
+    if q[0] < 0:
+        q = -q
+    s = float(np.linalg.norm(q[1:]))
+    if s < 1e-12:
+        return np.zeros(3)
+    return q[1:] / s * (2.0 * math.atan2(s, q[0]))
+
+
+class BridgeSimEnv(gym.Env):
+    """One of the paper's tasks (``battery``, ``pipe``, ``pulley``) on a simulated impedance robot."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
+
+    def __init__(self, task: str = "battery", obs_mode: str = "lowdim", image_size: int = 96, seed: int | None = None,
+                 config: SimConfig | None = None, render_mode: str | None = None, obs_noise: float = 0.0):
+        if task not in TASKS:
+            raise ConfigError(f"unknown sim task {task!r}; choose one of {sorted(TASKS)}")
+        if obs_mode not in ("lowdim", "rgb"):
+            raise ConfigError(f"obs_mode={obs_mode!r}: use 'lowdim' or 'rgb'")
+        self.cfg = config or SimConfig()
+        self.task = TASKS[task]()
+        self.task_name = task
+        self.obs_mode = obs_mode
+        self.image_size = int(image_size)
+        self.render_mode = render_mode
+        self.obs_noise = float(obs_noise)
+        self.fps = float(self.cfg.fps)
+        self.model = M.build_model(self.task.scene_xml(), self.task.extra_xml(), timestep=self.cfg.timestep,
+                                   finger_kp=self.cfg.finger_kp, finger_force_limit=self.cfg.finger_force_limit)
+        self.data = mujoco.MjData(self.model)
+        self._ids()
+        self.task.bind(self)
+        self.steps_per_tick = int(round(1.0 / (self.cfg.control_hz * self.cfg.timestep)))
+        self._renderer = None
+        self.gains = profile("teleop")
+        self.device = "robot"
+        sd = self.task.spec.scene_dim
+        box = lambda n, lo=-np.inf, hi=np.inf: gym.spaces.Box(lo, hi, (n,), np.float32)  # noqa: E731
+        spaces = {"robot0_eef_pos": box(3), "robot0_eef_rot_axis_angle": box(3),
+                  "robot0_gripper_width": box(1, 0.0, 0.2), "robot0_eef_force": box(3), "scene_state": box(sd),
+                  "timestamp": gym.spaces.Box(0.0, np.inf, (), np.float64)}
+        if obs_mode == "rgb":
+            spaces["camera0_rgb"] = gym.spaces.Box(0, 255, (self.image_size, self.image_size, 3), np.uint8)
+        self.observation_space = gym.spaces.Dict(spaces)
+        lo = np.r_[self.cfg.workspace_low, [-math.pi] * 3, 0.0].astype(np.float32)
+        hi = np.r_[self.cfg.workspace_high, [math.pi] * 3, self.cfg.max_gripper_width].astype(np.float32)
+        self.action_space = gym.spaces.Box(lo, hi, (7,), np.float32)
+        self._seed = seed
+        self.np_random = np.random.default_rng(seed)
+        self._ready = False
+
+    # --- ids and static tables -----------------------------------------------------------------
+    def _ids(self) -> None:
+        m = self.model
+        name = lambda kind, n: mujoco.mj_name2id(m, kind, n)  # noqa: E731
+        self.tcp_id = name(mujoco.mjtObj.mjOBJ_SITE, "tcp")
+        self.gripper_body = name(mujoco.mjtObj.mjOBJ_BODY, "gripper")
+        self.mocap_id = m.body_mocapid[name(mujoco.mjtObj.mjOBJ_BODY, "ref")]
+        self.imp_act = np.array([name(mujoco.mjtObj.mjOBJ_ACTUATOR, f"imp_{a}") for a in ("x", "y", "z", "rx", "ry", "rz")])
+        self.finger_act = np.array([name(mujoco.mjtObj.mjOBJ_ACTUATOR, f"finger_{s}") for s in "lr"])
+        gj = name(mujoco.mjtObj.mjOBJ_JOINT, "gripper")
+        self.g_qadr, self.g_vadr = m.jnt_qposadr[gj], m.jnt_dofadr[gj]
+        self.finger_qadr = np.array([m.jnt_qposadr[name(mujoco.mjtObj.mjOBJ_JOINT, f"finger_{s}")] for s in "lr"])
+        self.pad_geoms = np.array([name(mujoco.mjtObj.mjOBJ_GEOM, f"pad_{s}") for s in "lr"])
+        gbodies = {name(mujoco.mjtObj.mjOBJ_BODY, b) for b in GRIPPER_BODIES}
+        self.geom_is_gripper = np.isin(m.geom_bodyid, list(gbodies))
+        self.device_geoms = {g: None for g in range(m.ngeom) if self.geom_is_gripper[g]}
+        self._rgba = {}
+        for dev, table in (("robot", M.ROBOT_RGBA), ("handheld", M.HANDHELD_RGBA)):
+            rgba = m.geom_rgba.copy()
+            for g in self.device_geoms:
+                gname = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
+                key = next((k for k in ("pad", "finger", "handle") if gname.startswith(k)), "body")
+                rgba[g] = [float(v) for v in table[key].split()]
+            self._rgba[dev] = rgba
+
+    # --- properties ----------------------------------------------------------------------------
+    @property
+    def positions(self) -> tuple[str, ...]:
+        return self.task.spec.positions
+
+    @property
+    def rubric(self) -> dict[str, float]:
+        return dict(self.task.spec.rubric)
+
+    @property
+    def time(self) -> float:
+        return float(self.data.time - self._t0) if self._ready else 0.0
+
+    # --- gains -------------------------------------------------------------------------------
+    def set_impedance(self, K, D=None) -> None:
+        """Cartesian stiffness K (N/m x3, N m/rad x3) and damping D (None: critically damped)."""
+        try:
+            g = Gains(stiffness=list(np.asarray(K, dtype=float).reshape(-1)),
+                      damping=None if D is None else list(np.asarray(D, dtype=float).reshape(-1)))
+        except ValueError as e:
+            raise ConfigError(f"set_impedance: {e}") from None
+        self._apply_gains(g)
+        if self.device == "robot":
+            self.gains = g
+
+    def _apply_gains(self, g: Gains) -> None:
+        m = self.model
+        for i, a in enumerate(self.imp_act):
+            m.actuator_gainprm[a, 0] = g.K[i]
+            m.actuator_biasprm[a, 1] = -g.K[i]
+            m.actuator_biasprm[a, 2] = -g.D[i]
+        self._active_gains = g
+
+    def set_grip_force(self, force: float) -> None:
+        """Per-finger force limit (N): the robot's gripper, or a human's squeeze on the handheld device."""
+        self.model.actuator_forcerange[self.finger_act] = [-float(force), float(force)]
+
+    def set_device(self, device: str) -> None:
+        """``robot`` (impedance-controlled arm) or ``handheld`` (a human hand: rigid, different look)."""
+        if device not in DEVICES:
+            raise ConfigError(f"device={device!r}: use one of {DEVICES}")
+        self.device = device
+        self.model.geom_rgba[:] = self._rgba[device]
+        if device == "handheld":
+            K = np.asarray(self.cfg.hand_stiffness)
+            D = 2.0 * np.sqrt(K * np.asarray(Gains.NOMINAL_MASS))
+            self._apply_gains(Gains(stiffness=list(K), damping=list(D)))
+        else:
+            self._apply_gains(self.gains)
+            self.set_grip_force(self.cfg.finger_force_limit)
+
+    # --- reset -------------------------------------------------------------------------------
+    def fixture_offset(self, options: dict, rng: np.random.Generator) -> tuple[str | None, np.ndarray]:
+        spec = self.task.spec
+        if "fixture_offset" in options and options["fixture_offset"] is not None:
+            off = np.asarray(options["fixture_offset"], dtype=float).reshape(-1)
+            if off.shape != (3,) or not np.all(np.isfinite(off)):
+                raise ConfigError(f"reset option fixture_offset must be 3 finite numbers, got {options['fixture_offset']!r}")
+            return options.get("fixture"), off
+        label = options.get("fixture")
+        if label is not None:
+            if label not in spec.position_offsets:
+                raise ConfigError(f"task {spec.name}: unknown fixture {label!r}; choose one of {spec.positions}")
+            return label, np.asarray(spec.position_offsets[label], dtype=float)
+        r = np.asarray(spec.train_offset_range)
+        return None, rng.uniform(-r, r)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        options = dict(options or {})
+        if seed is not None:
+            self.np_random = np.random.default_rng(seed)
+        rng = self.np_random
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        self.fixture_label, self.fixture_offset_xyz = self.fixture_offset(options, rng)
+        self.set_device(options.get("device", "robot"))
+        if "grip_force" in options:
+            self.set_grip_force(options["grip_force"])
+        self.task.reset(rng, self.fixture_offset_xyz, options)
+        start = options.get("gripper_pose")
+        start = self.task.start_pose(rng) if start is None else np.asarray(start, dtype=float)
+        self._place_gripper(start, options.get("gripper_width", 0.08))
+        self._t0 = 0.0
+        self._ready = True
+        self._terminal = None
+        self.faulted = False
+        self.fault_reason = None
+        self.error = None
+        self._over = 0
+        self._events: list[dict] = []
+        self._peak_force = 0.0
+        self._wrench = np.zeros(6)
+        self._grasped = False
+        mujoco.mj_forward(m, d)
+        if options.get("start", "initial") != "initial":
+            self.task.intermediate_start(rng, options)
+        self._t0 = float(d.time)
+        self._step_count = 0
+        self._frame = 0
+        self._hold_reference()
+        self._contact_wrench()
+        return self._obs(), self._info()
+
+    def _place_gripper(self, pose6: np.ndarray, width: float) -> None:
+        d = self.data
+        q = quat_wxyz_from_rotvec(pose6[3:6])
+        d.qpos[self.g_qadr:self.g_qadr + 3] = pose6[:3]
+        d.qpos[self.g_qadr + 3:self.g_qadr + 7] = q
+        d.qvel[self.g_vadr:self.g_vadr + 6] = 0
+        d.mocap_pos[self.mocap_id] = pose6[:3]
+        d.mocap_quat[self.mocap_id] = q
+        w = float(np.clip(width, 0.0, self.cfg.max_gripper_width))
+        d.qpos[self.finger_qadr] = w / 2
+        d.ctrl[self.finger_act] = w / 2
+        d.ctrl[self.imp_act] = 0.0
+
+    def _hold_reference(self) -> None:
+        """Reference stream = the current reference pose, held."""
+        d = self.data
+        pose = np.r_[d.mocap_pos[self.mocap_id], mat_to_rotvec(self._mocap_mat())]
+        self._ref_t0 = self._step_count
+        self._ref_pose = pose[None]
+        self._ref_quat = d.mocap_quat[self.mocap_id][None].copy()
+        self._ref_grip = np.array([2 * d.ctrl[self.finger_act[0]]])
+        self._ref_vel = np.zeros((1, 6))
+
+    def _mocap_mat(self) -> np.ndarray:
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, self.data.mocap_quat[self.mocap_id])
+        return R.reshape(3, 3)
+
+    # --- actions ---------------------------------------------------------------------------------
+    def _event(self, kind: str, **kw) -> None:
+        self._events.append({"type": kind, "t": round(self.time, 4), **kw})
+
+    def set_action_chunk(self, timestamps, poses, gripper) -> bool:
+        """Absolute EE targets (N,6) + widths (N,) at env-clock times (N,); returns False if rejected."""
+        t = np.asarray(timestamps, dtype=np.float64).reshape(-1)
+        p = np.asarray(poses, dtype=np.float64)
+        g = np.asarray(gripper, dtype=np.float64).reshape(-1)
+        if p.ndim != 2 or p.shape[1] != 6 or len(t) != len(p) or len(g) != len(p) or len(t) == 0:
+            self._event("rejected", reason=f"bad chunk shapes t{t.shape} poses{p.shape} gripper{g.shape}")
+            return False
+        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(p)) and np.all(np.isfinite(g))):
+            self._event("rejected", reason="non-finite value in chunk")
+            return False
+        if len(t) > 1 and np.any(np.diff(t) <= 0):
+            self._event("rejected", reason="timestamps not increasing")
+            return False
+        lo, hi = np.asarray(self.cfg.workspace_low), np.asarray(self.cfg.workspace_high)
+        clipped = np.clip(p[:, :3], lo, hi)
+        if np.any(np.abs(clipped - p[:, :3]) > 1e-9):
+            self._event("clamped", reason="target outside workspace", max_excess_m=float(np.max(np.abs(clipped - p[:, :3]))))
+            p = p.copy()
+            p[:, :3] = clipped
+        gc = np.clip(g, 0.0, self.cfg.max_gripper_width)
+        if np.any(gc != g):
+            self._event("clamped", reason="gripper width out of range")
+        now_tick = self._step_count // self.steps_per_tick
+        tick_dt = 1.0 / self.cfg.control_hz
+        t_now = now_tick * tick_dt
+        cur = self._current_ref()
+        if t[0] > t_now + 1e-9:  # start from where the reference is now
+            t = np.r_[t_now, t]
+            p = np.vstack([cur[:6], p])
+            gc = np.r_[cur[6], gc]
+        n = max(1, int(math.ceil((t[-1] - t_now) / tick_dt - 1e-9)) + 1)
+        q = t_now + tick_dt * np.arange(n)
+        ref = P.interpolate_poses(t, p, q)
+        grip = np.interp(q, t, gc)
+        ref = self._limit_speed(cur[:6], ref)
+        rot = Rotation.from_rotvec(ref[:, 3:6])
+        xyzw = rot.as_quat()
+        vel = np.zeros((n, 6))
+        if n > 1:
+            vel[:-1, :3] = np.diff(ref[:, :3], axis=0) / tick_dt
+            vel[:-1, 3:] = (rot[1:] * rot[:-1].inv()).as_rotvec() / tick_dt  # world-frame angular velocity
+        self._ref_t0 = now_tick * self.steps_per_tick
+        self._ref_pose = ref
+        self._ref_quat = xyzw[:, [3, 0, 1, 2]]
+        self._ref_grip = grip
+        self._ref_vel = vel
+        return True
+
+    def _limit_speed(self, start: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        """Slow down reference motion faster than the configured limits (a huge jump becomes a ramp)."""
+        dt = 1.0 / self.cfg.control_hz
+        vmax, wmax = self.cfg.max_speed * dt, self.cfg.max_angular_speed * dt
+        full = np.vstack([start[None], ref])
+        dp = np.linalg.norm(np.diff(full[:, :3], axis=0), axis=1)
+        R = Rotation.from_rotvec(full[:, 3:6])
+        dr = (R[1:] * R[:-1].inv()).magnitude()
+        if np.all(dp <= vmax + 1e-12) and np.all(dr <= wmax + 1e-12):
+            return ref
+        self._event("clamped", reason="reference too fast (jump)", max_step_m=float(dp.max()),
+                    max_step_rad=float(dr.max()))
+        out = ref.copy()
+        prev_p, prev_r = start[:3].copy(), Rotation.from_rotvec(start[3:6])
+        for i in range(len(ref)):
+            step = ref[i, :3] - prev_p
+            n = np.linalg.norm(step)
+            prev_p = prev_p + (step * (vmax / n) if n > vmax else step)
+            target = Rotation.from_rotvec(ref[i, 3:6])
+            delta = (target * prev_r.inv()).as_rotvec()
+            a = np.linalg.norm(delta)
+            prev_r = (Rotation.from_rotvec(delta * (wmax / a)) if a > wmax else Rotation.from_rotvec(delta)) * prev_r
+            out[i, :3], out[i, 3:6] = prev_p, prev_r.as_rotvec()
+        return out
+
+    def _current_ref(self) -> np.ndarray:
+        i = min(max(0, (self._step_count - self._ref_t0) // self.steps_per_tick), len(self._ref_pose) - 1)
+        return np.r_[self._ref_pose[i], self._ref_grip[i]]
+
+    # --- stepping ----------------------------------------------------------------------------------
+    def _apply_reference(self) -> None:
+        d = self.data
+        i = min(max(0, (self._step_count - self._ref_t0) // self.steps_per_tick), len(self._ref_pose) - 1)
+        d.mocap_pos[self.mocap_id] = self._ref_pose[i, :3]
+        d.mocap_quat[self.mocap_id] = self._ref_quat[i]
+        # velocity feed-forward through ctrl: K (ctrl - len) - D len' = K (x_d - x) + D (v_d - v)
+        Rt = self._mocap_mat().T
+        v = np.r_[Rt @ self._ref_vel[i, :3], Rt @ self._ref_vel[i, 3:]]
+        g = self._active_gains
+        d.ctrl[self.imp_act] = np.where(g.K > 0, g.D * v / np.maximum(g.K, 1e-9), 0.0)
+        d.ctrl[self.finger_act] = self._ref_grip[i] / 2
+
+    def step_frame(self):
+        """Advance one frame (1/fps) with the current reference stream."""
+        if not self._ready:
+            raise ConfigError("call reset() before step_frame()")
+        if self._terminal is None:
+            m, d = self.model, self.data
+            self._frame += 1
+            frame_end = int(round(self._frame / (self.fps * self.cfg.timestep)))
+            while self._step_count < frame_end and self._terminal is None:
+                if self._step_count % self.steps_per_tick == 0:
+                    self._apply_reference()
+                n = min(self.steps_per_tick - self._step_count % self.steps_per_tick, frame_end - self._step_count)
+                mujoco.mj_step(m, d, nstep=n)
+                self._step_count += n
+                self._check_physics()
+                if self._terminal is None:
+                    self.task.update()
+                    self._check_fault()
+        obs = self._obs()
+        info = self._info()
+        terminated = self._terminal is not None
+        truncated = (not terminated) and self.time >= self.task.spec.time_limit - 1e-9
+        reward = 1.0 if info["success"] else 0.0
+        self._events = []
+        return obs, reward, terminated, truncated, info
+
+    def step(self, action):
+        """Gymnasium step: reach the absolute target ``action`` (pos3, rotvec3, width) over one frame."""
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (7,):
+            self._event("rejected", reason=f"action must have 7 values, got {a.shape}")
+        else:
+            t = self.time + 1.0 / self.fps
+            self.set_action_chunk([t], a[None, :6], a[6:7])
+        return self.step_frame()
+
+    def _check_physics(self) -> None:
+        d = self.data
+        if not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
+            self._fail_error("physics: non-finite state (NaN/Inf)")
+            return
+        w = d.warning
+        for kind in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL):
+            if w[kind].number > 0:
+                self._fail_error(f"physics: simulator warning {kind.name} (state was reset by MuJoCo)")
+                return
+        if d.ncon:
+            dist = d.contact.dist[: d.ncon]
+            if dist.min() < -self.cfg.penetration_limit:
+                i = int(np.argmin(dist))
+                g1, g2 = d.contact.geom1[i], d.contact.geom2[i]
+                self._fail_error(f"physics: penetration {-dist[i] * 1000:.1f} mm between "
+                                 f"{mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, g1)} and "
+                                 f"{mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, g2)}")
+
+    def _fail_error(self, msg: str) -> None:
+        self.error = msg
+        self._terminal = "error"
+
+    def _contact_wrench(self) -> np.ndarray:
+        """External wrench (world frame, about the TCP) on the gripper and the object it holds."""
+        m, d = self.model, self.data
+        n = d.ncon
+        self._grasped = False
+        if n == 0:
+            self._wrench = np.zeros(6)
+            return self._wrench
+        g1 = d.contact.geom1[:n]
+        g2 = d.contact.geom2[:n]
+        obj = self.task.obj_id
+        b1, b2 = m.geom_bodyid[g1], m.geom_bodyid[g2]
+        pad_touch = [np.any(((g1 == pg) & (b2 == obj)) | ((g2 == pg) & (b1 == obj))) for pg in self.pad_geoms]
+        self._grasped = bool(pad_touch[0] and pad_touch[1])
+        in1 = self.geom_is_gripper[g1] | ((b1 == obj) & self._grasped)
+        in2 = self.geom_is_gripper[g2] | ((b2 == obj) & self._grasped)
+        ext = (in1 != in2) & (d.contact.efc_address[:n] >= 0)
+        if not np.any(ext):
+            self._wrench = np.zeros(6)
+            return self._wrench
+        idx = np.nonzero(ext)[0]
+        adr = d.contact.efc_address[idx]
+        f_local = np.stack([d.efc_force[adr], d.efc_force[adr + 1], d.efc_force[adr + 2]], axis=1)
+        frames = d.contact.frame[idx].reshape(-1, 3, 3)
+        f_world = np.einsum("nij,ni->nj", frames, f_local)  # force geom1 -> geom2
+        sign = np.where(in2[idx], 1.0, -1.0)[:, None]
+        f_on = f_world * sign
+        r = d.contact.pos[idx] - d.site_xpos[self.tcp_id]
+        self._wrench = np.r_[f_on.sum(0), np.cross(r, f_on).sum(0)]
+        return self._wrench
+
+    def _check_fault(self) -> None:
+        w = self._contact_wrench()
+        f, tq = float(np.linalg.norm(w[:3])), float(np.linalg.norm(w[3:]))
+        self._peak_force = max(self._peak_force, f)
+        spec = self.task.spec
+        if self.device != "robot":
+            return  # a human hand has no reflex
+        if f > spec.force_limit or tq > spec.torque_limit:
+            self._over += 1
+            if self._over >= self.cfg.fault_consecutive_ticks:
+                self.faulted = True
+                self.fault_reason = (f"contact force {f:.1f} N > {spec.force_limit:.0f} N" if f > spec.force_limit
+                                     else f"contact torque {tq:.2f} N m > {spec.torque_limit:.0f} N m")
+                self._terminal = "fault"
+                self._event("fault", reason=self.fault_reason)
+        else:
+            self._over = 0
+
+    # --- read-outs ---------------------------------------------------------------------------------
+    def object_grasped(self) -> bool:
+        return self._grasped
+
+    def gripper_width(self) -> float:
+        return float(self.data.qpos[self.finger_qadr].sum())
+
+    def tcp_mat(self) -> np.ndarray:
+        d = self.data
+        T = np.eye(4)
+        T[:3, :3] = d.site_xmat[self.tcp_id].reshape(3, 3)
+        T[:3, 3] = d.site_xpos[self.tcp_id]
+        return T
+
+    def tcp_pose(self) -> np.ndarray:
+        T = self.tcp_mat()
+        return np.r_[T[:3, 3], mat_to_rotvec(T[:3, :3])]
+
+    def desired_pose(self) -> np.ndarray:
+        return np.r_[self.data.mocap_pos[self.mocap_id], mat_to_rotvec(self._mocap_mat())]
+
+    def scene_state(self) -> np.ndarray:
+        """Fixture and object poses in the EE frame (pos3 + rot6d each): what the wrist camera reveals."""
+        T_inv = P.invert(self.tcp_mat())
+        fx = P.mat_to_pose9(T_inv @ self.task.fixture_pose())
+        ob = P.mat_to_pose9(T_inv @ self.task.object_pose())
+        s = np.r_[fx, ob]
+        if self.obs_noise > 0:
+            s = s + self.np_random.normal(0.0, self.obs_noise, s.shape) * np.r_[[1] * 3, [0.1] * 6, [1] * 3, [0.1] * 6]
+        return s.astype(np.float32)
+
+    def _obs(self) -> dict[str, Any]:
+        T = self.tcp_mat()
+        pose = np.r_[T[:3, 3], mat_to_rotvec(T[:3, :3])]
+        force_ee = T[:3, :3].T @ self._wrench[:3]
+        obs = {"robot0_eef_pos": pose[:3].astype(np.float32),
+               "robot0_eef_rot_axis_angle": pose[3:].astype(np.float32),
+               "robot0_gripper_width": np.array([self.gripper_width()], dtype=np.float32),
+               "robot0_eef_force": force_ee.astype(np.float32),
+               "scene_state": self.scene_state(),
+               "timestamp": self.time}
+        if self.obs_mode == "rgb":
+            obs["camera0_rgb"] = self.render_camera()
+        return obs
+
+    def _info(self) -> dict[str, Any]:
+        out = self.task.evaluate()
+        return {"outcome": out.label, "score": out.score, "success": out.success, "faulted": self.faulted,
+                "fault_reason": self.fault_reason, "error": self.error, "safety_events": list(self._events),
+                "phase": self.task.phase(), "desired_pose": self.desired_pose(),
+                "contact_force": float(np.linalg.norm(self._wrench[:3])), "peak_force": self._peak_force,
+                "fixture": self.fixture_label, "fixture_offset": self.fixture_offset_xyz.copy()}
+
+    def evaluate(self) -> Outcome:
+        return self.task.evaluate()
+
+    def state_dict(self) -> dict[str, Any]:
+        d = self.data
+        return {"time": self.time, "qpos": d.qpos.copy(), "qvel": d.qvel.copy(), "mocap_pos": d.mocap_pos.copy(),
+                "mocap_quat": d.mocap_quat.copy(), "eq_active": d.eq_active.copy(),
+                "fixture_offset": self.fixture_offset_xyz.copy(), "outcome": self.evaluate().to_dict()}
+
+    # --- rendering ---------------------------------------------------------------------------------
+    def render_camera(self, camera: str = "wrist", size: int | None = None) -> np.ndarray:
+        s = int(size or self.image_size)
+        if self._renderer is None or self._renderer.height != s:
+            if self._renderer is not None:
+                self._renderer.close()
+            os.environ.setdefault("MUJOCO_GL", "egl")
+            self._renderer = mujoco.Renderer(self.model, s, s)
+        self._renderer.update_scene(self.data, camera=camera)
+        return self._renderer.render()
+
+    def render(self):
+        return self.render_camera()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

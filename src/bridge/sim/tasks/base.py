@@ -1,0 +1,87 @@
+"""What a task contributes to the environment: its scene, fixture positions, rubric and state checks.
+
+A task never looks at the script or policy that moves the gripper: outcomes, phase labels and the
+scene state are read from the simulation state only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Outcome:
+    label: str
+    score: float
+    success: bool
+
+    def to_dict(self) -> dict:
+        return {"label": self.label, "score": self.score, "success": self.success}
+
+
+@dataclass
+class TaskSpec:
+    """Static facts of a task."""
+
+    name: str
+    positions: tuple[str, ...]  # fixture labels in the paper's order
+    position_offsets: dict[str, tuple[float, float, float]]  # label -> rig offset (m)
+    rubric: dict[str, float]  # outcome label -> score, best first
+    success_label: str
+    force_limit: float  # N, contact-force reflex threshold
+    torque_limit: float  # N m
+    time_limit: float  # s, episode truncation
+    train_offset_range: tuple[float, float, float]  # half-range of continuous training offsets (m)
+    scene_dim: int = 18
+    extra: dict = field(default_factory=dict)
+
+
+class Task:
+    """Base class; subclasses fill in the MJCF and the state checks."""
+
+    spec: TaskSpec
+    object_body: str = "object"
+    fixture_body: str = "rig"
+
+    # --- model -------------------------------------------------------------------------------
+    def scene_xml(self) -> str:
+        raise NotImplementedError
+
+    def extra_xml(self) -> str:
+        return ""
+
+    def bind(self, env) -> None:
+        """Look up ids once the model exists."""
+        m = env.model
+        import mujoco
+
+        self.env = env
+        self.rig_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, self.fixture_body)
+        self.obj_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, self.object_body)
+        self.rig_pos0 = m.body_pos[self.rig_id].copy()
+
+    # --- episode -----------------------------------------------------------------------------
+    def reset(self, rng: np.random.Generator, offset: np.ndarray, options: dict) -> None:
+        raise NotImplementedError
+
+    def update(self) -> None:
+        """Called every control tick (100 Hz): latches, bookkeeping flags."""
+
+    def evaluate(self):
+        raise NotImplementedError
+
+    def phase(self) -> int:
+        raise NotImplementedError
+
+    def fixture_pose(self) -> np.ndarray:
+        """4x4 pose of the fixture feature the camera sees (hole / pulley)."""
+        raise NotImplementedError
+
+    def object_pose(self) -> np.ndarray:
+        d = self.env.data
+        T = np.eye(4)
+        T[:3, :3] = d.xmat[self.obj_id].reshape(3, 3)
+        T[:3, 3] = d.xpos[self.obj_id]
+        return T

@@ -1,0 +1,238 @@
+"""Spring-loaded battery insertion.
+
+An AA-size battery stands in a tray; it must be picked and pushed into a compartment whose spring
+terminal (a slide joint with stiffness and preload, stiff limits) pushes back.  Seating needs the
+spring held fully compressed: a snap latch (a weld switched on by the simulation when the battery
+bottom reaches the seat, centred and upright) then keeps it, as a real battery clip does.  With a
+Cartesian impedance controller a target *at* the seat stops short by Delta = k (T + p) / (K + k)
+(T travel, p preload, k spring, K controller stiffness): the paper's action-validity gap.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from bridge.sim.tasks.base import Outcome, Task, TaskSpec
+from bridge.sim.tasks.geometry import ring_walls
+
+RADIUS = 0.00725  # AA: 14.5 mm diameter
+LENGTH = 0.050  # 50 mm
+MASS = 0.025  # kg (AA ~ 23 g)
+CLEARANCE = 0.00075  # radial, square hole
+HOLE = RADIUS + CLEARANCE  # apothem of the square hole
+RIM_Z = 0.035  # top of the compartment walls (rig frame)
+PLUNGER_TOP = 0.015  # spring terminal top at rest
+TRAVEL = 0.005  # T: spring travel to the seat
+PRELOAD = 0.0025  # p: preload compression
+SPRING_K = 2500.0  # k: N/m
+SEAT_Z = PLUNGER_TOP - TRAVEL  # battery bottom when seated
+SEAT_TOL = 0.001  # latch when the bottom is within this of the seat
+TRAY = np.array([-0.14, 0.0, 0.0])  # battery tray in the rig frame
+RIG_NOMINAL = np.array([0.10, 0.0, 0.0])
+
+SPEC = TaskSpec(
+    name="battery",
+    positions=("L", "C", "R"),
+    position_offsets={"L": (0.0, 0.01, 0.0), "C": (0.0, 0.0, 0.0), "R": (0.0, -0.01, 0.0)},
+    rubric={"full": 1.0, "not_fully_inserted": 0.75, "improperly_placed": 0.5, "ejected_or_dropped": 0.25,
+            "missed_pick": 0.0},
+    success_label="full",
+    force_limit=40.0,
+    torque_limit=25.0,
+    time_limit=40.0,
+    train_offset_range=(0.005, 0.015, 0.0),
+    extra={"spring_k": SPRING_K, "travel": TRAVEL, "preload": PRELOAD},
+)
+
+
+class BatteryTask(Task):
+    spec = SPEC
+    object_body = "battery"
+
+    def scene_xml(self) -> str:
+        walls = ring_walls("comp", 4, HOLE, 0.012, 0.0, RIM_Z, chamfer=0.003, rgba="0.20 0.22 0.25 1")
+        tray = ring_walls("tray", 4, RADIUS + 0.0025, 0.004, 0.0, 0.010, rgba="0.55 0.35 0.25 1")
+        half = LENGTH / 2 - RADIUS
+        return f"""
+    <body name="rig" pos="{RIG_NOMINAL[0]} {RIG_NOMINAL[1]} 0">
+      {walls}
+      <geom name="chassis" type="box" size="0.045 0.035 0.004" pos="0 0 0.004" rgba="0.30 0.32 0.36 1"/>
+      <body name="plunger" pos="0 0 {PLUNGER_TOP - 0.002}">
+        <joint name="spring" type="slide" axis="0 0 1" range="-{TRAVEL} 0" stiffness="{SPRING_K}"
+               springref="{PRELOAD}" damping="4" armature="0.01" limited="true"/>
+        <geom name="terminal" type="box" size="{HOLE - 0.0006} {HOLE - 0.0006} 0.002" mass="0.05"
+              rgba="0.80 0.70 0.30 1"/>
+      </body>
+      <body name="tray" pos="{TRAY[0]} {TRAY[1]} 0">
+        {tray}
+      </body>
+    </body>
+    <body name="battery" pos="{RIG_NOMINAL[0] + TRAY[0]} 0 {LENGTH / 2 + 0.0005}">
+      <freejoint name="battery"/>
+      <geom name="battery" type="capsule" size="{RADIUS} {half}" mass="{MASS}" rgba="0.15 0.55 0.20 1"
+            friction="0.6 0.005 0.0001"/>
+      <geom name="battery_cap" class="visual" type="cylinder" size="0.0035 0.0012" pos="0 0 {half + RADIUS - 0.0005}"
+            rgba="0.85 0.85 0.85 1"/>
+    </body>
+"""
+
+    def extra_xml(self) -> str:
+        return """<equality><weld name="latch" body1="rig" body2="battery" active="false" solref="0.004 1"/></equality>"""
+
+    def bind(self, env) -> None:
+        super().bind(env)
+        m = env.model
+        self.latch_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, "latch")
+        self.spring_qadr = m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "spring")]
+        self.obj_qadr = m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "battery")]
+        self.obj_vadr = m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "battery")]
+
+    # --- geometry read-outs --------------------------------------------------------------------
+    def hole_pos(self) -> np.ndarray:
+        return self.env.data.xpos[self.rig_id] + np.array([0.0, 0.0, RIM_Z])
+
+    def tray_pos(self) -> np.ndarray:
+        return self.env.data.xpos[self.rig_id] + TRAY
+
+    def battery_axis(self) -> np.ndarray:
+        return self.env.data.xmat[self.obj_id].reshape(3, 3)[:, 2]
+
+    def battery_ends(self) -> tuple[np.ndarray, np.ndarray]:
+        c = self.env.data.xpos[self.obj_id]
+        a = self.battery_axis()
+        if a[2] < 0:
+            a = -a
+        return c - a * LENGTH / 2, c + a * LENGTH / 2  # bottom, top
+
+    def fixture_pose(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = self.env.data.xmat[self.rig_id].reshape(3, 3)
+        T[:3, 3] = self.hole_pos()
+        return T
+
+    # --- episode ---------------------------------------------------------------------------------
+    def reset(self, rng: np.random.Generator, offset: np.ndarray, options: dict) -> None:
+        m, d = self.env.model, self.env.data
+        m.body_pos[self.rig_id] = self.rig_pos0 + offset
+        d.eq_active[self.latch_id] = 0
+        d.qpos[self.spring_qadr] = 0.0
+        jitter = rng.uniform(-0.0015, 0.0015, size=2) if options.get("jitter", True) else np.zeros(2)
+        pos = self.rig_pos0 + offset + TRAY + np.array([jitter[0], jitter[1], LENGTH / 2 + 0.0003])
+        yaw = rng.uniform(-np.pi, np.pi) if options.get("jitter", True) else 0.0
+        d.qpos[self.obj_qadr:self.obj_qadr + 3] = pos
+        d.qpos[self.obj_qadr + 3:self.obj_qadr + 7] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+        d.qvel[self.obj_vadr:self.obj_vadr + 6] = 0
+        mujoco.mj_kinematics(m, d)
+        self.latched = False
+        self.latch_time = None
+        self.lifted = False
+
+    def place_object(self, pos: np.ndarray, quat_wxyz=(1.0, 0.0, 0.0, 0.0)) -> None:
+        """Put the battery at a world pose (constructed states for tests and intermediate starts)."""
+        d = self.env.data
+        d.qpos[self.obj_qadr:self.obj_qadr + 3] = pos
+        d.qpos[self.obj_qadr + 3:self.obj_qadr + 7] = quat_wxyz
+        d.qvel[self.obj_vadr:self.obj_vadr + 6] = 0
+
+    def grasp_offset(self) -> float:
+        """Where the battery centre sits below the TCP for a grasp of depth ``g`` from the top."""
+        return LENGTH / 2
+
+    def _lateral(self, point: np.ndarray) -> float:
+        return float(np.linalg.norm(point[:2] - self.hole_pos()[:2]))
+
+    def seated(self) -> bool:
+        bottom, _ = self.battery_ends()
+        upright = self.battery_axis()[2] > np.cos(np.deg2rad(8.0)) or self.battery_axis()[2] < -np.cos(np.deg2rad(8.0))
+        return bool(upright and self._lateral(bottom) < CLEARANCE + 0.001
+                    and bottom[2] - self.env.data.xpos[self.rig_id][2] <= SEAT_Z + SEAT_TOL)
+
+    def update(self) -> None:
+        d = self.env.data
+        bottom, _ = self.battery_ends()
+        if not self.lifted and bottom[2] > 0.02 and self.env.object_grasped():
+            self.lifted = True
+        if not self.latched and self.seated():
+            self._latch()
+
+    def _latch(self) -> None:
+        m, d = self.env.model, self.env.data
+        # weld relpose: pose of body2 (battery) in the frame of body1 (rig), frozen at the click
+        R1 = d.xmat[self.rig_id].reshape(3, 3)
+        p_rel = R1.T @ (d.xpos[self.obj_id] - d.xpos[self.rig_id])
+        q1 = d.xquat[self.rig_id].copy()
+        q1_inv = q1 * np.array([1, -1, -1, -1])
+        q_rel = np.zeros(4)
+        mujoco.mju_mulQuat(q_rel, q1_inv, d.xquat[self.obj_id])
+        m.eq_data[self.latch_id, 0:3] = 0.0
+        m.eq_data[self.latch_id, 3:6] = p_rel
+        m.eq_data[self.latch_id, 6:10] = q_rel
+        m.eq_data[self.latch_id, 10] = 1.0
+        d.eq_active[self.latch_id] = 1
+        self.latched = True
+        self.latch_time = self.env.time
+
+    def evaluate(self) -> Outcome:
+        r = self.spec.rubric
+        bottom, _ = self.battery_ends()
+        z = bottom[2] - self.env.data.xpos[self.rig_id][2]
+        lat = self._lateral(bottom)
+        if self.latched:
+            label = "full"
+        elif lat < HOLE + 0.001 and z < RIM_Z - 0.003:
+            label = "not_fully_inserted"
+        elif lat < 0.03 and z < RIM_Z + 0.03:
+            label = "improperly_placed"
+        elif self.lifted:
+            label = "ejected_or_dropped"
+        else:
+            label = "missed_pick"
+        return Outcome(label, r[label], label == self.spec.success_label)
+
+    def phase(self) -> int:
+        bottom, top = self.battery_ends()
+        z = bottom[2] - self.env.data.xpos[self.rig_id][2]
+        near_hole = self._lateral(bottom) < 0.025 and z < RIM_Z + 0.02
+        tcp = self.env.data.site_xpos[self.env.tcp_id]
+        hand_on_battery = np.linalg.norm(tcp - top) < 0.035
+        released = self.latched and self.env.gripper_width() > 2 * RADIUS + 0.004
+        return int(near_hole and hand_on_battery and not released)
+
+    # --- what the scripted demonstrators need ------------------------------------------------------
+    def waypoints(self) -> dict:
+        """Key world positions derived from the current state (the camera would see these)."""
+        bottom, top = self.battery_ends()
+        return {"object_top": top, "object_bottom": bottom, "hole": self.hole_pos(),
+                "seat_z": self.env.data.xpos[self.rig_id][2] + SEAT_Z, "object_length": LENGTH,
+                "object_radius": RADIUS, "rim_z": self.env.data.xpos[self.rig_id][2] + RIM_Z}
+
+    # --- starts ------------------------------------------------------------------------------------
+    def start_pose(self, rng: np.random.Generator) -> np.ndarray:
+        """Initial TCP pose: above the tray, pointing down, with a little spread."""
+        p = self.tray_pos() + np.array([0.02, 0.0, 0.17]) + rng.uniform([-0.03, -0.03, -0.02], [0.03, 0.03, 0.02])
+        return np.r_[p, down_rotvec(rng.uniform(-0.2, 0.2))]
+
+    def intermediate_start(self, rng: np.random.Generator, options: dict) -> None:
+        """Battery already in hand a little above the compartment (where support demos begin)."""
+        env, m, d = self.env, self.env.model, self.env.data
+        hole = self.hole_pos()
+        lat = rng.uniform(-0.003, 0.003, size=2)
+        height = rng.uniform(0.008, 0.020)
+        g = rng.uniform(0.008, 0.012)
+        bottom = np.array([hole[0] + lat[0], hole[1] + lat[1], hole[2] + height])
+        tcp = bottom + np.array([0, 0, LENGTH - g])
+        yaw = rng.uniform(-0.15, 0.15)
+        env._place_gripper(np.r_[tcp, down_rotvec(yaw)], 2 * RADIUS + 0.01)
+        self.place_object(bottom + np.array([0, 0, LENGTH / 2]))
+        d.ctrl[env.finger_act] = options.get("grip_width", 0.0) / 2
+        mujoco.mj_forward(m, d)
+        mujoco.mj_step(m, d, nstep=300)
+        self.lifted = True
+
+
+def down_rotvec(yaw: float) -> np.ndarray:
+    """Rotation vector of a TCP pointing straight down (z_ee = -z_world), turned by ``yaw`` about z."""
+    from scipy.spatial.transform import Rotation
+
+    return (Rotation.from_euler("z", yaw) * Rotation.from_euler("x", np.pi)).as_rotvec()

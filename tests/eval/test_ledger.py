@@ -1,0 +1,60 @@
+"""Resume: finished units are recorded and skipped; a unit killed mid-way leaves nothing behind."""
+
+import pytest
+
+from bridge.eval.bench import Bench, BenchOptions
+from bridge.eval.ledger import Ledger, staged_output
+from bridge.eval.presets import get_preset
+
+
+def test_staged_output_is_all_or_nothing(tmp_path):
+    final = tmp_path / "data" / "base.zarr"
+    with pytest.raises(RuntimeError):
+        with staged_output(final) as tmp:
+            tmp.mkdir()
+            (tmp / "half").write_text("x")
+            raise RuntimeError("killed")
+    assert not final.exists() and not any(p.name.startswith(".base") for p in final.parent.iterdir())
+    with staged_output(final) as tmp:
+        tmp.mkdir()
+        (tmp / "whole").write_text("y")
+    assert (final / "whole").read_text() == "y"
+
+
+def test_bench_steps_resume_from_the_ledger(tmp_path):
+    calls = []
+
+    def unit(name):
+        def fn():
+            calls.append(name)
+            out = tmp_path / f"{name}.txt"
+            out.write_text(name)
+            return out, {"n": 1}
+        return fn
+
+    opts = BenchOptions(out=tmp_path, tasks=("battery",), preset=get_preset("tiny"), progress=False)
+    b = Bench(opts)
+    b._step("battery/data/base", unit("a"), "a")
+    b._step("battery/train/base", unit("b"), "b")
+    with pytest.raises(KeyboardInterrupt):  # interrupted in the third unit
+        b._step("battery/eval/bridge", lambda: (_ for _ in ()).throw(KeyboardInterrupt()), "c")
+    # a new process resumes: the two finished units are skipped, the interrupted one runs
+    b2 = Bench(opts)
+    for key, name in (("battery/data/base", "a"), ("battery/train/base", "b"), ("battery/eval/bridge", "c")):
+        b2._step(key, unit(name), name)
+    assert calls == ["a", "b", "c"]
+    led = Ledger(tmp_path)
+    assert led.done("battery/eval/bridge") and led.get("battery/data/base")["n"] == 1
+    # an output deleted by hand is redone
+    (tmp_path / "a.txt").unlink()
+    Bench(opts)._step("battery/data/base", unit("a"), "a")
+    assert calls == ["a", "b", "c", "a"]
+
+
+def test_bench_refuses_a_different_preset(tmp_path):
+    from bridge.errors import ConfigError
+    from bridge.eval import bench
+
+    bench._check_or_write_manifest(BenchOptions(out=tmp_path, tasks=("battery",), preset=get_preset("tiny")), None)
+    with pytest.raises(ConfigError, match="preset"):
+        bench._check_or_write_manifest(BenchOptions(out=tmp_path, tasks=("battery",), preset=get_preset("demo")), None)

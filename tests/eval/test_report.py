@@ -1,0 +1,123 @@
+"""The report renders every table and figure from a constructed results.json, in the paper's format."""
+
+import json
+
+import numpy as np
+
+from bridge.eval import report, router_analysis
+from bridge.eval.stats import TrialResult, aggregate
+
+BATTERY_RUBRIC = {"full": 1.0, "not_fully_inserted": 0.75, "improperly_placed": 0.5, "ejected_or_dropped": 0.25,
+                  "missed_pick": 0.0}
+# The paper's Table 4, Base Policy (Handheld): counts per level for L--C--R.
+PAPER_BASE_HANDHELD = {"full": (0, 3, 0), "not_fully_inserted": (1, 0, 1), "improperly_placed": (7, 1, 2),
+                       "ejected_or_dropped": (1, 2, 4), "missed_pick": (1, 4, 3)}
+
+
+def _trials(counts, method):
+    out = []
+    for label, per_pos in counts.items():
+        for pos, n in zip("LCR", per_pos):
+            for i in range(n):
+                out.append(TrialResult("battery", method, pos, i, i, label, BATTERY_RUBRIC[label], label == "full"))
+    return out
+
+
+def constructed_results():
+    rng = np.random.default_rng(0)
+    trials = _trials(PAPER_BASE_HANDHELD, "base_handheld")
+    trials.append(TrialResult("battery", "base_handheld", "C", 9, 9, "", 0.0, False, faulted=True))
+    task = {"info": {"positions": ["L", "C", "R"], "rubric": BATTERY_RUBRIC, "trials_per_position": 10}}
+    task["base_handheld"] = aggregate(trials, ["L", "C", "R"], BATTERY_RUBRIC)
+    for m in ("naive_mix", "bridge", "base_teleop"):
+        task[m] = aggregate(_trials({"full": (3, 4, 3), "missed_pick": (7, 6, 7)}, m), ["L", "C", "R"], BATTERY_RUBRIC)
+    truth = rng.random(300) < 0.3
+    gate = np.clip(truth * 0.7 + rng.random(300) * 0.5, 0, 1)
+    latents = rng.normal(size=(300, 8)) + truth[:, None] * 2.0
+    t = np.linspace(0, 3, 90)
+    desired = np.stack([0 * t, 0 * t, 0.1 - 0.03 * t], 1)
+    observed = desired.copy()
+    observed[60:, 2] = desired[60, 2]
+    task["analysis"] = {
+        "dataset": {"base": 290, "support": 59, "full_teleop": 100, "support_temporal": 0.611, "support_distance": 0.149},
+        "collection_time": {"base": {"mean": 11.1, "std": 1.7}, "support": {"mean": 15.5, "std": 3.6},
+                            "full_teleop": {"mean": 27.6, "std": 4.0}},
+        "router": router_analysis.router_metrics(gate, truth, latents=latents, tsne_points=120),
+        "eta_sweep": router_analysis.eta_sweep(gate, truth),
+        "epsilon_sweep": [{"epsilon": 0.0, "bank_size": 0, "features": "latent", "accuracy": None, "precision": None,
+                           "recall": None},
+                          {"epsilon": 0.75, "bank_size": 896, "features": "latent", "accuracy": 0.882,
+                           "precision": 0.957, "recall": 0.779}],
+        "tracking": {"t": t, "desired": desired, "observed": observed, "phase": (t > 2).astype(int), "stiffness": 1000.0},
+        "coverage": {"pos": np.cumsum(rng.normal(size=(50, 3)), 0) * 0.01, "support": np.arange(50) > 40,
+                     "distance_fraction": 0.149},
+    }
+    return {"_meta": {"preset": "test", "seed": 0, "version": "0", "command": "constructed"}, "battery": task}
+
+
+def test_report_renders_every_table_and_figure(tmp_path):
+    results = constructed_results()
+    path = report.write(results, tmp_path)
+    md = path.read_text()
+    for f in ("results.json", "report.md", "table_battery.csv", "dataset_stats.csv", "collection_time.csv",
+              "epsilon_sweep.csv", "eta_sweep.csv"):
+        assert (tmp_path / f).is_file(), f
+    for f in ("success", "pr", "tsne", "tracking", "coverage"):
+        png = tmp_path / "figures" / f"{f}_battery.png"
+        assert png.is_file() and png.read_bytes()[:4] == b"\x89PNG", f
+        assert f"figures/{f}_battery.png" in md
+    # the paper's Table 4 row, reproduced from the counts
+    row = next(line for line in md.splitlines() if line.startswith("| Base Policy (Handheld)"))
+    assert "| 0--3--0 | 1--0--1 | 7--1--2 | 1--2--4 | 1--4--3 | 11.25/30 | 10.0% |" in row
+    assert "| 1 |" in row  # the faulted trial is counted apart, not in the 30
+    assert "| 10/30 |" in md  # whole scores print without decimals
+    assert "| 290 | 59 | 100 | 61.1% | 14.9% |" in md
+    assert "11.1 ± 1.7" in md and "| 0.75 | 896 | 88.2% | 95.7% | 77.9% |" in md
+    assert "| 0.00 | 0 | -- | -- | -- |" in md
+    # results.json is the per-task, per-method layout, and re-renders identically
+    on_disk = json.loads((tmp_path / "results.json").read_text())
+    assert set(on_disk["battery"]) >= set(report.METHODS)
+    assert on_disk["battery"]["base_handheld"]["faults"] == 1
+    assert report.render(tmp_path).read_text() == md
+
+
+def test_results_table_text_and_formatting():
+    assert report.fmt_counts({"C": 4, "L": 5, "R": 2, "T": 0, "B": 0}, ["C", "L", "R", "T", "B"]) == "4--5--2--0--0"
+    assert report.fmt_score(11.0, 25) == "11/25" and report.fmt_score(22.0, 30) == "22/30"
+    assert report.fmt_score(17.25, 30) == "17.25/30"
+    # binary rubric (pulley) shows only the Full column, as the paper's Table 2
+    assert report.shown_levels({"success": 1.0, "failure": 0.0}) == ["success"]
+    text = report.results_table_text(constructed_results())
+    assert "Battery Insertion" in text and "11.25/30" in text
+
+
+def test_load_results_errors(tmp_path):
+    import pytest
+
+    from bridge.errors import BridgeError
+
+    with pytest.raises(BridgeError, match="no such file"):
+        report.load_results(tmp_path)
+    (tmp_path / "results.json").write_text("{not json")
+    with pytest.raises(BridgeError, match="not valid JSON"):
+        report.load_results(tmp_path)
+
+
+def test_epsilon_sweep_with_the_training_knn():
+    """Two clusters: support near +e0, base near -e0 plus an overlap band; labels recover phases."""
+    rng = np.random.default_rng(1)
+    d = 16
+    sup = rng.normal(size=(60, d)) * 0.3
+    sup[:, 0] += 3
+    base = rng.normal(size=(200, d)) * 0.3
+    base[:, 0] -= 3
+    base[:20, 0] += 6  # base latents that look like support (ambiguous region)
+    q_truth = np.r_[np.ones(40, bool), np.zeros(40, bool)]
+    queries = rng.normal(size=(80, d)) * 0.3
+    queries[:, 0] += np.where(q_truth, 3, -3)
+    rows = router_analysis.epsilon_sweep(router_analysis.knn_label_fn(k=8), base, sup, queries, q_truth,
+                                         epsilons=(-1.0, 0.75, 1.0))
+    by = {r["epsilon"]: r for r in rows}
+    assert by[-1.0]["bank_size"] == 0 and by[-1.0]["accuracy"] is None
+    assert by[0.75]["bank_size"] == 180 and by[0.75]["accuracy"] == 1.0
+    assert by[1.0]["bank_size"] == 200  # the overlap band stays in the negative bank

@@ -1,0 +1,63 @@
+"""Wilson intervals against published values; aggregation in the paper's table layout."""
+
+import pytest
+
+from bridge.eval.stats import TrialResult, aggregate, binary_metrics, wilson
+
+
+@pytest.mark.parametrize(
+    "k,n,lo,hi",
+    [  # Newcombe (1998), Stat. Med. 17:857, Table I, method 3 (Wilson score)
+        (81, 263, 0.2553, 0.3662),
+        (15, 148, 0.0624, 0.1605),
+        (0, 20, 0.0, 0.1611),
+        (1, 29, 0.0061, 0.1718),
+        # symmetric case: centre 0.5
+        (5, 10, 0.2366, 0.7634),
+        (10, 10, 0.7225, 1.0),
+    ],
+)
+def test_wilson_known_values(k, n, lo, hi):
+    got = wilson(k, n)
+    assert got[0] == pytest.approx(lo, abs=5e-5)
+    assert got[1] == pytest.approx(hi, abs=5e-5)
+
+
+def test_wilson_edges_and_errors():
+    assert wilson(0, 0) == (0.0, 1.0)
+    assert wilson(0, 30)[0] == 0.0 and wilson(30, 30)[1] == 1.0
+    with pytest.raises(ValueError):
+        wilson(3, 2)
+
+
+RUBRIC = {"full": 1.0, "partial": 0.75, "aligned": 0.5, "failed": 0.0}
+
+
+def _t(pos, label, faulted=False, i=0):
+    return TrialResult(task="pipe", method="bridge", position=pos, trial=i, seed=i, label="" if faulted else label,
+                       score=0.0 if faulted else RUBRIC[label], success=(label == "full") and not faulted, faulted=faulted)
+
+
+def test_aggregate_counts_score_and_faults():
+    trials = [_t("L", "full"), _t("L", "partial"), _t("C", "full"), _t("C", "aligned"), _t("R", "failed"),
+              _t("R", "", faulted=True)]
+    agg = aggregate(trials, ["L", "C", "R"], RUBRIC)
+    assert agg["trials"] == 5 and agg["faults"] == 1 and agg["faults_by_position"]["R"] == 1
+    assert agg["successes"] == 2 and agg["success_rate"] == pytest.approx(0.4)
+    assert agg["score"] == pytest.approx(1 + 0.75 + 1 + 0.5 + 0) and agg["max_score"] == 5.0
+    assert agg["counts"]["full"] == {"L": 1, "C": 1, "R": 0}
+    assert agg["counts"]["failed"] == {"L": 0, "C": 0, "R": 1}
+    assert list(agg["counts"]) == ["full", "partial", "aligned", "failed"]
+    assert agg["ci95"] == pytest.approx(list(wilson(2, 5)))
+
+
+def test_aggregate_rejects_unknown_label():
+    with pytest.raises(ValueError, match="not in the rubric"):
+        aggregate([TrialResult("pipe", "b", "L", 0, 0, "bogus", 0.0, False)], ["L"], RUBRIC)
+
+
+def test_binary_metrics():
+    m = binary_metrics([1, 1, 0, 0, 1], [1, 0, 0, 1, 1])
+    assert (m["tp"], m["fp"], m["tn"], m["fn"]) == (2, 1, 1, 1)
+    assert m["precision"] == pytest.approx(2 / 3) and m["recall"] == pytest.approx(2 / 3)
+    assert binary_metrics([0, 0], [0, 0])["precision"] is None

@@ -115,8 +115,7 @@ def test_handheld_rows_without_actions_are_not_faults(tmp_path):
 
 
 def test_console_command_exit_codes(clean, tmp_path):
-    ok = subprocess.run([sys.executable, "-m", "bridge.cli", "data", "validate", str(clean)], capture_output=True, text=True)
-    assert ok.returncode == 0, ok.stderr
+    assert main(["data", "validate", str(clean)]) == 0
     missing = subprocess.run([sys.executable, "-m", "bridge.cli", "data", "validate", str(tmp_path / "nope.zarr")],
                              capture_output=True, text=True)
     assert missing.returncode == 2

@@ -1,5 +1,6 @@
 """The report renders every table and figure from a constructed results.json, in the paper's format."""
 
+import functools
 import json
 
 import numpy as np
@@ -23,7 +24,16 @@ def _trials(counts, method):
     return out
 
 
+@functools.lru_cache(maxsize=1)
+def _constructed():
+    return json.dumps(_build(), default=lambda o: o.tolist() if hasattr(o, "tolist") else o)
+
+
 def constructed_results():
+    return json.loads(_constructed())
+
+
+def _build():
     rng = np.random.default_rng(0)
     trials = _trials(PAPER_BASE_HANDHELD, "base_handheld")
     trials.append(TrialResult("battery", "base_handheld", "C", 9, 9, "", 0.0, False, faulted=True))

@@ -41,24 +41,27 @@ def test_paper_unet_sizes_and_bf16_path_matches_fp32():
     assert (low.float() - ref).abs().max() < 0.1 * ref.abs().max()
 
 
-def test_diffusion_loss_ignores_padded_steps():
+def test_diffusion_loss_is_masked_by_action_is_pad():
+    torch.manual_seed(0)
     head = DiffusionHead(4, 8, 16, down_dims=(16, 32), n_groups=8)
     a, c = torch.randn(2, 8, 4), torch.randn(2, 16)
     pad = torch.zeros(2, 8, dtype=torch.bool)
-    pad[:, 5:] = True
-    a2 = a.clone()
-    a2[:, 5:] += 100.0
-    l1 = head.loss(a, c, pad, torch.Generator().manual_seed(0))
-    l2 = head.loss(a2, c, pad, torch.Generator().manual_seed(0))
-    torch.testing.assert_close(l1, l2)
-    l3 = head.loss(a2, c, None, torch.Generator().manual_seed(0))
-    assert l3 > 10 * l1
+    pad[0, 5:] = True
+    loss = head.loss(a, c, pad, torch.Generator().manual_seed(0))
+    # the same draw by hand: noise, then timesteps, from the same generator
+    gen = torch.Generator().manual_seed(0)
+    noise = torch.randn(a.shape, generator=gen)
+    t = torch.randint(0, 50, (2,), generator=gen)
+    err = (head.unet(head.train_scheduler.add_noise(a, noise, t), t, c) - noise) ** 2
+    torch.testing.assert_close(loss, err[~pad].mean())
+    assert not torch.isclose(loss, err.mean())
+    assert head.loss(a, c, None, torch.Generator().manual_seed(0)).item() == pytest.approx(err.mean().item(), rel=1e-5)
 
 
 def test_tiny_diffusion_head_overfits_and_samples_back_toy_trajectories():
     """Two distinct trajectories, each tied to a conditioning vector: sampling must reproduce them."""
     torch.manual_seed(0)
-    H = 16
+    H = 8
     s = torch.linspace(0, 1, H)
     traj = torch.stack([
         torch.stack([0.8 * torch.sin(3 * s), 0.6 * s - 0.3], -1),
@@ -66,19 +69,23 @@ def test_tiny_diffusion_head_overfits_and_samples_back_toy_trajectories():
     ])  # (2, H, 2), inside [-1, 1] as normalised actions are
     cond = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
     head = DiffusionHead(2, H, 2, down_dims=(32, 64), n_groups=8, num_inference_steps=16)
+    steps = 600
     opt = torch.optim.AdamW(head.parameters(), lr=2e-3)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: 1 - i / steps)
     gen = torch.Generator().manual_seed(0)
-    for _ in range(600):
+    for _ in range(steps):
         idx = torch.randint(0, 2, (32,), generator=gen)
         loss = head.loss(traj[idx], cond[idx], generator=gen)
         opt.zero_grad()
         loss.backward()
         opt.step()
+        sched.step()
     head.eval()
     out = head.sample(cond.repeat(4, 1), torch.Generator().manual_seed(1))  # (8, H, 2)
     err = (out - traj.repeat(4, 1, 1)).abs()
-    assert err.mean() < 0.05, f"mean abs error {err.mean():.3f}"
-    assert err.max() < 0.3, f"max abs error {err.max():.3f}"
+    # the two trajectories are ~0.8 apart on average: a mode-averaging or untrained head fails this
+    assert err.mean() < 0.04, f"mean abs error {err.mean():.3f}"
+    assert err.max() < 0.25, f"max abs error {err.max():.3f}"
     # seeded sampling is reproducible
     again = head.sample(cond.repeat(4, 1), torch.Generator().manual_seed(1))
     torch.testing.assert_close(out, again)

@@ -27,12 +27,16 @@ def register(subparsers) -> None:
     p.add_argument("--json", dest="json_out", metavar="FILE", help="also write the figures as JSON")
     p.set_defaults(func=_stats)
 
-    p = sub.add_parser("convert", help="convert between UMI zarr and LeRobotDataset v3")
+    p = sub.add_parser("convert", help="convert between UMI zarr and LeRobotDataset v3 (or re-encode a zarr)",
+                       description="--to lerobot: replay buffer -> LeRobotDataset v3.  --to umi: LeRobot v3 -> replay "
+                                   "buffer, or a replay buffer -> a new one with --image-codec (e.g. JpegXl -> blosc).")
     p.add_argument("src", metavar="SRC")
     p.add_argument("dst", metavar="DST")
     p.add_argument("--to", required=True, choices=("lerobot", "umi"), help="target format")
     p.add_argument("--overwrite", action="store_true", help="replace DST if it exists")
     p.add_argument("--repo-id", default=None, help="LeRobot repo id to record (default: DST's name)")
+    p.add_argument("--image-codec", default="blosc", choices=("blosc", "jpegxl"),
+                   help="image compression of a --to umi output (blosc: fast to decode; jpegxl: small)")
     p.set_defaults(func=_convert)
 
 
@@ -79,6 +83,6 @@ def _convert(args: argparse.Namespace) -> int:
     if args.to == "lerobot":
         out = convert.umi_to_lerobot(args.src, args.dst, overwrite=args.overwrite, repo_id=args.repo_id)
     else:
-        out = convert.lerobot_to_umi(args.src, args.dst, overwrite=args.overwrite)
+        out = convert.to_umi(args.src, args.dst, overwrite=args.overwrite, image_codec=args.image_codec)
     print(out)
     return 0

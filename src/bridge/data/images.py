@@ -46,35 +46,37 @@ def resize(x: torch.Tensor, size: int | tuple[int, int]) -> torch.Tensor:
     return F.interpolate(x, size=hw, mode="bilinear", align_corners=False, antialias=shrink)
 
 
-_LUMA = torch.tensor([0.299, 0.587, 0.114])
+_LUMA = np.array([0.299, 0.587, 0.114])
 
 
 def _gray(x: torch.Tensor) -> torch.Tensor:
     return (0.299 * x[..., 0:1, :, :] + 0.587 * x[..., 1:2, :, :] + 0.114 * x[..., 2:3, :, :])
 
 
-def apply_color_matrix(x: torch.Tensor, A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """y = clamp(A @ rgb + b) per pixel, for (..., 3, H, W)."""
-    y = torch.einsum("ij,...jhw->...ihw", A.to(x.dtype), x) + b.to(x.dtype).view(3, 1, 1)
+def apply_color_matrix(x: torch.Tensor, A: np.ndarray, b: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """y = clamp(A @ rgb + b) per pixel for (..., 3, H, W); ``b`` is (3,) or (..., 3) per image."""
+    A_t = torch.as_tensor(np.asarray(A), dtype=x.dtype)
+    b_t = torch.as_tensor(np.asarray(b), dtype=x.dtype)
+    y = torch.einsum("ij,...jhw->...ihw", A_t, x) + b_t[..., :, None, None]
     return y.clamp_(0.0, 1.0)
 
 
-def brightness_matrix(f: float) -> tuple[torch.Tensor, torch.Tensor]:
-    return torch.eye(3) * f, torch.zeros(3)
+def brightness_matrix(f: float) -> tuple[np.ndarray, np.ndarray]:
+    return np.eye(3) * f, np.zeros(3)
 
 
-def saturation_matrix(f: float) -> tuple[torch.Tensor, torch.Tensor]:
+def saturation_matrix(f: float) -> tuple[np.ndarray, np.ndarray]:
     """Blend with the grey (luma) image: f*x + (1-f)*gray(x)."""
-    return f * torch.eye(3) + (1.0 - f) * torch.ones(3, 1) * _LUMA.view(1, 3), torch.zeros(3)
+    return f * np.eye(3) + (1.0 - f) * np.outer(np.ones(3), _LUMA), np.zeros(3)
 
 
-def hue_matrix(shift: float) -> tuple[torch.Tensor, torch.Tensor]:
+def hue_matrix(shift: float) -> tuple[np.ndarray, np.ndarray]:
     """Rotate chroma about the grey axis by ``shift`` turns (greys stay grey)."""
     theta = 2.0 * np.pi * shift
-    u = torch.full((3,), 1.0 / np.sqrt(3.0))
-    ux = torch.tensor([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
-    A = np.cos(theta) * torch.eye(3) + np.sin(theta) * ux + (1.0 - np.cos(theta)) * torch.outer(u, u)
-    return A, torch.zeros(3)
+    u = np.full(3, 1.0 / np.sqrt(3.0))
+    ux = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
+    A = np.cos(theta) * np.eye(3) + np.sin(theta) * ux + (1.0 - np.cos(theta)) * np.outer(u, u)
+    return A, np.zeros(3)
 
 
 def adjust_brightness(x: torch.Tensor, f: float) -> torch.Tensor:
@@ -95,16 +97,19 @@ def adjust_hue(x: torch.Tensor, shift: float) -> torch.Tensor:
     return apply_color_matrix(x, *hue_matrix(shift))
 
 
+_MATRICES = {"brightness": brightness_matrix, "saturation": saturation_matrix, "hue": hue_matrix}
+
+
 def jitter_params(cfg: JitterConfig, generator: torch.Generator | None = None) -> list[tuple[str, float]] | None:
     """Draw one jitter: None (not applied, probability 1-p) or the ops in random order with factors."""
-    u = torch.rand(5, generator=generator)
-    if float(u[0]) >= cfg.p:
+    u = torch.rand(5, generator=generator).tolist()
+    if u[0] >= cfg.p:
         return None
     ops = [
-        ("brightness", 1.0 + cfg.brightness * (2 * float(u[1]) - 1)),
-        ("contrast", 1.0 + cfg.contrast * (2 * float(u[2]) - 1)),
-        ("saturation", 1.0 + cfg.saturation * (2 * float(u[3]) - 1)),
-        ("hue", cfg.hue * (2 * float(u[4]) - 1)),
+        ("brightness", 1.0 + cfg.brightness * (2 * u[1] - 1)),
+        ("contrast", 1.0 + cfg.contrast * (2 * u[2] - 1)),
+        ("saturation", 1.0 + cfg.saturation * (2 * u[3] - 1)),
+        ("hue", cfg.hue * (2 * u[4] - 1)),
     ]
     return [ops[j] for j in torch.randperm(4, generator=generator).tolist()]
 
@@ -123,20 +128,16 @@ def color_jitter(x: torch.Tensor, cfg: JitterConfig = JitterConfig(), generator:
         params = jitter_params(cfg, generator)
         if params is None:
             return x
-    mean_rgb = x.mean(dim=(-2, -1))  # (..., 3)
-    A, b = torch.eye(3, dtype=torch.float64), torch.zeros(mean_rgb.shape, dtype=torch.float64)
-    mu = mean_rgb.to(torch.float64)
+    mean_rgb = x.mean(dim=(-2, -1)).double().numpy()  # (..., 3)
+    A, b = np.eye(3), np.zeros(mean_rgb.shape)
     for name, f in params:
         if name == "contrast":
-            grey = (mu @ _LUMA.to(torch.float64))[..., None]
+            grey = ((mean_rgb @ A.T + b) @ _LUMA)[..., None]
             A, b = f * A, f * b + (1.0 - f) * grey
         else:
-            M, c = {"brightness": brightness_matrix, "saturation": saturation_matrix, "hue": hue_matrix}[name](f)
-            M = M.to(torch.float64)
-            A, b = M @ A, b @ M.T + c.to(torch.float64)
-        mu = mean_rgb.to(torch.float64) @ A.T + b
-    y = torch.einsum("ij,...jhw->...ihw", A.to(x.dtype), x) + b.to(x.dtype)[..., :, None, None]
-    return y.clamp_(0.0, 1.0)
+            M, c = _MATRICES[name](f)
+            A, b = M @ A, b @ M.T + c
+    return apply_color_matrix(x, A, b)
 
 
 class ImageMask:
@@ -218,11 +219,13 @@ class ImageTransform:
         self.mask = mask
 
     def __call__(self, frames: np.ndarray | torch.Tensor, train: bool = False) -> torch.Tensor:
-        x = to_float_chw(frames)
+        x = torch.as_tensor(frames) if isinstance(frames, np.ndarray) else frames
+        x = x.movedim(-1, -3)  # (..., 3, H, W), a channels-last view: no copy
         if self.size is not None:
-            x = resize(x, self.size)
+            x = resize(x, self.size)  # on uint8: the fast antialiased path
+        x = x.to(torch.float32).div_(255.0)
         if train and self.jitter is not None:
             x = color_jitter(x, self.jitter)
         if self.mask is not None:
             x = self.mask.apply(x)
-        return x
+        return x.contiguous()

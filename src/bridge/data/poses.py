@@ -70,11 +70,13 @@ def pose9_to_mat(pose9: np.ndarray) -> np.ndarray:
 
 
 def invert(mat: np.ndarray) -> np.ndarray:
+    """Inverse of rigid transforms: [R^T, -R^T t] (no general matrix inverse)."""
     mat = np.asarray(mat, dtype=np.float64)
-    out = np.zeros_like(mat)
     rt = np.swapaxes(mat[..., :3, :3], -1, -2)
+    out = np.empty_like(mat)
     out[..., :3, :3] = rt
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", rt, mat[..., :3, 3])
+    out[..., :3, 3] = -(rt @ mat[..., :3, 3:4])[..., 0]
+    out[..., 3, :3] = 0.0
     out[..., 3, 3] = 1.0
     return out
 

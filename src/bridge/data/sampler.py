@@ -259,7 +259,7 @@ class SequenceDataset(Dataset):
         st = t + self._state_offsets
         it = t + self._image_offsets
         at = t + self._action_offsets
-        return (start + np.clip(st, 0, None), st < 0, start + np.clip(it, 0, None),
+        return (start + np.maximum(st, 0), st < 0, start + np.maximum(it, 0),
                 start + np.minimum(at, last), at > last)
 
     # ------------------------------------------------------------------ samples

@@ -41,29 +41,23 @@ def collection_time(paths: dict) -> dict:
     return out
 
 
-def dataset_stats(paths: dict) -> dict:
-    """Table 1: counts per role and the median support temporal / distance fractions."""
+def dataset_stats(paths: dict, task: str) -> dict:
+    """Table 1 (counts per role, median support temporal / distance fractions) via ``bridge.data.stats``."""
     from bridge.data.stats import compute_stats
 
     st = compute_stats([str(paths[r]) for r in ("base", "support", "full_teleop") if r in paths])
-    counts = {}
-    for role in ("base", "support", "full_teleop"):
-        counts[role] = int(_rb(paths[role]).n_episodes) if role in paths else 0
-    return {**counts, "support_temporal": _find(st, "support_temporal"), "support_distance": _find(st, "support_distance"),
-            "raw": st}
+    t = st["tasks"].get(task) or next(iter(st["tasks"].values()), {})
+    roles = t.get("demos_per_role", {})
 
+    def frac(key):
+        v = t.get(key)
+        return None if v is None else float(v) / 100.0
 
-def _find(st, key):
-    """A figure from ``bridge.data.stats.compute_stats``'s output (fractions in [0, 1])."""
-    if isinstance(st, dict):
-        for k, v in st.items():
-            if k.startswith(key) and isinstance(v, (int, float)):
-                return float(v)
-        for v in st.values():
-            got = _find(v, key)
-            if got is not None:
-                return got
-    return None
+    return {"base": int(roles.get("base", 0)), "support": int(roles.get("support", 0)),
+            "full_teleop": int(roles.get("full_teleop", 0)), "support_temporal": frac("support_temporal_pct_median"),
+            "support_distance": frac("support_distance_pct_median"), "duration_s": t.get("duration_s"),
+            "path_length_m": t.get("path_length_m"), "support_phase_time_pct_median": t.get("support_phase_time_pct_median"),
+            "support_phase_path_pct_median": t.get("support_phase_path_pct_median")}
 
 
 def tracking(path, episode: int = 0) -> dict:
@@ -111,7 +105,7 @@ def coverage(path, episode: int | None = None) -> dict:
 def task_analysis(task: str, paths: dict, bridge_ckpt, seed: int = 0, eval_path=None) -> dict:
     """Everything the report shows for a task besides the evaluation table."""
     out = {"collection_time": collection_time(paths)}
-    out["dataset"] = dataset_stats(paths)
+    out["dataset"] = dataset_stats(paths, task)
     out["tracking"] = tracking(paths["full_teleop"])
     out["coverage"] = coverage(paths["base"])
     held_out = eval_path or paths.get("eval")
@@ -128,7 +122,7 @@ def router_study(bridge_ckpt, base_path, support_path, eval_path, seed: int = 0)
     z_eval, gate, truth = latents_and_gates(policy, eval_path)
     keep = truth >= 0
     z_eval, gate, truth = z_eval[keep], gate[keep], truth[keep].astype(bool)
-    eta = float(getattr(getattr(policy, "config", None), "eta", 0.5) or 0.5)
+    eta = float(policy.cfg.switching.eta)
     out = {"router": router_analysis.router_metrics(gate, truth, eta=eta, latents=z_eval, seed=seed),
            "eta_sweep": router_analysis.eta_sweep(gate, truth)}
     z_base, _, _ = latents_and_gates(policy, base_path, with_gate=False)
@@ -148,9 +142,7 @@ def latents_and_gates(policy, path, with_gate: bool = True, batch_size: int = 25
             z = policy.base_latent(batch)
             zs.append(z.reshape(len(z), -1).float().numpy())
             if with_gate:
-                g = policy.router(z)
-                g = torch.sigmoid(g) if (g.min() < 0 or g.max() > 1) else g
-                gs.append(g.reshape(len(z), -1)[:, 0].float().numpy())
+                gs.append(policy.gate(z).reshape(len(z), -1)[:, 0].float().numpy())
             lab = batch["support_label"]
             ts.append((lab[:, 0] if lab.ndim > 1 else lab).float().numpy())
     z = np.concatenate(zs) if zs else np.zeros((0, 1), np.float32)
@@ -164,7 +156,14 @@ def policy_frames(policy, path, batch_size: int):
 
     from bridge.data.sampler import SequenceDataset
 
-    ds = SequenceDataset([str(path)], policy.sampler_config, target="desired", normalizer=policy.normalizer, train=False)
+    from bridge.data.sampler import SamplerConfig
+
+    c = policy.cfg
+    scfg = SamplerConfig(action_horizon=c.action_horizon, action_step=c.action_step, state_horizon=c.state_horizon,
+                         state_step=c.state_step, image_horizon=c.image_horizon, image_step=c.image_step,
+                         latency_steps=int(round(c.latency_steps)), use_force=c.use_force,
+                         use_images=(c.mode != "lowdim"), jitter=None, validate=False)
+    ds = SequenceDataset([str(path)], scfg, target="observed", normalizer=policy.experts["base"].normalizer, train=False)
     return torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=False)
 
 

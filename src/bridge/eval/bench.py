@@ -36,6 +36,7 @@ from bridge.eval.presets import TASKS, Preset, get_preset
 from bridge.eval.stats import TrialResult, aggregate
 
 METHODS = report_mod.METHODS
+SMOOTH_S = 0.25  # ramp and blend duration of the smooth-switching study (s), as long as the debounce
 DATASET_SEEDS = {"eval": 1, "base": 2, "support": 3, "full_teleop": 4}
 DATASET_KIND = {"eval": "eval", "base": "handheld", "support": "support", "full_teleop": "teleop"}
 
@@ -106,41 +107,32 @@ def _check_or_write_manifest(opts: BenchOptions, training_config: dict | None) -
 # ------------------------------------------------------------------------------- parts (lazy)
 
 
-def training_config(preset: Preset, stage: str):
-    """The training config of ``preset.config`` with the preset's step count for ``stage``."""
+def training_config(preset: Preset, stage: str, seed: int = 0, progress: bool = True):
+    """``configs/<preset.config>/<stage>.yaml`` with the preset's step count (and batch size)."""
     from bridge.training.config import load_config
 
-    cfg = load_config(preset.config)
-    return _with_steps(cfg, preset.steps.get(stage), preset.batch_size)
-
-
-def _with_steps(cfg, steps, batch_size):
-    import dataclasses
-
-    changes = {}
-    train = getattr(cfg, "train", cfg)
+    steps = preset.steps.get(stage)
+    train: dict = {"seed": int(seed), "logging": {"progress_bar": bool(progress)}}
+    over: dict = {"train": train}
+    if preset.batch_size is not None:
+        train["batch_size"] = int(preset.batch_size)
     if steps is not None:
-        for name in ("max_steps", "steps", "num_steps", "total_steps"):
-            if hasattr(train, name):
-                changes[name] = int(steps)
-                break
+        if stage == "router":
+            over["router"] = {"steps": int(steps)}
         else:
-            raise ConfigError(f"training config has no step-count field (looked for max_steps/steps): {type(train).__name__}")
-    if batch_size is not None and hasattr(train, "batch_size"):
-        changes["batch_size"] = int(batch_size)
-    if not changes:
-        return cfg
-    new_train = dataclasses.replace(train, **changes)
-    return new_train if train is cfg else dataclasses.replace(cfg, train=new_train)
+            train["max_steps"] = int(steps)
+            base = load_config(f"{preset.config}/{stage}").train
+            train["checkpoint_every_steps"] = int(max(1, min(base.checkpoint_every_steps, steps)))
+            if base.val_every_steps:
+                train["val_every_steps"] = int(max(1, min(base.val_every_steps, steps)))
+            if base.optim.warmup_steps > steps // 5:  # tiny runs: keep a warm-up shorter than the run
+                train["optim"] = {"warmup_steps": int(steps // 5)}
+    return load_config(f"{preset.config}/{stage}", overrides=over)
 
 
 def _config_as_dict(cfg) -> dict | None:
-    import dataclasses
-
-    try:
-        return dataclasses.asdict(cfg)
-    except TypeError:
-        return None
+    to_dict = getattr(cfg, "to_dict", None)
+    return to_dict() if to_dict is not None else None
 
 
 # ------------------------------------------------------------------------------------ stages
@@ -186,8 +178,13 @@ class Bench:
 
         def make():
             with staged_output(final) as tmp:
-                demos.generate(task, DATASET_KIND[role], int(n), self.seed_for(task, role), str(tmp))
-            return final, {"n": int(n), "kind": DATASET_KIND[role], "seed": self.seed_for(task, role)}
+                rep = demos.generate(task, DATASET_KIND[role], int(n), self.seed_for(task, role), str(tmp),
+                                     progress=self.opts.progress)
+            if getattr(rep, "kept", n) < n:
+                raise BridgeError(f"{task}: the {DATASET_KIND[role]} demonstrator kept {rep.kept} of {n} demos "
+                                  f"in {rep.attempts} attempts (outcomes {getattr(rep, 'outcomes', {})})")
+            return final, {"n": int(n), "kind": DATASET_KIND[role], "seed": self.seed_for(task, role),
+                           "attempts": getattr(rep, "attempts", None), "wall_s": getattr(rep, "wall_s", None)}
 
         self._step(f"{task}/data/{role}", make, f"{task}: generate {n} {DATASET_KIND[role]} demos ({role})")
         return final
@@ -220,7 +217,7 @@ class Bench:
         out_dir = self.task_dir(task) / "ckpt" / stage
 
         def run():
-            cfg = training_config(self.preset, stage)
+            cfg = training_config(self.preset, stage, self.opts.seed, self.opts.progress)
             ckpt = Path(fn(cfg, out_dir))
             return ckpt, {"steps": self.preset.steps.get(stage)}
 
@@ -243,7 +240,7 @@ class Bench:
         return {"base_handheld": ck["base"], "naive_mix": ck["mix"], "bridge": ck["router"], "base_teleop": ck["teleop"]}
 
     # -- 3. evaluation
-    def evaluation(self, task: str, method: str, ckpt: Path) -> list[TrialResult]:
+    def evaluation(self, task: str, method: str, ckpt: Path, smooth: bool = False) -> list[TrialResult]:
         from bridge.eval.rollout import evaluate
         from bridge.policy import BridgePolicy
 
@@ -253,6 +250,9 @@ class Bench:
         def run():
             done = _load_trials(partial)
             policy = BridgePolicy.from_pretrained(str(ckpt))
+            if smooth:  # the runtime's optional smooth transitions (gain ramp + action blend)
+                policy.cfg.switching.ramp_s = SMOOTH_S
+                policy.cfg.switching.blend_s = SMOOTH_S
 
             def keep(trials):
                 report_mod.write_json_atomic(partial, [t.to_dict() for t in trials])
@@ -296,16 +296,21 @@ class Bench:
             trials = self.evaluation(task, m, ckpts[m])
             res[m] = aggregate(trials, positions, rubric)
             res[m]["trials_detail"] = [t.to_dict() for t in trials]
+        if "switching" in self.opts.studies:
+            hard = res["bridge"]
+            smooth = self.evaluation(task, "bridge_smooth", ckpts["bridge"], smooth=True)
+            res["studies"] = {"switching": {"bridge": hard, "bridge_smooth": aggregate(smooth, positions, rubric)}}
         res["analysis"] = self.analysis(task, data, ckpts["bridge"])
         res["analysis"]["time_match"] = self.ledger.get(f"{task}/time_match")
         return res
 
     def run(self) -> dict:
-        cfg = None
-        try:
-            cfg = _config_as_dict(training_config(self.preset, "base"))
-        except Exception as e:  # recorded, the training step will raise properly
-            cfg = {"error": str(e)}
+        cfg = {}
+        for stage in ("base", "support", "router", "teleop", "mix"):
+            try:
+                cfg[stage] = _config_as_dict(training_config(self.preset, stage, self.opts.seed))
+            except Exception as e:  # recorded; the training step raises it properly
+                cfg[stage] = {"error": str(e)}
         manifest = _check_or_write_manifest(self.opts, cfg)
         results = _load_existing_results(self.out)
         for task in self.opts.tasks:

@@ -33,6 +33,7 @@ METHOD_NAMES = {
     "naive_mix": "Naive Mix",
     "bridge": "BRIDGE (Ours)",
     "base_teleop": "Base Policy (Teleoperated)",
+    "bridge_smooth": "BRIDGE, smooth switching",
 }
 TASK_NAMES = {"pulley": "NIST Pulley Routing", "pipe": "Pipe Insertion", "battery": "Battery Insertion"}
 TASK_ORDER = ("pulley", "pipe", "battery")
@@ -143,19 +144,19 @@ def level_header(label: str, rubric: dict) -> str:
 # ------------------------------------------------------------------------------------- tables
 
 
-def eval_table_rows(task_res: dict) -> tuple[list[str], list[list[str]]]:
+def eval_table_rows(task_res: dict, methods=METHODS) -> tuple[list[str], list[list[str]]]:
     """Header and rows of one task's evaluation table (Tables 2-4)."""
     info = task_res["info"]
     positions, rubric = info["positions"], info["rubric"]
     levels = shown_levels(rubric)
     header = ["Method"] + [level_header(lv, rubric) for lv in levels] + ["Score", "Success", "Wilson 95% CI", "Faults"]
     rows = []
-    for m in METHODS:
+    for m in methods:
         r = task_res.get(m)
         if r is None:
             continue
         rows.append(
-            [METHOD_NAMES[m]]
+            [METHOD_NAMES.get(m, m)]
             + [fmt_counts(r["counts"].get(lv, {}), positions) for lv in levels]
             + [fmt_score(r["score"], r["max_score"]), fmt_pct(r["success_rate"]), fmt_ci(r["ci95"]), str(r["faults"])]
         )
@@ -443,6 +444,10 @@ def render(out_dir: str | os.PathLike, results: dict | None = None) -> Path:
             fig_pr(task, router, fig_dir / f"pr_{task}.png")
             fig_tsne(task, router, fig_dir / f"tsne_{task}.png")
             md += [f"![PR {task}](figures/pr_{task}.png) ![t-SNE {task}](figures/tsne_{task}.png)", ""]
+        for study, sres in (tr.get("studies") or {}).items():
+            h, rows = eval_table_rows({"info": info, **sres}, methods=tuple(sres))
+            md += [f"### Study: {study}", "", sres.get("_note", "") if isinstance(sres.get("_note"), str) else "",
+                   "", md_table(h, rows), ""]
         if an.get("tracking"):
             fig_tracking(task, an["tracking"], fig_dir / f"tracking_{task}.png")
             md += ["### Desired vs observed tracking", "", f"![tracking {task}](figures/tracking_{task}.png)", ""]
@@ -457,8 +462,6 @@ def render(out_dir: str | os.PathLike, results: dict | None = None) -> Path:
     if rows:
         md += ["## Router threshold sweep (eta)", "", md_table(h, rows), ""]
         _csv(out / "eta_sweep.csv", h, rows)
-    for study, body in (results.get("_studies") or {}).items():
-        md += [f"## Study: {study}", "", body.get("markdown", ""), ""]
     path = out / "report.md"
     _write_text_atomic(path, "\n".join(md) + "\n")
     return path

@@ -90,9 +90,14 @@ def _one_trial(policy, backend, run_episode, cfg, task, method, pos, pi, i, atte
     s = trial_seed(seed, pi, i, attempt)
     backend.reset(seed=s, options={"fixture": pos})
     _seed_everything(s)
+    reset = getattr(policy, "reset")
+    try:
+        reset(seed=s)  # BridgePolicy: its own sampling generator, seeded per trial
+    except TypeError:
+        reset()
     log_path = None if log_dir is None else f"{log_dir}/{task}_{method}_{pos}{i}_a{attempt}.npz"
     w0 = time.perf_counter()
-    summary = run_episode(policy, backend, cfg, log_path=log_path)
+    summary = run_episode(policy, backend, cfg, log_path=log_path, reset_policy=False)
     out = summary.outcome or {}
     faulted = bool(out.get("faulted", False))
     label = "" if faulted else str(out.get("outcome", ""))

@@ -76,7 +76,12 @@ def tsne(latents, truth, pred, max_points: int = 600, seed: int = 0) -> dict:
     if len(idx) < 5:
         return {"xy": [], "phase": [], "false_positive": []}
     perplexity = float(min(30.0, max(2.0, (len(idx) - 1) / 3.0)))
-    xy = TSNE(n_components=2, perplexity=perplexity, metric="cosine", init="pca", random_state=seed).fit_transform(z[idx])
+    from threadpoolctl import threadpool_limits
+
+    # one thread: on a shared 2-core machine OpenMP threads contend and t-SNE slows down ~50x
+    with threadpool_limits(1):
+        xy = TSNE(n_components=2, perplexity=perplexity, metric="cosine", init="pca", random_state=seed,
+                  max_iter=500).fit_transform(z[idx])
     return {
         "xy": xy.round(3).tolist(),
         "phase": truth[idx].astype(int).tolist(),

@@ -104,6 +104,16 @@ class SimBackend:
     def done(self) -> bool:
         return self.terminated or self.truncated
 
+    def default_safety(self):
+        """Safety limits matching the env's own workspace and gripper range."""
+        from bridge.control.safety import SafetyConfig
+
+        cfg = getattr(self.env, "cfg", None)
+        if cfg is None:
+            return SafetyConfig()
+        return SafetyConfig(workspace_low=list(cfg.workspace_low), workspace_high=list(cfg.workspace_high),
+                            gripper_max=float(cfg.max_gripper_width))
+
     def get_state(self) -> RobotState:
         if self._state is None:
             raise BridgeError("SimBackend: call reset() before get_state()")
@@ -158,9 +168,10 @@ class KinematicBackend:
     """
 
     def __init__(self, start_pose: np.ndarray | None = None, gripper: float = 0.08, fps: float = 30.0,
-                 tau: float = 0.03, rate_hz: float = 1000.0, obs_extra: dict | None = None):
+                 tau: float = 0.03, rate_hz: float = 1000.0, command_delay_s: float = 0.0, obs_extra: dict | None = None):
         self.frame_dt = 1.0 / fps
         self.tau = float(tau)
+        self.command_delay_s = float(command_delay_s)  # a target sent for time t takes effect at t + delay
         self._dt = 1.0 / rate_hz
         self._start = np.asarray(start_pose if start_pose is not None else [0.4, 0.0, 0.3, np.pi, 0.0, 0.0], dtype=np.float64)
         self._grip0 = float(gripper)
@@ -194,24 +205,22 @@ class KinematicBackend:
     def advance(self) -> RobotState:
         t_end = self.t + self.frame_dt
         pending = sorted(self._targets, key=lambda x: x[0])
-        self._targets = []
         n = int(round(self.frame_dt / self._dt))
         a = 1.0 - np.exp(-self._dt / self.tau)
+        a10 = 1.0 - np.exp(-10 * self._dt / self.tau)
         for k in range(1, n + 1):
             tk = self.t + k * self._dt
-            while pending and pending[0][0] <= tk + 1e-9:
+            while pending and pending[0][0] + self.command_delay_s <= tk + 1e-9:
                 p = pending.pop(0)
                 self._target = (p[1], p[2])
             tgt, g = self._target
             self.pose[:3] += a * (tgt[:3] - self.pose[:3])
-            r_now = Rotation.from_rotvec(self.pose[3:6])
-            err = (Rotation.from_rotvec(tgt[3:6]) * r_now.inv()).as_rotvec() if k % 10 == 0 or k == n else None
-            if err is not None:  # rotations every 10 ms: enough for a lag model, 10x cheaper
-                a10 = 1.0 - np.exp(-10 * self._dt / self.tau)
-                self.pose[3:6] = (Rotation.from_rotvec(a10 * err) * r_now).as_rotvec()
             self.grip += a * (g - self.grip)
-        if pending:
-            self._target = (pending[-1][1], pending[-1][2])
+            if k % 10 == 0:  # rotations every 10 ms: enough for a lag model, 10x cheaper
+                r_now = Rotation.from_rotvec(self.pose[3:6])
+                err = (Rotation.from_rotvec(tgt[3:6]) * r_now.inv()).as_rotvec()
+                self.pose[3:6] = (Rotation.from_rotvec(a10 * err) * r_now).as_rotvec()
+        self._targets = pending  # not yet in effect (command delay)
         self.t = t_end
         return self.get_state()
 

@@ -65,8 +65,10 @@ def _trial_log(log: str | None, trial: int, trials: int) -> Path | None:
 
 
 def _run(args) -> int:
+    from bridge.control.interpolation import InterpolatorConfig
     from bridge.runtime.client import RemotePolicy
     from bridge.runtime.loop import LoopConfig, run_episode
+    from bridge.runtime.timing import TimingConfig
     from bridge.runtime.server import PolicyServer, ServerConfig
 
     server = None
@@ -75,13 +77,17 @@ def _run(args) -> int:
     else:  # same client/server path as a robot, on loopback
         server = PolicyServer(load_policy(args.policy), ServerConfig(host="127.0.0.1", port=0)).start()
         remote = RemotePolicy.connect(server.url)
-    cfg = LoopConfig(max_duration_s=args.duration, replan_period_s=args.replan_period)
     results = []
     try:
         for i in range(args.trials):
             backend = make_backend(args.sim, seed=args.seed + i, fixture=args.fixture)
+            cfg = LoopConfig(max_duration_s=args.duration, replan_period_s=args.replan_period,
+                             timing=TimingConfig(obs_latency_s=args.obs_latency, action_latency_s=args.action_latency),
+                             interpolator=InterpolatorConfig(position_mode=args.interpolation))
+            if hasattr(backend, "default_safety"):
+                cfg.safety = backend.default_safety()
             try:
-                s = run_episode(remote, backend, cfg, log_path=_trial_log(args.log, i, args.trials),
+                s = run_episode(remote, backend, cfg, log_path=_trial_log(args.log, i, args.trials), seed=args.seed + i,
                                 extra_meta={"task": args.sim, "seed": args.seed + i, "policy": args.policy,
                                             "server": args.server})
             finally:
@@ -101,7 +107,8 @@ def _run(args) -> int:
 def _record(args) -> int:
     from bridge.control.gains import profile
     from bridge.data.schema import EpisodeMeta
-    from bridge.runtime.teleop import ScriptedDevice, record_episode, record_to_buffer
+    from bridge.runtime.backends import SimBackend
+    from bridge.runtime.teleop import ScriptedDevice, SimOperator, record_episode, record_to_buffer
 
     if args.device != "scripted":
         raise BridgeError(f"device {args.device!r}: only 'scripted' is built in; a real device implements "
@@ -113,14 +120,22 @@ def _record(args) -> int:
         backend = make_backend(args.backend if args.backend != "sim" else args.task, seed=args.seed + i,
                                fixture=args.fixture, rgb=args.rgb)
         try:
-            device = ScriptedDevice.demo_pattern(duration=args.duration)
-            ep = record_episode(backend, device, args.duration, gains=gains)
+            if isinstance(backend, SimBackend):  # the sim's scripted teleoperator holds the device
+                device = SimOperator(backend.env, seed=args.seed + i)
+                safety = backend.default_safety()
+            else:
+                device = ScriptedDevice.demo_pattern(duration=args.duration)
+                safety = None
+            ep = record_episode(backend, device, args.duration, gains=gains, safety=safety)
+            outcome = backend.outcome() if hasattr(backend, "outcome") else {}
         finally:
             backend.close()
+        print(f"episode {i}: {len(ep['timestamp'])} frames, outcome={outcome}", flush=True)
         episodes.append(ep)
         metas.append(EpisodeMeta(source="teleop", role=args.role, task=args.task, fixture=args.fixture,
                                  stiffness=gains.stiffness, fps=round(1.0 / backend.frame_dt, 6),
-                                 extra={"device": args.device, "seed": args.seed + i, "backend": args.backend}))
+                                 extra={"device": args.device, "seed": args.seed + i, "backend": args.backend,
+                                        "outcome": outcome}))
     n = record_to_buffer(out, episodes, metas)
     print(f"bridge record: wrote {len(episodes)} episode(s) to {out} ({n} in total)")
     return 0
@@ -145,6 +160,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.add_argument("--fixture", default=None)
     r.add_argument("--duration", type=float, default=30.0, help="max episode length (s)")
     r.add_argument("--replan-period", type=float, default=0.2, help="seconds between policy steps")
+    r.add_argument("--obs-latency", type=float, default=0.0, help="observation latency to compensate (s)")
+    r.add_argument("--action-latency", type=float, default=0.0, help="action latency to compensate (s)")
+    r.add_argument("--interpolation", default="linear", choices=["linear", "cubic"])
     r.add_argument("--log", default=None, help="rollout log .npz (one trial) or folder (trial_XXX.npz)")
     r.add_argument("--json", action="store_true", help="print the summaries as JSON")
     r.set_defaults(func=_run)
@@ -155,7 +173,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     c.add_argument("--out", required=True, help="replay buffer (.zarr dir or .zarr.zip); appended if it exists")
     c.add_argument("--device", default="scripted")
     c.add_argument("--episodes", type=int, default=1)
-    c.add_argument("--duration", type=float, default=6.0)
+    c.add_argument("--duration", type=float, default=30.0, help="max seconds per episode (the sim operator may finish earlier)")
     c.add_argument("--role", default="support", choices=["support", "full_teleop"])
     c.add_argument("--stiffness", default="teleop", help="gain profile: low | teleop | high")
     c.add_argument("--fixture", default=None)

@@ -9,6 +9,8 @@ drives a remote policy exactly as it drives a local one.
 
 from __future__ import annotations
 
+import inspect
+
 import numpy as np
 
 from bridge.errors import BridgeError
@@ -36,9 +38,10 @@ class PolicyClient:
 
         self.uri = _uri(host, port)
         headers = {"Authorization": f"Api-Key {token}"} if token else None
+        kwargs = {"legacy": True} if "legacy" in inspect.signature(connect).parameters else {}  # websockets >= 16
         try:
             self._ws = connect(self.uri, additional_headers=headers, compression=None, max_size=max_size,
-                               open_timeout=open_timeout)
+                               open_timeout=open_timeout, **kwargs)
         except InvalidStatus as e:
             code = e.response.status_code
             raise BridgeError(f"server at {self.uri} refused the connection (HTTP {code}"
@@ -61,9 +64,12 @@ class PolicyClient:
         """Send one observation frame (or ``{"window": ..., "timestamp": t}``); return the reply map."""
         return self._request(obs)
 
-    def reset(self) -> None:
-        """Clear this connection's policy state and history on the server."""
-        self._request({"reset": True})
+    def reset(self, seed: int | None = None) -> None:
+        """Clear this connection's policy state and history on the server (and seed its sampler)."""
+        msg = {"reset": True}
+        if seed is not None:
+            msg["seed"] = int(seed)
+        self._request(msg)
 
     def close(self) -> None:
         self._ws.close()
@@ -94,11 +100,14 @@ class RemotePolicy:
         get = getattr(self.client, "get_server_metadata", None)
         return get() if get else {}
 
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
+        msg = {"reset": True}
+        if seed is not None:
+            msg["seed"] = int(seed)
         if isinstance(self.client, PolicyClient):
-            self.client.reset()
+            self.client._request(msg)
         else:  # openpi-client's reset() is local only: send ours through infer
-            self.client.infer({"reset": True})
+            self.client.infer(msg)
 
     def step(self, window: dict, t: float) -> protocol.StepOutput:
         win = {k: np.asarray(v) for k, v in window.items()}

@@ -35,6 +35,22 @@ class HistoryConfig:
     use_images: bool = True  # include camera0_rgb when frames carry it
 
 
+def history_config_for(policy) -> HistoryConfig:
+    """The window a policy was trained on: from ``policy.cfg`` (BridgePolicy), from a remote
+    server's metadata (``metadata["history"]``), or the contract defaults."""
+    cfg = getattr(policy, "cfg", None)
+    if cfg is not None and hasattr(cfg, "state_horizon"):
+        return HistoryConfig(fps=float(cfg.fps), state_horizon=int(cfg.state_horizon), state_step=int(cfg.state_step),
+                             image_horizon=int(cfg.image_horizon), image_step=int(cfg.image_step),
+                             use_images=getattr(cfg, "mode", "rgb") != "lowdim")
+    meta = getattr(policy, "metadata", None)
+    meta = meta() if callable(meta) else meta
+    if isinstance(meta, dict) and isinstance(meta.get("history"), dict):
+        names = {"fps", "state_horizon", "state_step", "image_horizon", "image_step", "use_images"}
+        return HistoryConfig(**{k: v for k, v in meta["history"].items() if k in names})
+    return HistoryConfig()
+
+
 def check_frame(obs: dict, where: str = "observation") -> None:
     """Raise DataError naming the key if a live frame is incomplete or not finite."""
     for k in STATE_KEYS:

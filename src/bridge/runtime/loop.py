@@ -13,6 +13,7 @@ plots (key list in docs/runtime.md); safety events go into the same file as JSON
 
 from __future__ import annotations
 
+import inspect
 import json
 import os
 import tempfile
@@ -25,7 +26,7 @@ import numpy as np
 from bridge.control.interpolation import InterpolatorConfig, TrajectoryInterpolator
 from bridge.control.safety import SafetyConfig, SafetyLayer
 from bridge.errors import BridgeError
-from bridge.runtime.history import HistoryConfig, ObsHistory
+from bridge.runtime.history import HistoryConfig, ObsHistory, history_config_for
 from bridge.runtime.timing import TimingConfig, action_timestamps, capture_time, schedule
 
 LOG_VERSION = 1
@@ -39,7 +40,7 @@ class LoopConfig:
     timing: TimingConfig = field(default_factory=TimingConfig)
     interpolator: InterpolatorConfig = field(default_factory=InterpolatorConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
-    history: HistoryConfig = field(default_factory=HistoryConfig)
+    history: HistoryConfig | None = None  # None: the policy's own window (history_config_for)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -55,6 +56,7 @@ class EpisodeSummary:
     chunks_rejected: int
     actions_dropped: int
     safety_counts: dict
+    backend_event_counts: dict
     mean_step_ms: float
     max_step_ms: float
     outcome: dict
@@ -101,18 +103,22 @@ def load_log(path: str | os.PathLike) -> dict:
         out = {k: z[k] for k in z.files}
     out["meta"] = json.loads(str(out.pop("meta_json")))
     out["safety_events"] = json.loads(str(out.pop("safety_events_json")))
+    out["backend_events"] = json.loads(str(out.pop("backend_events_json", "[]")))
     return out
 
 
 def run_episode(policy, backend, config: LoopConfig | None = None, log_path: str | os.PathLike | None = None,
-                reset_policy: bool = True, extra_meta: dict | None = None) -> EpisodeSummary:
-    """Run one closed-loop episode from the back-end's current state (reset it before)."""
+                reset_policy: bool = True, seed: int | None = None, extra_meta: dict | None = None) -> EpisodeSummary:
+    """Run one closed-loop episode from the back-end's current state (reset it before).
+
+    ``seed`` seeds the policy's sampler (``policy.reset(seed=...)``) so a rollout repeats exactly.
+    """
     cfg = config or LoopConfig()
     if cfg.replan_period_s <= 0 or cfg.max_duration_s <= 0:
         raise BridgeError(f"loop replan_period_s ({cfg.replan_period_s}) and max_duration_s ({cfg.max_duration_s}) must be positive")
     if reset_policy:
-        policy.reset()
-    history = ObsHistory(cfg.history)
+        reset_with_seed(policy, seed)
+    history = ObsHistory(cfg.history or history_config_for(policy))
     safety = SafetyLayer(cfg.safety)
     interp = TrajectoryInterpolator(cfg.interpolator)
     clock = getattr(backend, "now", None)  # real robots have a wall clock; the sim's time is its state
@@ -126,6 +132,7 @@ def run_episode(policy, backend, config: LoopConfig | None = None, log_path: str
     next_replan = state.t
     calls = switches = rejected = dropped = frames = 0
     step_ms: list[float] = []
+    backend_events: list[dict] = []  # the back-end's own interventions (the sim's clamps, rejections)
     log = _Log()
 
     while state.t - t_start < cfg.max_duration_s - 1e-9:
@@ -175,6 +182,7 @@ def run_episode(policy, backend, config: LoopConfig | None = None, log_path: str
             backend.set_target(pose, grip, tk)
             last_cmd = (pose, grip)
         state = backend.advance()
+        backend_events.extend(dict(e) for e in (getattr(backend, "info", None) or {}).get("safety_events", []) or [])
         if cfg.stop_when_done and getattr(backend, "done", False):
             break
 
@@ -184,14 +192,38 @@ def run_episode(policy, backend, config: LoopConfig | None = None, log_path: str
         frames=frames, policy_calls=calls, duration_s=float(state.t - t_start),
         support_fraction=float(arr["expert"].mean()) if frames else 0.0, switches=switches,
         chunks_rejected=rejected, actions_dropped=dropped, safety_counts=safety.counts(),
+        backend_event_counts=_count_kinds(backend_events),
         mean_step_ms=float(np.mean(step_ms)) if step_ms else 0.0, max_step_ms=float(np.max(step_ms)) if step_ms else 0.0,
         outcome=outcome, log_path=str(log_path) if log_path is not None else None)
     if log_path is not None:
-        meta = {"version": LOG_VERSION, "config": cfg.to_dict(), "summary": summary.to_dict(), **(extra_meta or {})}
+        meta = {"version": LOG_VERSION, "config": cfg.to_dict(), "summary": summary.to_dict(), "seed": seed,
+                "history": asdict(history.config), **(extra_meta or {})}
         arr["meta_json"] = np.asarray(json.dumps(meta, default=_json_default))
         arr["safety_events_json"] = np.asarray(json.dumps([e.to_dict() for e in safety.events], default=_json_default))
+        arr["backend_events_json"] = np.asarray(json.dumps(backend_events, default=_json_default))
         write_npz_atomic(log_path, arr)
     return summary
+
+
+def _count_kinds(events: list[dict]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for e in events:
+        k = str(e.get("type", e.get("kind", "event")))
+        out[k] = out.get(k, 0) + 1
+    return out
+
+
+def reset_with_seed(policy, seed: int | None) -> None:
+    """``policy.reset(seed=seed)`` where the policy takes a seed, else ``policy.reset()``."""
+    if seed is not None:
+        try:
+            params = inspect.signature(policy.reset).parameters
+        except (TypeError, ValueError):
+            params = {}
+        if "seed" in params:
+            policy.reset(seed=seed)
+            return
+    policy.reset()
 
 
 def _json_default(o):

@@ -74,7 +74,8 @@ def unpackb(data: bytes, max_bytes: int | None = None):
     if max_bytes is not None and len(data) > max_bytes:
         raise DataError(f"message of {len(data)} bytes exceeds the limit of {max_bytes} bytes")
     try:
-        return msgpack.unpackb(bytes(data), object_hook=_decode, raw=False, strict_map_key=False)
+        return msgpack.unpackb(data if isinstance(data, bytes) else bytes(data), object_hook=_decode, raw=False,
+                               strict_map_key=False)
     except DataError:
         raise
     except Exception as e:  # msgpack's ExtraData/FormatError/ValueError/TypeError...

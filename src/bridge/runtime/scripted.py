@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
+from scipy.special import expit
 
 from bridge.control.gains import Gains, profile
 from bridge.runtime.protocol import StepOutput
@@ -36,10 +37,10 @@ class ScriptedPolicy:
 
     @property
     def metadata(self) -> dict:
-        return {"policy": "scripted", "action_horizon": self.horizon, "action_dt": self.action_dt,
+        return {"policy": "scripted", "action_horizon": self.horizon, "action_dt": self.action_dt, "fps": 30.0,
                 "experts": {k: g.to_dict() for k, g in self.gains.items()}}
 
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
         self.resets += 1
         self.last_window = None
 
@@ -58,7 +59,7 @@ class ScriptedPolicy:
         rots = Slerp([0.0, 1.0], Rotation.from_rotvec(np.stack([r0, self.goal[3:]])))(frac).as_rotvec()
         actions = np.concatenate([pos, rots, np.full((self.horizon, 1), self.gripper)], axis=1)
         remaining = np.linalg.norm(self.goal[:3] - pos, axis=1)
-        gate = 1.0 / (1.0 + np.exp((remaining - self.support_radius) / 0.005))
+        gate = expit((self.support_radius - remaining) / 0.005)
         mask = gate > self.eta
         expert = "support" if mask[0] else "base"
         return StepOutput(actions, float(t) + k * self.action_dt, expert, gate.astype(np.float32), mask,

@@ -31,14 +31,15 @@ import logging
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from bridge import __version__
 from bridge.errors import BridgeError, ConfigError, DataError
 from bridge.runtime import protocol
-from bridge.runtime.history import HistoryConfig, ObsHistory, check_frame
+from bridge.runtime.history import HistoryConfig, ObsHistory, check_frame, history_config_for
+from bridge.runtime.loop import reset_with_seed
 
 log = logging.getLogger("bridge.runtime.server")
 
@@ -98,7 +99,7 @@ class ServerConfig:
     port: int = 8000
     token: str | None = None
     max_message_bytes: int = 8 * 1024 * 1024
-    history: HistoryConfig = field(default_factory=HistoryConfig)
+    history: HistoryConfig | None = None  # None: the served policy's own window
 
     def __post_init__(self) -> None:
         check_bind(self.host, self.token)
@@ -114,8 +115,8 @@ class Session:
         self.history = ObsHistory(history_cfg)
         self.requests = 0
 
-    def reset(self) -> None:
-        self.policy.reset()
+    def reset(self, seed: int | None = None) -> None:
+        reset_with_seed(self.policy, seed)
         self.history.reset()
 
     def handle(self, msg: dict) -> dict:
@@ -124,7 +125,10 @@ class Session:
             raise DataError(f"request must be a map, got {type(msg).__name__}")
         msg = protocol.keys_to_str(msg)
         if msg.get("reset") is True or msg.get("__ctrl__") == "reset":
-            self.reset()
+            seed = msg.get("seed")
+            if seed is not None and not isinstance(seed, int):
+                raise DataError(f"reset 'seed' must be an integer, got {seed!r}")
+            self.reset(seed)
             return {"reset": True, "__ack__": "reset"}
         if "__ctrl__" in msg:
             return {"__ack__": "ignored"}
@@ -161,6 +165,23 @@ def _check_window(window: dict) -> None:
         raise DataError(f"window: 'robot0_eef_pos' must be (To, 3), got {n}")
 
 
+def policy_metadata(policy) -> dict:
+    """What a client needs to know about a BridgePolicy: horizons, rates, experts and their gains."""
+    cfg = getattr(policy, "cfg", None)
+    if cfg is None or not hasattr(cfg, "action_horizon"):
+        return {}
+    out = {k: getattr(cfg, k) for k in ("name", "mode", "fps", "action_horizon", "action_step", "state_horizon",
+                                         "state_step", "image_horizon", "image_step", "use_force") if hasattr(cfg, k)}
+    out["action_dt"] = float(cfg.action_step) / float(cfg.fps)
+    experts = getattr(policy, "experts", None)
+    if experts is not None:
+        out["experts"] = {name: ex.gains.to_dict() for name, ex in experts.items() if hasattr(ex, "gains")}
+    sw = getattr(cfg, "switching", None)
+    if sw is not None:
+        out["switching"] = {"eta": sw.eta, "debounce_s": sw.debounce_s, "exit_rule": sw.exit_rule}
+    return out
+
+
 def _plain(obj):
     return json.loads(json.dumps(obj, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
 
@@ -171,12 +192,14 @@ class PolicyServer:
     def __init__(self, policy, config: ServerConfig | None = None, metadata: dict | None = None):
         self.policy = policy
         self.config = config or ServerConfig()
+        self.history = self.config.history or history_config_for(policy)
         m = getattr(policy, "metadata", None)
         meta = dict((m() if callable(m) else m) or {})
+        meta.update(policy_metadata(policy))
         meta.update(metadata or {})
         meta.update({"server": "bridge-policy", "version": __version__, "protocol": PROTOCOL,
                      "max_message_bytes": self.config.max_message_bytes, "reply_keys": list(REPLY_KEYS),
-                     "history": _plain(self.config.history.__dict__)})
+                     "history": _plain(self.history.__dict__)})
         self.metadata = _plain(meta)
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="bridge-policy")
         self.port: int | None = None
@@ -199,7 +222,7 @@ class PolicyServer:
         from websockets.exceptions import ConnectionClosed
 
         self.connections += 1
-        session = Session(self.policy, self.config.history)
+        session = Session(self.policy, self.history)
         loop = asyncio.get_running_loop()
         limit = self.config.max_message_bytes
         try:

@@ -85,6 +85,32 @@ class ScriptedDevice:
         return cls(times, poses, grips, engaged)
 
 
+class SimOperator:
+    """The sim's scripted teleoperator (`bridge.sim.scripted`) held as a handheld device.
+
+    It watches the scene (the script plans from the env's state) and moves the device along the
+    targets a teleoperator would command; the device frame is the robot base frame and the clutch
+    is held throughout.  ``done`` turns True when the script has finished.
+    """
+
+    def __init__(self, env, seed: int = 0, kind: str = "teleop"):
+        from bridge.sim.scripted import make_script
+
+        self.env = env
+        self.script = make_script(env, np.random.default_rng(seed), kind)
+        self.done = False
+        self._last = (np.asarray(env.desired_pose(), dtype=np.float64).copy(), float(env.gripper_width()))
+
+    def read(self, t: float) -> DeviceSample:
+        if not self.done:
+            c = self.script.chunk(self.env.time)
+            if c is None:
+                self.done = True
+            else:
+                self._last = (np.asarray(c[1][0], dtype=np.float64), float(c[2][0]))
+        return DeviceSample(float(t), self._last[0].copy(), self._last[1], True)
+
+
 @dataclass
 class TeleopConfig:
     translation_scale: float = 1.0
@@ -158,7 +184,10 @@ def record_episode(backend, device: PoseDevice, duration_s: float, gains: Gains 
     extra: dict[str, list] = {}
     n_frames = int(round(duration_s / backend.frame_dt))
     for _ in range(n_frames):
-        target, grip = mapper.update(device.read(state.t - t0))
+        sample = device.read(state.t - t0)
+        if getattr(device, "done", False) or getattr(backend, "done", False):
+            break
+        target, grip = mapper.update(sample)
         cols["robot0_eef_pos"].append(state.pose[:3])
         cols["robot0_eef_rot_axis_angle"].append(state.pose[3:6])
         cols["robot0_gripper_width"].append([state.gripper])
@@ -177,9 +206,12 @@ def record_episode(backend, device: PoseDevice, duration_s: float, gains: Gains 
             pose, g = interp.step(tk)
             backend.set_target(pose, g, tk)
         state = backend.advance()
+    n = len(cols["timestamp"])
+    if n == 0:
+        raise BridgeError("record_episode: no frames recorded (the device or back-end finished at once)")
     out = {k: np.asarray(v, dtype=np.float64 if k == "timestamp" else np.float32) for k, v in cols.items()}
     for k, v in extra.items():
-        if len(v) == n_frames:
+        if len(v) == n:
             out[k] = np.asarray(v, dtype=np.uint8 if k in ("camera0_rgb", "support_label") else np.float32)
     return out
 

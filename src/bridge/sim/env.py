@@ -18,16 +18,18 @@ from typing import Any
 import gymnasium as gym
 import mujoco
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from bridge.control.gains import Gains, profile
 from bridge.data import poses as P
 from bridge.errors import ConfigError
+from bridge.sim import fastrot as R
 from bridge.sim import model as M
 from bridge.sim.config import SimConfig
 from bridge.sim.tasks import TASKS
 from bridge.sim.tasks.base import Outcome
 
+_BAD_WARNINGS = np.array([int(mujoco.mjtWarning.mjWARN_BADQACC), int(mujoco.mjtWarning.mjWARN_BADQPOS),
+                          int(mujoco.mjtWarning.mjWARN_BADQVEL)])
 GRIPPER_BODIES = ("gripper", "finger_l", "finger_r", "pad_l", "pad_r")
 DEVICES = ("robot", "handheld")
 
@@ -152,6 +154,7 @@ class BridgeSimEnv(gym.Env):
             m.actuator_biasprm[a, 1] = -g.K[i]
             m.actuator_biasprm[a, 2] = -g.D[i]
         self._active_gains = g
+        self._ff_gain = np.where(g.K > 0, g.D / np.maximum(g.K, 1e-9), 0.0)
 
     def set_grip_force(self, force: float) -> None:
         """Per-finger force limit (N): the robot's gripper, or a human's squeeze on the handheld device."""
@@ -174,6 +177,8 @@ class BridgeSimEnv(gym.Env):
     # --- reset -------------------------------------------------------------------------------
     def fixture_offset(self, options: dict, rng: np.random.Generator) -> tuple[str | None, np.ndarray]:
         spec = self.task.spec
+        r = np.asarray(spec.train_offset_range)
+        drawn = rng.uniform(-r, r)  # always drawn, so a seed gives the same episode whatever the option
         if "fixture_offset" in options and options["fixture_offset"] is not None:
             off = np.asarray(options["fixture_offset"], dtype=float).reshape(-1)
             if off.shape != (3,) or not np.all(np.isfinite(off)):
@@ -184,8 +189,7 @@ class BridgeSimEnv(gym.Env):
             if label not in spec.position_offsets:
                 raise ConfigError(f"task {spec.name}: unknown fixture {label!r}; choose one of {spec.positions}")
             return label, np.asarray(spec.position_offsets[label], dtype=float)
-        r = np.asarray(spec.train_offset_range)
-        return None, rng.uniform(-r, r)
+        return None, drawn
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         options = dict(options or {})
@@ -282,68 +286,74 @@ class BridgeSimEnv(gym.Env):
         tick_dt = 1.0 / self.cfg.control_hz
         t_now = now_tick * tick_dt
         cur = self._current_ref()
+        quat = R.rotvec_to_quat(p[:, 3:6])
+        pos = p[:, :3]
         if t[0] > t_now + 1e-9:  # start from where the reference is now
-            t = np.r_[t_now, t]
-            p = np.vstack([cur[:6], p])
-            gc = np.r_[cur[6], gc]
+            t = np.concatenate([[t_now], t])
+            pos = np.vstack([cur[:3], pos])
+            quat = np.vstack([self._ref_quat[self._ref_index()], quat])
+            gc = np.concatenate([[cur[6]], gc])
         n = max(1, int(math.ceil((t[-1] - t_now) / tick_dt - 1e-9)) + 1)
         q = t_now + tick_dt * np.arange(n)
-        ref = P.interpolate_poses(t, p, q)
+        rpos, rquat = R.interpolate(t, pos, quat, q)
         grip = np.interp(q, t, gc)
-        ref = self._limit_speed(cur[:6], ref)
-        rot = Rotation.from_rotvec(ref[:, 3:6])
-        xyzw = rot.as_quat()
+        rpos, rquat = self._limit_speed(cur[:3], self._ref_quat[self._ref_index()], rpos, rquat)
         vel = np.zeros((n, 6))
         if n > 1:
-            vel[:-1, :3] = np.diff(ref[:, :3], axis=0) / tick_dt
-            vel[:-1, 3:] = (rot[1:] * rot[:-1].inv()).as_rotvec() / tick_dt  # world-frame angular velocity
+            vel[:-1, :3] = np.diff(rpos, axis=0) / tick_dt
+            dq = R.quat_mul(rquat[1:], R.quat_conj(rquat[:-1]))
+            vel[:-1, 3:] = R.quat_to_rotvec(dq) / tick_dt  # world-frame angular velocity
         self._ref_t0 = now_tick * self.steps_per_tick
-        self._ref_pose = ref
-        self._ref_quat = xyzw[:, [3, 0, 1, 2]]
+        self._ref_pose = np.concatenate([rpos, R.quat_to_rotvec(rquat)], axis=1)
+        self._ref_quat = rquat
         self._ref_grip = grip
         self._ref_vel = vel
         return True
 
-    def _limit_speed(self, start: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    def _limit_speed(self, p0: np.ndarray, q0: np.ndarray, pos: np.ndarray, quat: np.ndarray):
         """Slow down reference motion faster than the configured limits (a huge jump becomes a ramp)."""
         dt = 1.0 / self.cfg.control_hz
         vmax, wmax = self.cfg.max_speed * dt, self.cfg.max_angular_speed * dt
-        full = np.vstack([start[None], ref])
-        dp = np.linalg.norm(np.diff(full[:, :3], axis=0), axis=1)
-        R = Rotation.from_rotvec(full[:, 3:6])
-        dr = (R[1:] * R[:-1].inv()).magnitude()
+        fp = np.vstack([p0[None], pos])
+        fq = np.vstack([q0[None], quat])
+        dp = np.linalg.norm(np.diff(fp, axis=0), axis=1)
+        dr = R.quat_angle(fq[1:], fq[:-1])
         if np.all(dp <= vmax + 1e-12) and np.all(dr <= wmax + 1e-12):
-            return ref
+            return pos, quat
         self._event("clamped", reason="reference too fast (jump)", max_step_m=float(dp.max()),
                     max_step_rad=float(dr.max()))
-        out = ref.copy()
-        prev_p, prev_r = start[:3].copy(), Rotation.from_rotvec(start[3:6])
-        for i in range(len(ref)):
-            step = ref[i, :3] - prev_p
-            n = np.linalg.norm(step)
+        pos, quat = pos.copy(), quat.copy()
+        prev_p, prev_q = p0.copy(), q0.copy()
+        for i in range(len(pos)):
+            step = pos[i] - prev_p
+            n = float(np.linalg.norm(step))
             prev_p = prev_p + (step * (vmax / n) if n > vmax else step)
-            target = Rotation.from_rotvec(ref[i, 3:6])
-            delta = (target * prev_r.inv()).as_rotvec()
-            a = np.linalg.norm(delta)
-            prev_r = (Rotation.from_rotvec(delta * (wmax / a)) if a > wmax else Rotation.from_rotvec(delta)) * prev_r
-            out[i, :3], out[i, 3:6] = prev_p, prev_r.as_rotvec()
-        return out
+            a = float(R.quat_angle(prev_q, quat[i]))
+            prev_q = R.slerp(prev_q, quat[i], min(1.0, wmax / a) if a > 1e-12 else 1.0)
+            pos[i], quat[i] = prev_p, prev_q
+        return pos, quat
+
+    def _ref_index(self) -> int:
+        return min(max(0, (self._step_count - self._ref_t0) // self.steps_per_tick), len(self._ref_pose) - 1)
 
     def _current_ref(self) -> np.ndarray:
-        i = min(max(0, (self._step_count - self._ref_t0) // self.steps_per_tick), len(self._ref_pose) - 1)
-        return np.r_[self._ref_pose[i], self._ref_grip[i]]
+        i = self._ref_index()
+        return np.concatenate([self._ref_pose[i], [self._ref_grip[i]]])
 
     # --- stepping ----------------------------------------------------------------------------------
     def _apply_reference(self) -> None:
         d = self.data
-        i = min(max(0, (self._step_count - self._ref_t0) // self.steps_per_tick), len(self._ref_pose) - 1)
+        i = self._ref_index()
         d.mocap_pos[self.mocap_id] = self._ref_pose[i, :3]
         d.mocap_quat[self.mocap_id] = self._ref_quat[i]
         # velocity feed-forward through ctrl: K (ctrl - len) - D len' = K (x_d - x) + D (v_d - v)
-        Rt = self._mocap_mat().T
-        v = np.r_[Rt @ self._ref_vel[i, :3], Rt @ self._ref_vel[i, 3:]]
-        g = self._active_gains
-        d.ctrl[self.imp_act] = np.where(g.K > 0, g.D * v / np.maximum(g.K, 1e-9), 0.0)
+        vel = self._ref_vel[i]
+        if vel.any():
+            Rt = self._mocap_mat().T
+            v = np.concatenate([Rt @ vel[:3], Rt @ vel[3:]])
+            d.ctrl[self.imp_act] = v * self._ff_gain
+        else:
+            d.ctrl[self.imp_act] = 0.0
         d.ctrl[self.finger_act] = self._ref_grip[i] / 2
 
     def step_frame(self):
@@ -384,14 +394,13 @@ class BridgeSimEnv(gym.Env):
 
     def _check_physics(self) -> None:
         d = self.data
-        if not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
+        if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
             self._fail_error("physics: non-finite state (NaN/Inf)")
             return
-        w = d.warning
-        for kind in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL):
-            if w[kind].number > 0:
-                self._fail_error(f"physics: simulator warning {kind.name} (state was reset by MuJoCo)")
-                return
+        if d.warning.number[_BAD_WARNINGS].any():
+            kind = mujoco.mjtWarning(int(_BAD_WARNINGS[np.argmax(d.warning.number[_BAD_WARNINGS] > 0)]))
+            self._fail_error(f"physics: simulator warning {kind.name} (MuJoCo reset the state)")
+            return
         if d.ncon:
             dist = d.contact.dist[: d.ncon]
             if dist.min() < -self.cfg.penetration_limit:
@@ -417,10 +426,11 @@ class BridgeSimEnv(gym.Env):
         g2 = d.contact.geom2[:n]
         obj = self.task.obj_id
         b1, b2 = m.geom_bodyid[g1], m.geom_bodyid[g2]
-        pad_touch = [np.any(((g1 == pg) & (b2 == obj)) | ((g2 == pg) & (b1 == obj))) for pg in self.pad_geoms]
-        self._grasped = bool(pad_touch[0] and pad_touch[1])
-        in1 = self.geom_is_gripper[g1] | ((b1 == obj) & self._grasped)
-        in2 = self.geom_is_gripper[g2] | ((b2 == obj) & self._grasped)
+        o1, o2 = b1 == obj, b2 == obj
+        pl, pr = self.pad_geoms
+        self._grasped = bool((((g1 == pl) & o2) | ((g2 == pl) & o1)).any() and (((g1 == pr) & o2) | ((g2 == pr) & o1)).any())
+        in1 = self.geom_is_gripper[g1] | (o1 & self._grasped)
+        in2 = self.geom_is_gripper[g2] | (o2 & self._grasped)
         ext = (in1 != in2) & (d.contact.efc_address[:n] >= 0)
         if not np.any(ext):
             self._wrench = np.zeros(6)
@@ -433,7 +443,7 @@ class BridgeSimEnv(gym.Env):
         sign = np.where(in2[idx], 1.0, -1.0)[:, None]
         f_on = f_world * sign
         r = d.contact.pos[idx] - d.site_xpos[self.tcp_id]
-        self._wrench = np.r_[f_on.sum(0), np.cross(r, f_on).sum(0)]
+        self._wrench = np.concatenate([f_on.sum(0), np.cross(r, f_on).sum(0)])
         return self._wrench
 
     def _check_fault(self) -> None:
@@ -470,24 +480,24 @@ class BridgeSimEnv(gym.Env):
 
     def tcp_pose(self) -> np.ndarray:
         T = self.tcp_mat()
-        return np.r_[T[:3, 3], mat_to_rotvec(T[:3, :3])]
+        return np.concatenate([T[:3, 3], mat_to_rotvec(T[:3, :3])])
 
     def desired_pose(self) -> np.ndarray:
-        return np.r_[self.data.mocap_pos[self.mocap_id], mat_to_rotvec(self._mocap_mat())]
+        return np.concatenate([self.data.mocap_pos[self.mocap_id], mat_to_rotvec(self._mocap_mat())])
 
     def scene_state(self) -> np.ndarray:
         """Fixture and object poses in the EE frame (pos3 + rot6d each): what the wrist camera reveals."""
         T_inv = P.invert(self.tcp_mat())
         fx = P.mat_to_pose9(T_inv @ self.task.fixture_pose())
         ob = P.mat_to_pose9(T_inv @ self.task.object_pose())
-        s = np.r_[fx, ob]
+        s = np.concatenate([fx, ob])
         if self.obs_noise > 0:
             s = s + self.np_random.normal(0.0, self.obs_noise, s.shape) * np.r_[[1] * 3, [0.1] * 6, [1] * 3, [0.1] * 6]
         return s.astype(np.float32)
 
     def _obs(self) -> dict[str, Any]:
         T = self.tcp_mat()
-        pose = np.r_[T[:3, 3], mat_to_rotvec(T[:3, :3])]
+        pose = np.concatenate([T[:3, 3], mat_to_rotvec(T[:3, :3])])
         force_ee = T[:3, :3].T @ self._wrench[:3]
         obs = {"robot0_eef_pos": pose[:3].astype(np.float32),
                "robot0_eef_rot_axis_angle": pose[3:].astype(np.float32),

@@ -15,9 +15,9 @@ from __future__ import annotations
 import mujoco
 
 # Gripper geometry (m).  TCP frame: z = approach (out of the fingertips), x = closing axis.
-PAD_HALF = (0.003, 0.009, 0.009)  # pad half-sizes: thickness, width, height
+PAD_HALF = (0.003, 0.009, 0.007)  # pad half-sizes: thickness, width, height
 FINGER_MAX_HALF_WIDTH = 0.0425  # each base travels 0..this from the centre line
-PAD_STIFFNESS = 1500.0  # N/m per pad (compliance of the finger pad)
+PAD_STIFFNESS = 4000.0  # N/m per pad (compliance of the finger pad)
 PAD_TRAVEL = 0.006  # m
 PALM_Z = -0.026  # palm centre along the approach axis (above the TCP)
 GRIPPER_MASS = 1.0  # kg (matches Gains.NOMINAL_MASS)
@@ -29,7 +29,7 @@ HANDHELD_RGBA = {"body": "0.10 0.25 0.65 1", "finger": "0.95 0.55 0.10 1", "pad"
                  "handle": "0.10 0.25 0.65 1"}
 
 OPTION_XML = """
-  <option timestep="{timestep}" integrator="implicitfast" cone="elliptic" solver="Newton" iterations="50"
+  <option timestep="{timestep}" integrator="implicitfast" cone="elliptic" impratio="10" solver="Newton" iterations="50"
           ls_iterations="20" gravity="0 0 -9.81"/>
   <size memory="8M"/>
   <visual>

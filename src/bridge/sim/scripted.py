@@ -18,7 +18,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
+
+from bridge.sim import fastrot as R
 
 KINDS = ("handheld", "teleop", "support", "eval")
 
@@ -43,7 +45,7 @@ class Segment:
     push_limit: float = 0.0  # m: how far past the goal the push may go
 
     def __post_init__(self):
-        self._slerp = Slerp([0.0, 1.0], Rotation.from_rotvec(np.stack([self.start[3:6], self.goal[3:6]])))
+        self._q = R.rotvec_to_quat(np.stack([self.start[3:6], self.goal[3:6]]))
 
     @property
     def t1(self) -> float:
@@ -57,7 +59,7 @@ class Segment:
             extra = np.clip((t - self.t0) * self.push_rate, 0.0, self.push_limit)
             pos = self.start[:3] + (self.goal[:3] - self.start[:3]) * np.clip((t - self.t0) / max(self.duration, 1e-6), 0, 1)[:, None]
             pos[:, 2] -= extra
-        rot = self._slerp(np.clip(s, 0.0, 1.0)).as_rotvec()
+        rot = R.quat_to_rotvec(R.slerp(self._q[0], self._q[1], np.clip(s, 0.0, 1.0)))
         w = self.w0 + s * (self.w1 - self.w0)
         return np.concatenate([pos, rot], axis=1), w
 
@@ -82,14 +84,14 @@ class Style:
 def sample_style(kind: str, rng: np.random.Generator) -> Style:
     if kind == "handheld":  # fast, varied
         return Style(speed=rng.uniform(0.10, 0.16), approach_height=rng.uniform(0.03, 0.06),
-                     transfer_height=rng.uniform(0.03, 0.06), grasp_depth=rng.uniform(0.008, 0.012),
+                     transfer_height=rng.uniform(0.03, 0.06), grasp_depth=rng.uniform(0.015, 0.018),
                      grip_force=rng.uniform(9.0, 13.0), open_width=rng.uniform(0.028, 0.04),
                      pause=rng.uniform(0.15, 0.35), push_rate=rng.uniform(0.015, 0.025),
                      push_past=rng.uniform(0.0015, 0.0025), reaction=rng.uniform(0.08, 0.2),
                      yaw_jitter=rng.uniform(-0.15, 0.15))
     # teleop (full / support / eval): ~2.5x slower, less varied, pushes past the seat until it clicks
     return Style(speed=rng.uniform(0.045, 0.055), approach_height=rng.uniform(0.04, 0.05),
-                 transfer_height=rng.uniform(0.04, 0.05), grasp_depth=rng.uniform(0.009, 0.011),
+                 transfer_height=rng.uniform(0.04, 0.05), grasp_depth=rng.uniform(0.016, 0.017),
                  grip_force=0.0, open_width=rng.uniform(0.032, 0.036), pause=rng.uniform(0.4, 0.6),
                  push_rate=rng.uniform(0.010, 0.014), push_past=0.035, reaction=rng.uniform(0.2, 0.35),
                  yaw_jitter=rng.uniform(-0.05, 0.05))

@@ -21,7 +21,7 @@ LENGTH = 0.050  # 50 mm
 MASS = 0.025  # kg (AA ~ 23 g)
 CLEARANCE = 0.00075  # radial, square hole
 HOLE = RADIUS + CLEARANCE  # apothem of the square hole
-RIM_Z = 0.035  # top of the compartment walls (rig frame)
+RIM_Z = 0.027  # top of the compartment walls (rig frame)
 PLUNGER_TOP = 0.015  # spring terminal top at rest
 TRAVEL = 0.005  # T: spring travel to the seat
 PRELOAD = 0.0025  # p: preload compression
@@ -53,7 +53,6 @@ class BatteryTask(Task):
     def scene_xml(self) -> str:
         walls = ring_walls("comp", 4, HOLE, 0.012, 0.0, RIM_Z, chamfer=0.003, rgba="0.20 0.22 0.25 1")
         tray = ring_walls("tray", 4, RADIUS + 0.0025, 0.004, 0.0, 0.010, rgba="0.55 0.35 0.25 1")
-        half = LENGTH / 2 - RADIUS
         return f"""
     <body name="rig" pos="{RIG_NOMINAL[0]} {RIG_NOMINAL[1]} 0">
       {walls}
@@ -70,15 +69,16 @@ class BatteryTask(Task):
     </body>
     <body name="battery" pos="{RIG_NOMINAL[0] + TRAY[0]} 0 {LENGTH / 2 + 0.0005}">
       <freejoint name="battery"/>
-      <geom name="battery" type="capsule" size="{RADIUS} {half}" mass="{MASS}" rgba="0.15 0.55 0.20 1"
+      <geom name="battery" type="capsule" size="{RADIUS} {LENGTH / 2 - RADIUS}" mass="{MASS}" rgba="0.15 0.55 0.20 1"
             friction="0.6 0.005 0.0001"/>
-      <geom name="battery_cap" class="visual" type="cylinder" size="0.0035 0.0012" pos="0 0 {half + RADIUS - 0.0005}"
+      <geom name="battery_cap" class="visual" type="cylinder" size="0.0035 0.0012" pos="0 0 {LENGTH / 2}"
             rgba="0.85 0.85 0.85 1"/>
     </body>
 """
 
     def extra_xml(self) -> str:
-        return """<equality><weld name="latch" body1="rig" body2="battery" active="false" solref="0.004 1"/></equality>"""
+        return """<contact><exclude body1="rig" body2="plunger"/></contact>
+  <equality><weld name="latch" body1="rig" body2="battery" active="false" solref="0.004 1"/></equality>"""
 
     def bind(self, env) -> None:
         super().bind(env)
@@ -219,7 +219,7 @@ class BatteryTask(Task):
         hole = self.hole_pos()
         lat = rng.uniform(-0.003, 0.003, size=2)
         height = rng.uniform(0.008, 0.020)
-        g = rng.uniform(0.008, 0.012)
+        g = rng.uniform(0.015, 0.018)
         bottom = np.array([hole[0] + lat[0], hole[1] + lat[1], hole[2] + height])
         tcp = bottom + np.array([0, 0, LENGTH - g])
         yaw = rng.uniform(-0.15, 0.15)

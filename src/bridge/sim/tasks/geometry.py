@@ -41,8 +41,4 @@ def ring_walls(name: str, n_sides: int, apothem: float, thickness: float, z0: fl
             cc = mid + thickness * ex
             out.append(f'<geom name="{name}_c{i}" type="box" size="{thickness:.6f} {half_len:.6f} {chamfer * s:.6f}" '
                        f'pos="{cc[0]:.6f} {cc[1]:.6f} {cc[2]:.6f}" quat="{_quat(Rc)}" rgba="{rgba}" {extra}/>')
-            # fill behind the chamfer up to the rim
-            cf = (apothem + chamfer + thickness) * n + np.array([0, 0, z1 - chamfer / 2])
-            out.append(f'<geom name="{name}_f{i}" type="box" size="{thickness:.6f} {half_len:.6f} {chamfer / 2:.6f}" '
-                       f'pos="{cf[0]:.6f} {cf[1]:.6f} {cf[2]:.6f}" quat="{_quat(R)}" rgba="{rgba}" {extra}/>')
     return "\n".join(out)

@@ -1,0 +1,23 @@
+# Stage 1 for the CPU sim benchmark: low-dim mode (scene-state tokens instead of DINOv2 images),
+# a small encoder (D = 64) and U-Net, fp32; a few minutes on 2 cores.
+stage: base
+policy:
+  mode: lowdim
+  encoder: {dim: 64, n_heads: 4, n_queries: 4, perceiver_blocks: 1, weights: null, scene_dim: 0}
+  base:
+    adapter: {n_tokens: 4, n_blocks: 1, n_heads: 4}
+    head: {down_dims: [32, 64, 128], step_embed_dim: 32}
+    gains: {profile: teleop}
+  support:
+    adapter: {n_tokens: 4, n_blocks: 1, n_heads: 4}
+    head: {down_dims: [24, 48, 96]}
+  router: {dim: 64, hidden: 64}
+train:
+  batch_size: 64
+  epochs: 300
+  max_steps: 1500
+  precision: fp32
+  checkpoint_every_steps: 500
+  val_every_steps: 500
+  optim: {warmup_steps: 100}
+  logging: {every_steps: 25}

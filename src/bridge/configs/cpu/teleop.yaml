@@ -1,0 +1,21 @@
+# Baseline: base architecture on full-teleop desired actions (CPU sim benchmark sizes).
+stage: teleop
+policy:
+  mode: lowdim
+  name: teleop
+  encoder: {dim: 64, n_heads: 4, n_queries: 4, perceiver_blocks: 1, weights: null, scene_dim: 0}
+  base:
+    adapter: {n_tokens: 4, n_blocks: 1, n_heads: 4}
+    head: {down_dims: [32, 64, 128]}
+    gains: {profile: teleop}
+    target: desired
+  support: null
+  router: null
+train:
+  batch_size: 64
+  max_steps: 1500
+  precision: fp32
+  checkpoint_every_steps: 500
+  val_every_steps: 500
+  optim: {warmup_steps: 100}
+  logging: {every_steps: 25}

@@ -1,0 +1,142 @@
+"""Generate demonstration datasets with the scripted demonstrators (``bridge sim demos``).
+
+Kinds (paper roles): ``handheld`` -> source handheld, role base (observed poses through the SLAM
+error model, no actions); ``teleop`` -> full-task teleop (desired ``action`` + observed);
+``support`` -> teleop of the contact-sensitive phase only, from an intermediate state near contact,
+at the stiffness that phase wants; ``eval`` -> held-out full teleop on the paper's exact fixture
+positions (cycled), with phase labels.  A success filter keeps only episodes that succeeded
+(no fault, no physics error); the yield is reported.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from bridge.control.gains import profile
+from bridge.errors import ConfigError
+from bridge.sim.rollout import run_script
+from bridge.sim.scripted import KINDS
+from bridge.sim.slam import SlamErrorModel
+
+ROLE = {"handheld": ("handheld", "base"), "teleop": ("teleop", "full_teleop"), "support": ("teleop", "support"),
+        "eval": ("teleop", "eval")}
+
+
+@dataclass
+class GenerationReport:
+    path: str
+    task: str
+    kind: str
+    kept: int
+    attempts: int
+    outcomes: dict = field(default_factory=dict)
+    mean_duration_s: float = 0.0
+    std_duration_s: float = 0.0
+    wall_s: float = 0.0
+
+    @property
+    def yield_rate(self) -> float:
+        return self.kept / max(self.attempts, 1)
+
+
+def episode_seed(seed: int, i: int) -> int:
+    return int(seed) * 1_000_003 + int(i)
+
+
+def stiffness_for(task_spec, kind: str):
+    """Gains a teleop kind runs at (support: the profile its contact phase wants)."""
+    if kind == "handheld":
+        return None
+    name = task_spec.extra.get("support_profile", "teleop") if kind == "support" else "teleop"
+    return profile(name)
+
+
+def run_episode(env, task: str, kind: str, ep_seed: int, fixture: str | None = None, rgb: bool = False,
+                slam: SlamErrorModel | None = None):
+    """One scripted episode -> (frames dict in the replay-buffer schema, EpisodeMeta kwargs, final info)."""
+    if kind not in KINDS:
+        raise ConfigError(f"unknown demo kind {kind!r}; choose one of {KINDS}")
+    source, role = ROLE[kind]
+    rng = np.random.default_rng(ep_seed)
+    options = {"device": "handheld" if kind == "handheld" else "robot"}
+    if fixture is not None:
+        options["fixture"] = fixture
+    if kind == "support":
+        options["start"] = "pre_insert"
+    gains = stiffness_for(env.task.spec, kind)
+    if gains is not None:
+        env.set_impedance(gains.K, gains.D)
+    env.reset(seed=ep_seed, options=options)
+    frames, info, script = run_script(env, rng, kind, rgb=rgb)
+    extra = {"seed": ep_seed, "outcome": info["outcome"], "score": info["score"], "faulted": info["faulted"],
+             "error": info["error"], "duration_s": float(frames["timestamp"][-1]), "kind": kind}
+    out = {k: v for k, v in frames.items() if k != "contact_force"}
+    if kind == "handheld":
+        slam = slam or SlamErrorModel()
+        pose = np.concatenate([out["robot0_eef_pos"], out["robot0_eef_rot_axis_angle"]], axis=1)
+        rec, width, offset = slam.apply(rng, pose, out["robot0_gripper_width"][:, 0])
+        out["robot0_eef_pos"] = rec[:, :3].astype(np.float32)
+        out["robot0_eef_rot_axis_angle"] = rec[:, 3:].astype(np.float32)
+        out["robot0_gripper_width"] = width[:, None].astype(np.float32)
+        extra["slam_offset"] = [float(v) for v in offset]
+        extra["grip_force_n"] = float(script.style.grip_force)
+        del out["action"]
+    meta = dict(source=source, role=role, task=task, fixture=env.fixture_label,
+                fixture_offset=[float(v) for v in env.fixture_offset_xyz],
+                stiffness=None if gains is None else list(gains.stiffness), fps=env.fps, extra=extra)
+    return out, meta, info
+
+
+def generate(task: str, kind: str, n: int, seed: int = 0, out: str | Path = "demos.zarr", *,
+             image_size: int | None = None, overwrite: bool = False, progress: bool = True,
+             max_attempts: int | None = None) -> GenerationReport:
+    """Write ``n`` successful scripted episodes to a replay buffer at ``out``; returns the report."""
+    from bridge.data.replay_buffer import ReplayBuffer
+    from bridge.data.schema import EpisodeMeta
+    from bridge.sim import make_env
+
+    if n <= 0:
+        raise ConfigError(f"--n must be positive, got {n}")
+    env = make_env(task, obs_mode="lowdim", image_size=image_size or 96, seed=seed)
+    rgb = image_size is not None
+    max_attempts = max_attempts or 3 * n + 5
+    report = GenerationReport(path=str(out), task=task, kind=kind, kept=0, attempts=0)
+    durations = []
+    t0 = time.time()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n, desc=f"{task}/{kind}", unit="demo")
+    rb = ReplayBuffer.create(out, overwrite=overwrite)
+    try:
+        i = 0
+        while report.kept < n and report.attempts < max_attempts:
+            fixture = env.positions[i % len(env.positions)] if kind == "eval" else None
+            frames, meta, info = run_episode(env, task, kind, episode_seed(seed, i), fixture=fixture, rgb=rgb)
+            i += 1
+            report.attempts += 1
+            report.outcomes[info["outcome"] if not info["faulted"] else "faulted"] = \
+                report.outcomes.get(info["outcome"] if not info["faulted"] else "faulted", 0) + 1
+            if not info["success"] or info["faulted"] or info["error"]:
+                continue
+            rb.add_episode(frames, EpisodeMeta(**meta))
+            durations.append(meta["extra"]["duration_s"])
+            report.kept += 1
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(yield_=f"{report.yield_rate:.2f}")
+    finally:
+        if bar is not None:
+            bar.close()
+        rb.close()
+        env.close()
+    report.wall_s = time.time() - t0
+    if durations:
+        report.mean_duration_s = float(np.mean(durations))
+        report.std_duration_s = float(np.std(durations))
+    return report

@@ -1,0 +1,474 @@
+"""A small trainer for any module with ``compute_loss(batch) -> scalar``, on Hugging Face accelerate.
+
+One process on a CPU; DDP / multi-node on GPUs under ``accelerate launch``; bf16 mixed precision
+where the hardware has it.  AdamW with parameter groups, linear warmup then cosine, gradient
+clipping, EMA, a tqdm bar (loss, samples/s), a CSV log (tensorboard / wandb optional) and
+checkpoints that make ``resume=True`` continue exactly:
+
+* a checkpoint is a folder ``checkpoints/step_<N>`` written under a temporary name and renamed
+  when complete, so a kill -9 at any moment leaves the previous checkpoints intact;
+* it holds the model and EMA weights (safetensors), the optimiser and scheduler state, the step,
+  the RNG states (python, numpy, torch) and the data order (a seeded per-epoch permutation and how
+  many batches of it were consumed);
+* on resume, CSV rows written after that checkpoint are dropped, so the loss curve continues as if
+  the run had never stopped.  Bit-identical continuation holds for ``num_workers = 0`` (random
+  augmentations drawn in the main process); with workers the data order is still exact.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import random
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Iterator
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from bridge.errors import ConfigError
+from bridge.training.config import TrainConfig
+from bridge.training.ema import EMA
+
+CSV_FIELDS = ("step", "epoch", "loss", "lr", "grad_norm", "val_loss", "samples_per_s", "wall_s")
+
+
+# ---------------------------------------------------------------------- data order
+class ResumableBatchSampler(Sampler[list[int]]):
+    """Batches of a seeded per-epoch permutation; ``epoch`` and ``position`` say where it is.
+
+    Under DDP each rank takes its share of every global batch (``batch_size`` per rank).  Epochs
+    drop the last incomplete global batch, except when the data is smaller than one batch.
+    """
+
+    def __init__(self, n: int, batch_size: int, seed: int = 0, rank: int = 0, world: int = 1):
+        if n <= 0:
+            raise ConfigError("training set is empty (no samples)")
+        self.n, self.batch_size, self.seed, self.rank, self.world = n, batch_size, seed, rank, world
+        self.epoch = 0
+        self.position = 0
+
+    @property
+    def batches_per_epoch(self) -> int:
+        return max(1, self.n // (self.batch_size * self.world))
+
+    def _order(self, epoch: int) -> torch.Tensor:
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + epoch)
+        return torch.randperm(self.n, generator=g)
+
+    def __iter__(self) -> Iterator[list[int]]:
+        order = self._order(self.epoch)
+        per = min(self.batch_size * self.world, self.n)
+        for b in range(self.position, self.batches_per_epoch):
+            chunk = order[b * per:(b + 1) * per]
+            yield chunk[self.rank::self.world].tolist()
+
+    def __len__(self) -> int:
+        return self.batches_per_epoch - self.position
+
+    def state_dict(self) -> dict:
+        return {"epoch": self.epoch, "position": self.position, "seed": self.seed}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.epoch, self.position = int(d["epoch"]), int(d["position"])
+
+
+# ---------------------------------------------------------------------- schedule
+def warmup_cosine(warmup: int, total: int, schedule: str = "cosine") -> Callable[[int], float]:
+    """LR multiplier: linear 0 -> 1 over ``warmup`` steps, then cosine to 0 at ``total`` (or constant)."""
+    def f(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        if schedule == "constant":
+            return 1.0
+        progress = (step - warmup) / max(1, total - warmup)
+        return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+    return f
+
+
+def bf16_available(device: torch.device) -> bool:
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+class _Objective(nn.Module):
+    """Wraps ``module.compute_loss`` as ``forward`` so that DDP sees a forward pass."""
+
+    def __init__(self, module: nn.Module):
+        super().__init__()
+        self.module = module
+
+    def forward(self, batch):
+        return self.module.compute_loss(batch)
+
+
+def default_collate(samples: list[dict]) -> dict:
+    return torch.utils.data.default_collate(samples)
+
+
+@dataclass
+class TrainResult:
+    step: int
+    checkpoint: Path
+    history: list[dict] = field(default_factory=list)  # CSV rows of this call
+    ema: EMA | None = None
+
+
+# ---------------------------------------------------------------------- trainer
+class Trainer:
+    """Train ``module`` (anything with ``compute_loss(batch)``) on ``train_set``.
+
+    ``param_groups``: AdamW groups as ``[{"params": [...], "lr": ...}, ...]``; default: every
+    parameter that requires grad at ``cfg.optim.lr``.  ``hooks`` are called as
+    ``hook(step, loss)`` after every optimisation step (tests use one to simulate a crash).
+    """
+
+    def __init__(self, module: nn.Module, train_set: Dataset, cfg: TrainConfig, out_dir: str | os.PathLike,
+                 val_set: Dataset | None = None, param_groups: list[dict] | None = None,
+                 collate_fn: Callable = default_collate, hooks: Iterable[Callable[[int, float], None]] = (),
+                 name: str = "train"):
+        from accelerate import Accelerator
+        from accelerate.state import AcceleratorState
+
+        self.cfg, self.module, self.name = cfg, module, name
+        self.out_dir = Path(out_dir)
+        self.ckpt_root = self.out_dir / "checkpoints"
+        self.hooks = list(hooks)
+        cpu = cfg.device == "cpu" or (cfg.device == "auto" and not torch.cuda.is_available())
+        if cfg.device == "cuda" and not torch.cuda.is_available():
+            raise ConfigError("train.device: 'cuda' requested but no CUDA device is available")
+        probe = torch.device("cpu" if cpu else "cuda")
+        mixed = "bf16" if cfg.precision == "bf16" and bf16_available(probe) else "no"
+        if int(os.environ.get("WORLD_SIZE", "1")) == 1:
+            AcceleratorState._reset_state()  # several trainers in one process (stages, tests)
+        self.accelerator = Accelerator(cpu=cpu, mixed_precision=mixed)
+        self.precision = mixed
+        acc = self.accelerator
+
+        trainable = [p for p in module.parameters() if p.requires_grad]
+        if not trainable:
+            raise ConfigError(f"{name}: the module has no trainable parameters")
+        groups = param_groups or [{"params": trainable, "lr": cfg.optim.lr}]
+        o = cfg.optim
+        self.optimizer = torch.optim.AdamW(groups, lr=o.lr, betas=tuple(o.betas), eps=o.eps, weight_decay=o.weight_decay)
+        self.sampler = ResumableBatchSampler(len(train_set), cfg.batch_size, cfg.seed, acc.process_index, acc.num_processes)
+        self.total_steps = cfg.max_steps or cfg.epochs * self.sampler.batches_per_epoch
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, warmup_cosine(o.warmup_steps, self.total_steps, o.schedule))
+        self.objective, self.optimizer = acc.prepare(_Objective(module), self.optimizer)
+        self.train_set, self.val_set, self.collate_fn = train_set, val_set, collate_fn
+        self.ema = EMA(module, cfg.ema) if cfg.ema.enabled else None
+        self.step = 0
+        self._window: list[float] = []
+        self._writers = None
+
+    # ------------------------------------------------------------------ loaders
+    def _loader(self) -> DataLoader:
+        # a private generator: creating an iterator must not draw from the global RNG (exact resume),
+        # and worker seeds depend only on where in the data order the iterator starts
+        g = torch.Generator().manual_seed(self.cfg.seed * 7919 + self.sampler.epoch * 100_003 + self.sampler.position)
+        return DataLoader(self.train_set, batch_sampler=self.sampler, collate_fn=self.collate_fn, generator=g,
+                          num_workers=self.cfg.num_workers, pin_memory=self.accelerator.device.type == "cuda")
+
+    def _to_device(self, batch):
+        dev = self.accelerator.device
+        if isinstance(batch, dict):
+            return {k: self._to_device(v) for k, v in batch.items()}
+        return batch.to(dev, non_blocking=True) if isinstance(batch, torch.Tensor) else batch
+
+    # ------------------------------------------------------------------ main loop
+    def fit(self, resume: bool = False) -> TrainResult:
+        acc, cfg = self.accelerator, self.cfg
+        existing = latest_checkpoint(self.ckpt_root)
+        if existing is not None and not resume:
+            raise ConfigError(f"{self.out_dir}: already holds checkpoints (latest {existing.name}); "
+                              "pass --resume to continue, or choose another --out")
+        if existing is not None:
+            self._load(existing)
+        self._open_logs()
+        history: list[dict] = []
+        t_start = time.perf_counter()
+        t_last, samples_since = time.perf_counter(), 0
+        grad_norm = float("nan")
+        bar = None
+        if cfg.logging.progress_bar and acc.is_main_process:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=self.total_steps, initial=self.step, desc=self.name, dynamic_ncols=True)
+        self.objective.train()
+        while self.step < self.total_steps:
+            for batch in self._loader():
+                self.sampler.position += 1  # consumed (the loader may prefetch further)
+                batch = self._to_device(batch)
+                with acc.autocast():
+                    loss = self.objective(batch)
+                if not torch.isfinite(loss):
+                    raise FloatingPointError(f"{self.name}: loss is {loss.item()} at step {self.step}")
+                acc.backward(loss)
+                if cfg.optim.grad_clip > 0:
+                    grad_norm = float(acc.clip_grad_norm_(self.objective.parameters(), cfg.optim.grad_clip))
+                self.optimizer.step()
+                self.scheduler.step()
+                self.optimizer.zero_grad(set_to_none=True)
+                if self.ema is not None:
+                    self.ema.update(self.module)
+                self.step += 1
+                value = float(loss.detach())
+                self._window.append(value)
+                samples_since += len(next(iter(batch.values()))) if isinstance(batch, dict) else cfg.batch_size
+                if bar is not None:
+                    now = time.perf_counter()
+                    bar.set_postfix(loss=f"{value:.4f}", sps=f"{samples_since / max(1e-9, now - t_last):.0f}", refresh=False)
+                    bar.update(1)
+                val_loss = None
+                if self._val_due():
+                    val_loss = self.validate()
+                if self.step % cfg.logging.every_steps == 0 or self.step == self.total_steps or val_loss is not None:
+                    now = time.perf_counter()
+                    row = {"step": self.step, "epoch": self.sampler.epoch, "loss": float(np.mean(self._window)),
+                           "lr": self.scheduler.get_last_lr()[0], "grad_norm": grad_norm,
+                           "val_loss": "" if val_loss is None else val_loss,
+                           "samples_per_s": samples_since * acc.num_processes / max(1e-9, now - t_last),
+                           "wall_s": now - t_start}
+                    self._window = []
+                    t_last, samples_since = now, 0
+                    self._log(row)
+                    history.append(row)
+                for hook in self.hooks:
+                    hook(self.step, value)
+                if self.step % cfg.checkpoint_every_steps == 0 or self.step == self.total_steps:
+                    self.save_checkpoint()
+                if self.step >= self.total_steps:
+                    break
+            else:
+                self.sampler.epoch += 1
+                self.sampler.position = 0
+                continue
+            if self.sampler.position >= self.sampler.batches_per_epoch:
+                self.sampler.epoch += 1
+                self.sampler.position = 0
+        if bar is not None:
+            bar.close()
+        self._close_logs()
+        ckpt = latest_checkpoint(self.ckpt_root)
+        if ckpt is None or checkpoint_step(ckpt) != self.step:
+            ckpt = self.save_checkpoint()
+        return TrainResult(self.step, ckpt, history, self.ema)
+
+    def _val_due(self) -> bool:
+        if self.val_set is None or len(self.val_set) == 0:
+            return False
+        every = self.cfg.val_every_steps or self.sampler.batches_per_epoch
+        return self.step % every == 0 or self.step == self.total_steps
+
+    @torch.no_grad()
+    def validate(self) -> float:
+        """Mean loss over the first ``val_batches`` batches in a fixed order and a fixed noise seed,
+        without touching the training RNG stream."""
+        losses = []
+        loader = DataLoader(self.val_set, batch_size=self.cfg.batch_size, shuffle=False, collate_fn=self.collate_fn)
+        self.objective.eval()
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.cfg.seed + 12345)
+            for i, batch in enumerate(loader):
+                if i >= self.cfg.val_batches:
+                    break
+                with self.accelerator.autocast():
+                    losses.append(float(self.objective(self._to_device(batch))))
+        self.objective.train()
+        return float(np.mean(losses)) if losses else float("nan")
+
+    # ------------------------------------------------------------------ checkpoints
+    def save_checkpoint(self) -> Path:
+        acc = self.accelerator
+        final = self.ckpt_root / f"step_{self.step:08d}"
+        acc.wait_for_everyone()
+        if acc.is_main_process:
+            self.ckpt_root.mkdir(parents=True, exist_ok=True)
+            tmp = self.ckpt_root / f".tmp-{final.name}-{os.getpid()}"
+            if tmp.exists():
+                shutil.rmtree(tmp)
+            tmp.mkdir()
+            save_file(_plain_tensors(self.module.state_dict()), str(tmp / "model.safetensors"))
+            if self.ema is not None:
+                save_file(_plain_tensors(self.ema.state_dict()), str(tmp / "ema.safetensors"))
+            torch.save({"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict()},
+                       tmp / "optimizer.pt")
+            rng = {"torch": torch.get_rng_state()}
+            if torch.cuda.is_available():
+                rng.update({f"cuda{i}": s for i, s in enumerate(torch.cuda.get_rng_state_all())})
+            save_file(rng, str(tmp / "rng.safetensors"))
+            np_state = np.random.get_state()
+            py_state = random.getstate()
+            state = {
+                "step": self.step, "sampler": self.sampler.state_dict(), "total_steps": self.total_steps,
+                "ema_step": None if self.ema is None else self.ema.step, "window": self._window,
+                "numpy_rng": [np_state[0], np_state[1].tolist(), int(np_state[2]), int(np_state[3]), float(np_state[4])],
+                "python_rng": [py_state[0], list(py_state[1]), py_state[2]],
+                "world_size": acc.num_processes, "precision": self.precision,
+            }
+            (tmp / "trainer_state.json").write_text(json.dumps(state))
+            _fsync_dir(tmp)
+            if final.exists():  # same step saved twice (e.g. final == periodic): replace atomically
+                old = self.ckpt_root / f".old-{final.name}-{os.getpid()}"
+                final.rename(old)
+                tmp.rename(final)
+                shutil.rmtree(old)
+            else:
+                tmp.rename(final)
+            _fsync_dir(self.ckpt_root)
+            self._prune()
+        acc.wait_for_everyone()
+        return final
+
+    def _prune(self) -> None:
+        ckpts = list_checkpoints(self.ckpt_root)
+        for old in ckpts[:-self.cfg.keep_checkpoints]:
+            shutil.rmtree(old, ignore_errors=True)
+        for stale in self.ckpt_root.glob(".tmp-*"):
+            if not stale.name.endswith(f"-{os.getpid()}"):
+                shutil.rmtree(stale, ignore_errors=True)
+
+    def _load(self, ckpt: Path) -> None:
+        state = json.loads((ckpt / "trainer_state.json").read_text())
+        if state["world_size"] != self.accelerator.num_processes:
+            raise ConfigError(f"{ckpt}: written with {state['world_size']} processes, resuming with "
+                              f"{self.accelerator.num_processes}; exact resume needs the same number")
+        self.module.load_state_dict(load_file(str(ckpt / "model.safetensors")))
+        if self.ema is not None:
+            self.ema.load_state_dict(load_file(str(ckpt / "ema.safetensors")), state["ema_step"])
+        opt = torch.load(ckpt / "optimizer.pt", map_location="cpu", weights_only=True)
+        self.optimizer.load_state_dict(opt["optimizer"])
+        self.scheduler.load_state_dict(opt["scheduler"])
+        rng = load_file(str(ckpt / "rng.safetensors"))
+        torch.set_rng_state(rng["torch"])
+        if torch.cuda.is_available() and "cuda0" in rng:
+            torch.cuda.set_rng_state_all([rng[f"cuda{i}"] for i in range(torch.cuda.device_count()) if f"cuda{i}" in rng])
+        n = state["numpy_rng"]
+        np.random.set_state((n[0], np.asarray(n[1], dtype=np.uint32), n[2], n[3], n[4]))
+        p = state["python_rng"]
+        random.setstate((p[0], tuple(p[1]), p[2]))
+        self.sampler.load_state_dict(state["sampler"])
+        self.step = int(state["step"])
+        self._window = list(state["window"])
+        if self.sampler.position >= self.sampler.batches_per_epoch:
+            self.sampler.epoch += 1
+            self.sampler.position = 0
+        _truncate_csv(self.out_dir / "log.csv", self.step)
+
+    # ------------------------------------------------------------------ logs
+    def _open_logs(self) -> None:
+        if not self.accelerator.is_main_process:
+            return
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        path = self.out_dir / "log.csv"
+        new = not path.exists() or path.stat().st_size == 0
+        self._csv_file = open(path, "a", newline="")
+        self._csv = csv.DictWriter(self._csv_file, fieldnames=CSV_FIELDS)
+        if new:
+            self._csv.writeheader()
+        self._writers = []
+        lg = self.cfg.logging
+        if lg.tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:
+                raise ConfigError("train.logging.tensorboard: the tensorboard package is not installed") from None
+            self._writers.append(("tb", SummaryWriter(str(self.out_dir / "tensorboard"))))
+        if lg.wandb:
+            try:
+                import wandb
+            except ImportError:
+                raise ConfigError("train.logging.wandb: the wandb package is not installed") from None
+            self._writers.append(("wandb", wandb.init(project=lg.wandb_project, name=self.name, dir=str(self.out_dir),
+                                                      resume="allow")))
+
+    def _log(self, row: dict) -> None:
+        if not self.accelerator.is_main_process:
+            return
+        self._csv.writerow(row)
+        self._csv_file.flush()
+        os.fsync(self._csv_file.fileno())
+        for kind, w in self._writers or []:
+            scalars = {k: v for k, v in row.items() if k not in ("step",) and v != ""}
+            if kind == "tb":
+                for k, v in scalars.items():
+                    w.add_scalar(f"{self.name}/{k}", v, row["step"])
+            else:
+                w.log({f"{self.name}/{k}": v for k, v in scalars.items()}, step=row["step"])
+
+    def _close_logs(self) -> None:
+        if getattr(self, "_csv_file", None) is not None:
+            self._csv_file.close()
+            self._csv_file = None
+        for kind, w in self._writers or []:
+            w.close() if kind == "tb" else w.finish()
+        self._writers = None
+
+
+# ---------------------------------------------------------------------- helpers
+def list_checkpoints(root: str | os.PathLike) -> list[Path]:
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    return sorted((p for p in root.glob("step_*") if (p / "trainer_state.json").exists()), key=checkpoint_step)
+
+
+def latest_checkpoint(root: str | os.PathLike) -> Path | None:
+    ckpts = list_checkpoints(root)
+    return ckpts[-1] if ckpts else None
+
+
+def checkpoint_step(path: Path) -> int:
+    return int(path.name.split("_")[-1])
+
+
+def load_module_weights(module: nn.Module, ckpt: str | os.PathLike, ema: bool = True) -> None:
+    """Load a trainer checkpoint's EMA (or raw) weights into ``module``."""
+    ckpt = Path(ckpt)
+    f = ckpt / ("ema.safetensors" if ema and (ckpt / "ema.safetensors").exists() else "model.safetensors")
+    module.load_state_dict(load_file(str(f)))
+
+
+def _plain_tensors(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k: v.detach().to("cpu").contiguous().clone() for k, v in sd.items()}
+
+
+def _fsync_dir(path: Path) -> None:
+    for f in path.iterdir() if path.is_dir() else []:
+        if f.is_file():
+            with open(f, "rb") as fh:
+                os.fsync(fh.fileno())
+    try:
+        fd = os.open(path, os.O_RDONLY)
+        os.fsync(fd)
+        os.close(fd)
+    except OSError:
+        pass
+
+
+def _truncate_csv(path: Path, step: int) -> None:
+    """Drop CSV rows logged after ``step`` (they belong to the part of the run that was lost)."""
+    if not path.exists():
+        return
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    keep = [r for r in rows if r.get("step", "").isdigit() and int(r["step"]) <= step]
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
+        w.writeheader()
+        w.writerows(keep)
+    tmp.replace(path)

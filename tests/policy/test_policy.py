@@ -1,0 +1,265 @@
+"""BridgePolicy: configs, only-active-head computation, support start pose, losses, checkpoints."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from bridge.errors import BridgeError, ConfigError, DataError
+from bridge.policy import (
+    AdapterConfig, BridgePolicy, EncoderConfig, ExpertConfig, HeadConfig, PolicyConfig, RouterConfig, SwitchingConfig,
+)
+from bridge.policy import processing
+
+torch.set_num_threads(1)
+
+SCENE_DIM = 6
+TINY_DINO = dict(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64, patch_size=14)
+
+
+def tiny_cfg(mode="lowdim", support=True, router=True, reads="latent", **kw) -> PolicyConfig:
+    enc = EncoderConfig(dim=32, weights=None, n_heads=4, n_queries=4, perceiver_blocks=1,
+                        scene_dim=SCENE_DIM if mode == "lowdim" else 0, image_size=56, dino_overrides=TINY_DINO)
+    adapter = AdapterConfig(n_tokens=2, n_blocks=1, n_heads=4)
+    head = dict(down_dims=[16, 32], num_inference_steps=4)
+    cfg = PolicyConfig(
+        mode=mode, action_horizon=8, encoder=enc,
+        base=ExpertConfig(adapter=adapter, head=HeadConfig(**head), gains={"profile": "low"}),
+        support=ExpertConfig(adapter=adapter, head=HeadConfig(down_dims=[8, 16], num_inference_steps=4),
+                             gains={"profile": "high"}, target="desired", reads=reads) if support else None,
+        router=RouterConfig(dim=16, hidden=16) if router else None,
+        **kw,
+    )
+    return cfg.validate()
+
+
+def make_window(rng, mode="lowdim", start=None, shift=0.0):
+    w = {
+        "robot0_eef_pos": rng.normal(size=(3, 3)) * 0.01 + np.array([0.4 + shift, 0.0, 0.3]),
+        "robot0_eef_rot_axis_angle": rng.normal(size=(3, 3)) * 0.05 + np.array([np.pi, 0, 0]),
+        "robot0_gripper_width": np.full((3, 1), 0.05),
+        "start_pose": np.array([0.3, 0.0, 0.4, np.pi, 0.0, 0.0]) if start is None else start,
+    }
+    if mode == "lowdim":
+        w["scene_state"] = rng.normal(size=(3, SCENE_DIM))
+    else:
+        w["camera0_rgb"] = rng.integers(0, 255, size=(1, 48, 48, 3), dtype=np.uint8)
+    return w
+
+
+def count_unet_calls(policy):
+    counts = {name: 0 for name in policy.experts}
+    for name, ex in policy.experts.items():
+        ex.head.unet.register_forward_hook(lambda *a, n=name: counts.__setitem__(n, counts[n] + 1))
+    return counts
+
+
+def force_gate(policy, logit):
+    with torch.no_grad():
+        policy.router.head.weight.zero_()
+        policy.router.head.bias.fill_(logit)
+
+
+def test_config_json_round_trip_and_errors():
+    cfg = PolicyConfig()
+    assert PolicyConfig.from_json(cfg.to_json()) == cfg
+    assert cfg.base.head.down_dims == [128, 256, 512] and cfg.support.head.down_dims == [96, 192, 384]
+    assert cfg.switching.eta == 0.5 and cfg.switching.debounce_s == 0.25 and cfg.base.head.num_inference_steps == 16
+    d = cfg.to_dict()
+    d["switching"]["debounse_s"] = 0.3
+    with pytest.raises(ConfigError, match=r"switching: unknown field\(s\) debounse_s"):
+        PolicyConfig.from_dict(d)
+    with pytest.raises(ConfigError, match="mode"):
+        PolicyConfig(mode="depth").validate()
+    with pytest.raises(ConfigError, match="action_horizon"):
+        PolicyConfig(action_horizon=10).validate()
+    with pytest.raises(ConfigError, match="router needs a support"):
+        PolicyConfig(support=None).validate()
+    lowdim = PolicyConfig.lowdim(12, support=None, router=None)
+    assert lowdim.mode == "lowdim" and lowdim.encoder.scene_dim == 12
+
+
+def test_only_the_active_expert_denoises():
+    policy = BridgePolicy(tiny_cfg())
+    counts = count_unet_calls(policy)
+    rng = np.random.default_rng(0)
+    policy.reset(seed=0)
+    force_gate(policy, -10.0)  # gate ~0: base
+    out = policy.step(make_window(rng), 0.0)
+    assert out.expert == "base" and counts == {"base": 4, "support": 0}
+    np.testing.assert_allclose(out.gains.K, policy.experts["base"].gains.K)
+    force_gate(policy, 10.0)  # gate ~1: support after the 0.25 s debounce
+    experts = [policy.step(make_window(rng), t).expert for t in (0.1, 0.2, 0.3, 0.4)]
+    assert experts == ["base", "base", "base", "support"]  # 0.1 -> 0.35 is the first >= 0.25 s
+    assert counts == {"base": 4 * 4, "support": 4}
+    out = policy.step(make_window(rng), 0.5)
+    assert out.expert == "support" and out.mask.all() and out.gate.shape == (8,)
+    np.testing.assert_allclose(out.gains.K, policy.experts["support"].gains.K)
+    assert counts == {"base": 16, "support": 8}
+    policy.cfg.compute_both = True
+    out = policy.step(make_window(rng), 0.6)
+    assert counts == {"base": 20, "support": 12}
+    assert set(out.extra) == {"actions_base", "actions_support", "actions_mixed"}
+    np.testing.assert_array_equal(out.extra["actions_mixed"], out.extra["actions_support"])  # all steps masked
+
+
+def test_support_expert_window_starts_at_the_switch_pose():
+    policy = BridgePolicy(tiny_cfg())
+    seen = []
+    policy.experts["base"].adapter.register_forward_pre_hook(lambda m, args: seen.append(args[0].clone()))
+    rng = np.random.default_rng(1)
+    force_gate(policy, 10.0)
+    policy.reset(seed=0)
+    for t in (0.0, 0.1, 0.2):
+        policy.step(make_window(rng, shift=t), t)
+    w_switch = make_window(rng, shift=0.3)
+    out = policy.step(w_switch, 0.3)
+    assert out.switched and out.expert == "support"
+    np.testing.assert_allclose(policy._support_start, processing.current_pose(w_switch))
+    w_later = make_window(rng, shift=0.35)
+    seen.clear()
+    policy.step(w_later, 0.4)
+    base_state, support_state = seen  # base adapter: router/base input, then phi_b inside phi_s
+    ref_base = processing.window_to_batch(w_later, policy.cfg, policy.experts["base"].normalizer)["state"]
+    ref_sup = processing.window_to_batch(w_later, policy.cfg, policy.experts["support"].normalizer,
+                                         start_pose=processing.current_pose(w_switch))["state"]
+    torch.testing.assert_close(base_state, ref_base)
+    torch.testing.assert_close(support_state, ref_sup)
+    assert (base_state[..., 9:15] - support_state[..., 9:15]).abs().max() > 1e-3  # orientation vs start differs
+
+
+def test_actions_are_absolute_and_timestamped():
+    cfg = tiny_cfg(support=False, router=False, latency_steps=2.0)
+    policy = BridgePolicy(cfg)
+    rng = np.random.default_rng(2)
+    w = make_window(rng)
+    policy.reset(seed=0)
+    out = policy.step(w, 10.0)
+    assert out.actions.shape == (8, 7) and out.expert == "base" and not out.mask.any()
+    np.testing.assert_allclose(out.timestamps, 10.0 + (2.0 + 3 * np.arange(8)) / 30.0)
+    # a zero relative action maps to the current pose (identity normaliser)
+    ident = torch.tensor([0, 0, 0, 1, 0, 0, 0, 1, 0, 0.05], dtype=torch.float32).repeat(8, 1)
+    absolute = processing.to_absolute(ident, processing.current_pose(w), policy.experts["base"].normalizer)
+    np.testing.assert_allclose(absolute[:, :6], np.tile(processing.current_pose(w), (8, 1)), atol=1e-6)
+    with pytest.raises(DataError, match="robot0_eef_pos: 2 frames"):
+        policy.step({**w, "robot0_eef_pos": w["robot0_eef_pos"][:2]}, 11.0)
+    with pytest.raises(DataError, match="missing key"):
+        policy.step({k: v for k, v in w.items() if k != "scene_state"}, 11.0)
+
+
+def collated_batch(rng, B=4, cfg=None):
+    H = cfg.action_horizon
+    pad = np.zeros((B, H), dtype=bool)
+    pad[0, -3:] = True
+    return {
+        "state": torch.randn(B, 3, 16), "scene": torch.randn(B, 3, SCENE_DIM),
+        "action": torch.rand(B, H, 10) * 2 - 1, "action_is_pad": torch.as_tensor(pad),
+        "support_label": torch.zeros(B, H), "privileged": torch.randn(B, 9),
+    }
+
+
+def test_compute_loss_base_latent_and_parameter_groups():
+    cfg = tiny_cfg()
+    policy = BridgePolicy(cfg)
+    batch = collated_batch(np.random.default_rng(0), cfg=cfg)
+    z = policy.base_latent(batch)
+    assert z.shape == (4, 2 * 32)
+    enc_ids = {id(p) for p in policy.encoder.parameters()}
+    base, support = policy.experts["base"], policy.experts["support"]
+    assert not enc_ids & {id(p) for p in base.parameters()}  # references, not owned
+    loss = base.compute_loss(batch)
+    assert loss.ndim == 0 and loss.item() > 0
+    loss.backward()
+    assert all(p.grad is not None for p in base.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.encoder.parameters())
+    # stage 2: frozen encoder + base, support trains through phi_b(Z) without touching them
+    policy.zero_grad(set_to_none=True)
+    policy.encoder.requires_grad_(False)
+    base.requires_grad_(False)
+    support.compute_loss(batch).backward()
+    assert all(p.grad is None for p in list(policy.encoder.parameters()) + list(base.parameters()))
+    assert all(p.grad is not None for p in support.parameters())
+
+
+def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
+    policy = BridgePolicy(tiny_cfg())
+    with torch.no_grad():
+        policy.router.head.bias.fill_(3.0)
+    rng = np.random.default_rng(3)
+    windows = [make_window(rng) for _ in range(5)]
+    ckpt = policy.save_pretrained(tmp_path / "ckpt")
+    assert sorted(p.name for p in ckpt.iterdir()) == [
+        "config.json", "encoder.safetensors", "expert_base.safetensors", "expert_support.safetensors",
+        "normalizer_base.json", "normalizer_support.json", "router.safetensors"]
+    meta = json.loads((ckpt / "config.json").read_text())
+    assert meta["config"]["support"]["gains"]["stiffness"] == policy.experts["support"].gains.stiffness
+    loaded = BridgePolicy.from_pretrained(ckpt)
+    for p in (policy, loaded):
+        p.reset(seed=7)
+    outs = [[p.step(w, 0.1 * i) for i, w in enumerate(windows)] for p in (policy, loaded)]
+    for a, b in zip(*outs):
+        np.testing.assert_array_equal(a.actions, b.actions)
+        np.testing.assert_array_equal(a.gate, b.gate)
+        assert a.expert == b.expert
+    assert outs[0][-1].expert == "support"  # the run crossed the switch
+    # overwrite in place is atomic and loadable; a missing file is a one-line error
+    policy.save_pretrained(ckpt)
+    (ckpt / "router.safetensors").unlink()
+    with pytest.raises(BridgeError, match="missing router.safetensors"):
+        BridgePolicy.from_pretrained(ckpt)
+    with pytest.raises(BridgeError, match="no config.json"):
+        BridgePolicy.from_pretrained(tmp_path)
+
+
+def test_single_expert_baseline_and_stages_through_the_same_api(tmp_path):
+    base_only = BridgePolicy(tiny_cfg(support=False, router=False))
+    ckpt = base_only.save_pretrained(tmp_path / "teleop")
+    loaded = BridgePolicy.from_pretrained(ckpt)
+    assert list(loaded.experts) == ["base"] and loaded.router is None
+    rng = np.random.default_rng(4)
+    w = make_window(rng)
+    for p in (base_only, loaded):
+        p.reset(seed=0)
+    np.testing.assert_array_equal(base_only.step(w, 0).actions, loaded.step(w, 0).actions)
+    # stage 2 and 3 grow a loaded base policy
+    loaded.add_support(ExpertConfig(adapter=AdapterConfig(n_tokens=2, n_blocks=1, n_heads=4),
+                                    head=HeadConfig(down_dims=[8, 16], num_inference_steps=4), target="desired"))
+    loaded.add_router(RouterConfig(dim=16, hidden=16))
+    again = BridgePolicy.from_pretrained(loaded.save_pretrained(tmp_path / "bridge"))
+    assert set(again.experts) == {"base", "support"} and again.router is not None
+
+
+@pytest.mark.parametrize("reads", ["latent", "raw"])
+def test_rgb_policy_with_tiny_dinov2_and_support_reading_modes(reads, tmp_path):
+    cfg = tiny_cfg(mode="rgb", reads=reads)
+    policy = BridgePolicy(cfg)
+    assert policy.encoder.vision.n_tokens() == 16
+    rng = np.random.default_rng(5)
+    force_gate(policy, 10.0)
+    policy.reset(seed=0)
+    outs = [policy.step(make_window(rng, mode="rgb"), t) for t in (0.0, 0.3)]
+    assert [o.expert for o in outs] == ["base", "support"]
+    batch = {"state": torch.randn(2, 3, 16), "image": torch.rand(2, 1, 3, 56, 56),
+             "action": torch.rand(2, 8, 10), "action_is_pad": torch.zeros(2, 8, dtype=torch.bool)}
+    assert policy.base_latent(batch).shape == (2, 64)
+    assert policy.experts["support"].compute_loss(batch).ndim == 0
+    loaded = BridgePolicy.from_pretrained(policy.save_pretrained(tmp_path / "rgb"))
+    w = make_window(rng, mode="rgb")
+    for p in (policy, loaded):
+        p.reset(seed=1)
+    np.testing.assert_array_equal(policy.step(w, 0).actions, loaded.step(w, 0).actions)
+
+
+def test_bf16_inference_is_close_to_fp32():
+    policy = BridgePolicy(tiny_cfg(support=False, router=False))
+    w = make_window(np.random.default_rng(6))
+    policy.reset(seed=0)
+    ref = policy.step(w, 0.0).actions
+    policy.set_inference("bf16")
+    policy.reset(seed=0)
+    low = policy.step(w, 0.0).actions
+    assert np.abs(low - ref).max() < 0.05 * max(1.0, np.abs(ref).max())
+    policy.set_inference("fp32")
+    policy.reset(seed=0)
+    np.testing.assert_array_equal(policy.step(w, 0.0).actions, ref)

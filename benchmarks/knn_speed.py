@@ -74,7 +74,36 @@ def sklearn_search(q, b, k):
     return (1.0 - dist).astype(np.float32), ids
 
 
+def run_one(method: str, args) -> tuple[float, tuple[np.ndarray, ...], dict]:
+    """Time one method in this process (the parent runs each in a fresh process: no shared thread pools)."""
+    import torch
+
+    torch.set_num_threads(args.threads)
+    base, support = synthetic_banks(args.n_base, args.n_support, args.dim)
+    stats: dict = {}
+    if method.startswith("ours"):
+        from bridge.training.knn import pseudo_label
+
+        t0 = time.perf_counter()
+        r = pseudo_label(base, support, k=args.k, epsilon=args.epsilon, precision=method.split("-")[1])
+        dt = time.perf_counter() - t0
+        return dt, (r.keep_base, r.base_labels, r.support_labels), r.stats
+    search = {"faiss": faiss_search, "sklearn": sklearn_search}[method]
+    if method == "faiss":
+        import faiss
+
+        faiss.omp_set_num_threads(args.threads)
+    t0 = time.perf_counter()
+    out = labels_from_search(search, base, support, args.k, args.epsilon, 0.0)
+    return time.perf_counter() - t0, out, stats
+
+
 def main() -> None:
+    import json
+    import subprocess
+    import sys
+    import tempfile
+
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n-base", type=int, default=100_000)
     ap.add_argument("--n-support", type=int, default=20_000)
@@ -82,53 +111,43 @@ def main() -> None:
     ap.add_argument("--k", type=int, default=16)
     ap.add_argument("--epsilon", type=float, default=0.75)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
-    ap.add_argument("--skip", nargs="*", default=[], help="methods to skip: fp32 faiss sklearn")
+    ap.add_argument("--methods", nargs="*", default=["ours-bf16", "ours-fp32", "faiss", "sklearn"])
+    ap.add_argument("--_child", help=argparse.SUPPRESS)
+    ap.add_argument("--_out", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args._child:
+        dt, labels, stats = run_one(args._child, args)
+        np.savez(args._out, *labels)
+        print(json.dumps({"time": dt, "stats": stats}))
+        return
 
-    import torch
-
-    torch.set_num_threads(args.threads)
-    try:
-        import faiss
-
-        faiss.omp_set_num_threads(args.threads)
-    except ImportError:
-        args.skip.append("faiss")
-    os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
-    from bridge.training.knn import pseudo_label
-
-    base, support = synthetic_banks(args.n_base, args.n_support, args.dim)
-    print(f"banks: base {base.shape}, support {support.shape}, k={args.k}, epsilon={args.epsilon}, "
-          f"threads={args.threads}, load avg {os.getloadavg()[0]:.2f}")
-
+    print(f"banks: base ({args.n_base}, {args.dim}), support ({args.n_support}, {args.dim}), k={args.k}, "
+          f"epsilon={args.epsilon}, threads={args.threads}, load avg {os.getloadavg()[0]:.2f}; each method in its own process")
+    env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads))
     results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for m in args.methods:
+            out = os.path.join(tmp, f"{m}.npz")
+            cmd = [sys.executable, __file__, "--_child", m, "--_out", out, "--n-base", str(args.n_base),
+                   "--n-support", str(args.n_support), "--dim", str(args.dim), "--k", str(args.k),
+                   "--epsilon", str(args.epsilon), "--threads", str(args.threads)]
+            p = subprocess.run(cmd, capture_output=True, text=True, env=env)
+            if p.returncode != 0:
+                print(f"  {m:10s} failed: {p.stderr.strip().splitlines()[-1] if p.stderr.strip() else p.returncode}")
+                continue
+            info = json.loads(p.stdout.strip().splitlines()[-1])
+            z = np.load(out)
+            results[m] = (info["time"], tuple(z[f"arr_{i}"] for i in range(3)))
+            print(f"  {m:10s} {info['time']:8.2f} s  {info['stats'] or ''}", flush=True)
 
-    def run(name, fn):
-        t0 = time.perf_counter()
-        out = fn()
-        results[name] = (time.perf_counter() - t0, out)
-        print(f"  {name:10s} {results[name][0]:8.2f} s", flush=True)
-
-    def ours(precision):
-        r = pseudo_label(base, support, k=args.k, epsilon=args.epsilon, precision=precision)
-        print(f"    stats: {r.stats}")
-        return r.keep_base, r.base_labels, r.support_labels
-
-    run("ours-bf16", lambda: ours("bf16"))
-    if "fp32" not in args.skip:
-        run("ours-fp32", lambda: ours("fp32"))
-    if "faiss" not in args.skip:
-        run("faiss", lambda: labels_from_search(faiss_search, base, support, args.k, args.epsilon, 0.0))
-    if "sklearn" not in args.skip:
-        run("sklearn", lambda: labels_from_search(sklearn_search, base, support, args.k, args.epsilon, 0.0))
-
-    t_ref, ref = results["ours-bf16"]
-    print(f"\n{'method':10s} {'time s':>8s} {'x vs ours-bf16':>15s}  labels identical to ours-bf16")
+    ref_name = "ours-bf16" if "ours-bf16" in results else next(iter(results))
+    t_ref, ref = results[ref_name]
+    print(f"\n{'method':10s} {'time s':>8s} {'x ' + ref_name:>15s}  labels identical to {ref_name}")
     for name, (t, out) in results.items():
         same = all(np.array_equal(a, b) for a, b in zip(out, ref))
         print(f"{name:10s} {t:8.2f} {t / t_ref:15.2f}  {same}")
-    if "faiss" in results:
-        print(f"\nours-bf16 is {results['faiss'][0] / t_ref:.2f}x faster than faiss IndexFlatIP")
+    if "faiss" in results and "ours-bf16" in results:
+        print(f"\nours-bf16 is {results['faiss'][0] / results['ours-bf16'][0]:.2f}x faster than faiss IndexFlatIP")
 
 
 if __name__ == "__main__":

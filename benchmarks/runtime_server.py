@@ -47,7 +47,10 @@ def main() -> None:
     ap.add_argument("--ckpt", default=None, help="also time a BridgePolicy checkpoint (window requests)")
     args = ap.parse_args()
 
-    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+    try:
+        from openpi_client.websocket_client_policy import WebsocketClientPolicy
+    except ImportError:  # openpi-client is optional: its column is then empty
+        WebsocketClientPolicy = None
 
     from bridge.runtime.client import PolicyClient
     from bridge.runtime.history import ObsHistory
@@ -58,7 +61,7 @@ def main() -> None:
     rows = []
     with PolicyServer(ScriptedPolicy(), ServerConfig(port=0)) as srv:
         ours = PolicyClient(srv.url, port=None)
-        theirs = WebsocketClientPolicy("127.0.0.1", srv.port)
+        theirs = WebsocketClientPolicy("127.0.0.1", srv.port) if WebsocketClientPolicy else None
         for label, image in (("low-dim frame", None), (f"frame + {args.image}px rgb", args.image)):
             session = Session(policy, ObsHistory().config)  # the server's own per-request work, in process
             hist = ObsHistory()
@@ -78,11 +81,13 @@ def main() -> None:
                 theirs.infer(frame(k + 20_000 * (1 + bool(image)), image))
 
             ours.reset()
-            theirs.infer({"reset": True})
             d = timeit(direct, args.n)
             s = timeit(in_process_session, args.n)
             o = timeit(via_ours, args.n)
-            p = timeit(via_openpi, args.n)
+            p = (float("nan"), float("nan"))
+            if theirs is not None:
+                theirs.infer({"reset": True})
+                p = timeit(via_openpi, args.n)
             rows.append((label, d, s, o, p))
         ours.close()
 

@@ -7,7 +7,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 import zipfile
 
 import numpy as np
@@ -114,6 +113,20 @@ def test_fill_values_for_mixed_sources(tmp_path):
     assert rb.n_episodes == 2
 
 
+def test_metadata_with_numpy_values_is_stored_as_json(tmp_path):
+    d, m = make_episode(5)
+    m.extra = {"duration_s": np.float32(1.5), "n": np.int64(3), "arr": np.arange(3), "ok": np.bool_(True)}
+    with ReplayBuffer.create(tmp_path / "a.zarr") as rb:
+        rb.add_episode(d, m)
+        m2 = make_episode(5)[1]
+        m2.extra = {"bad": object()}
+        with pytest.raises(DataError, match="cannot be stored as JSON"):
+            rb.add_episode(d, m2)
+    rb = ReplayBuffer.open(tmp_path / "a.zarr")
+    assert rb.episode_meta(0).extra == {"duration_s": 1.5, "n": 3, "arr": [0, 1, 2], "ok": True}
+    assert rb.n_episodes == 1 and rb.array("robot0_eef_pos").shape[0] == 5  # nothing written for the bad one
+
+
 def test_bad_inputs_raise_one_line_errors(tmp_path):
     rb = ReplayBuffer.create(tmp_path / "b.zarr")
     d, m = make_episode(10, source="teleop", role="support")
@@ -121,6 +134,10 @@ def test_bad_inputs_raise_one_line_errors(tmp_path):
         rb.add_episode({k: v for k, v in d.items() if k != "action"}, m)
     with pytest.raises(DataError, match="key=robot0_eef_pos, episode=0: expected shape"):
         rb.add_episode({**d, "robot0_eef_pos": np.zeros((10, 4))}, m)
+    rb.add_episode(*make_episode(6, source="teleop", role="support", image_size=8))
+    with pytest.raises(DataError, match=r"key=camera0_rgb, episode=1: frame shape \(16, 16, 3\) differs"):
+        rb.add_episode(*make_episode(6, source="teleop", role="support", image_size=16))
+    assert rb.array("robot0_eef_pos").shape[0] == 6  # refused before anything was written
     with pytest.raises(DataError, match="differ in length"):
         rb.add_episode({**d, "robot0_gripper_width": np.zeros((9, 1))}, m)
     with pytest.raises(DataError, match="source='robot'"):
@@ -132,7 +149,7 @@ def test_bad_inputs_raise_one_line_errors(tmp_path):
     (tmp_path / "junk.zarr.zip").write_bytes(b"not a zip")
     with pytest.raises(DataError, match="junk.zarr.zip: not a readable zarr"):
         ReplayBuffer.open(tmp_path / "junk.zarr.zip")
-    assert rb.n_episodes == 0
+    assert rb.n_episodes == 1
 
 
 def test_zip_not_replaced_when_writing_fails(tmp_path):
@@ -147,7 +164,7 @@ def test_zip_not_replaced_when_writing_fails(tmp_path):
 
 
 _WRITER = textwrap.dedent("""
-    import sys, numpy as np
+    import sys, time, numpy as np
     from bridge.data.replay_buffer import ReplayBuffer
     from bridge.data.synthetic import make_episode
     rb = ReplayBuffer.open(sys.argv[1], mode="a")
@@ -161,6 +178,8 @@ _WRITER = textwrap.dedent("""
                 orig(self, slice(i, i + 1), value[i - sel.start: i - sel.start + 1])
                 if i == sel.start + 50:
                     print("HALFWAY", flush=True)
+                if i > sel.start + 50:
+                    time.sleep(0.01)  # the rest takes seconds: the kill always lands mid-episode
         else:
             orig(self, sel, value)
     type(arr).__setitem__ = slow

@@ -7,7 +7,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from bridge.data import features, poses
+from bridge.data import features
 from bridge.data.normalizer import Normalizer
 from bridge.data.replay_buffer import ReplayBuffer
 from bridge.data.sampler import SamplerConfig, SequenceDataset
@@ -194,3 +194,50 @@ def test_images_lazy_workers_jitter_and_mask(tmp_path):
     frames = ReplayBuffer.open(path).get_episode(0)["camera0_rgb"]
     eval_ds = SequenceDataset(path, SamplerConfig(image_horizon=1), train=False, normalizer=ds.normalizer)
     np.testing.assert_allclose(eval_ds[4]["image"][0].permute(1, 2, 0).numpy(), frames[4] / 255.0, atol=1e-6)
+
+
+def test_several_buffers_and_episode_selection(tmp_path):
+    a = make_buffer(tmp_path / "a.zarr", n_episodes=2, lengths=[10, 12], image_size=16, seed=0)
+    b = make_buffer(tmp_path / "b.zarr.zip", n_episodes=3, lengths=[8, 9, 11], image_size=16, seed=10)
+    ds = SequenceDataset([a, b], SamplerConfig(), train=False)
+    assert ds.n_episodes == 5 and len(ds) == 10 + 12 + 8 + 9 + 11
+    # global episode 3 = episode 1 of the zip; its frame 4 image comes from that file
+    idx = [i for i in range(len(ds)) if int(ds[i]["episode_index"]) == 3 and int(ds[i]["frame_index"]) == 4][0]
+    want = ReplayBuffer.open(b).get_episode(1)["camera0_rgb"][4] / 255.0
+    np.testing.assert_allclose(ds[idx]["image"][0].permute(1, 2, 0).numpy(), want, atol=1e-6)
+    sub = SequenceDataset([a, b], SamplerConfig(), episodes=[1, 4], normalizer=ds.normalizer)
+    assert len(sub) == 12 + 11 and {int(sub[i]["episode_index"]) for i in range(len(sub))} == {1, 4}
+    with pytest.raises(DataError, match="episodes must be in"):
+        SequenceDataset([a, b], SamplerConfig(), episodes=[7])
+    low = SequenceDataset([a, b], SamplerConfig(use_images=False))
+    assert "image" not in low[0]
+
+
+def test_index_arithmetic_matches_brute_force(tmp_path):
+    """Random horizons/steps/latencies on ramp episodes: every sample equals the by-hand indices."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    path = tmp_path / "r.zarr"
+    with ReplayBuffer.create(path) as rb:
+        for T, x0 in [(3, 0.0), (17, 1.0), (40, 2.0)]:
+            rb.add_episode(*ramp_episode(T, x0=x0))
+    lengths = [3, 17, 40]
+
+    @settings(max_examples=40, deadline=None)
+    @given(st.integers(1, 8), st.integers(1, 4), st.integers(1, 4), st.integers(1, 3), st.integers(0, 4), st.data())
+    def check(H, a_step, To, s_step, lat, data):
+        cfg = SamplerConfig(action_horizon=H, action_step=a_step, state_horizon=To, state_step=s_step, latency_steps=lat)
+        ds = SequenceDataset(path, cfg, normalizer=RAW)
+        assert len(ds) == sum(max(L - lat, 0) for L in lengths)
+        s = ds[data.draw(st.integers(0, len(ds) - 1))]
+        e, t = int(s["episode_index"]), int(s["frame_index"])
+        last = lengths[e] - 1
+        a_idx = t + lat + a_step * np.arange(H)
+        np.testing.assert_allclose(s["action"][:, 0].numpy(), 0.01 * (np.minimum(a_idx, last) - t), atol=1e-5)
+        assert s["action_is_pad"].tolist() == (a_idx > last).tolist()
+        s_idx = t - s_step * np.arange(To - 1, -1, -1)
+        np.testing.assert_allclose(s["state"][:, 0].numpy(), 0.01 * (np.maximum(s_idx, 0) - t), atol=1e-5)
+        assert s["state_is_pad"].tolist() == (s_idx < 0).tolist()
+
+    check()

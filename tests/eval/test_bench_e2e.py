@@ -10,7 +10,7 @@ import pytest
 
 pytest.importorskip("bridge.sim.demos")
 pytest.importorskip("bridge.training.stages")
-pytest.importorskip("bridge.policy.policy")
+pytest.importorskip("bridge.policy.bridge_policy")
 
 from bridge.eval import bench  # noqa: E402
 from bridge.eval.ledger import Ledger  # noqa: E402

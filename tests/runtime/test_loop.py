@@ -139,3 +139,19 @@ def test_sim_backend_closed_loop(tmp_path):
     assert np.allclose(env.gains.stiffness, log["stiffness"][-1])
     assert "outcome" in s.outcome and s.outcome["faulted"] is False
     backend.close()
+
+
+def test_a_failing_policy_becomes_safety_events_not_a_crash():
+    from bridge.errors import BridgeError
+
+    class Raising(ScriptedPolicy):
+        def step(self, window, t):
+            if t > 0.3:
+                raise BridgeError("server at ws://127.0.0.1:1: error: policy step failed")
+            return super().step(window, t)
+
+    cfg = LoopConfig(max_duration_s=2.0, safety=SafetyConfig(watchdog_timeout_s=0.5))
+    s = run_episode(Raising(goal=GOAL), KinematicBackend(START), cfg)
+    assert s.frames == 60
+    assert s.safety_counts["policy_error"] == s.policy_calls - 2 == s.chunks_rejected
+    assert s.safety_counts["watchdog_hold"] == 1

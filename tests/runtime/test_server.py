@@ -8,7 +8,6 @@ import msgpack
 import numpy as np
 import pytest
 import websockets.sync.client
-from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
 from bridge.control.gains import profile
 from bridge.errors import BridgeError, ConfigError
@@ -20,6 +19,11 @@ from bridge.runtime.server import PolicyServer, ServerConfig, check_bind, is_loo
 TOKEN = "s3cret-token"
 # openpi-client 0.1.2 connects without a context manager; websockets 17 warns about that
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used:DeprecationWarning")
+
+
+def WebsocketClientPolicy(*args, **kwargs):  # noqa: N802 - openpi-client's class, when installed
+    mod = pytest.importorskip("openpi_client.websocket_client_policy")
+    return mod.WebsocketClientPolicy(*args, **kwargs)
 
 
 class EchoPolicy:

@@ -29,3 +29,21 @@ class ToyData(Dataset):
 
     def __getitem__(self, i):
         return {"x": self.x[i], "y": self.y[i]}
+
+
+def write_support_segments(path, n_episodes=6, T=80, seed=100, scene_dim=4, stiffness=(500.0,) * 3 + (20.0,) * 3):
+    """Teleop episodes cut to their contact phase, as support demos are (start pose = segment start)."""
+    import numpy as np
+
+    from bridge.data.replay_buffer import ReplayBuffer
+    from bridge.data.synthetic import make_episode
+
+    with ReplayBuffer.create(path, overwrite=True) as rb:
+        for i in range(n_episodes):
+            data, meta = make_episode(T, source="teleop", role="support", scene_dim=scene_dim, seed=seed + i,
+                                      contact_start=0.5, stiffness=list(stiffness))
+            start = int(np.argmax(data["support_label"] > 0))
+            seg = {k: v[start:] for k, v in data.items()}
+            seg["timestamp"] = seg["timestamp"] - seg["timestamp"][0]
+            rb.add_episode(seg, meta)
+    return path

@@ -27,6 +27,7 @@ EVENT_KINDS = (
     "gripper_clamp",  # gripper width outside [gripper_min, gripper_max]
     "watchdog_hold",  # no fresh chunk in time: holding the last safe pose
     "watchdog_resume",  # a fresh chunk arrived after a hold
+    "policy_error",  # the policy (or the server behind it) failed to produce a chunk
 )
 
 
@@ -95,6 +96,10 @@ class SafetyLayer:
         self._holding = False
 
     # -- events --------------------------------------------------------------------------------
+    def record(self, t: float, kind: str, message: str, **data) -> SafetyEvent:
+        """Log an intervention (also used by the loop for ``policy_error``)."""
+        return self._emit(t, kind, message, **data)
+
     def _emit(self, t: float, kind: str, message: str, **data) -> SafetyEvent:
         ev = SafetyEvent(float(t), kind, message, {k: _plain(v) for k, v in data.items()})
         self.events.append(ev)

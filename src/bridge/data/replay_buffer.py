@@ -229,6 +229,7 @@ class ReplayBuffer:
         if self.mode != "a" or self._closed:
             raise DataError(f"{self.path}: buffer is not open for writing")
         meta = meta or EpisodeMeta()
+        meta_dict = meta.to_dict()  # fails before anything is written if it cannot be stored
         episode = self._prepare(dict(data), meta)
         n_new = len(next(iter(episode.values())))
         old_len = self.n_frames
@@ -243,6 +244,10 @@ class ReplayBuffer:
         for k in sorted(set(episode) - existing):
             if old_len and k not in schema.FILL_VALUES:
                 raise DataError(f"{self.path}: key={k}, episode={self.n_episodes}: new key that earlier episodes lack")
+        for k, v in episode.items():
+            if k in self.data and self.data[k].shape[1:] != v.shape[1:]:
+                raise DataError(f"{self.path}: key={k}, episode={self.n_episodes}: frame shape {v.shape[1:]} differs "
+                                f"from the buffer's {self.data[k].shape[1:]}")
         compressors = dict(compressors or {})
 
         # 1. frames (arrays grow first; readers stop at episode_ends[-1])
@@ -250,13 +255,10 @@ class ReplayBuffer:
             if k not in self.data:
                 self._create_array(k, v, old_len, compressors.get(k))
             arr = self.data[k]
-            if arr.shape[1:] != v.shape[1:]:
-                raise DataError(f"{self.path}: key={k}, episode={self.n_episodes}: frame shape {v.shape[1:]} differs "
-                                f"from the buffer's {arr.shape[1:]}")
             arr.resize((new_len,) + arr.shape[1:])
             arr[old_len:new_len] = v.astype(arr.dtype, copy=False)
         # 2. metadata (may run one ahead of episode_ends; readers cut it to n_episodes)
-        metas = self._full_meta_list() + [meta.to_dict()]
+        metas = self._full_meta_list() + [meta_dict]
         self.root.attrs.update({schema.EPISODES_ATTR: metas, schema.VERSION_ATTR: schema.SCHEMA_VERSION})
         # 3. commit: extend episode_ends
         self._append_end(new_len)

@@ -19,8 +19,7 @@ opens lazily for itself.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field, replace
-from pathlib import Path
+from dataclasses import dataclass, field
 from typing import Iterator, Sequence
 
 import numpy as np
@@ -401,6 +400,3 @@ def _n(norm: Normalizer | None, key: str, x: np.ndarray) -> np.ndarray:
         return np.ascontiguousarray(x, dtype=np.float32)
     return np.ascontiguousarray(norm.normalize(key, x), dtype=np.float32)
 
-
-def with_config(cfg: SamplerConfig, **changes) -> SamplerConfig:
-    return replace(cfg, **changes)

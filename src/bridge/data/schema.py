@@ -142,7 +142,8 @@ class EpisodeMeta:
         self.start_time = float(self.start_time)
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """Plain JSON types only (numpy scalars/arrays in ``extra`` become numbers/lists)."""
+        return to_jsonable(dataclasses.asdict(self))
 
     @classmethod
     def from_dict(cls, d: dict) -> "EpisodeMeta":
@@ -157,6 +158,20 @@ class EpisodeMeta:
     @property
     def desired_actions_required(self) -> bool:
         return bool(REQUIRED_BY_SOURCE.get(self.source))
+
+
+def to_jsonable(o: Any) -> Any:
+    if isinstance(o, dict):
+        return {str(k): to_jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [to_jsonable(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return to_jsonable(o.tolist())
+    if isinstance(o, np.generic):
+        return o.item()
+    if o is None or isinstance(o, (str, int, float, bool)):
+        return o
+    raise DataError(f"EpisodeMeta: value {o!r} of type {type(o).__name__} cannot be stored as JSON")
 
 
 def required_keys(meta: EpisodeMeta) -> tuple[str, ...]:

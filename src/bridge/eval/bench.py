@@ -232,11 +232,11 @@ class Bench:
         ck = {}
         ck["base"] = self.train(task, "base", lambda cfg, d: stages.train_base(cfg, base, str(d), resume=True))
         ck["support"] = self.train(task, "support",
-                                   lambda cfg, d: stages.train_support(cfg, str(ck["base"]), sup, str(d)))
+                                   lambda cfg, d: stages.train_support(cfg, str(ck["base"]), sup, str(d), resume=True))
         ck["router"] = self.train(task, "router", lambda cfg, d: stages.train_router(
-            cfg, str(ck["base"]), str(ck["support"]), base, sup, str(d)))
-        ck["teleop"] = self.train(task, "teleop", lambda cfg, d: stages.train_teleop(cfg, tele, str(d)))
-        ck["mix"] = self.train(task, "mix", lambda cfg, d: stages.train_mix(cfg, base, sup, str(d)))
+            cfg, str(ck["base"]), str(ck["support"]), base, sup, str(d), resume=True))
+        ck["teleop"] = self.train(task, "teleop", lambda cfg, d: stages.train_teleop(cfg, tele, str(d), resume=True))
+        ck["mix"] = self.train(task, "mix", lambda cfg, d: stages.train_mix(cfg, base, sup, str(d), resume=True))
         return {"base_handheld": ck["base"], "naive_mix": ck["mix"], "bridge": ck["router"], "base_teleop": ck["teleop"]}
 
     # -- 3. evaluation

@@ -230,41 +230,52 @@ class KinematicBackend:
 
 def _import_franky():
     try:
-        import franky  # noqa: F401
+        import franky
     except ImportError as e:  # pragma: no cover - only on a robot PC
-        raise BridgeError("the Franka back-end needs the 'franky' package (pip install franky-control) and a reachable FCI") from e
+        raise BridgeError("the Franka back-end needs the 'franky' package (pip install 'franky-control>=2') and a reachable FCI") from e
+    if not hasattr(franky, "CartesianImpedanceTracker"):  # pragma: no cover
+        raise BridgeError(f"the Franka back-end needs franky-control >= 2.0 (CartesianImpedanceTracker); found {getattr(franky, '__version__', 'an older version')}")
     return franky
 
 
-class FrankyBackend:  # pragma: no cover - needs a Franka; documented in docs/runtime.md
-    """A Franka (Panda / FR3) through `franky`: Cartesian impedance with streamed targets.
+class FrankyBackend:  # pragma: no cover - needs a Franka (or franky-sim); documented in docs/runtime.md
+    """A Franka (Panda / FR3) through `franky` >= 2: Cartesian impedance with streamed targets.
 
-    Each ``set_target`` sends an asynchronous ``ExponentialImpedanceMotion`` that preempts the
-    previous one (franky updates running motions seamlessly), with the stiffness last given to
-    ``set_impedance``.  franky derives damping as 2*sqrt(K) internally, so ``D`` is recorded but
-    not sent.  The gripper is commanded only when the requested width changes by more than
-    ``gripper_deadband`` (Franka hand commands are slow and blocking on the device side).
-    Forces: franky's ``O_F_ext_hat_K`` (base frame) rotated into the EE frame.
+    One long-lived ``CartesianImpedanceTracker`` runs franky's 1 kHz Cartesian impedance controller;
+    ``advance()`` feeds it the queued 100 Hz targets at their times (``set_target``) and
+    ``set_impedance`` sends the full diagonal stiffness *and* damping
+    (``CartesianImpedanceGains.diagonal``), which franky smooths with ``gains_time_constant``.
+    The gripper is commanded (``move_async``) only when the requested width changes by more than
+    ``gripper_deadband``.  Forces: ``O_F_ext_hat_K`` (base frame) rotated into the EE frame.
+    ``realtime=False`` relaxes libfranka's real-time requirement (franky-sim, a dev PC).
     """
 
     def __init__(self, host: str, use_gripper: bool = True, fps: float = 30.0, relative_dynamics_factor: float = 0.1,
-                 gripper_speed: float = 0.05, gripper_deadband: float = 0.002, exponential_decay: float = 0.005):
+                 gripper_speed: float = 0.05, gripper_deadband: float = 0.002, gains_time_constant: float = 0.05,
+                 realtime: bool = True, gains=None):
+        from bridge.control.gains import profile
+
         franky = _import_franky()
         self._franky = franky
-        self.robot = franky.Robot(host)
+        rt = franky.RealtimeConfig.Enforce if realtime else franky.RealtimeConfig.Ignore
+        self.robot = franky.Robot(host, realtime_config=rt)
         self.robot.recover_from_errors()
         self.robot.relative_dynamics_factor = relative_dynamics_factor
         self.gripper = franky.Gripper(host) if use_gripper else None
         self.frame_dt = 1.0 / fps
-        self.K = np.array([1000.0] * 3 + [30.0] * 3)
-        self.D = 2 * np.sqrt(self.K)
-        self._decay = exponential_decay
+        g = gains or profile("teleop")
+        self.K, self.D = g.K.copy(), g.D.copy()
+        self.tracker = franky.CartesianImpedanceTracker(self.robot, gains=self._gains(self.K, self.D),
+                                                        gains_time_constant=gains_time_constant)
         self._gripper_speed = gripper_speed
         self._deadband = gripper_deadband
         self._last_grip_cmd: float | None = None
         self._queue: list[tuple[float, np.ndarray, float]] = []
         self._t0 = time.monotonic()
         self._next_frame = self._t0
+
+    def _gains(self, K: np.ndarray, D: np.ndarray):
+        return self._franky.CartesianImpedanceGains.diagonal(np.asarray(K, dtype=np.float64), np.asarray(D, dtype=np.float64))
 
     def now(self) -> float:
         return time.monotonic() - self._t0
@@ -283,11 +294,7 @@ class FrankyBackend:  # pragma: no cover - needs a Franka; documented in docs/ru
 
     def _send(self, pose: np.ndarray, gripper: float) -> None:
         f = self._franky
-        target = f.Affine(pose[:3].tolist(), Rotation.from_rotvec(pose[3:6]).as_quat().tolist())
-        motion = f.ExponentialImpedanceMotion(
-            target, translational_stiffness=float(np.mean(self.K[:3])), rotational_stiffness=float(np.mean(self.K[3:])),
-            exponential_decay=self._decay)
-        self.robot.move(motion, asynchronous=True)
+        self.tracker.set_target(f.Affine(pose[:3], Rotation.from_rotvec(pose[3:6]).as_quat()))
         if self.gripper is not None and (self._last_grip_cmd is None or abs(gripper - self._last_grip_cmd) > self._deadband):
             self.gripper.move_async(float(gripper), self._gripper_speed)
             self._last_grip_cmd = float(gripper)
@@ -295,9 +302,12 @@ class FrankyBackend:  # pragma: no cover - needs a Franka; documented in docs/ru
     def set_impedance(self, K: np.ndarray, D: np.ndarray) -> None:
         self.K = np.asarray(K, dtype=np.float64).reshape(6).copy()
         self.D = np.asarray(D, dtype=np.float64).reshape(6).copy()
+        self.tracker.set_gains(gains=self._gains(self.K, self.D))
 
     def advance(self) -> RobotState:
         """Stream the queued targets at their times, then wait out the frame."""
+        if not self.tracker.is_running:
+            raise BridgeError("Franka controller stopped (reflex or error): check the robot, then recover_from_errors()")
         self._next_frame += self.frame_dt
         for t, pose, grip in sorted(self._queue, key=lambda x: x[0]):
             delay = (self._t0 + t) - time.monotonic()
@@ -312,6 +322,6 @@ class FrankyBackend:  # pragma: no cover - needs a Franka; documented in docs/ru
 
     def close(self) -> None:
         try:
-            self.robot.stop()
+            self.tracker.stop()
         except Exception:
             pass

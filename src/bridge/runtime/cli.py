@@ -84,8 +84,6 @@ def _run(args) -> int:
             cfg = LoopConfig(max_duration_s=args.duration, replan_period_s=args.replan_period,
                              timing=TimingConfig(obs_latency_s=args.obs_latency, action_latency_s=args.action_latency),
                              interpolator=InterpolatorConfig(position_mode=args.interpolation))
-            if hasattr(backend, "default_safety"):
-                cfg.safety = backend.default_safety()
             try:
                 s = run_episode(remote, backend, cfg, log_path=_trial_log(args.log, i, args.trials), seed=args.seed + i,
                                 extra_meta={"task": args.sim, "seed": args.seed + i, "policy": args.policy,

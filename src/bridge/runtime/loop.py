@@ -39,7 +39,7 @@ class LoopConfig:
     stop_when_done: bool = True  # stop when the back-end says the episode ended
     timing: TimingConfig = field(default_factory=TimingConfig)
     interpolator: InterpolatorConfig = field(default_factory=InterpolatorConfig)
-    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    safety: SafetyConfig | None = None  # None: backend.default_safety() where it has one, else SafetyConfig()
     history: HistoryConfig | None = None  # None: the policy's own window (history_config_for)
 
     def to_dict(self) -> dict:
@@ -119,7 +119,10 @@ def run_episode(policy, backend, config: LoopConfig | None = None, log_path: str
     if reset_policy:
         reset_with_seed(policy, seed)
     history = ObsHistory(cfg.history or history_config_for(policy))
-    safety = SafetyLayer(cfg.safety)
+    safety_cfg = cfg.safety
+    if safety_cfg is None:
+        safety_cfg = backend.default_safety() if hasattr(backend, "default_safety") else SafetyConfig()
+    safety = SafetyLayer(safety_cfg)
     interp = TrajectoryInterpolator(cfg.interpolator)
     clock = getattr(backend, "now", None)  # real robots have a wall clock; the sim's time is its state
 
@@ -143,11 +146,15 @@ def run_episode(policy, backend, config: LoopConfig | None = None, log_path: str
             replanned = True
             next_replan += cfg.replan_period_s
             w0 = time.perf_counter()
-            out = policy.step(history.window(), t_obs)
+            try:
+                out = policy.step(history.window(), t_obs)
+            except BridgeError as e:  # e.g. the server answered with an error: keep the arm safe, go on
+                out = None
+                safety.record(state.t, "policy_error", str(e))
             step_ms.append((time.perf_counter() - w0) * 1000.0)
             calls += 1
             now = clock() if clock is not None else state.t
-            safe = safety.filter_chunk(out.actions, now, interp.pose)
+            safe = None if out is None else safety.filter_chunk(out.actions, now, interp.pose)
             if safe is None:
                 rejected += 1
             else:
@@ -196,7 +203,7 @@ def run_episode(policy, backend, config: LoopConfig | None = None, log_path: str
         mean_step_ms=float(np.mean(step_ms)) if step_ms else 0.0, max_step_ms=float(np.max(step_ms)) if step_ms else 0.0,
         outcome=outcome, log_path=str(log_path) if log_path is not None else None)
     if log_path is not None:
-        meta = {"version": LOG_VERSION, "config": cfg.to_dict(), "summary": summary.to_dict(), "seed": seed,
+        meta = {"version": LOG_VERSION, "config": {**cfg.to_dict(), "safety": asdict(safety_cfg)}, "summary": summary.to_dict(), "seed": seed,
                 "history": asdict(history.config), **(extra_meta or {})}
         arr["meta_json"] = np.asarray(json.dumps(meta, default=_json_default))
         arr["safety_events_json"] = np.asarray(json.dumps([e.to_dict() for e in safety.events], default=_json_default))

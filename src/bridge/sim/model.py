@@ -52,7 +52,7 @@ def gripper_xml(start_z: float = 0.25) -> str:
     px, py, pz = PAD_HALF
     pad = f"""<geom name="pad_{{s}}" type="box" size="{px} {py} {pz}" pos="{{sign}}{px} 0 0" friction="1.0 0.01 0.0001"
                 rgba="{ROBOT_RGBA['pad']}" mass="0.02"/>"""
-    finger = f"""<geom name="finger_{{s}}" type="box" size="0.003 0.010 0.0075" pos="{{sign}}0.0075 0 -0.0165"
+    finger = f"""<geom name="finger_{{s}}" type="box" size="0.003 0.010 0.0075" pos="{{sign}}0.0105 0 -0.0165"
                 rgba="{ROBOT_RGBA['finger']}" mass="0.04"/>"""
 
     def side(s: str, sign: str, axis: str) -> str:
@@ -82,7 +82,7 @@ def gripper_xml(start_z: float = 0.25) -> str:
       <geom name="housing" type="cylinder" size="0.030 0.030" pos="0 0 -0.07" rgba="{ROBOT_RGBA['body']}" mass="0"/>
       <geom name="handle" class="visual" type="capsule" size="0.014 0.05" pos="0 0.045 -0.09"
             quat="0.924 0.383 0 0" rgba="{ROBOT_RGBA['handle']}"/>
-      <camera name="wrist" pos="0 -0.055 -0.115" xyaxes="1 0 0 0 -0.94 0.34" fovy="75"/>
+      <camera name="wrist" pos="0 -0.07 -0.055" xyaxes="1 0 0 0 -0.94 0.34" fovy="80"/>
       {side("l", "", "1")}
       {side("r", "-", "-1")}
     </body>

@@ -201,7 +201,7 @@ class BatteryScript(Script):
         def enter():
             w = wp()
             off = in_hand_offset()
-            return np.r_[w["hole"][:2] + off[:2], w["seat_z"] + 0.0045 + off[2], rot]
+            return np.r_[w["hole"][:2] + off[:2], w["contact_z"] - 0.0005 + off[2], rot]
 
         def push(t: float) -> Segment:
             w = wp()
@@ -241,7 +241,7 @@ class BatteryScript(Script):
         return super().segment_over(t)
 
 
-SCRIPTS = {"battery": BatteryScript}
+SCRIPTS = {"battery": BatteryScript, "pipe": BatteryScript}  # pick, carry, push into a sprung seat
 
 
 def make_script(env, rng: np.random.Generator, kind: str) -> Script:

@@ -112,9 +112,10 @@ def plot_traces(traces: dict, path: Path, task: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 3, figsize=(15, 7), sharex="col")
+    present = [s for s in STIFFNESS if any(k[1] == s for k in traces)]
+    fig, axes = plt.subplots(2, len(present), figsize=(5 * len(present), 7), sharex="col", squeeze=False)
     colors = {"observed": "tab:blue", "desired": "tab:orange"}
-    for j, stiff in enumerate(STIFFNESS):
+    for j, stiff in enumerate(present):
         top, bot = axes[0, j], axes[1, j]
         bot2 = bot.twinx()
         for traj in ("observed", "desired"):

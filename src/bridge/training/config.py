@@ -91,6 +91,7 @@ class KnnConfig:
     eta_rho: float = 0.0  # label = sigma+ - sigma- > eta_rho
     use_privileged: bool = True  # concatenate the pose relative to the episode start (labelling only)
     privileged_weight: float = 1.0
+    center: bool = False  # subtract the mean latent of both banks before the cosine (paper: no)
     precision: str = "bf16"  # bf16 (certified exact labels) | fp32
     chunk_mb: int = 256  # bound on one similarity block
 

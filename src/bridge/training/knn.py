@@ -86,15 +86,21 @@ def normalize_rows(x: np.ndarray | torch.Tensor) -> torch.Tensor:
 
 def labelling_features(
     latents: np.ndarray, privileged: np.ndarray | None = None, privileged_weight: float = 1.0,
-    privileged_stats: tuple[np.ndarray, np.ndarray] | None = None,
+    privileged_stats: tuple[np.ndarray, np.ndarray] | None = None, latent_mean: np.ndarray | None = None,
 ) -> np.ndarray:
     """Features used only for kNN labelling: the unit latent, optionally with privileged pose.
+
+    ``latent_mean`` (optional, ``KnnConfig.center``) is subtracted first: latents that share a
+    large common component all have cosines near 1, which no epsilon can separate.
 
     The privileged part (pose relative to the episode start) is standardised per dimension with
     ``privileged_stats`` = (mean, std) (computed over both banks by the caller), made unit norm
     and weighted, so cos = (cos_latent + w^2 cos_privileged) / (1 + w^2).
     """
-    z = normalize_rows(latents).numpy()
+    lat = np.asarray(latents, dtype=np.float32)
+    if latent_mean is not None:
+        lat = lat - np.asarray(latent_mean, dtype=np.float32)
+    z = normalize_rows(lat).numpy()
     if privileged is None:
         return z
     p = np.asarray(privileged, dtype=np.float32)

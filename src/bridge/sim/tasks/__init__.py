@@ -1,5 +1,6 @@
-"""The paper's three tasks: name -> Task class."""
+"""The paper's tasks: name -> Task class (pulley routing: see docs/sim.md)."""
 
 from bridge.sim.tasks.battery import BatteryTask
+from bridge.sim.tasks.pipe import PipeTask
 
-TASKS = {"battery": BatteryTask}
+TASKS = {"battery": BatteryTask, "pipe": PipeTask}

@@ -49,51 +49,70 @@ SPEC = TaskSpec(
 class BatteryTask(Task):
     spec = SPEC
     object_body = "battery"
+    RADIUS = RADIUS
+    LENGTH = LENGTH
+    MASS = MASS
+    CLEARANCE = CLEARANCE
+    HOLE = HOLE
+    RIM_Z = RIM_Z
+    PLUNGER_TOP = PLUNGER_TOP
+    TRAVEL = TRAVEL
+    PRELOAD = PRELOAD
+    SPRING_K = SPRING_K
+    SEAT_Z = SEAT_Z
+    SEAT_TOL = SEAT_TOL
+    TRAY = TRAY
+    RIG_NOMINAL = RIG_NOMINAL
+    N_SIDES = 4
+    WALL_RGBA = "0.20 0.22 0.25 1"
+    OBJECT_RGBA = "0.15 0.55 0.20 1"
+    CHAMFER = 0.003
+    WALL = 0.012
 
     def scene_xml(self) -> str:
-        walls = ring_walls("comp", 4, HOLE, 0.012, 0.0, RIM_Z, chamfer=0.003, rgba="0.20 0.22 0.25 1")
-        tray = ring_walls("tray", 4, RADIUS + 0.0025, 0.004, 0.0, 0.010, rgba="0.55 0.35 0.25 1")
+        walls = ring_walls("comp", self.N_SIDES, self.HOLE, self.WALL, 0.0, self.RIM_Z, chamfer=self.CHAMFER, rgba=self.WALL_RGBA)
+        tray = ring_walls("tray", 4, self.RADIUS + 0.0025, 0.004, 0.0, 0.010, rgba="0.55 0.35 0.25 1")
         return f"""
-    <body name="rig" pos="{RIG_NOMINAL[0]} {RIG_NOMINAL[1]} 0">
+    <body name="rig" pos="{self.RIG_NOMINAL[0]} {self.RIG_NOMINAL[1]} 0">
       {walls}
       <geom name="chassis" type="box" size="0.045 0.035 0.004" pos="0 0 0.004" rgba="0.30 0.32 0.36 1"/>
-      <body name="plunger" pos="0 0 {PLUNGER_TOP - 0.002}">
-        <joint name="spring" type="slide" axis="0 0 1" range="-{TRAVEL} 0" stiffness="{SPRING_K}"
-               springref="{PRELOAD}" damping="4" armature="0.01" limited="true"/>
-        <geom name="terminal" type="box" size="{HOLE - 0.0006} {HOLE - 0.0006} 0.002" mass="0.05"
+      <body name="plunger" pos="0 0 {self.PLUNGER_TOP - 0.002}">
+        <joint name="spring" type="slide" axis="0 0 1" range="-{self.TRAVEL} 0" stiffness="{self.SPRING_K}"
+               springref="{self.PRELOAD}" damping="4" armature="0.01" limited="true"/>
+        <geom name="terminal" type="box" size="{self.HOLE - 0.0006} {self.HOLE - 0.0006} 0.002" mass="0.05"
               rgba="0.80 0.70 0.30 1"/>
       </body>
-      <body name="tray" pos="{TRAY[0]} {TRAY[1]} 0">
+      <body name="tray" pos="{self.TRAY[0]} {self.TRAY[1]} 0">
         {tray}
       </body>
     </body>
-    <body name="battery" pos="{RIG_NOMINAL[0] + TRAY[0]} 0 {LENGTH / 2 + 0.0005}">
-      <freejoint name="battery"/>
-      <geom name="battery" type="capsule" size="{RADIUS} {LENGTH / 2 - RADIUS}" mass="{MASS}" rgba="0.15 0.55 0.20 1"
+    <body name="{self.object_body}" pos="{self.RIG_NOMINAL[0] + self.TRAY[0]} 0 {self.LENGTH / 2 + 0.0005}">
+      <freejoint name="{self.object_body}"/>
+      <geom name="{self.object_body}" type="capsule" size="{self.RADIUS} {self.LENGTH / 2 - self.RADIUS}" mass="{self.MASS}" rgba="{self.OBJECT_RGBA}"
             friction="0.6 0.005 0.0001"/>
-      <geom name="battery_cap" class="visual" type="cylinder" size="0.0035 0.0012" pos="0 0 {LENGTH / 2}"
+      <geom name="{self.object_body}_cap" class="visual" type="cylinder" size="0.0035 0.0012" pos="0 0 {self.LENGTH / 2}"
             rgba="0.85 0.85 0.85 1"/>
     </body>
 """
 
     def extra_xml(self) -> str:
-        return """<contact><exclude body1="rig" body2="plunger"/></contact>
-  <equality><weld name="latch" body1="rig" body2="battery" active="false" solref="0.004 1"/></equality>"""
+        return f"""<contact><exclude body1="rig" body2="plunger"/></contact>
+  <equality><weld name="latch" body1="rig" body2="{self.object_body}" active="false" solref="0.004 1"/></equality>"""
 
     def bind(self, env) -> None:
         super().bind(env)
         m = env.model
         self.latch_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, "latch")
         self.spring_qadr = m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "spring")]
-        self.obj_qadr = m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "battery")]
-        self.obj_vadr = m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "battery")]
+        self.obj_qadr = m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, self.object_body)]
+        self.obj_vadr = m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, self.object_body)]
 
     # --- geometry read-outs --------------------------------------------------------------------
     def hole_pos(self) -> np.ndarray:
-        return self.env.data.xpos[self.rig_id] + np.array([0.0, 0.0, RIM_Z])
+        return self.env.data.xpos[self.rig_id] + np.array([0.0, 0.0, self.RIM_Z])
 
     def tray_pos(self) -> np.ndarray:
-        return self.env.data.xpos[self.rig_id] + TRAY
+        return self.env.data.xpos[self.rig_id] + self.TRAY
 
     def battery_axis(self) -> np.ndarray:
         return self.env.data.xmat[self.obj_id].reshape(3, 3)[:, 2]
@@ -103,7 +122,7 @@ class BatteryTask(Task):
         a = self.battery_axis()
         if a[2] < 0:
             a = -a
-        return c - a * LENGTH / 2, c + a * LENGTH / 2  # bottom, top
+        return c - a * self.LENGTH / 2, c + a * self.LENGTH / 2  # bottom, top
 
     def fixture_pose(self) -> np.ndarray:
         T = np.eye(4)
@@ -118,7 +137,7 @@ class BatteryTask(Task):
         d.eq_active[self.latch_id] = 0
         d.qpos[self.spring_qadr] = 0.0
         jitter = rng.uniform(-0.0015, 0.0015, size=2) if options.get("jitter", True) else np.zeros(2)
-        pos = self.rig_pos0 + offset + TRAY + np.array([jitter[0], jitter[1], LENGTH / 2 + 0.0003])
+        pos = self.rig_pos0 + offset + self.TRAY + np.array([jitter[0], jitter[1], self.LENGTH / 2 + 0.0003])
         yaw = rng.uniform(-np.pi, np.pi) if options.get("jitter", True) else 0.0
         d.qpos[self.obj_qadr:self.obj_qadr + 3] = pos
         d.qpos[self.obj_qadr + 3:self.obj_qadr + 7] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
@@ -137,7 +156,7 @@ class BatteryTask(Task):
 
     def grasp_offset(self) -> float:
         """Where the battery centre sits below the TCP for a grasp of depth ``g`` from the top."""
-        return LENGTH / 2
+        return self.LENGTH / 2
 
     def _lateral(self, point: np.ndarray) -> float:
         return float(np.linalg.norm(point[:2] - self.hole_pos()[:2]))
@@ -145,8 +164,8 @@ class BatteryTask(Task):
     def seated(self) -> bool:
         bottom, _ = self.battery_ends()
         upright = self.battery_axis()[2] > np.cos(np.deg2rad(8.0)) or self.battery_axis()[2] < -np.cos(np.deg2rad(8.0))
-        return bool(upright and self._lateral(bottom) < CLEARANCE + 0.001
-                    and bottom[2] - self.env.data.xpos[self.rig_id][2] <= SEAT_Z + SEAT_TOL)
+        return bool(upright and self._lateral(bottom) < self.CLEARANCE + 0.001
+                    and bottom[2] - self.env.data.xpos[self.rig_id][2] <= self.SEAT_Z + self.SEAT_TOL)
 
     def update(self) -> None:
         d = self.env.data
@@ -180,9 +199,9 @@ class BatteryTask(Task):
         lat = self._lateral(bottom)
         if self.latched:
             label = "full"
-        elif lat < HOLE + 0.001 and z < RIM_Z - 0.003:
+        elif lat < self.HOLE + 0.001 and z < self.RIM_Z - 0.003:
             label = "not_fully_inserted"
-        elif lat < 0.03 and z < RIM_Z + 0.03:
+        elif lat < 0.03 and z < self.RIM_Z + 0.03:
             label = "improperly_placed"
         elif self.lifted:
             label = "ejected_or_dropped"
@@ -193,10 +212,10 @@ class BatteryTask(Task):
     def phase(self) -> int:
         bottom, top = self.battery_ends()
         z = bottom[2] - self.env.data.xpos[self.rig_id][2]
-        near_hole = self._lateral(bottom) < 0.025 and z < RIM_Z + 0.02
+        near_hole = self._lateral(bottom) < 0.025 and z < self.RIM_Z + 0.02
         tcp = self.env.data.site_xpos[self.env.tcp_id]
         hand_on_battery = np.linalg.norm(tcp - top) < 0.035
-        released = self.latched and self.env.gripper_width() > 2 * RADIUS + 0.004
+        released = self.latched and self.env.gripper_width() > 2 * self.RADIUS + 0.004
         return int(near_hole and hand_on_battery and not released)
 
     # --- what the scripted demonstrators need ------------------------------------------------------
@@ -204,8 +223,9 @@ class BatteryTask(Task):
         """Key world positions derived from the current state (the camera would see these)."""
         bottom, top = self.battery_ends()
         return {"object_top": top, "object_bottom": bottom, "hole": self.hole_pos(),
-                "seat_z": self.env.data.xpos[self.rig_id][2] + SEAT_Z, "object_length": LENGTH,
-                "object_radius": RADIUS, "rim_z": self.env.data.xpos[self.rig_id][2] + RIM_Z}
+                "seat_z": self.env.data.xpos[self.rig_id][2] + self.SEAT_Z, "object_length": self.LENGTH,
+                "object_radius": self.RADIUS, "rim_z": self.env.data.xpos[self.rig_id][2] + self.RIM_Z,
+                "contact_z": self.env.data.xpos[self.rig_id][2] + self.PLUNGER_TOP}
 
     # --- starts ------------------------------------------------------------------------------------
     def start_pose(self, rng: np.random.Generator) -> np.ndarray:
@@ -221,10 +241,10 @@ class BatteryTask(Task):
         height = rng.uniform(0.008, 0.020)
         g = rng.uniform(0.015, 0.018)
         bottom = np.array([hole[0] + lat[0], hole[1] + lat[1], hole[2] + height])
-        tcp = bottom + np.array([0, 0, LENGTH - g])
+        tcp = bottom + np.array([0, 0, self.LENGTH - g])
         yaw = rng.uniform(-0.15, 0.15)
-        env._place_gripper(np.r_[tcp, down_rotvec(yaw)], 2 * RADIUS + 0.01)
-        self.place_object(bottom + np.array([0, 0, LENGTH / 2]))
+        env._place_gripper(np.r_[tcp, down_rotvec(yaw)], 2 * self.RADIUS + 0.01)
+        self.place_object(bottom + np.array([0, 0, self.LENGTH / 2]))
         d.ctrl[env.finger_act] = options.get("grip_width", 0.0) / 2
         mujoco.mj_forward(m, d)
         mujoco.mj_step(m, d, nstep=300)

@@ -1,0 +1,105 @@
+"""Policy step latency: BRIDGE vs a base-only diffusion policy of the same config, one run.
+
+    python benchmarks/policy_step.py [--steps 15] [--threads 2] [--scene-dim 18] [--compile]
+
+Low-dim BRIDGE with the paper's heads (base U-Net 128/256/512, support 96/192/384, D = 384,
+Z_latent 4 x 384, H = 24, DDIM 16) against the same network without support expert and router.
+Variants are interleaved step by step (the machine is shared; interleaving spreads the noise evenly)
+and the medians are reported, in fp32 and with bf16 inference heads.  Targets (issue 5 / DESIGN):
+BRIDGE <= 1.15x base-only; a whole step well under ~55 ms here (LeRobot's DiffusionPolicy: 162 ms).
+Prints figures and ratios; asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from bridge.policy import BridgePolicy, PolicyConfig
+
+
+def window(rng, scene_dim):
+    return {
+        "robot0_eef_pos": rng.normal(size=(3, 3)) * 0.01 + np.array([0.4, 0.0, 0.3]),
+        "robot0_eef_rot_axis_angle": rng.normal(size=(3, 3)) * 0.05 + np.array([np.pi, 0, 0]),
+        "robot0_gripper_width": np.full((3, 1), 0.05),
+        "start_pose": np.array([0.3, 0.0, 0.4, np.pi, 0.0, 0.0]),
+        "scene_state": rng.normal(size=(3, scene_dim)),
+    }
+
+
+def force_gate(policy, logit):
+    with torch.no_grad():
+        policy.router.head.weight.zero_()
+        policy.router.head.bias.fill_(logit)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=15)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--scene-dim", type=int, default=18)
+    ap.add_argument("--compile", action="store_true", help="also time torch.compile'd heads (compilation takes minutes on 2 cores)")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+
+    bridge = BridgePolicy(PolicyConfig.lowdim(args.scene_dim)).eval()
+    base_only = BridgePolicy(PolicyConfig.lowdim(args.scene_dim, support=None, router=None)).eval()
+    base_only.load_state_dict({k: v for k, v in bridge.state_dict().items() if k in base_only.state_dict()})
+    n_params = {name: sum(p.numel() for p in ex.parameters()) / 1e6 for name, ex in bridge.experts.items()}
+    print(f"torch {torch.__version__}, {args.threads} thread(s), load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cpus")
+    print(f"experts (M params): {', '.join(f'{k} {v:.1f}' for k, v in n_params.items())}; router "
+          f"{sum(p.numel() for p in bridge.router.parameters()) / 1e6:.2f}; H={bridge.cfg.action_horizon}, "
+          f"DDIM {bridge.cfg.base.head.num_inference_steps}")
+
+    precisions = ["fp32", "bf16"] + (["bf16+compile", "fp32+compile"] if args.compile else [])
+    for prec in precisions:
+        p_name, compiled = prec.split("+")[0], prec.endswith("compile")
+        t0 = time.perf_counter()
+        for pol in (bridge, base_only):
+            pol.set_inference(p_name, compile=compiled)
+        setup = time.perf_counter() - t0
+        variants = {
+            "base-only DP": (base_only, None),
+            "BRIDGE (base active)": (bridge, -10.0),
+            "BRIDGE (support active)": (bridge, 10.0),
+            "BRIDGE compute_both": (bridge, 10.0),
+        }
+        times = {k: [] for k in variants}
+        w = window(rng, args.scene_dim)
+        for i in range(args.steps + 2):  # 2 warm-up rounds
+            for name, (pol, logit) in variants.items():
+                pol.cfg.compute_both = name.endswith("compute_both")
+                if logit is not None:
+                    force_gate(pol, logit)
+                pol.reset(seed=i)
+                if logit is not None and logit > 0:  # get past the 0.25 s debounce first
+                    pol.step(w, 0.0)
+                    pol.step(w, 0.3)
+                t = time.perf_counter()
+                out = pol.step(w, 0.6)
+                dt = time.perf_counter() - t
+                expect = "support" if (logit or -1) > 0 else "base"
+                assert out.expert == expect, (name, out.expert)
+                if i >= 2:
+                    times[name].append(dt * 1e3)
+        bridge.cfg.compute_both = False
+        ref = statistics.median(times["base-only DP"])
+        extra = f" (compile/setup {setup:.0f} s)" if compiled else ""
+        print(f"\n[{prec}]{extra}  median ms per control step over {args.steps} steps (min .. max)")
+        for name, ts in times.items():
+            med = statistics.median(ts)
+            print(f"  {name:26s} {med:7.1f} ms  ({min(ts):6.1f} .. {max(ts):6.1f})  ratio vs base-only {med / ref:4.2f}x"
+                  f"  vs LeRobot DP 162 ms: {162.0 / med:4.2f}x faster")
+    print(f"\nload average at the end: {os.getloadavg()[0]:.1f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,163 @@
+"""Battery task: rubric on constructed states, the spring-gap physics, scripted demos, validity."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from bridge.data.replay_buffer import ReplayBuffer
+from bridge.sim import make_env, validity
+from bridge.sim.demos import generate, run_episode
+from bridge.sim.tasks import battery as B
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = make_env("battery", seed=0)
+    yield e
+    e.close()
+
+
+def _park_gripper(env):
+    env._place_gripper(np.r_[0.0, 0.25, 0.3, np.pi, 0, 0], 0.08)
+    env._hold_reference()
+
+
+def _settle(env, seconds=0.5):
+    for _ in range(int(seconds * env.fps)):
+        env.step_frame()
+
+
+def test_rubric_on_constructed_states(env):
+    env.reset(seed=0, options={"fixture": "C"})
+    assert env.evaluate().label == "missed_pick"  # battery untouched in its tray
+    _settle(env, 0.3)
+    assert env.evaluate().label == "missed_pick"
+
+    # upright in the hole, resting on the (uncompressed) spring terminal
+    env.reset(seed=0, options={"fixture": "C"})
+    _park_gripper(env)
+    hole = env.task.hole_pos()
+    env.task.place_object(np.r_[hole[:2], env.data.xpos[env.task.rig_id][2] + B.PLUNGER_TOP + B.LENGTH / 2 + 1e-4])
+    _settle(env)
+    assert env.evaluate().label == "not_fully_inserted" and env.evaluate().score == 0.75
+
+    # lying across the top of the compartment
+    env.reset(seed=0, options={"fixture": "C"})
+    _park_gripper(env)
+    env.task.place_object(np.r_[hole[:2], hole[2] + B.RADIUS + 1e-4], (np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0))
+    _settle(env)
+    out = env.evaluate()
+    assert out.label == "improperly_placed" and out.score == 0.5
+
+    # pushed down onto the seat: the latch clicks and keeps it after the push stops
+    env.reset(seed=0, options={"fixture": "C"})
+    _park_gripper(env)
+    env.task.place_object(np.r_[hole[:2], env.data.xpos[env.task.rig_id][2] + B.PLUNGER_TOP + B.LENGTH / 2 + 1e-4])
+    env.data.xfrc_applied[env.task.obj_id, 2] = -30.0
+    _settle(env, 0.4)
+    env.data.xfrc_applied[env.task.obj_id, 2] = 0.0
+    _settle(env, 0.5)
+    out = env.evaluate()
+    assert out.label == "full" and out.success and out.score == 1.0
+
+
+def test_dropped_battery_scores_a_quarter(env):
+    env.reset(seed=1, options={"start": "pre_insert"})
+    assert env.object_grasped()
+    p = env.tcp_pose()
+    away = np.r_[p[0] - 0.08, p[1] + 0.08, p[2] + 0.02, p[3:]]
+    env.set_action_chunk([env.time + 1.0, env.time + 1.4], np.stack([away, away]), [0.0, 0.06])
+    _settle(env, 2.5)
+    assert env.evaluate().label == "ejected_or_dropped"
+
+
+def _hold_battery_target(env, K, bottom_target_above_seat):
+    """From a grasp above the hole, command the TCP so the battery bottom's *target* is given."""
+    env.set_impedance([K] * 3 + [30.0 * K / 1000] * 3)
+    env.reset(seed=3, options={"fixture": "C", "start": "pre_insert", "jitter": False})
+    bottom, _ = env.task.battery_ends()
+    offset = env.tcp_pose()[2] - bottom[2]
+    seat = env.data.xpos[env.task.rig_id][2] + B.SEAT_Z
+    hole = env.task.hole_pos()
+    tgt = env.tcp_pose()
+    tgt[:2] += hole[:2] - bottom[:2]
+    tgt[2] = seat + bottom_target_above_seat + offset
+    env.set_action_chunk([env.time + 2.0], tgt[None], [0.0])
+    _settle(env, 3.0)
+    bottom, _ = env.task.battery_ends()
+    gap = bottom[2] - (seat + bottom_target_above_seat)
+    tcp_gap = float(env.tcp_pose()[2] - env.desired_pose()[2])  # Delta = x - x_d at the TCP
+    force = float(np.linalg.norm(env.data.actuator_force[env.imp_act[:3]]))
+    env.set_impedance([1000.0] * 3 + [30.0] * 3)
+    return gap, force, env.evaluate().label, tcp_gap
+
+
+def test_spring_gap_matches_impedance_theory(env):
+    """x_d at the seat stops short by Delta = k(T+p)/(K+k) once the preload is overcome (else T)."""
+    k, T, p = B.SPRING_K, B.TRAVEL, B.PRELOAD
+    gap_teleop, f_teleop, label, tcp_teleop = _hold_battery_target(env, 1000.0, 0.0)
+    # K=1000: K*T = 5 N < preload k*p = 6.25 N, so the terminal does not move: the gap is the whole travel
+    assert gap_teleop == pytest.approx(T, abs=0.0007)
+    assert f_teleop == pytest.approx(1000.0 * tcp_teleop, rel=0.05)  # F = K Delta
+    assert label == "not_fully_inserted"
+    gap_high, f_high, label, tcp_high = _hold_battery_target(env, 4000.0, 0.0)
+    assert gap_high == pytest.approx(k * (T + p) / (4000.0 + k), abs=0.0007)
+    assert f_high == pytest.approx(4000.0 * tcp_high, rel=0.05)
+    assert f_high == pytest.approx(k * (T + p - gap_high), rel=0.15)  # balances the spring
+    assert f_high > 1.6 * f_teleop
+    assert label == "not_fully_inserted"
+    # pushing the target far enough past the seat seats it at teleop stiffness
+    gap, _, label, _ = _hold_battery_target(env, 1000.0, -0.024)
+    assert label == "full"
+
+
+def test_scripted_demos_write_a_valid_buffer(tmp_path):
+    out = tmp_path / "hh.zarr"
+    r = generate("battery", "handheld", 3, seed=0, out=out, progress=False)
+    assert r.kept == 3 and r.yield_rate >= 0.75
+    rb = ReplayBuffer.open(out)
+    assert rb.n_episodes == 3
+    assert "action" not in rb.keys and {"scene_state", "support_label", "robot0_eef_force"} <= set(rb.keys)
+    metas = rb.episode_metas()
+    assert all(m.source == "handheld" and m.role == "base" and m.task == "battery" for m in metas)
+    for i in range(3):
+        ep = rb.get_episode(i)
+        dur = ep["timestamp"][-1]
+        assert 7.0 < dur < 15.0
+        lab = ep["support_label"]
+        assert 0.05 < lab.mean() < 0.4 and lab[0] == 0 and lab[-1] == 0  # contact phase in the middle
+        off = np.asarray(metas[i].extra["slam_offset"])
+        assert 0.001 < np.linalg.norm(off[:3]) < 0.1  # SLAM's per-episode absolute offset
+    # support: teleop of the contact phase only, from an intermediate state, desired actions recorded
+    out2 = tmp_path / "sup.zarr.zip"
+    r2 = generate("battery", "support", 2, seed=1, out=out2, progress=False)
+    assert r2.kept == 2
+    rb2 = ReplayBuffer.open(out2)
+    m = rb2.episode_meta(0)
+    assert m.source == "teleop" and m.role == "support" and m.stiffness == [1000.0] * 3 + [30.0] * 3
+    ep = rb2.get_episode(0)
+    assert ep["support_label"].mean() > 0.5
+    # desired goes well past the observed pose while pushing against the spring
+    gap = ep["action"][:, 2] - ep["robot0_eef_pos"][:, 2]
+    assert gap.min() < -0.012
+
+
+def test_teleop_is_slower_than_handheld(env):
+    _, hh, info_h = run_episode(env, "battery", "handheld", 11)
+    _, tel, info_t = run_episode(env, "battery", "teleop", 11)
+    assert info_h["success"] and info_t["success"]
+    assert tel["extra"]["duration_s"] > 1.8 * hh["extra"]["duration_s"]
+
+
+def test_validity_physics_observed_vs_desired(tmp_path):
+    rows = validity.run("battery", trials=2, seed=0, out_dir=tmp_path, plot=True, stiffness=("teleop", "high"))
+    r = {(x.trajectory, x.stiffness): x for x in rows}
+    # teleop stiffness: observed (handheld) replay fails the contact phase; desired (teleop) replay succeeds
+    assert r["observed", "teleop"].success_rate == 0.0
+    assert r["observed", "teleop"].score == 0.75  # stops short: "not fully inserted"
+    assert r["desired", "teleop"].success_rate == 1.0
+    # high stiffness: the observed replay presses much harder
+    assert r["observed", "high"].peak_force_n > 1.5 * r["observed", "teleop"].peak_force_n
+    # and the desired trajectory (which pushes past the seat) faults the reflex at high stiffness
+    assert r["desired", "high"].faults >= 1
+    assert (tmp_path / "validity.json").exists() and (tmp_path / "validity.png").stat().st_size > 10_000

@@ -28,16 +28,24 @@ def frame(k: int, image: int | None = None) -> dict:
     return f
 
 
-def timeit(fn, n: int) -> tuple[float, float]:
-    for _ in range(10):  # warm-up
-        fn(0)
-    ts = []
+def timeit(fns: list, n: int) -> list[tuple[float, float]]:
+    """Median and p95 (ms) of each function, called in turn within every iteration (in a rotating
+    order) so that all variants see the same machine load and none always follows another."""
+    for k in range(10):  # warm-up
+        for fn in fns:
+            fn(k)
+    ts: list[list[float]] = [[] for _ in fns]
     for k in range(n):
-        t0 = time.perf_counter()
-        fn(k)
-        ts.append((time.perf_counter() - t0) * 1000.0)
-    ts.sort()
-    return statistics.median(ts), ts[int(0.95 * (len(ts) - 1))]
+        for r in range(len(fns)):
+            j = (k + r) % len(fns)
+            t0 = time.perf_counter()
+            fns[j](10 + k)
+            ts[j].append((time.perf_counter() - t0) * 1000.0)
+    out = []
+    for t in ts:
+        t.sort()
+        out.append((statistics.median(t), t[int(0.95 * (len(t) - 1))]))
+    return out
 
 
 def main() -> None:
@@ -81,13 +89,12 @@ def main() -> None:
                 theirs.infer(frame(k + 20_000 * (1 + bool(image)), image))
 
             ours.reset()
-            d = timeit(direct, args.n)
-            s = timeit(in_process_session, args.n)
-            o = timeit(via_ours, args.n)
-            p = (float("nan"), float("nan"))
+            nan = (float("nan"), float("nan"))
             if theirs is not None:
                 theirs.infer({"reset": True})
-                p = timeit(via_openpi, args.n)
+                d, s, o, p = timeit([direct, in_process_session, via_ours, via_openpi], args.n)
+            else:
+                (d, s, o), p = timeit([direct, in_process_session, via_ours], args.n), nan
             rows.append((label, d, s, o, p))
         ours.close()
 
@@ -115,9 +122,17 @@ def main() -> None:
         with PolicyServer(bp, ServerConfig(port=0)) as srv:
             remote = RemotePolicy.connect(srv.url)
             remote.reset(seed=0)
-            n = max(20, args.n // 10)
-            d = timeit(lambda k: local.step(*win(k)), n)
-            o = timeit(lambda k: remote.step(*win(k + 10_000)), n)
+            n = max(30, args.n // 5)
+            hr = ObsHistory()
+
+            def remote_step(k):
+                f = frame(k + 10_000)
+                if scene_dim:
+                    f["scene_state"] = np.zeros(scene_dim, np.float32)
+                t = hr.push(f)
+                remote.step(hr.window(), t)
+
+            d, o = timeit([lambda k: local.step(*win(k)), remote_step], n)
             rows.append((f"BridgePolicy window", d, (float("nan"), float("nan")), o, (float("nan"), float("nan"))))
             remote.close()
 

@@ -107,6 +107,19 @@ def test_dinov2_random_init_patch_tokens_and_cls():
     assert all(p.requires_grad for p in ft.parameters())
 
 
+def test_dinov2_loads_weights_from_a_local_folder(tmp_path):
+    from transformers import Dinov2Config, Dinov2Model
+
+    torch.manual_seed(0)
+    ref = Dinov2Model(Dinov2Config(image_size=56, **TINY_DINO)).eval()
+    ref.save_pretrained(tmp_path / "dino")  # the layout of a downloaded facebook/dinov2-* folder
+    enc = DinoV2Encoder(str(tmp_path / "dino"), image_size=56).eval()
+    img = torch.rand(1, 3, 56, 56)
+    with torch.no_grad():
+        want = ref(pixel_values=(img - enc.mean) / enc.std).last_hidden_state[:, 1:]
+        torch.testing.assert_close(enc(img), want)
+
+
 def test_dinov2_bad_weights_is_one_line_config_error(tmp_path):
     from bridge.errors import ConfigError
 
@@ -161,3 +174,21 @@ def test_router_learns_a_nonlinear_separable_problem():
         opt.step()
     acc = ((router.probs(x[1600:]) > 0.5).float() == y[1600:, None]).float().mean()
     assert acc > 0.9, f"held-out accuracy {acc:.3f}"
+
+
+def test_bf16_inference_copy_follows_the_training_weights():
+    torch.manual_seed(0)
+    head = DiffusionHead(4, 8, 16, down_dims=(16, 32), n_groups=8, num_inference_steps=4).eval()
+    cond = torch.randn(2, 16)
+    ref = head.sample(cond, torch.Generator().manual_seed(0))
+    head.set_inference(torch.bfloat16)
+    low = head.sample(cond, torch.Generator().manual_seed(0))
+    assert (low - ref).abs().max() < 0.1
+    with torch.no_grad():  # an optimiser step / EMA update / load_state_dict changes weights in place
+        for p in head.unet.parameters():
+            p.mul_(1.5)
+    low_after = head.sample(cond, torch.Generator().manual_seed(0))  # no set_inference call in between
+    head.set_inference(torch.float32)
+    new_ref = head.sample(cond, torch.Generator().manual_seed(0))
+    assert (new_ref - ref).abs().max() > 0.1
+    assert (low_after - new_ref).abs().max() < 0.1

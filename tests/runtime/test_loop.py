@@ -155,3 +155,34 @@ def test_a_failing_policy_becomes_safety_events_not_a_crash():
     assert s.frames == 60
     assert s.safety_counts["policy_error"] == s.policy_calls - 2 == s.chunks_rejected
     assert s.safety_counts["watchdog_hold"] == 1
+
+
+class SlowPolicy(ScriptedPolicy):
+    """A policy whose step takes 0.3 s of wall time (a big network on a small computer)."""
+
+    def step(self, window, t):
+        import time
+
+        time.sleep(0.3)
+        return super().step(window, t)
+
+
+@pytest.mark.parametrize("async_inference", [False, True])
+def test_async_inference_keeps_a_realtime_arm_streaming(async_inference, tmp_path):
+    from bridge.runtime.backends import RealtimeKinematicBackend
+
+    cfg = LoopConfig(max_duration_s=1.5, async_inference=async_inference,
+                     timing=TimingConfig(action_latency_s=0.0))
+    b = RealtimeKinematicBackend(START)
+    s = run_episode(SlowPolicy(goal=GOAL, speed=0.05), b, cfg, log_path=tmp_path / "log.npz")
+    log = load_log(tmp_path / "log.npz")
+    gaps = np.diff(log["t"])
+    assert s.policy_calls >= 3 and s.chunks_rejected == 0
+    moved = np.linalg.norm(log["desired_pose"][-1, :3] - START[:3])
+    if async_inference:
+        assert gaps.max() < 0.2  # the loop kept its 30 Hz while the policy thought
+        assert s.actions_dropped > s.policy_calls  # the late chunks' past actions were dropped
+        assert moved > 0.02
+    else:
+        assert gaps.max() > 0.25  # synchronous: the loop stalls for the whole step ...
+        assert moved < 0.005  # ... and every chunk is replaced before its first on-time action

@@ -108,3 +108,22 @@ def test_bridge_record_cli_sim(tmp_path):
     # the operator moved the robot: the observed pose changed and tracked the desired one
     assert np.linalg.norm(ep["robot0_eef_pos"][-1] - ep["robot0_eef_pos"][0]) > 0.02
     assert np.abs(ep["action"][:, :3] - ep["robot0_eef_pos"]).max() < 0.05
+
+
+@pytest.mark.slow
+def test_teleoperating_the_sim_through_mapper_safety_and_interpolator_completes_the_task():
+    """The sim's scripted operator holds the device; everything between it and the arm is ours."""
+    sim = pytest.importorskip("bridge.sim")
+    from bridge.runtime.backends import SimBackend
+    from bridge.runtime.teleop import SimOperator
+
+    backend = SimBackend(sim.make_env("battery", seed=1), reset_seed=1)
+    ep = record_episode(backend, SimOperator(backend.env, seed=1), 40.0, gains=profile("teleop"),
+                        safety=backend.default_safety())
+    out = backend.outcome()
+    assert out["success"] and not out["faulted"], out
+    lab = ep["support_label"]
+    assert 0 < lab.mean() < 1  # both phases happened
+    # in the contact phase the desired target leads the observed pose (the gap teleop data carries)
+    gap = np.linalg.norm(ep["action"][:, :3] - ep["robot0_eef_pos"], axis=1)
+    assert gap[lab == 1].max() > 3 * np.median(gap[lab == 0])

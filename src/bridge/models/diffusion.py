@@ -56,15 +56,25 @@ class DiffusionHead(nn.Module):
 
     def set_inference(self, dtype: torch.dtype = torch.float32, compile: bool = False) -> None:
         """Sample with a copy of the U-Net in ``dtype`` (bf16 halves the weight traffic that bounds
-        batch-1 CPU inference) and/or compiled with ``torch.compile``.  Call again after the
-        weights change; ``float32`` without compile samples with the training weights."""
+        batch-1 CPU inference) and/or compiled with ``torch.compile``.  The copy is rebuilt when the
+        training weights change; ``float32`` without compile samples with the training weights."""
         if dtype == torch.float32 and not compile:
             self._inference = {"unet": None, "call": None}
             return
+        self._inference = {"unet": None, "call": None, "dtype": dtype, "compile": compile}
+        self._refresh_inference_copy()
+
+    def _weights_key(self) -> tuple:
+        return tuple((p._version, p.data_ptr()) for p in self.unet.parameters())
+
+    def _refresh_inference_copy(self) -> None:
+        inf = self._inference
+        if "dtype" not in inf or inf.get("source") == self._weights_key():
+            return
         import copy
 
-        unet = copy.deepcopy(self.unet).to(dtype).eval().requires_grad_(False)
-        self._inference = {"unet": unet, "call": torch.compile(unet) if compile else unet}
+        unet = copy.deepcopy(self.unet).to(inf["dtype"]).eval().requires_grad_(False)
+        inf.update(unet=unet, call=torch.compile(unet) if inf["compile"] else unet, source=self._weights_key())
 
     def loss(
         self,
@@ -93,14 +103,27 @@ class DiffusionHead(nn.Module):
         The U-Net runs as configured by :meth:`set_inference` (fp32 training weights by default);
         the scheduler arithmetic stays in float32.
         """
+        self._refresh_inference_copy()
         unet = self.unet if self._inference["unet"] is None else self._inference["unet"]
         call = unet if self._inference["call"] is None else self._inference["call"]
         dtype = next(unet.parameters()).dtype
         B = cond.shape[0]
         x = torch.randn((B, self.horizon, self.action_dim), generator=generator, device=cond.device, dtype=torch.float32)
-        cond_film = unet.prepare_cond(cond.to(dtype))
+        # FiLM vectors for every (timestep, block), summed ahead of the loop: (T, B, 2C) per block
+        films = [s[:, None] if c is None else s[:, None] + c[None]
+                 for s, c in zip(self._step_films(unet, dtype, cond.device), unet.prepare_cond(cond.to(dtype)))]
         sched = self.sample_scheduler
-        for t in sched.timesteps:
-            out = call(x.to(dtype), t.expand(B).to(cond.device), cond_film=cond_film).float()
+        for k, t in enumerate(sched.timesteps):
+            out = call(x.to(dtype), t, film=[f[k] for f in films]).float()
             x = sched.step(out, t, x).prev_sample
         return x
+
+    def _step_films(self, unet: ConditionalUnet1D, dtype: torch.dtype, device) -> list[torch.Tensor]:
+        """Step FiLM terms of the fixed DDIM timesteps, cached until the step weights change."""
+        params = [p for b in unet._blocks() for p in b.film_step.parameters()] + list(unet.step_encoder.parameters())
+        key = (id(unet), dtype, str(device), tuple(p._version for p in params), tuple(p.data_ptr() for p in params))
+        cache = self._inference.setdefault("step_films", {})
+        if cache.get("key") != key:
+            cache["key"] = key
+            cache["films"] = unet.step_films(self.sample_scheduler.timesteps.to(device), dtype)
+        return cache["films"]

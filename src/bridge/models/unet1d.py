@@ -6,10 +6,12 @@ Z_latent) through FiLM: a per-channel scale and bias predicted from the conditio
 Paper defaults: down dims [128, 256, 512] (base) / [96, 192, 384] (support), kernel 5, 8 groups,
 step embedding 32.
 
-Because the global conditioning is fixed across the denoising loop, FiLM's linear map is split into a
-step part and a conditioning part; :meth:`ConditionalUnet1D.prepare_cond` computes the conditioning
-part once per control step and :meth:`forward` reuses it for all 16 DDIM calls (same maths, fewer
-FLOPs).
+FiLM's linear map of [step embedding, conditioning] is split into a step part and a conditioning
+part (exactly the linear of the concatenation).  The conditioning is fixed across the denoising loop
+and the DDIM timesteps are fixed across control steps, so a sampler can compute both parts ahead
+(:meth:`ConditionalUnet1D.prepare_cond`, :meth:`ConditionalUnet1D.step_films`) and pass the summed
+per-block FiLM vectors to :meth:`forward` (same maths; at batch 1 on a CPU it removes a third of
+the small ops whose dispatch cost rivals the convolutions).
 """
 
 from __future__ import annotations
@@ -87,13 +89,13 @@ class FiLMResidualBlock(nn.Module):
             return None
         return self.film_cond(F.mish(cond))
 
-    def forward(self, x: torch.Tensor, step_emb: torch.Tensor, cond_film: torch.Tensor | None) -> torch.Tensor:
-        film = self.film_step(F.mish(step_emb))
-        if cond_film is not None:
-            film = film + cond_film
+    def step_part(self, step_emb: torch.Tensor) -> torch.Tensor:
+        return self.film_step(F.mish(step_emb))
+
+    def forward(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
+        """``film`` (B, 2 * out_ch): the summed step and conditioning FiLM vector of this block."""
         scale, bias = film.unsqueeze(-1).chunk(2, dim=1)
-        h = self.conv1(x)
-        h = scale * h + bias
+        h = torch.addcmul(bias, scale, self.conv1(x))
         h = self.conv2(h)
         return h + self.skip(x)
 
@@ -161,8 +163,14 @@ class ConditionalUnet1D(nn.Module):
             yield level[1]
 
     def prepare_cond(self, cond: torch.Tensor | None) -> list[torch.Tensor | None]:
-        """Per-block FiLM contribution of the global conditioning (constant over denoising)."""
+        """Per-block FiLM contribution (B, 2C) of the global conditioning (constant over denoising)."""
         return [b.cond_part(cond) for b in self._blocks()]
+
+    def step_films(self, timesteps: torch.Tensor, dtype: torch.dtype | None = None) -> list[torch.Tensor]:
+        """Per-block FiLM contribution (T, 2C) of each diffusion timestep in ``timesteps`` (T,)."""
+        dtype = dtype or self.step_encoder[1].weight.dtype
+        emb = self.step_encoder[1:](self.step_encoder[0](timesteps.reshape(-1)).to(dtype))
+        return [b.step_part(emb) for b in self._blocks()]
 
     def forward(
         self,
@@ -170,32 +178,38 @@ class ConditionalUnet1D(nn.Module):
         timestep: torch.Tensor | int,
         cond: torch.Tensor | None = None,
         cond_film: list[torch.Tensor | None] | None = None,
+        film: list[torch.Tensor] | None = None,
     ) -> torch.Tensor:
-        """Predict the noise in ``sample``; pass ``cond`` or a cached ``prepare_cond(cond)``."""
+        """Predict the noise in ``sample`` (B, H, A) at ``timestep`` (B,) or scalar.
+
+        Conditioning: ``cond`` (B, C), or its cached ``prepare_cond(cond)``, or the complete per-block
+        FiLM vectors ``film`` (step + conditioning parts; ``timestep`` is then ignored).
+        """
         B, H, _ = sample.shape
         if H % (2 ** (self.n_levels - 1)):
             raise ValueError(f"horizon {H} must be divisible by {2 ** (self.n_levels - 1)} for {self.n_levels} U-Net levels")
-        if not torch.is_tensor(timestep):
-            timestep = torch.tensor([timestep], device=sample.device)
-        timestep = timestep.reshape(-1).to(sample.device).expand(B)
-        if cond_film is None:
-            cond_film = self.prepare_cond(cond)
-        films = iter(cond_film)
-        step_emb = self.step_encoder[1:](self.step_encoder[0](timestep).to(sample.dtype))
+        if film is None:
+            if not torch.is_tensor(timestep):
+                timestep = torch.tensor([timestep], device=sample.device)
+            timestep = timestep.reshape(-1).to(sample.device).expand(B)
+            if cond_film is None:
+                cond_film = self.prepare_cond(cond)
+            film = [s if c is None else s + c for s, c in zip(self.step_films(timestep, sample.dtype), cond_film)]
+        films = iter(film)
 
         x = sample.transpose(1, 2)
         skips = []
         for res1, res2, downsample in self.down:
-            x = res1(x, step_emb, next(films))
-            x = res2(x, step_emb, next(films))
+            x = res1(x, next(films))
+            x = res2(x, next(films))
             skips.append(x)
             x = downsample(x)
         for res in self.mid:
-            x = res(x, step_emb, next(films))
+            x = res(x, next(films))
         for res1, res2, upsample in self.up:
             x = torch.cat([x, skips.pop()], dim=1)
-            x = res1(x, step_emb, next(films))
-            x = res2(x, step_emb, next(films))
+            x = res1(x, next(films))
+            x = res2(x, next(films))
             x = upsample(x)
         x = self.final(x)
         return x.transpose(1, 2)

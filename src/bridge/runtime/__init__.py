@@ -18,6 +18,7 @@ _EXPORTS = {
     "RobotState": "bridge.runtime.backends",
     "SimBackend": "bridge.runtime.backends",
     "KinematicBackend": "bridge.runtime.backends",
+    "RealtimeKinematicBackend": "bridge.runtime.backends",
     "FrankyBackend": "bridge.runtime.backends",
     "PolicyServer": "bridge.runtime.server",
     "ServerConfig": "bridge.runtime.server",

@@ -7,7 +7,8 @@ evaluation code talk only to this interface, so the path to a Franka is the path
 
 - :class:`SimBackend` wraps a `bridge.sim` environment (its 1 kHz impedance controller).
 - :class:`KinematicBackend` is a dependency-free ideal arm (first-order tracking, virtual spring
-  force), for dry runs and for exercising the loop where MuJoCo is not wanted.
+  force), for dry runs and for exercising the loop where MuJoCo is not wanted;
+  :class:`RealtimeKinematicBackend` is the same arm on the wall clock.
 - :class:`FrankyBackend` drives a Franka through `franky` (import-guarded; not run in CI).
 """
 
@@ -228,6 +229,29 @@ class KinematicBackend:
         pass
 
 
+class RealtimeKinematicBackend(KinematicBackend):
+    """:class:`KinematicBackend` on the wall clock, like a real arm: time passes while the loop
+    thinks.  ``advance()`` sleeps to the next frame boundary; a late loop finds the arm having
+    moved on (frames are simulated up to now, the last target held).  For checking real-time
+    behaviour (async inference, latency) without hardware."""
+
+    def reset(self, seed: int | None = None, options: dict | None = None) -> RobotState:
+        self._t0 = time.monotonic()
+        return super().reset(seed, options)
+
+    def now(self) -> float:
+        return time.monotonic() - self._t0
+
+    def advance(self) -> RobotState:
+        state = super().advance()
+        delay = self.t - self.now()
+        if delay > 0:
+            time.sleep(delay)
+        while self.now() - self.t >= self.frame_dt:  # the loop was late: the arm did not wait
+            state = super().advance()
+        return state
+
+
 def _import_franky():
     try:
         import franky
@@ -282,9 +306,9 @@ class FrankyBackend:  # pragma: no cover - needs a Franka (or franky-sim); docum
 
     def get_state(self) -> RobotState:
         ee = self.robot.current_cartesian_state.pose.end_effector_pose
-        pos = np.asarray(ee.translation, dtype=np.float64).reshape(3)
-        rot = Rotation.from_quat(np.asarray(ee.quaternion, dtype=np.float64).reshape(4))  # x, y, z, w
-        f_base = np.asarray(self.robot.state.O_F_ext_hat_K, dtype=np.float64).reshape(6)[:3]
+        pos = np.array(ee.translation, dtype=np.float64).reshape(3)
+        rot = Rotation.from_quat(np.array(ee.quaternion, dtype=np.float64).reshape(4))  # x, y, z, w
+        f_base = np.array(self.robot.state.O_F_ext_hat_K, dtype=np.float64).reshape(6)[:3].copy()
         width = float(self.gripper.width) if self.gripper is not None else 0.0
         return RobotState(self.now(), np.concatenate([pos, rot.as_rotvec()]), width, rot.inv().apply(f_base))
 

@@ -136,7 +136,12 @@ class ObsHistory:
         t = self._frames[-1][0] if t is None else float(t)
         st = t - np.arange(c.state_horizon - 1, -1, -1) * (c.state_step / c.fps)
         frames = self._pick(st)
-        out = {k: np.stack([f[k] for f in frames]).astype(np.float32) for k in frames[-1] if k != RGB}
+        keys = [k for k in frames[-1] if k != RGB]
+        for k in keys:
+            if any(k not in f for f in frames):
+                raise DataError(f"observation history: key {k!r} is in the latest frame but missing from an earlier one "
+                                "(send the same keys in every frame, or reset)")
+        out = {k: np.stack([f[k] for f in frames]).astype(np.float32) for k in keys}
         out["start_pose"] = self._start_pose.copy()
         if c.use_images and RGB in self._frames[-1][1]:
             it = t - np.arange(c.image_horizon - 1, -1, -1) * (c.image_step / c.fps)

@@ -18,6 +18,7 @@ import json
 import os
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -36,6 +37,7 @@ LOG_VERSION = 1
 class LoopConfig:
     max_duration_s: float = 30.0
     replan_period_s: float = 0.2  # how often the policy is asked for a new chunk
+    async_inference: bool = False  # real-time back-ends: step the policy in a thread, keep streaming
     stop_when_done: bool = True  # stop when the back-end says the episode ended
     timing: TimingConfig = field(default_factory=TimingConfig)
     interpolator: InterpolatorConfig = field(default_factory=InterpolatorConfig)
@@ -137,61 +139,90 @@ def run_episode(policy, backend, config: LoopConfig | None = None, log_path: str
     step_ms: list[float] = []
     backend_events: list[dict] = []  # the back-end's own interventions (the sim's clamps, rejections)
     log = _Log()
+    # a real-time back-end can keep streaming while the policy thinks; the sim's clock stops anyway
+    executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="bridge-step") \
+        if cfg.async_inference and clock is not None else None
+    pending = None  # (future, t_obs, perf_counter at launch)
 
-    while state.t - t_start < cfg.max_duration_s - 1e-9:
-        t_obs = capture_time(state.t, cfg.timing)
-        history.push(state.frame(), t=t_obs)
-        replanned = False
-        if state.t >= next_replan - 1e-9:
-            replanned = True
-            next_replan += cfg.replan_period_s
-            w0 = time.perf_counter()
-            try:
-                out = policy.step(history.window(), t_obs)
-            except BridgeError as e:  # e.g. the server answered with an error: keep the arm safe, go on
-                out = None
-                safety.record(state.t, "policy_error", str(e))
-            step_ms.append((time.perf_counter() - w0) * 1000.0)
-            calls += 1
-            now = clock() if clock is not None else state.t
-            safe = None if out is None else safety.filter_chunk(out.actions, now, interp.pose)
-            if safe is None:
-                rejected += 1
-            else:
-                ts = getattr(out, "timestamps", None)
-                ts = np.asarray(ts, dtype=np.float64) if ts is not None and len(ts) == len(safe) else \
-                    action_timestamps(t_obs, len(safe), cfg.timing.action_dt)
-                sched = schedule(safe, ts, now, cfg.timing)
-                dropped += sched.n_dropped
-                if not sched.empty and interp.set_chunk(sched.send_times, sched.actions[:, :6], sched.actions[:, 6], now) > 0:
-                    safety.feed(now)
-                if out.expert != expert:
-                    switches += 1 if calls > 1 else 0
-                expert = str(out.expert)
-                g = np.asarray(getattr(out, "gate", []), dtype=np.float64).reshape(-1)
-                gate_now = float(g[0]) if len(g) else float("nan")
-                new_gains = getattr(out, "gains", None)
-                if new_gains is not None and (gains is None or new_gains.stiffness != gains.stiffness or new_gains.damping != gains.damping):
-                    backend.set_impedance(new_gains.K, new_gains.D)
-                    gains = new_gains
-        if safety.watchdog_expired(clock() if clock is not None else state.t):
-            interp.hold(state.t)
+    def run_step(window, t_obs):
+        try:
+            return policy.step(window, t_obs), None
+        except BridgeError as e:  # e.g. the server answered with an error: keep the arm safe, go on
+            return None, e
 
-        log.add(t=state.t, expert=1 if expert == "support" else 0, gate=gate_now,
-                stiffness=gains.stiffness if gains is not None else [np.nan] * 6,
-                damping=gains.damping if gains is not None else [np.nan] * 6,
-                desired_pose=last_cmd[0], desired_gripper=last_cmd[1], observed_pose=state.pose,
-                observed_gripper=state.gripper, force=state.force, replanned=replanned)
-        frames += 1
+    def apply(out, err, t_obs: float, t_event: float) -> None:
+        nonlocal rejected, dropped, switches, expert, gate_now, gains
+        now = clock() if clock is not None else t_event
+        if err is not None:
+            safety.record(t_event, "policy_error", str(err))
+            rejected += 1
+            return
+        safe = safety.filter_chunk(out.actions, now, interp.pose)
+        if safe is None:
+            rejected += 1
+            return
+        ts = getattr(out, "timestamps", None)
+        ts = np.asarray(ts, dtype=np.float64) if ts is not None and len(ts) == len(safe) else \
+            action_timestamps(t_obs, len(safe), cfg.timing.action_dt)
+        sched = schedule(safe, ts, now, cfg.timing)
+        dropped += sched.n_dropped
+        if not sched.empty and interp.set_chunk(sched.send_times, sched.actions[:, :6], sched.actions[:, 6], now) > 0:
+            safety.feed(now)
+        if out.expert != expert:
+            switches += 1 if calls > 1 else 0
+        expert = str(out.expert)
+        g = np.asarray(getattr(out, "gate", []), dtype=np.float64).reshape(-1)
+        gate_now = float(g[0]) if len(g) else float("nan")
+        new_gains = getattr(out, "gains", None)
+        if new_gains is not None and (gains is None or new_gains.stiffness != gains.stiffness or new_gains.damping != gains.damping):
+            backend.set_impedance(new_gains.K, new_gains.D)
+            gains = new_gains
 
-        for tk in interp.ticks(state.t, state.t + backend.frame_dt):
-            pose, grip = interp.step(tk)
-            backend.set_target(pose, grip, tk)
-            last_cmd = (pose, grip)
-        state = backend.advance()
-        backend_events.extend(dict(e) for e in (getattr(backend, "info", None) or {}).get("safety_events", []) or [])
-        if cfg.stop_when_done and getattr(backend, "done", False):
-            break
+    try:
+        while state.t - t_start < cfg.max_duration_s - 1e-9:
+            t_obs = capture_time(state.t, cfg.timing)
+            history.push(state.frame(), t=t_obs)
+            replanned = False
+            if state.t >= next_replan - 1e-9 and pending is None:
+                replanned = True
+                while next_replan <= state.t + 1e-9:
+                    next_replan += cfg.replan_period_s
+                calls += 1
+                if executor is None:
+                    w0 = time.perf_counter()
+                    out, err = run_step(history.window(), t_obs)
+                    step_ms.append((time.perf_counter() - w0) * 1000.0)
+                    apply(out, err, t_obs, state.t)
+                else:
+                    pending = (executor.submit(run_step, history.window(), t_obs), t_obs, time.perf_counter())
+            if pending is not None and pending[0].done():
+                out, err = pending[0].result()
+                step_ms.append((time.perf_counter() - pending[2]) * 1000.0)
+                apply(out, err, pending[1], state.t)
+                pending = None
+            if safety.watchdog_expired(clock() if clock is not None else state.t):
+                interp.hold(state.t)
+
+            log.add(t=state.t, expert=1 if expert == "support" else 0, gate=gate_now,
+                    stiffness=gains.stiffness if gains is not None else [np.nan] * 6,
+                    damping=gains.damping if gains is not None else [np.nan] * 6,
+                    desired_pose=last_cmd[0], desired_gripper=last_cmd[1], observed_pose=state.pose,
+                    observed_gripper=state.gripper, force=state.force, replanned=replanned)
+            frames += 1
+
+            for tk in interp.ticks(state.t, state.t + backend.frame_dt):
+                pose, grip = interp.step(tk)
+                backend.set_target(pose, grip, tk)
+                last_cmd = (pose, grip)
+            state = backend.advance()
+            backend_events.extend(dict(e) for e in (getattr(backend, "info", None) or {}).get("safety_events", []) or [])
+            if cfg.stop_when_done and getattr(backend, "done", False):
+                break
+    finally:
+        if executor is not None:
+            if pending is not None:
+                pending[0].result()  # let the step in flight finish before the episode ends
+            executor.shutdown(wait=True)
 
     outcome = backend.outcome() if hasattr(backend, "outcome") else {}
     arr = log.arrays()

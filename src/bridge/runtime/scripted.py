@@ -19,15 +19,17 @@ from bridge.runtime.protocol import StepOutput
 class ScriptedPolicy:
     """Straight-line motion to ``goal`` (pos3 + rotvec3) at ``speed`` m/s; support near the goal.
 
+    ``goal=None``: 3 cm below the window's start pose (a harmless move wherever the arm starts).
+
     ``gate`` per action = 1 when that action's position is within ``support_radius`` of the goal
     (smoothly, via a logistic of width 5 mm); the active expert is "support" when the first gate
     value exceeds ``eta``.  ``calls`` counts steps; ``last_window`` keeps the last input.
     """
 
-    def __init__(self, goal=(0.45, 0.05, 0.2, np.pi, 0.0, 0.0), speed: float = 0.05, horizon: int = 24,
+    def __init__(self, goal=None, speed: float = 0.05, horizon: int = 24,
                  action_dt: float = 0.1, support_radius: float = 0.03, eta: float = 0.5, gripper: float = 0.08,
                  gains: dict[str, Gains] | None = None):
-        self.goal = np.asarray(goal, dtype=np.float64).reshape(6)
+        self.goal = None if goal is None else np.asarray(goal, dtype=np.float64).reshape(6)
         self.speed, self.horizon, self.action_dt = float(speed), int(horizon), float(action_dt)
         self.support_radius, self.eta, self.gripper = float(support_radius), float(eta), float(gripper)
         self.gains = gains or {"base": profile("high"), "support": profile("low")}
@@ -47,18 +49,21 @@ class ScriptedPolicy:
     def step(self, window: dict, t: float) -> StepOutput:
         self.calls += 1
         self.last_window = window
+        goal = self.goal
+        if goal is None:
+            goal = np.asarray(window["start_pose"], dtype=np.float64).reshape(6) + [0.0, 0.0, -0.03, 0.0, 0.0, 0.0]
         p0 = np.asarray(window["robot0_eef_pos"], dtype=np.float64)[-1]
         r0 = np.asarray(window["robot0_eef_rot_axis_angle"], dtype=np.float64)[-1]
-        d = self.goal[:3] - p0
+        d = goal[:3] - p0
         dist = float(np.linalg.norm(d))
         k = np.arange(self.horizon, dtype=np.float64)
         travel = np.minimum(k * self.action_dt * self.speed, dist)
         u = d / dist if dist > 1e-9 else np.zeros(3)
         pos = p0 + travel[:, None] * u
         frac = travel / dist if dist > 1e-9 else np.ones_like(travel)
-        rots = Slerp([0.0, 1.0], Rotation.from_rotvec(np.stack([r0, self.goal[3:]])))(frac).as_rotvec()
+        rots = Slerp([0.0, 1.0], Rotation.from_rotvec(np.stack([r0, goal[3:]])))(frac).as_rotvec()
         actions = np.concatenate([pos, rots, np.full((self.horizon, 1), self.gripper)], axis=1)
-        remaining = np.linalg.norm(self.goal[:3] - pos, axis=1)
+        remaining = np.linalg.norm(goal[:3] - pos, axis=1)
         gate = expit((self.support_radius - remaining) / 0.005)
         mask = gate > self.eta
         expert = "support" if mask[0] else "base"

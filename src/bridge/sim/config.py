@@ -30,4 +30,5 @@ class SimConfig:
     # robot gripper: finger servo stiffness (N/m) and force limit (N) per finger
     finger_kp: float = 15000.0
     finger_force_limit: float = 20.0
+    finger_speed: float = 0.1  # m/s per finger (a real jaw closes at ~0.1 m/s)
     extra: dict = field(default_factory=dict)

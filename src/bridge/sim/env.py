@@ -354,7 +354,10 @@ class BridgeSimEnv(gym.Env):
             d.ctrl[self.imp_act] = v * self._ff_gain
         else:
             d.ctrl[self.imp_act] = 0.0
-        d.ctrl[self.finger_act] = self._ref_grip[i] / 2
+        # finger targets move at <= finger_speed: a fast-closing jaw tunnels through thin parts
+        step = self.cfg.finger_speed / self.cfg.control_hz
+        cur = d.ctrl[self.finger_act]
+        d.ctrl[self.finger_act] = cur + np.clip(self._ref_grip[i] / 2 - cur, -step, step)
 
     def step_frame(self):
         """Advance one frame (1/fps) with the current reference stream."""

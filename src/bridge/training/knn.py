@@ -43,6 +43,17 @@ _U_BF16 = 2.0**-9  # unit round-off of bfloat16 (round to nearest)
 BF16_ERROR_BOUND = 3.0 * _U_BF16 + _U_BF16**2 + 4096 * 2.0**-24
 
 
+AUTO_BF16_MIN_BANK = 16384
+
+
+def _fast_bf16() -> bool:
+    """bf16 matmuls are fast here: AMX / AVX512-BF16 CPUs (oneDNN) or a CUDA device."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
 @dataclass
 class TopK:
     """Per query: mean and max cosine over its k nearest neighbours in one bank, with bounds.
@@ -212,7 +223,7 @@ def _summarise(vals: torch.Tensor, k: int, upper: torch.Tensor | None = None) ->
 
 def knn_topk(
     queries: np.ndarray | torch.Tensor, bank: np.ndarray | torch.Tensor, k: int = 16, *,
-    self_index: np.ndarray | None = None, precision: str = "bf16", margin: int = 8,
+    self_index: np.ndarray | None = None, precision: str = "auto", margin: int = 8,
     chunk_bytes: int = 256 << 20, normalized: bool = False,
 ) -> TopK:
     """Mean and max cosine of each query to its ``k`` nearest rows of ``bank``, chunked.
@@ -221,8 +232,8 @@ def knn_topk(
     ``"fp32"`` (exact) or ``"bf16"`` (matmul in bf16; the best k + margin candidates re-scored
     in fp32; certified bounds for what the left-out candidates could add, see ``TopK``).
     """
-    if precision not in ("bf16", "fp32"):
-        raise ConfigError(f"knn precision must be 'bf16' or 'fp32', got {precision!r}")
+    if precision not in ("auto", "bf16", "fp32"):
+        raise ConfigError(f"knn precision must be 'auto', 'bf16' or 'fp32', got {precision!r}")
     q = queries if normalized else normalize_rows(queries)
     b = bank if normalized else normalize_rows(bank)
     q, b = torch.as_tensor(q).float(), torch.as_tensor(b).float()
@@ -231,6 +242,8 @@ def knn_topk(
     si = None if self_index is None else torch.as_tensor(np.asarray(self_index), dtype=torch.long)
     if b.shape[0] == 0 or q.shape[0] == 0:
         return _summarise(torch.full((q.shape[0], 1), -math.inf), 1)
+    if precision == "auto":  # bf16 pays off once the matmul outweighs the fp32 re-scoring gather
+        precision = "bf16" if b.shape[0] >= AUTO_BF16_MIN_BANK and _fast_bf16() else "fp32"
     if precision == "fp32":
         v, _ = _scan(q, b, k, si, torch.float32, chunk_bytes)
         return _summarise(v, k)
@@ -270,7 +283,7 @@ def _settle(low: np.ndarray, high: np.ndarray, threshold: float) -> np.ndarray:
 
 def pseudo_label(
     base: np.ndarray, support: np.ndarray, *, k: int = 16, epsilon: float = 0.75,
-    eta_rho: float = 0.0, precision: str = "bf16", chunk_bytes: int = 256 << 20,
+    eta_rho: float = 0.0, precision: str = "auto", chunk_bytes: int = 256 << 20,
 ) -> PseudoLabels:
     """The paper's kNN pseudo-labels for base and support features (rows = samples)."""
     if k < 1:

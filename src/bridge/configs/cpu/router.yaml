@@ -22,7 +22,7 @@ train:
   optim: {warmup_steps: 100}
   logging: {every_steps: 25}
 router:
-  knn: {k: 16, epsilon: 0.75, eta_rho: 0.0, use_privileged: true, precision: bf16}
+  knn: {k: 16, epsilon: 0.75, eta_rho: 0.0, use_privileged: true, precision: auto}
   steps: 1000
   batch_size: 256
   lr: 1.0e-3

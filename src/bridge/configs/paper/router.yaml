@@ -5,7 +5,7 @@ policy:
   mode: rgb
   encoder: {weights: facebook/dinov2-small, image_size: 518}
 router:
-  knn: {k: 16, epsilon: 0.75, eta_rho: 0.0, use_privileged: true, precision: bf16}
+  knn: {k: 16, epsilon: 0.75, eta_rho: 0.0, use_privileged: true, precision: auto}
   steps: 5000
   batch_size: 256
   lr: 1.0e-3

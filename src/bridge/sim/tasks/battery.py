@@ -67,6 +67,7 @@ class BatteryTask(Task):
     WALL_RGBA = "0.20 0.22 0.25 1"
     OBJECT_RGBA = "0.15 0.55 0.20 1"
     CHAMFER = 0.003
+    FOOT = 0.0045  # flat foot (half side): a capsule alone balances on a point
     WALL = 0.012
 
     def scene_xml(self) -> str:
@@ -90,6 +91,8 @@ class BatteryTask(Task):
       <freejoint name="{self.object_body}"/>
       <geom name="{self.object_body}" type="capsule" size="{self.RADIUS} {self.LENGTH / 2 - self.RADIUS}" mass="{self.MASS}" rgba="{self.OBJECT_RGBA}"
             friction="0.6 0.005 0.0001"/>
+      <geom name="{self.object_body}_foot" type="box" size="{self.FOOT} {self.FOOT} 0.0008"
+            pos="0 0 {-self.LENGTH / 2 + 0.0007}" mass="0.001" rgba="{self.OBJECT_RGBA}"/>
       <geom name="{self.object_body}_cap" class="visual" type="cylinder" size="0.0035 0.0012" pos="0 0 {self.LENGTH / 2}"
             rgba="0.85 0.85 0.85 1"/>
     </body>
@@ -243,11 +246,17 @@ class BatteryTask(Task):
         bottom = np.array([hole[0] + lat[0], hole[1] + lat[1], hole[2] + height])
         tcp = bottom + np.array([0, 0, self.LENGTH - g])
         yaw = rng.uniform(-0.15, 0.15)
-        env._place_gripper(np.r_[tcp, down_rotvec(yaw)], 2 * self.RADIUS + 0.01)
-        self.place_object(bottom + np.array([0, 0, self.LENGTH / 2]))
-        d.ctrl[env.finger_act] = options.get("grip_width", 0.0) / 2
+        env._place_gripper(np.r_[tcp, down_rotvec(yaw)], 2 * self.RADIUS + 0.004)
+        pose = bottom + np.array([0, 0, self.LENGTH / 2])
+        self.place_object(pose)
         mujoco.mj_forward(m, d)
-        mujoco.mj_step(m, d, nstep=300)
+        target = options.get("grip_width", 0.0) / 2
+        for i in range(40):  # close at the jaw's speed (object held in place until gripped), then settle
+            cur = d.ctrl[env.finger_act]
+            d.ctrl[env.finger_act] = cur + np.clip(target - cur, -0.001, 0.001)
+            if i < 8:
+                self.place_object(pose)
+            mujoco.mj_step(m, d, nstep=10)
         self.lifted = True
 
 

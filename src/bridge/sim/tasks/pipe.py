@@ -55,6 +55,7 @@ class PipeTask(BatteryTask):
     SEAT_TOL = 0.001
     N_SIDES = 24
     CHAMFER = 0.002
+    FOOT = 0.0065
     WALL = 0.006
     WALL_RGBA = "0.70 0.72 0.75 1"
     OBJECT_RGBA = "0.85 0.85 0.80 1"

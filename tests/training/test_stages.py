@@ -1,0 +1,148 @@
+"""The training stages on small synthetic replay buffers: base -> support -> router, baselines, errors."""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from bridge.data.synthetic import make_buffer
+from bridge.errors import DataError
+from bridge.training import stages
+from bridge.training.config import LoggingConfig, OptimConfig, TrainConfig, load_config
+from bridge.training.trainer import Trainer
+
+sys.path.insert(0, str(Path(__file__).parent))
+from toy import write_support_segments  # noqa: E402
+
+TINY = {
+    "policy": {"encoder": {"dim": 32, "n_heads": 2},
+               "base": {"adapter": {"n_heads": 2}, "head": {"down_dims": [16, 32]}},
+               "support": {"adapter": {"n_heads": 2}, "head": {"down_dims": [16, 32]}},
+               "router": {"dim": 32, "hidden": 32}},
+    "train": {"batch_size": 32, "logging": {"progress_bar": False}},
+}
+TINY_SINGLE = {**TINY, "policy": {k: v for k, v in TINY["policy"].items() if k in ("encoder", "base")}}
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("data")
+    base = make_buffer(d / "base.zarr", 6, [80] * 6, source="handheld", role="base", scene_dim=4, seed=0)
+    support = write_support_segments(d / "support.zarr", 6)
+    teleop = make_buffer(d / "teleop.zarr", 4, [80] * 4, source="teleop", role="full_teleop", scene_dim=4, seed=50,
+                         stiffness=[800.0] * 3 + [25.0] * 3)
+    return {"base": base, "support": support, "teleop": teleop}
+
+
+@pytest.fixture(scope="module")
+def pipeline(data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs")
+    b = stages.train_base(load_config("cpu/base", TINY), [data["base"]], out / "base", steps=30)
+    s = stages.train_support(load_config("cpu/support", TINY), out / "base", [data["support"]], out / "support", steps=30)
+    r = stages.train_router(load_config("cpu/router", TINY), b, s, [data["base"]], [data["support"]], out / "router", steps=150)
+    return {"out": out, "base": b, "support": s, "router": r}
+
+
+def test_stage2_leaves_base_and_encoder_bit_identical(pipeline):
+    for f in ("encoder.safetensors", "expert_base.safetensors"):
+        before = load_file(str(pipeline["base"] / f))
+        for stage in ("support", "router"):
+            after = load_file(str(pipeline[stage] / f))
+            assert before.keys() == after.keys()
+            for k in before:
+                assert torch.equal(before[k], after[k]), (stage, f, k)
+    # and the support expert did train (it is not its initialisation)
+    log = (pipeline["out"] / "support" / "train" / "log.csv").read_text().strip().splitlines()
+    assert len(log) > 2
+
+
+def test_pipeline_yields_a_loadable_bridge_checkpoint(pipeline, data):
+    from bridge.data.replay_buffer import ReplayBuffer
+    from bridge.policy import BridgePolicy
+
+    policy = BridgePolicy.from_pretrained(pipeline["router"])
+    assert set(policy.experts) == {"base", "support"} and policy.router is not None
+    assert policy.experts["support"].gains.stiffness == [500.0] * 3 + [20.0] * 3  # from the support metadata
+    assert policy.experts["base"].gains.stiffness[0] == 1000.0  # teleop profile
+    stats = json.loads((pipeline["out"] / "router" / "label_stats.json").read_text())
+    k = stats["knn"]
+    assert k["base_bank_before_filter"] == 480 and k["support_bank"] == 240
+    assert k["base_bank_after_filter"] + k["base_removed_by_filter"] == 480
+    assert 0 < k["labels_support"] < k["labels_total"]
+    # one control step on a real window
+    ep = ReplayBuffer.open(data["base"]).get_episode(0)
+    idx = [40, 43, 46]
+    window = {key: ep[key][idx] for key in ("robot0_eef_pos", "robot0_eef_rot_axis_angle", "robot0_gripper_width", "scene_state")}
+    window["start_pose"] = np.concatenate([ep["robot0_eef_pos"][0], ep["robot0_eef_rot_axis_angle"][0]])
+    out = policy.step(window, 46 / 30)
+    assert out.actions.shape == (24, 7) and np.isfinite(out.actions).all()
+    assert out.gate.shape == (24,) and out.expert in ("base", "support")
+
+
+def test_router_learns_its_pseudo_labels(pipeline):
+    stats = json.loads((pipeline["out"] / "router" / "label_stats.json").read_text())
+    assert stats["router"]["train_vs_knn"]["accuracy"] > 0.8
+
+
+def test_router_separates_a_toy_problem(tmp_path):
+    from bridge.models import Router
+
+    torch.manual_seed(0)
+    n, d, H = 1200, 32, 24
+    z = torch.randn(n, d)
+    w = torch.randn(d)
+    label = (z @ w > 0).float()
+    targets = label[:, None].expand(n, H).contiguous()
+    split = 1000
+    train = stages._TensorSet(z=z[:split], target=targets[:split], known=torch.ones(split, H, dtype=torch.bool))
+    router = Router(d, H, 32, 32)
+    cfg = TrainConfig(batch_size=128, max_steps=300, precision="fp32", checkpoint_every_steps=300,
+                      optim=OptimConfig(lr=3e-3, warmup_steps=20), logging=LoggingConfig(progress_bar=False))
+    cfg.ema.enabled = False
+    Trainer(stages.RouterObjective(router), train, cfg, tmp_path / "r").fit()
+    with torch.no_grad():
+        pred = router.probs(z[split:])[:, 0] > 0.5
+    assert (pred == label[split:].bool()).float().mean() > 0.95
+
+
+def test_future_router_targets():
+    labels = np.array([0, 0, 1, 1, np.nan, 1], np.float32)
+    episode = np.array([0, 0, 0, 0, 0, 1])
+    frame = np.array([0, 1, 2, 3, 4, 0])
+    t, known = stages.router_targets(labels, episode, frame, horizon=3, step=1)
+    assert t[0].tolist() == [0, 0, 1] and known[0].all()
+    assert t[2].tolist()[:2] == [1, 1] and known[2].tolist() == [True, True, False]  # frame 4 was filtered
+    assert t[5].tolist() == [1, 1, 1]  # past the episode end: its last frame
+    b, kb = stages.router_targets(labels, episode, frame, horizon=3, step=1, mode="broadcast")
+    assert b[2].tolist() == [1, 1, 1]
+
+
+def test_baselines_load_as_single_expert_policies(data, tmp_path):
+    from bridge.policy import BridgePolicy
+
+    t = stages.train_teleop(load_config("cpu/teleop", TINY_SINGLE), [data["teleop"]], tmp_path / "teleop", steps=5)
+    m = stages.train_mix(load_config("cpu/mix", TINY_SINGLE), [data["base"]], [data["support"]], tmp_path / "mix", steps=5)
+    pt, pm = BridgePolicy.from_pretrained(t), BridgePolicy.from_pretrained(m)
+    assert set(pt.experts) == {"base"} and pt.router is None and pt.cfg.name == "teleop"
+    assert pt.experts["base"].gains.stiffness[0] == 800.0  # recorded with the teleop episodes
+    assert set(pm.experts) == {"base"} and pm.experts["base"].gains.stiffness[0] == 4000.0  # the 'high' profile
+
+
+def test_bad_data_fails_before_training(data, tmp_path):
+    cfg = load_config("cpu/base", TINY)
+    with pytest.raises(DataError, match="does not exist"):
+        stages.train_base(cfg, [tmp_path / "missing.zarr"], tmp_path / "a", steps=2)
+    with pytest.raises(DataError, match="key=action"):
+        stages.train_support(load_config("cpu/support", TINY), tmp_path / "nothing", [data["base"]], tmp_path / "b", steps=2)
+    # a corrupted buffer: episode_ends past the data
+    import zarr
+
+    bad = make_buffer(tmp_path / "bad.zarr", 2, [30, 30], source="handheld", role="base", scene_dim=4)
+    zarr.open(str(bad), "r+")["meta/episode_ends"][-1] = 999
+    with pytest.raises(DataError):
+        stages.train_base(cfg, [bad], tmp_path / "c", steps=2)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists() and not (tmp_path / "c" / "train").exists()

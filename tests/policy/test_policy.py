@@ -9,7 +9,7 @@ import torch
 from bridge.errors import BridgeError, ConfigError, DataError
 from bridge.policy import AdapterConfig, BridgePolicy, ExpertConfig, HeadConfig, PolicyConfig, RouterConfig
 from bridge.policy import processing
-from policy_testkit import make_window, tiny_cfg
+from policy_testkit import SCENE_DIM, make_window, tiny_cfg
 
 torch.set_num_threads(1)
 

@@ -38,7 +38,8 @@ def test_camera_recording_and_device_look(tmp_path):
         imgs[dev] = obs["camera0_rgb"].astype(float)
     env.close()
     # the fingers are in view and coloured differently on the two devices
-    assert np.abs(imgs["robot"] - imgs["handheld"]).mean() > 2.0
+    changed = (np.abs(imgs["robot"] - imgs["handheld"]).max(axis=-1) > 30).mean()
+    assert changed > 0.01
 
 
 def test_make_env_rejects_unknown_task():

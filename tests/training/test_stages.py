@@ -146,3 +146,19 @@ def test_bad_data_fails_before_training(data, tmp_path):
     with pytest.raises(DataError):
         stages.train_base(cfg, [bad], tmp_path / "c", steps=2)
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists() and not (tmp_path / "c" / "train").exists()
+
+
+def test_cli_train_base_and_errors(data, tmp_path, capsys):
+    from bridge.cli import main
+    from bridge.training.config import save_config
+
+    cfg_file = save_config(load_config("cpu/base", TINY), tmp_path / "tiny.yaml")
+    args = ["train", "base", "--config", str(cfg_file), "--data", str(data["base"]), "--out", str(tmp_path / "o"),
+            "--steps", "3", "--device", "cpu"]
+    assert main(args) == 0
+    assert (tmp_path / "o" / "policy" / "config.json").is_file() and (tmp_path / "o" / "config.yaml").is_file()
+    assert main(args) == 2 and "--resume" in capsys.readouterr().err  # refuses to overwrite
+    assert main(args + ["--resume"]) == 0  # already at step 3: just re-exports
+    assert main(["train", "support", "--config", str(cfg_file), "--data", str(data["support"]), "--out", str(tmp_path / "s"),
+                 "--base", str(tmp_path / "o")]) == 2
+    assert "stage is 'base'" in capsys.readouterr().err

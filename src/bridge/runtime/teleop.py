@@ -97,7 +97,11 @@ class SimOperator:
         from bridge.sim.scripted import make_script
 
         self.env = env
-        self.script = make_script(env, np.random.default_rng(seed), kind)
+        try:
+            self.script = make_script(env, np.random.default_rng(seed), kind)
+        except KeyError:
+            raise BridgeError(f"the sim has no scripted operator for task {getattr(env, 'task_name', '?')!r}; "
+                              "use a real device (bridge.runtime.teleop.PoseDevice)") from None
         self.done = False
         self._last = (np.asarray(env.desired_pose(), dtype=np.float64).copy(), float(env.gripper_width()))
 

@@ -245,4 +245,8 @@ SCRIPTS = {"battery": BatteryScript, "pipe": BatteryScript}  # pick, carry, push
 
 
 def make_script(env, rng: np.random.Generator, kind: str) -> Script:
+    if env.task_name == "pulley":
+        from bridge.sim.pulley_script import PulleyScript
+
+        return PulleyScript(env, rng, kind)
     return SCRIPTS[env.task_name](env, rng, kind)

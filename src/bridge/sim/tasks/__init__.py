@@ -2,5 +2,6 @@
 
 from bridge.sim.tasks.battery import BatteryTask
 from bridge.sim.tasks.pipe import PipeTask
+from bridge.sim.tasks.pulley import PulleyTask
 
-TASKS = {"battery": BatteryTask, "pipe": PipeTask}
+TASKS = {"battery": BatteryTask, "pipe": PipeTask, "pulley": PulleyTask}

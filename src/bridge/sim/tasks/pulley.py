@@ -46,7 +46,9 @@ RING_MASS = 0.36  # kg: heavy for a stable explicit spring at dt = 1 ms; its wei
 RING_REST = 0.235  # m, unstretched circumference
 EDGE_STIFFNESS = 2500.0  # per edge (N/m); ring stiffness ~ EDGE_STIFFNESS / RING_VERTS
 EDGE_DAMPING = 2.0
+RING_FRICTION = 0.4  # rubber on polished pulleys and on the gripper pads (the ring has contact priority)
 RIG_NOMINAL = np.array([0.06, 0.0, 0.0])
+ROBOT_GRIP_FORCE = 40.0  # N per finger (a Franka hand holds 70 N): the hooked ring pulls the fingers apart
 
 SPEC = TaskSpec(
     name="pulley",
@@ -108,6 +110,8 @@ class PulleyTask(Task):
     WRAP_B_DEG = 150.0
     WRAP_A_DEG = 150.0
     SEAT_TOL = 0.0025  # radial slack of a seated vertex beyond groove + ring radius
+    PHASE_RADIUS = 0.05  # m: ring end this close to B's axis (horizontally) ...
+    PHASE_STRETCH = 1.15  # ... with the ring stretched this much: loaded routing
     ring_gravcomp = 1.0
 
     def scene_xml(self) -> str:
@@ -126,7 +130,8 @@ class PulleyTask(Task):
               radius="{RING_R}" dim="1" mass="{RING_MASS}" pos="{rx + A_POS[0]} {ry + A_POS[1]} {GROOVE_Z + 0.05}"
               rgba="0.10 0.10 0.10 1">
       <edge stiffness="{EDGE_STIFFNESS}" damping="{EDGE_DAMPING}"/>
-      <contact selfcollide="none" condim="4" friction="0.8 0.005 0.0001" solref="0.004 1" solimp="0.95 0.99 0.0005"/>
+      <contact selfcollide="none" condim="4" priority="1" friction="{RING_FRICTION} 0.005 0.0001" solref="0.004 1"
+               solimp="0.95 0.99 0.0005"/>
     </flexcomp>
 """
 
@@ -203,12 +208,22 @@ class PulleyTask(Task):
     def reset(self, rng: np.random.Generator, offset: np.ndarray, options: dict) -> None:
         m, d = self.env.model, self.env.data
         m.body_pos[self.rig_id] = self.rig_pos0 + offset
+        if self.env.device == "robot" and "grip_force" not in options:
+            self.env.set_grip_force(ROBOT_GRIP_FORCE)
         mujoco.mj_kinematics(m, d)
         self.set_ring(self.ring_on_circles(PARK_CIRCLES))
         self.released_routed = False
 
     def update(self) -> None:
         pass
+
+    def ring_end(self) -> np.ndarray:
+        """World position of the ring's far end (the part that is grasped and routed): a soft arg-max
+        of the vertices' horizontal distance from pulley A, so it moves smoothly."""
+        v = self.verts()
+        dist = np.linalg.norm(v[:, :2] - (self.rig_xy() + A_POS), axis=1)
+        w = np.exp((dist - dist.max()) / 0.004)
+        return (w[:, None] * v).sum(0) / w.sum()
 
     def evaluate(self) -> Outcome:
         r = self.spec.rubric
@@ -218,7 +233,23 @@ class PulleyTask(Task):
         return Outcome(label, r[label], routed)
 
     def phase(self) -> int:
-        return 0
+        """Loaded routing: the ring is in the hand, stretched, with its end near pulley B."""
+        if not self.ring_touches_gripper():
+            return 0
+        end = self.ring_end()
+        near_b = np.linalg.norm(end[:2] - (self.rig_xy() + B_POS)) < self.PHASE_RADIUS
+        return int(near_b and self.ring_length() > self.PHASE_STRETCH * RING_REST)
+
+    def object_pose(self) -> np.ndarray:
+        """The ring's end, its frame's x axis pointing away from pulley A (horizontal), z up."""
+        end = self.ring_end()
+        ex = end[:2] - (self.rig_xy() + A_POS)
+        ex = ex / max(np.linalg.norm(ex), 1e-9)
+        T = np.eye(4)
+        T[:3, 0] = [ex[0], ex[1], 0.0]
+        T[:3, 1] = [-ex[1], ex[0], 0.0]
+        T[:3, 3] = end
+        return T
 
     def fixture_pose(self) -> np.ndarray:
         T = np.eye(4)
@@ -226,3 +257,53 @@ class PulleyTask(Task):
         T[:2, 3] = self.rig_xy() + B_POS
         T[2, 3] = self.rig_z() + GROOVE_Z
         return T
+
+    # --- what the scripted demonstrators need ------------------------------------------------------
+    def waypoints(self) -> dict:
+        """World positions a person would read off the scene (the camera sees ring and pulleys)."""
+        rig = np.r_[self.rig_xy(), self.rig_z()]
+        v = self.verts()
+        span = v[(v[:, 0] - rig[0]) > PIN_X]  # the free span of the parked ring, beyond the pins
+        grasp = span.mean(0) if len(span) else self.ring_end()
+        return {"ring_end": self.ring_end(), "grasp": grasp, "a_center": np.r_[rig[:2] + A_POS, rig[2] + GROOVE_Z],
+                "b_center": np.r_[rig[:2] + B_POS, rig[2] + GROOVE_Z], "groove_z": rig[2] + GROOVE_Z,
+                "b_top": rig[2] + BOLT_TOP, "pin_top": rig[2] + PIN_TOP, "b_flange": B_FLANGE}
+
+    # --- starts ------------------------------------------------------------------------------------
+    def start_pose(self, rng: np.random.Generator) -> np.ndarray:
+        """Initial TCP pose: above the parked ring, pointing down, with a little spread."""
+        from bridge.sim.tasks.battery import down_rotvec
+
+        p = np.r_[self.rig_xy() + [PIN_X, 0.0], self.rig_z() + 0.12] + rng.uniform([-0.03, -0.03, -0.02], [0.03, 0.03, 0.02])
+        return np.r_[p, down_rotvec(rng.uniform(-0.2, 0.2))]
+
+    def hold_ring_at(self, tcp: np.ndarray) -> None:
+        """Ring hooked on the closed gripper at ``tcp`` (world), strands running back to pulley A."""
+        rig = np.r_[self.rig_xy(), self.rig_z()]
+        end = tcp[:2] - rig[:2]
+        half = 0.0085  # held across the pad width
+        d = end - A_POS
+        n = np.array([-d[1], d[0]]) / np.linalg.norm(d)
+        circles = [(A_POS[0], A_POS[1], A_GROOVE + RING_R),
+                   (*(end + half * n), RING_R), (*(end - half * n), RING_R)]
+        xy = hull_path(circles, self.n_verts) + rig[:2]
+        # height: in A's groove near A, rising linearly to the hand
+        along = (xy - (rig[:2] + A_POS)) @ (d / np.linalg.norm(d))
+        s = np.clip((along - A_GROOVE) / max(np.linalg.norm(d) - A_GROOVE, 1e-6), 0.0, 1.0)
+        z = rig[2] + GROOVE_Z + s * (tcp[2] - rig[2] - GROOVE_Z)
+        self.set_ring(np.c_[xy, z])
+
+    def intermediate_start(self, rng: np.random.Generator, options: dict) -> None:
+        """Ring already hooked in the hand, stretched, just short of pulley B (where support demos begin)."""
+        from bridge.sim.tasks.battery import down_rotvec
+
+        env, m, d = self.env, self.env.model, self.env.data
+        rig = np.r_[self.rig_xy(), self.rig_z()]
+        tcp = np.r_[rig[:2] + B_POS + [rng.uniform(-0.035, -0.025), rng.uniform(-0.004, 0.004)],
+                    rig[2] + BOLT_TOP + rng.uniform(0.012, 0.018)]
+        env._place_gripper(np.r_[tcp, down_rotvec(rng.uniform(-0.08, 0.08))], 0.004)
+        mujoco.mj_kinematics(m, d)
+        self.hold_ring_at(tcp)
+        d.ctrl[env.finger_act] = 0.0
+        mujoco.mj_forward(m, d)
+        mujoco.mj_step(m, d, nstep=300)

@@ -1,0 +1,70 @@
+"""``bridge train base|support|router|teleop|mix``: the training stages from the command line.
+
+Multi-GPU / multi-node: ``accelerate launch -m bridge.cli train base ...`` (the trainer picks the
+process group up from accelerate's environment).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from bridge.errors import ConfigError
+
+DEFAULT_PRESET = "cpu/{stage}"
+
+HELP = {
+    "base": "stage 1: encoder + base expert on handheld data (observed actions)",
+    "support": "stage 2: support expert on teleop support data (desired actions), base frozen (--base)",
+    "router": "stage 3: kNN pseudo-labels on base latents -> router (--base, --support; --data base, --support-data)",
+    "teleop": "baseline: base architecture on full-teleop desired actions",
+    "mix": "baseline: base architecture on handheld + support data naively mixed (--data, --support-data)",
+}
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("train", help="train BRIDGE stages and baselines",
+                              description="Train the BRIDGE stages (base -> support -> router) and the paper's baselines.")
+    sub = p.add_subparsers(dest="stage", metavar="STAGE", required=True)
+    for stage, text in HELP.items():
+        s = sub.add_parser(stage, help=text, description=text)
+        s.add_argument("--config", default=None,
+                       help=f"YAML file or preset name (paper/{stage}, cpu/{stage}); default cpu/{stage}")
+        s.add_argument("--data", nargs="+", required=True, metavar="ZARR",
+                       help="replay buffer(s): base data (base, router, mix), support data (support), full teleop (teleop)")
+        if stage in ("router", "mix"):
+            s.add_argument("--support-data", nargs="+", required=True, metavar="ZARR", help="support replay buffer(s)")
+        s.add_argument("--out", required=True, help="output folder (policy/, train/, config.yaml)")
+        if stage in ("support", "router"):
+            s.add_argument("--base", required=stage == "support", help="stage-1 output folder or policy checkpoint")
+        if stage == "router":
+            s.add_argument("--support", required=True, help="stage-2 output folder or policy checkpoint")
+        s.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
+        s.add_argument("--steps", type=int, default=None, help="optimisation steps (overrides the config)")
+        s.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None, help="overrides train.device")
+        s.set_defaults(func=_handler)
+
+
+def _handler(args: argparse.Namespace) -> int:
+    from bridge.training import stages
+    from bridge.training.config import load_config
+
+    cfg = load_config(args.config or DEFAULT_PRESET.format(stage=args.stage))
+    if cfg.stage != args.stage:
+        raise ConfigError(f"{cfg.source}: stage is {cfg.stage!r} but the command is `bridge train {args.stage}`")
+    if args.device:
+        cfg.train.device = args.device
+    if args.steps is not None and args.steps < 1:
+        raise ConfigError(f"--steps must be >= 1, got {args.steps}")
+    kw = dict(resume=args.resume, steps=args.steps)
+    if args.stage == "base":
+        path = stages.train_base(cfg, args.data, args.out, **kw)
+    elif args.stage == "support":
+        path = stages.train_support(cfg, args.base, args.data, args.out, **kw)
+    elif args.stage == "router":
+        path = stages.train_router(cfg, args.base, args.support, args.data, args.support_data, args.out, **kw)
+    elif args.stage == "teleop":
+        path = stages.train_teleop(cfg, args.data, args.out, **kw)
+    else:
+        path = stages.train_mix(cfg, args.data, args.support_data, args.out, **kw)
+    print(f"bridge train {args.stage}: wrote {path}")
+    return 0

@@ -17,6 +17,7 @@ def test_console_entry_point_runs():
 
 def test_user_error_is_one_line_and_exit_2(tmp_path, capsys):
     code = main(["data", "validate", str(tmp_path / "does-not-exist.zarr")])
-    err = capsys.readouterr().err.strip().splitlines()
+    captured = capsys.readouterr()
+    lines = (captured.out + captured.err).strip().splitlines()
     assert code == 2
-    assert len(err) >= 1 and "does-not-exist.zarr" in err[0]
+    assert any("does-not-exist.zarr" in line and "no such file" in line for line in lines)

@@ -53,6 +53,7 @@ class PulleyScript(Script):
         wp = env.task.waypoints
         rot = down_rotvec(st.yaw_jitter)
         lateral = self.rng.uniform(-0.002, 0.002)
+        self.twist_angle = self.rng.uniform(1.2, 1.4) if self.kind == "handheld" else self.rng.uniform(1.25, 1.35)
 
         def above_span():
             g = wp()["grasp"]
@@ -73,8 +74,12 @@ class PulleyScript(Script):
             w = wp()
             return np.r_[w["b_center"][0] + st.push_past, w["b_center"][1], w["groove_z"] + st.grasp_depth, rot]
 
+        def twist():
+            # turn the wrist: the inner pad's face swings round and the ring slides off its edge
+            return np.r_[self.cmd_pose[:3] + [0.0, 0.0, 0.002], down_rotvec(st.yaw_jitter + self.twist_angle)]
+
         def out_of_loop():
-            return np.r_[self.cmd_pose[:3] + [0.0, 0.0, 0.05], rot]
+            return np.r_[self.cmd_pose[:3] + [0.0, 0.0, 0.05], self.cmd_pose[3:6]]
 
         steps = []
         if self.kind != "support":
@@ -89,6 +94,7 @@ class PulleyScript(Script):
                   self.move("lower", lower, speed=0.4 * st.speed, min_time=0.6),
                   self.wait("hold", st.pause),
                   self.wait("open", 0.4, w1=0.02),
+                  self.move("twist", twist, min_time=0.7),
                   self.move("release", out_of_loop, speed=0.5 * st.speed, min_time=0.6),
                   self.wait("end", 0.3)]
         return steps

@@ -73,6 +73,7 @@ def main() -> None:
             "BRIDGE compute_both": (bridge, 10.0),
         }
         times = {k: [] for k in variants}
+        cpu = {k: [] for k in variants}
         w = window(rng, args.scene_dim)
         for i in range(args.steps + 2):  # 2 warm-up rounds
             for name, (pol, logit) in variants.items():
@@ -83,21 +84,27 @@ def main() -> None:
                 if logit is not None and logit > 0:  # get past the 0.25 s debounce first
                     pol.step(w, 0.0)
                     pol.step(w, 0.3)
-                t = time.perf_counter()
+                t, c = time.perf_counter(), time.process_time()
                 out = pol.step(w, 0.6)
-                dt = time.perf_counter() - t
+                dt, dc = time.perf_counter() - t, time.process_time() - c
                 expect = "support" if (logit or -1) > 0 else "base"
                 assert out.expert == expect, (name, out.expert)
                 if i >= 2:
                     times[name].append(dt * 1e3)
+                    cpu[name].append(dc * 1e3)
         bridge.cfg.compute_both = False
-        ref = statistics.median(times["base-only DP"])
+        ref_med = statistics.median(times["base-only DP"])
+        ref_min = min(times["base-only DP"])
         extra = f" (compile/setup {setup:.0f} s)" if compiled else ""
-        print(f"\n[{prec}]{extra}  median ms per control step over {args.steps} steps (min .. max)")
+        print(f"\n[{prec}]{extra}  ms per control step over {args.steps} interleaved steps (wall clock; cpu = this"
+              f" process's CPU time, which waiting for a shared core does not inflate)")
+        print(f"  {'variant':26s} {'median':>8s} {'min':>8s} {'cpu med':>8s}   ratio vs base-only (median / min / cpu)"
+              f"   LeRobot DP 162 ms / min")
+        ref_cpu = statistics.median(cpu["base-only DP"])
         for name, ts in times.items():
-            med = statistics.median(ts)
-            print(f"  {name:26s} {med:7.1f} ms  ({min(ts):6.1f} .. {max(ts):6.1f})  ratio vs base-only {med / ref:4.2f}x"
-                  f"  vs LeRobot DP 162 ms: {162.0 / med:4.2f}x faster")
+            med, mn, mc = statistics.median(ts), min(ts), statistics.median(cpu[name])
+            print(f"  {name:26s} {med:8.1f} {mn:8.1f} {mc:8.1f}   {med / ref_med:5.2f}x / {mn / ref_min:5.2f}x / {mc / ref_cpu:5.2f}x"
+                  f"                  {162.0 / mn:5.2f}x")
     print(f"\nload average at the end: {os.getloadavg()[0]:.1f}")
 
 

@@ -7,6 +7,7 @@ from bridge.models import (
     ConditionalUnet1D, DiffusionHead, DinoV2Encoder, LatentAdapter, LatentRefiner, PerceiverAdapter,
     ResidualMLPAdapter, Router, SceneTokenizer,
 )
+from bridge.models.unet1d import MatmulConv1d
 
 torch.set_num_threads(1)
 
@@ -39,6 +40,20 @@ def test_paper_unet_sizes_and_bf16_path_matches_fp32():
     low = net.to(torch.bfloat16)(x.bfloat16(), 3, c.bfloat16())
     assert low.dtype == torch.bfloat16
     assert (low.float() - ref).abs().max() < 0.1 * ref.abs().max()
+
+
+@pytest.mark.parametrize("kernel,bias", [(5, True), (1, True), (3, False)])
+def test_packed_matmul_conv_equals_the_native_conv(kernel, bias):
+    torch.manual_seed(0)
+    conv = MatmulConv1d(24, 16, kernel, padding=kernel // 2, bias=bias)
+    x = torch.randn(3, 24, 12)
+    with torch.no_grad():
+        ref = conv(x)  # unpacked: the native kernel
+        conv.pack()
+        torch.testing.assert_close(conv(x), ref, atol=1e-5, rtol=1e-5)
+        low = conv.to(torch.bfloat16)
+        low.pack()
+        assert ((low(x.bfloat16()).float() - ref).abs().max() < 0.05 * ref.abs().max())
 
 
 def test_diffusion_loss_is_masked_by_action_is_pad():

@@ -9,7 +9,6 @@ from bridge.data.sampler import SamplerConfig, SequenceDataset
 from bridge.data.synthetic import make_buffer
 from bridge.policy import BridgePolicy, processing
 
-from policy_testkit import SCENE_DIM, tiny_cfg
 
 torch.set_num_threads(1)
 
@@ -22,9 +21,9 @@ def window_from_episode(ep, t, cfg):
     return w
 
 
-def test_runtime_features_match_the_sampler_and_actions_invert(tmp_path):
-    path = make_buffer(tmp_path / "demos.zarr", n_episodes=2, lengths=[50, 40], scene_dim=SCENE_DIM, source="teleop")
-    cfg = tiny_cfg(support=False, router=False)
+def test_runtime_features_match_the_sampler_and_actions_invert(tmp_path, kit):
+    path = make_buffer(tmp_path / "demos.zarr", n_episodes=2, lengths=[50, 40], scene_dim=kit.SCENE_DIM, source="teleop")
+    cfg = kit.tiny_cfg(support=False, router=False)
     ds = SequenceDataset(path, SamplerConfig(action_horizon=cfg.action_horizon, jitter=None), target="observed")
     policy = BridgePolicy(cfg, {"base": ds.normalizer})
     rb = ReplayBuffer.open(path)

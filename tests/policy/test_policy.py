@@ -9,7 +9,6 @@ import torch
 from bridge.errors import BridgeError, ConfigError, DataError
 from bridge.policy import AdapterConfig, BridgePolicy, ExpertConfig, HeadConfig, PolicyConfig, RouterConfig
 from bridge.policy import processing
-from policy_testkit import SCENE_DIM, make_window, tiny_cfg
 
 torch.set_num_threads(1)
 
@@ -46,44 +45,44 @@ def test_config_json_round_trip_and_errors():
     assert lowdim.mode == "lowdim" and lowdim.encoder.scene_dim == 12
 
 
-def test_only_the_active_expert_denoises():
-    policy = BridgePolicy(tiny_cfg())
+def test_only_the_active_expert_denoises(kit):
+    policy = BridgePolicy(kit.tiny_cfg())
     counts = count_unet_calls(policy)
     rng = np.random.default_rng(0)
     policy.reset(seed=0)
     force_gate(policy, -10.0)  # gate ~0: base
-    out = policy.step(make_window(rng), 0.0)
+    out = policy.step(kit.make_window(rng), 0.0)
     assert out.expert == "base" and counts == {"base": 4, "support": 0}
     np.testing.assert_allclose(out.gains.K, policy.experts["base"].gains.K)
     force_gate(policy, 10.0)  # gate ~1: support after the 0.25 s debounce
-    experts = [policy.step(make_window(rng), t).expert for t in (0.1, 0.2, 0.3, 0.4)]
+    experts = [policy.step(kit.make_window(rng), t).expert for t in (0.1, 0.2, 0.3, 0.4)]
     assert experts == ["base", "base", "base", "support"]  # 0.1 -> 0.35 is the first >= 0.25 s
     assert counts == {"base": 4 * 4, "support": 4}
-    out = policy.step(make_window(rng), 0.5)
+    out = policy.step(kit.make_window(rng), 0.5)
     assert out.expert == "support" and out.mask.all() and out.gate.shape == (8,)
     np.testing.assert_allclose(out.gains.K, policy.experts["support"].gains.K)
     assert counts == {"base": 16, "support": 8}
     policy.cfg.compute_both = True
-    out = policy.step(make_window(rng), 0.6)
+    out = policy.step(kit.make_window(rng), 0.6)
     assert counts == {"base": 20, "support": 12}
     assert set(out.extra) == {"actions_base", "actions_support", "actions_mixed"}
     np.testing.assert_array_equal(out.extra["actions_mixed"], out.extra["actions_support"])  # all steps masked
 
 
-def test_support_expert_window_starts_at_the_switch_pose():
-    policy = BridgePolicy(tiny_cfg())
+def test_support_expert_window_starts_at_the_switch_pose(kit):
+    policy = BridgePolicy(kit.tiny_cfg())
     seen = []
     policy.experts["base"].adapter.register_forward_pre_hook(lambda m, args: seen.append(args[0].clone()))
     rng = np.random.default_rng(1)
     force_gate(policy, 10.0)
     policy.reset(seed=0)
     for t in (0.0, 0.1, 0.2):
-        policy.step(make_window(rng, shift=t), t)
-    w_switch = make_window(rng, shift=0.3)
+        policy.step(kit.make_window(rng, shift=t), t)
+    w_switch = kit.make_window(rng, shift=0.3)
     out = policy.step(w_switch, 0.3)
     assert out.switched and out.expert == "support"
     np.testing.assert_allclose(policy._support_start, processing.current_pose(w_switch))
-    w_later = make_window(rng, shift=0.35)
+    w_later = kit.make_window(rng, shift=0.35)
     seen.clear()
     policy.step(w_later, 0.4)
     base_state, support_state = seen  # base adapter: router/base input, then phi_b inside phi_s
@@ -95,11 +94,11 @@ def test_support_expert_window_starts_at_the_switch_pose():
     assert (base_state[..., 9:15] - support_state[..., 9:15]).abs().max() > 1e-3  # orientation vs start differs
 
 
-def test_actions_are_absolute_and_timestamped():
-    cfg = tiny_cfg(support=False, router=False, latency_steps=2.0)
+def test_actions_are_absolute_and_timestamped(kit):
+    cfg = kit.tiny_cfg(support=False, router=False, latency_steps=2.0)
     policy = BridgePolicy(cfg)
     rng = np.random.default_rng(2)
-    w = make_window(rng)
+    w = kit.make_window(rng)
     policy.reset(seed=0)
     out = policy.step(w, 10.0)
     assert out.actions.shape == (8, 7) and out.expert == "base" and not out.mask.any()
@@ -114,21 +113,21 @@ def test_actions_are_absolute_and_timestamped():
         policy.step({k: v for k, v in w.items() if k != "scene_state"}, 11.0)
 
 
-def collated_batch(rng, B=4, cfg=None):
+def collated_batch(rng, cfg, scene_dim, B=4):
     H = cfg.action_horizon
     pad = np.zeros((B, H), dtype=bool)
     pad[0, -3:] = True
     return {
-        "state": torch.randn(B, 3, 16), "scene": torch.randn(B, 3, SCENE_DIM),
+        "state": torch.randn(B, 3, 16), "scene": torch.randn(B, 3, scene_dim),
         "action": torch.rand(B, H, 10) * 2 - 1, "action_is_pad": torch.as_tensor(pad),
         "support_label": torch.zeros(B, H), "privileged": torch.randn(B, 9),
     }
 
 
-def test_compute_loss_base_latent_and_parameter_groups():
-    cfg = tiny_cfg()
+def test_compute_loss_base_latent_and_parameter_groups(kit):
+    cfg = kit.tiny_cfg()
     policy = BridgePolicy(cfg)
-    batch = collated_batch(np.random.default_rng(0), cfg=cfg)
+    batch = collated_batch(np.random.default_rng(0), cfg, kit.SCENE_DIM)
     z = policy.base_latent(batch)
     assert z.shape == (4, 2 * 32)
     enc_ids = {id(p) for p in policy.encoder.parameters()}
@@ -148,12 +147,12 @@ def test_compute_loss_base_latent_and_parameter_groups():
     assert all(p.grad is not None for p in support.parameters())
 
 
-def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
-    policy = BridgePolicy(tiny_cfg())
+def test_checkpoint_round_trip_gives_identical_actions(tmp_path, kit):
+    policy = BridgePolicy(kit.tiny_cfg())
     with torch.no_grad():
         policy.router.head.bias.fill_(3.0)
     rng = np.random.default_rng(3)
-    windows = [make_window(rng) for _ in range(5)]
+    windows = [kit.make_window(rng) for _ in range(5)]
     ckpt = policy.save_pretrained(tmp_path / "ckpt")
     assert sorted(p.name for p in ckpt.iterdir()) == [
         "config.json", "encoder.safetensors", "expert_base.safetensors", "expert_support.safetensors",
@@ -178,13 +177,13 @@ def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
         BridgePolicy.from_pretrained(tmp_path)
 
 
-def test_single_expert_baseline_and_stages_through_the_same_api(tmp_path):
-    base_only = BridgePolicy(tiny_cfg(support=False, router=False))
+def test_single_expert_baseline_and_stages_through_the_same_api(tmp_path, kit):
+    base_only = BridgePolicy(kit.tiny_cfg(support=False, router=False))
     ckpt = base_only.save_pretrained(tmp_path / "teleop")
     loaded = BridgePolicy.from_pretrained(ckpt)
     assert list(loaded.experts) == ["base"] and loaded.router is None
     rng = np.random.default_rng(4)
-    w = make_window(rng)
+    w = kit.make_window(rng)
     for p in (base_only, loaded):
         p.reset(seed=0)
     np.testing.assert_array_equal(base_only.step(w, 0).actions, loaded.step(w, 0).actions)
@@ -197,29 +196,29 @@ def test_single_expert_baseline_and_stages_through_the_same_api(tmp_path):
 
 
 @pytest.mark.parametrize("reads", ["latent", "raw"])
-def test_rgb_policy_with_tiny_dinov2_and_support_reading_modes(reads, tmp_path):
-    cfg = tiny_cfg(mode="rgb", reads=reads)
+def test_rgb_policy_with_tiny_dinov2_and_support_reading_modes(reads, tmp_path, kit):
+    cfg = kit.tiny_cfg(mode="rgb", reads=reads)
     policy = BridgePolicy(cfg)
     assert policy.encoder.vision.n_tokens() == 16
     rng = np.random.default_rng(5)
     force_gate(policy, 10.0)
     policy.reset(seed=0)
-    outs = [policy.step(make_window(rng, mode="rgb"), t) for t in (0.0, 0.3)]
+    outs = [policy.step(kit.make_window(rng, mode="rgb"), t) for t in (0.0, 0.3)]
     assert [o.expert for o in outs] == ["base", "support"]
     batch = {"state": torch.randn(2, 3, 16), "image": torch.rand(2, 1, 3, 56, 56),
              "action": torch.rand(2, 8, 10), "action_is_pad": torch.zeros(2, 8, dtype=torch.bool)}
     assert policy.base_latent(batch).shape == (2, 64)
     assert policy.experts["support"].compute_loss(batch).ndim == 0
     loaded = BridgePolicy.from_pretrained(policy.save_pretrained(tmp_path / "rgb"))
-    w = make_window(rng, mode="rgb")
+    w = kit.make_window(rng, mode="rgb")
     for p in (policy, loaded):
         p.reset(seed=1)
     np.testing.assert_array_equal(policy.step(w, 0).actions, loaded.step(w, 0).actions)
 
 
-def test_bf16_inference_is_close_to_fp32():
-    policy = BridgePolicy(tiny_cfg(support=False, router=False))
-    w = make_window(np.random.default_rng(6))
+def test_bf16_inference_is_close_to_fp32(kit):
+    policy = BridgePolicy(kit.tiny_cfg(support=False, router=False))
+    w = kit.make_window(np.random.default_rng(6))
     policy.reset(seed=0)
     ref = policy.step(w, 0.0).actions
     policy.set_inference("bf16")

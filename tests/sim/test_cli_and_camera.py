@@ -18,9 +18,9 @@ def test_cli_demos_and_clear_errors(tmp_path, capsys):
     # refusing to overwrite is a one-line user error (exit 2), not a traceback
     assert main(["sim", "demos", "--task", "battery", "--kind", "support", "--n", "1", "--out", str(out)]) == 2
     assert "already exists" in capsys.readouterr().err
-    assert main(["sim", "demos", "--task", "pulley", "--kind", "handheld", "--n", "1", "--out",
+    assert main(["sim", "demos", "--task", "battery", "--kind", "handheld", "--n", "0", "--out",
                  str(tmp_path / "p.zarr")]) == 2
-    assert "not available" in capsys.readouterr().err
+    assert "--n must be positive" in capsys.readouterr().err
 
 
 def test_camera_recording_and_device_look(tmp_path):

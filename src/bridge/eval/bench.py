@@ -54,6 +54,7 @@ class BenchOptions:
     command: str = ""
     studies: tuple[str, ...] = ()
     progress: bool = True
+    threads: int | None = 1  # torch intra-op threads (None: torch's default); see rollout.evaluate
     overrides: dict = field(default_factory=dict)  # e.g. {"max_teleop": 5} for tests
 
 
@@ -199,8 +200,9 @@ class Bench:
         }
         n_tele, budget = self.time_matched_teleop(paths)
         paths["full_teleop"] = self.dataset(task, "full_teleop", n_tele)
-        self.ledger.record(f"{task}/time_match", None, 0.0, budget_s=budget, n_teleop=n_tele,
-                           max_teleop=self.opts.overrides.get("max_teleop", p.max_teleop))
+        if f"{task}/time_match" not in self.ledger.entries:
+            self.ledger.record(f"{task}/time_match", None, 0.0, budget_s=budget, n_teleop=n_tele,
+                               mean_full_teleop_s=self._mean_full, max_teleop=self.opts.overrides.get("max_teleop", p.max_teleop))
         return paths
 
     def time_matched_teleop(self, paths) -> tuple[int, float]:
@@ -208,6 +210,7 @@ class Bench:
         d = {r: episode_durations(paths[r]) for r in ("eval", "base", "support")}
         budget = float(d["base"].sum() + d["support"].sum())
         mean_full = float(d["eval"].mean()) if d["eval"].size else 1.0
+        self._mean_full = mean_full
         n = max(2, int(round(budget / max(mean_full, 1e-6))))
         cap = self.opts.overrides.get("max_teleop", self.preset.max_teleop)
         return (min(n, cap) if cap else n), budget
@@ -259,7 +262,8 @@ class Bench:
 
             trials = evaluate(policy, task, trials_per_position=self.preset.trials(task), seed=self.opts.seed,
                               method=method, max_retries=self.preset.max_fault_retries, done=done, on_trial=keep,
-                              max_episode_s=self.preset.max_episode_s, progress=self.opts.progress)
+                              max_episode_s=self.preset.max_episode_s, replan_period_s=self.preset.replan_period_s,
+                              progress=self.opts.progress, threads=self.opts.threads)
             report_mod.write_json_atomic(final, [t.to_dict() for t in trials])
             partial.unlink(missing_ok=True)
             return final, {"trials": len(trials)}
@@ -305,6 +309,10 @@ class Bench:
         return res
 
     def run(self) -> dict:
+        import torch
+
+        if self.opts.threads:
+            torch.set_num_threads(int(self.opts.threads))
         cfg = {}
         for stage in ("base", "support", "router", "teleop", "mix"):
             try:
@@ -362,14 +370,15 @@ def episode_durations(path) -> np.ndarray:
 
 
 def run(task: str = "all", preset: str = "cpu", out: str | os.PathLike = "runs/bench", seed: int = 0,
-        studies=(), command: str = "", progress: bool = True, **overrides) -> dict:
+        studies=(), command: str = "", progress: bool = True, threads: int | None = 1, **overrides) -> dict:
     """Run (or resume) a bench; returns the results dict also written to ``out/results.json``."""
     tasks = TASKS if task == "all" else (task,)
     for t in tasks:
         if t not in TASKS:
             raise ConfigError(f"unknown task {t!r}; choose one of {TASKS} or 'all'")
     opts = BenchOptions(out=Path(out), tasks=tuple(tasks), preset=get_preset(preset), seed=seed,
-                        command=command, studies=tuple(studies), progress=progress, overrides=overrides)
+                        command=command, studies=tuple(studies), progress=progress, threads=threads,
+                        overrides=overrides)
     if not os.access(opts.out.parent if opts.out.parent.exists() else Path.cwd(), os.W_OK):
         raise BridgeError(f"{opts.out}: cannot write here")
     return Bench(opts).run()

@@ -33,6 +33,8 @@ def register(subparsers) -> None:
     p.add_argument("--study", action="append", default=[], choices=("switching",),
                    help="optional studies: switching (hard vs smooth expert switching)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (default 1: on a shared 2-core machine a second thread was 6-9x slower; 0 = torch default)")
     p.set_defaults(func=_bench)
 
     p = subparsers.add_parser("demo", help="the main job: a reduced bench on the battery task (~15 min on 2 cores)")
@@ -104,7 +106,7 @@ def _bench(args: argparse.Namespace) -> int:
     from bridge.eval import bench, report
 
     results = bench.run(task=args.task, preset=args.preset, out=args.out, seed=args.seed, studies=args.study,
-                        command=_command(), progress=not args.no_progress)
+                        command=_command(), progress=not args.no_progress, threads=args.threads or None)
     print(report.results_table_text(results))
     print(f"report: {args.out}/report.md")
     return 0

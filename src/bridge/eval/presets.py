@@ -27,17 +27,21 @@ class Preset:
     max_teleop: int | None  # cap on the time-matched full-teleop set (None: no cap)
     steps: dict = field(default_factory=dict)  # training steps per stage: base support router teleop mix
     batch_size: int | None = None  # None: the training config's
-    trials_per_position: int | None = None  # None: the paper's protocol per task
+    trials_per_position: int | dict | None = None  # None: the paper's protocol; a dict: per task
     config: str = "cpu"  # training config name (configs/<name>/)
     max_fault_retries: int = 3  # re-runs of a faulted trial before it is given up (and reported)
     max_episode_s: float | None = None  # rollout time limit; None: the env's own
+    replan_period_s: float | None = None  # policy call period in rollouts; None: the runtime's default (0.2 s)
 
     def counts(self, task: str) -> tuple[int, int]:
         base, support, _ = PAPER_COUNTS[task]
         return max(self.min_demos, round(self.scale * base)), max(self.min_demos, round(self.scale * support))
 
     def trials(self, task: str) -> int:
-        return self.trials_per_position or PAPER_TRIALS[task]
+        t = self.trials_per_position
+        if isinstance(t, dict):
+            t = t.get(task)
+        return int(t or PAPER_TRIALS[task])
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -47,15 +51,17 @@ PRESETS: dict[str, Preset] = {
     # unit tests: a few demos, a few steps, one trial per position
     "tiny": Preset("tiny", scale=0.0, min_demos=3, eval_demos=2, max_teleop=3,
                    steps={"base": 3, "support": 3, "router": 3, "teleop": 3, "mix": 3}, batch_size=8,
-                   trials_per_position=1, max_fault_retries=1, max_episode_s=4.0),
-    # `bridge demo`: battery only, about 15 minutes on 2 cores
+                   trials_per_position=1, max_fault_retries=1, max_episode_s=3.0),
+    # `bridge demo`: battery only, about 15 minutes on 2 cores (sized from measured stage times,
+    # docs/experiments.md): ~2 min data, ~7 min training, ~6 min for 12 rollouts of 40 s sim time
     "demo": Preset("demo", scale=0.1, min_demos=6, eval_demos=4, max_teleop=12,
-                   steps={"base": 600, "support": 400, "router": 300, "teleop": 600, "mix": 600},
-                   trials_per_position=2, max_fault_retries=2),
+                   steps={"base": 400, "support": 300, "router": 200, "teleop": 400, "mix": 400},
+                   trials_per_position=1, max_fault_retries=2, replan_period_s=0.4),
     # `bridge bench --task all --preset cpu`: all three tasks in about two hours on 2 cores
     "cpu": Preset("cpu", scale=0.2, min_demos=10, eval_demos=6, max_teleop=40,
-                  steps={"base": 2000, "support": 1200, "router": 600, "teleop": 2000, "mix": 2000},
-                  trials_per_position=None, max_fault_retries=3),
+                  steps={"base": 800, "support": 600, "router": 300, "teleop": 800, "mix": 800},
+                  trials_per_position={"pipe": 3, "battery": 3, "pulley": 2}, max_fault_retries=3,
+                  replan_period_s=0.4),
     # the paper's sizes (GPU): Table 1 counts, 300 epochs-scale training
     "paper": Preset("paper", scale=1.0, min_demos=1, eval_demos=20, max_teleop=None,
                     steps={"base": 200_000, "support": 60_000, "router": 20_000, "teleop": 200_000, "mix": 200_000},

@@ -34,12 +34,30 @@ def _seed_everything(s: int) -> None:
 def evaluate(policy, task: str, trials_per_position: int, seed: int = 0, positions: Sequence[str] | None = None,
              method: str = "", max_retries: int = 3, done: Iterable[TrialResult] = (),
              on_trial: Callable[[list[TrialResult]], None] | None = None, max_episode_s: float | None = None,
-             replan_period_s: float | None = None, progress: bool = False, log_dir=None) -> list[TrialResult]:
+             replan_period_s: float | None = None, progress: bool = False, log_dir=None,
+             threads: int | None = 1) -> list[TrialResult]:
     """Roll ``policy`` out on ``task``; returns every attempt (faulted ones included, flagged).
 
     ``done`` holds attempts finished earlier (resume): they are kept and not re-run.  ``on_trial``
     is called with the list so far after every attempt (the bench saves progress there).
+    ``threads``: torch intra-op threads during the rollouts (None: leave as is).  One is the default
+    because batch-1 steps of the low-dim networks gain nothing from more, and on a loaded 2-core
+    machine a second thread made a step 9x slower (80 ms -> 740 ms measured).
     """
+    import torch
+
+    saved_threads = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(int(threads))
+    try:
+        return _evaluate(policy, task, trials_per_position, seed, positions, method, max_retries, done, on_trial,
+                         max_episode_s, replan_period_s, progress, log_dir)
+    finally:
+        torch.set_num_threads(saved_threads)
+
+
+def _evaluate(policy, task, trials_per_position, seed, positions, method, max_retries, done, on_trial,
+              max_episode_s, replan_period_s, progress, log_dir) -> list[TrialResult]:
     from bridge.runtime.backends import SimBackend
     from bridge.runtime.loop import LoopConfig, run_episode
     from bridge.sim import make_env

@@ -8,12 +8,14 @@ steps past the episode end do not train the head.
 
 from __future__ import annotations
 
+import copy
+
 import torch
 from torch import nn
 import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler
 
-from bridge.models.unet1d import ConditionalUnet1D
+from bridge.models.unet1d import ConditionalUnet1D, MatmulConv1d
 
 
 class DiffusionHead(nn.Module):
@@ -52,29 +54,27 @@ class DiffusionHead(nn.Module):
         self.train_scheduler = DDPMScheduler(**sched)
         self.sample_scheduler = DDIMScheduler(**sched, set_alpha_to_one=True, steps_offset=0)
         self.sample_scheduler.set_timesteps(num_inference_steps)
-        self._inference = {"unet": None, "call": None}  # optional bf16 / compiled copy for sampling (not saved)
+        self._inference = {"unet": None, "call": None, "dtype": torch.float32, "compile": False}  # see set_inference
 
     def set_inference(self, dtype: torch.dtype = torch.float32, compile: bool = False) -> None:
-        """Sample with a copy of the U-Net in ``dtype`` (bf16 halves the weight traffic that bounds
-        batch-1 CPU inference) and/or compiled with ``torch.compile``.  The copy is rebuilt when the
-        training weights change; ``float32`` without compile samples with the training weights."""
-        if dtype == torch.float32 and not compile:
-            self._inference = {"unet": None, "call": None}
-            return
+        """Sample with an inference copy of the U-Net in ``dtype`` (bf16 halves the weight traffic
+        that bounds batch-1 CPU inference), its convolutions packed as matmuls, optionally wrapped
+        in ``torch.compile``.  The copy is rebuilt when the training weights change."""
         self._inference = {"unet": None, "call": None, "dtype": dtype, "compile": compile}
-        self._refresh_inference_copy()
 
     def _weights_key(self) -> tuple:
         return tuple((p._version, p.data_ptr()) for p in self.unet.parameters())
 
     def _refresh_inference_copy(self) -> None:
         inf = self._inference
-        if "dtype" not in inf or inf.get("source") == self._weights_key():
+        if inf.get("source") == self._weights_key() and inf["unet"] is not None:
             return
-        import copy
-
-        unet = copy.deepcopy(self.unet).to(inf["dtype"]).eval().requires_grad_(False)
-        inf.update(unet=unet, call=torch.compile(unet) if inf["compile"] else unet, source=self._weights_key())
+        unet = copy.deepcopy(self.unet).to(inf.get("dtype", torch.float32)).eval().requires_grad_(False)
+        for m in unet.modules():
+            if isinstance(m, MatmulConv1d):
+                m.pack()
+        inf.update(unet=unet, call=torch.compile(unet) if inf.get("compile") else unet, source=self._weights_key())
+        inf.pop("step_films", None)
 
     def loss(
         self,
@@ -100,12 +100,11 @@ class DiffusionHead(nn.Module):
     def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """DDIM (eta 0) from Gaussian noise; seeded by ``generator``.
 
-        The U-Net runs as configured by :meth:`set_inference` (fp32 training weights by default);
-        the scheduler arithmetic stays in float32.
+        The U-Net runs as an inference copy configured by :meth:`set_inference` (fp32 by
+        default); the scheduler arithmetic stays in float32.
         """
         self._refresh_inference_copy()
-        unet = self.unet if self._inference["unet"] is None else self._inference["unet"]
-        call = unet if self._inference["call"] is None else self._inference["call"]
+        unet, call = self._inference["unet"], self._inference["call"]
         dtype = next(unet.parameters()).dtype
         B = cond.shape[0]
         x = torch.randn((B, self.horizon, self.action_dim), generator=generator, device=cond.device, dtype=torch.float32)
@@ -119,11 +118,9 @@ class DiffusionHead(nn.Module):
         return x
 
     def _step_films(self, unet: ConditionalUnet1D, dtype: torch.dtype, device) -> list[torch.Tensor]:
-        """Step FiLM terms of the fixed DDIM timesteps, cached until the step weights change."""
-        params = [p for b in unet._blocks() for p in b.film_step.parameters()] + list(unet.step_encoder.parameters())
-        key = (id(unet), dtype, str(device), tuple(p._version for p in params), tuple(p.data_ptr() for p in params))
+        """Step FiLM terms of the fixed DDIM timesteps; cleared whenever the inference copy is rebuilt."""
         cache = self._inference.setdefault("step_films", {})
-        if cache.get("key") != key:
-            cache["key"] = key
-            cache["films"] = unet.step_films(self.sample_scheduler.timesteps.to(device), dtype)
-        return cache["films"]
+        key = (dtype, str(device))
+        if key not in cache:
+            cache[key] = unet.step_films(self.sample_scheduler.timesteps.to(device), dtype)
+        return cache[key]

@@ -42,21 +42,33 @@ class SinusoidalStepEmbedding(nn.Module):
 
 
 class MatmulConv1d(nn.Conv1d):
-    """A stride-1 Conv1d that runs as im2col + one matmul for bf16 inputs.
+    """A Conv1d that, once :meth:`pack`-ed for inference, runs as im2col + one matmul.
 
-    At batch 1 the U-Net is bound by streaming its weights; PyTorch's CPU conv for bf16 falls back to
-    a slow kernel, while a bf16 matmul halves the bytes read (and uses AMX where present).  Same
-    parameters and result as ``nn.Conv1d``; fp32 keeps the native kernel.
+    At batch 1 the U-Net is bound by streaming its weights.  PyTorch's CPU conv takes a slow
+    unfold + GEMM path for tiny batches (and a slower one for bf16); a matmul against weights
+    pre-arranged for it reads them about twice as fast, and in bf16 reads half the bytes.  Same
+    parameters and result as ``nn.Conv1d``; unpacked (training) modules use the native kernel.
     """
 
+    def pack(self) -> None:
+        """Pre-arrange the weights of an inference copy (call again after the weights change)."""
+        w = self.weight.detach().reshape(self.out_channels, -1)
+        # fp32: (K, N) for x @ W; bf16: (N, K) for F.linear (the faster kernel for each dtype here)
+        self.__dict__["_packed"] = w.contiguous() if w.dtype == torch.bfloat16 else w.t().contiguous()
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.dtype != torch.bfloat16 or self.stride[0] != 1 or self.groups != 1 or self.dilation[0] != 1:
+        packed = self.__dict__.get("_packed")
+        if packed is None or packed.dtype != x.dtype or self.stride[0] != 1 or self.groups != 1 or self.dilation[0] != 1:
             return super().forward(x)
         k, p = self.kernel_size[0], self.padding[0]
         B, C, L = x.shape
-        cols = F.pad(x, (p, p)).unfold(2, k, 1)  # (B, C, L, k)
-        cols = cols.permute(0, 2, 1, 3).reshape(B, L, C * k)
-        return F.linear(cols, self.weight.reshape(self.out_channels, C * k), self.bias).transpose(1, 2)
+        cols = (F.pad(x, (p, p)).unfold(2, k, 1) if k > 1 else x.unsqueeze(-1))  # (B, C, L, k)
+        cols = cols.permute(0, 2, 1, 3).reshape(B * L, C * k)
+        if packed.dtype == torch.bfloat16:
+            y = F.linear(cols, packed, self.bias)
+        else:
+            y = torch.addmm(self.bias, cols, packed) if self.bias is not None else cols @ packed
+        return y.reshape(B, L, self.out_channels).transpose(1, 2)
 
 
 class Conv1dBlock(nn.Sequential):

@@ -132,12 +132,16 @@ class BridgePolicy(nn.Module):
         self.switching.reset()
         self._support_start: np.ndarray | None = None
         self._last_chunk: tuple[np.ndarray, np.ndarray] | None = None
-        dev = next(self.parameters()).device
-        self.generator = torch.Generator(device=dev)
-        if seed is None:
-            self.generator.seed()
+        self._seed = seed
+        self.generator = self._new_generator(next(self.parameters()).device)
+
+    def _new_generator(self, device: torch.device) -> torch.Generator:
+        gen = torch.Generator(device=device)
+        if self._seed is None:
+            gen.seed()
         else:
-            self.generator.manual_seed(int(seed))
+            gen.manual_seed(int(self._seed))
+        return gen
 
     @torch.inference_mode()
     def step(self, window: Mapping[str, np.ndarray], t: float, generator: torch.Generator | None = None) -> PolicyOutput:
@@ -146,8 +150,10 @@ class BridgePolicy(nn.Module):
         if self.training:
             self.eval()
         processing.check_window(window, cfg)
-        gen = generator if generator is not None else self.generator
         dev = self.device
+        if generator is None and self.generator.device.type != dev.type:  # moved with .to() since reset()
+            self.generator = self._new_generator(dev)
+        gen = generator if generator is not None else self.generator
         base = self.experts["base"]
         batch = processing.window_to_batch(window, cfg, base.normalizer, device=dev)
         z_vision = self.encoder(batch)

@@ -418,32 +418,42 @@ class BridgeSimEnv(gym.Env):
         self._terminal = "error"
 
     def _contact_wrench(self) -> np.ndarray:
-        """External wrench (world frame, about the TCP) on the gripper and the object it holds."""
+        """External wrench (world frame, about the TCP) on the gripper and the object it holds.
+
+        Contacts with a flex (a deformable object) carry geom id -1 and the flex id instead; a task
+        whose object is a flex names it in ``task.object_flex``.
+        """
         m, d = self.model, self.data
         n = d.ncon
         self._grasped = False
         if n == 0:
             self._wrench = np.zeros(6)
             return self._wrench
-        g1 = d.contact.geom1[:n]
-        g2 = d.contact.geom2[:n]
-        obj = self.task.obj_id
-        b1, b2 = m.geom_bodyid[g1], m.geom_bodyid[g2]
-        o1, o2 = b1 == obj, b2 == obj
+        g = d.contact.geom[:n]
+        valid = g >= 0
+        gs = np.maximum(g, 0)
+        obj_flex = getattr(self.task, "object_flex", None)
+        is_obj = np.where(valid, m.geom_bodyid[gs] == self.task.obj_id, False)
+        if obj_flex is not None:
+            is_obj |= (~valid) & (d.contact.flex[:n] == obj_flex)
+        is_grip = valid & self.geom_is_gripper[gs]
         pl, pr = self.pad_geoms
-        self._grasped = bool((((g1 == pl) & o2) | ((g2 == pl) & o1)).any() and (((g1 == pr) & o2) | ((g2 == pr) & o1)).any())
-        in1 = self.geom_is_gripper[g1] | (o1 & self._grasped)
-        in2 = self.geom_is_gripper[g2] | (o2 & self._grasped)
-        ext = (in1 != in2) & (d.contact.efc_address[:n] >= 0)
+        touch_l = ((g[:, 0] == pl) & is_obj[:, 1]) | ((g[:, 1] == pl) & is_obj[:, 0])
+        touch_r = ((g[:, 0] == pr) & is_obj[:, 1]) | ((g[:, 1] == pr) & is_obj[:, 0])
+        self._grasped = bool(touch_l.any() and touch_r.any())
+        side = is_grip | (is_obj & self._grasped)  # (n, 2): which contact sides belong to "the robot"
+        ext = (side[:, 0] != side[:, 1]) & (d.contact.efc_address[:n] >= 0)
         if not np.any(ext):
             self._wrench = np.zeros(6)
             return self._wrench
         idx = np.nonzero(ext)[0]
         adr = d.contact.efc_address[idx]
-        f_local = np.stack([d.efc_force[adr], d.efc_force[adr + 1], d.efc_force[adr + 2]], axis=1)
+        tangential = (d.contact.dim[idx] >= 3)  # frictionless (condim 1) contacts have one row
+        f_local = np.stack([d.efc_force[adr], np.where(tangential, d.efc_force[np.where(tangential, adr + 1, adr)], 0.0),
+                            np.where(tangential, d.efc_force[np.where(tangential, adr + 2, adr)], 0.0)], axis=1)
         frames = d.contact.frame[idx].reshape(-1, 3, 3)
-        f_world = np.einsum("nij,ni->nj", frames, f_local)  # force geom1 -> geom2
-        sign = np.where(in2[idx], 1.0, -1.0)[:, None]
+        f_world = np.einsum("nij,ni->nj", frames, f_local)  # force of side 0 on side 1
+        sign = np.where(side[idx, 1], 1.0, -1.0)[:, None]
         f_on = f_world * sign
         r = d.contact.pos[idx] - d.site_xpos[self.tcp_id]
         self._wrench = np.concatenate([f_on.sum(0), np.cross(r, f_on).sum(0)])
@@ -487,6 +497,10 @@ class BridgeSimEnv(gym.Env):
 
     def desired_pose(self) -> np.ndarray:
         return np.concatenate([self.data.mocap_pos[self.mocap_id], mat_to_rotvec(self._mocap_mat())])
+
+    def desired_gripper(self) -> float:
+        """The commanded gripper width the reference stream holds now."""
+        return float(self._ref_grip[self._ref_index()])
 
     def scene_state(self) -> np.ndarray:
         """Fixture and object poses in the EE frame (pos3 + rot6d each): what the wrist camera reveals."""

@@ -23,12 +23,12 @@ from bridge.sim.scripted import Script, Segment, Style
 def sample_pulley_style(kind: str, rng: np.random.Generator) -> Style:
     if kind == "handheld":
         return Style(speed=rng.uniform(0.08, 0.12), approach_height=rng.uniform(0.025, 0.04),
-                     transfer_height=rng.uniform(0.013, 0.018), grasp_depth=rng.uniform(-0.001, 0.001),
+                     transfer_height=rng.uniform(0.013, 0.018), grasp_depth=rng.uniform(-0.0045, -0.0035),
                      grip_force=rng.uniform(30.0, 40.0), open_width=rng.uniform(0.028, 0.032),
                      pause=rng.uniform(0.15, 0.3), push_rate=0.0, push_past=rng.uniform(0.027, 0.031),
                      reaction=rng.uniform(0.1, 0.2), yaw_jitter=rng.uniform(-0.08, 0.08))
     return Style(speed=rng.uniform(0.04, 0.05), approach_height=rng.uniform(0.03, 0.035),
-                 transfer_height=rng.uniform(0.014, 0.016), grasp_depth=rng.uniform(-0.0005, 0.0005),
+                 transfer_height=rng.uniform(0.014, 0.016), grasp_depth=rng.uniform(-0.0042, -0.0038),
                  grip_force=0.0, open_width=rng.uniform(0.029, 0.031), pause=rng.uniform(0.35, 0.5),
                  push_rate=0.0, push_past=rng.uniform(0.029, 0.031), reaction=rng.uniform(0.25, 0.35),
                  yaw_jitter=rng.uniform(-0.03, 0.03))

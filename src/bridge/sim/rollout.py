@@ -6,6 +6,8 @@ import numpy as np
 
 from bridge.sim.scripted import make_script
 
+CHUNK_EVERY = 3  # frames between scripted chunks
+
 
 def record_frame(buf: dict, env, obs: dict, info: dict, cmd_width: float, rgb: bool) -> None:
     buf.setdefault("robot0_eef_pos", []).append(obs["robot0_eef_pos"])
@@ -45,13 +47,16 @@ def run_script(env, rng: np.random.Generator, kind: str, rgb: bool = False, max_
     obs, info = env._obs(), env._info()
     record_frame(buf, env, obs, info, env.gripper_width(), rgb)
     max_time = max_time or env.task.spec.time_limit
+    k = 0
     while True:
-        c = script.chunk(env.time)
-        if c is None:
-            break
-        env.set_action_chunk(*c)
+        if k % CHUNK_EVERY == 0:  # a new chunk at 10 Hz, as a policy with action step 3 sends them
+            c = script.chunk(env.time)
+            if c is None:
+                break
+            env.set_action_chunk(*c)
+        k += 1
         obs, _, term, trunc, info = env.step_frame()
-        record_frame(buf, env, obs, info, script.cmd_width, rgb)
+        record_frame(buf, env, obs, info, env.desired_gripper(), rgb)
         if term or trunc or env.time >= max_time:
             break
     return finish(buf), info, script

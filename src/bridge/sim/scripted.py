@@ -100,7 +100,7 @@ def sample_style(kind: str, rng: np.random.Generator) -> Style:
 class Script:
     """Base runner: a queue of segment builders, each called with the env when the previous ends."""
 
-    lookahead = 0.12  # s of future targets sent with each chunk
+    lookahead = 0.2  # s of future targets sent with each chunk (sent every 0.1 s)
 
     def __init__(self, env, rng: np.random.Generator, kind: str, style: Style | None = None):
         self.env, self.rng, self.kind = env, rng, kind
@@ -225,9 +225,10 @@ class BatteryScript(Script):
                   self.move("enter", enter, speed=0.35 * st.speed, min_time=0.5),
                   push,
                   self.wait("hold", st.pause),
-                  self.wait("release", 0.45, w1=st.open_width),
-                  self.move("retreat", lambda: self.cmd_pose + np.r_[0, 0, 0.06, 0, 0, 0], min_time=0.6),
-                  self.wait("end", 0.2)]
+                  self.wait("release", 0.45, w1=st.open_width)]
+        if self.kind != "support":  # a support demo covers the contact phase only: it ends at the release
+            steps += [self.move("retreat", lambda: self.cmd_pose + np.r_[0, 0, 0.06, 0, 0, 0], min_time=0.6),
+                      self.wait("end", 0.2)]
         self._latch_seen = None
         return steps
 

@@ -41,6 +41,7 @@ def register(subparsers) -> None:
         s.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
         s.add_argument("--steps", type=int, default=None, help="optimisation steps (overrides the config)")
         s.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None, help="overrides train.device")
+        s.add_argument("--threads", type=int, default=None, help="torch CPU threads (overrides train.num_threads)")
         s.set_defaults(func=_handler)
 
 
@@ -53,6 +54,8 @@ def _handler(args: argparse.Namespace) -> int:
         raise ConfigError(f"{cfg.source}: stage is {cfg.stage!r} but the command is `bridge train {args.stage}`")
     if args.device:
         cfg.train.device = args.device
+    if args.threads is not None:
+        cfg.train.num_threads = args.threads
     if args.steps is not None and args.steps < 1:
         raise ConfigError(f"--steps must be >= 1, got {args.steps}")
     kw = dict(resume=args.resume, steps=args.steps)

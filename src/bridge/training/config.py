@@ -76,6 +76,7 @@ class TrainConfig:
     seed: int = 0
     precision: str = "bf16"  # bf16 (mixed, where the hardware has it) | fp32
     num_workers: int = 0
+    num_threads: int | None = None  # torch CPU threads (None: torch's default); 1 on a busy shared CPU
     device: str = "auto"  # auto | cpu | cuda
     optim: OptimConfig = field(default_factory=OptimConfig)
     ema: EMAConfig = field(default_factory=EMAConfig)
@@ -143,6 +144,7 @@ class ExperimentConfig:
                          ("train.val_fraction", 0.0 <= t.val_fraction < 1.0),
                          ("train.checkpoint_every_steps", t.checkpoint_every_steps >= 1),
                          ("train.keep_checkpoints", t.keep_checkpoints >= 1),
+                         ("train.num_threads", t.num_threads is None or t.num_threads >= 1),
                          ("train.precision", t.precision in ("bf16", "fp32")),
                          ("train.device", t.device in ("auto", "cpu", "cuda")),
                          ("train.optim.schedule", t.optim.schedule in ("cosine", "constant")),

@@ -19,11 +19,12 @@ epsilon-neighbourhood of the support bank are dropped.  Definitions used here (d
 
 Speed: the similarity matrix is never materialised.  Queries and bank are processed in chunks
 whose size is bounded by ``chunk_bytes``; per chunk a matmul (bf16 on CPUs with AMX, or fp32)
-is followed by an exact top-k that only sorts the best ``k'`` groups of ``GROUP`` columns (the
-k'-th largest group maximum is a lower bound of the k'-th largest value, so the top-k' values
-all lie in the k' best groups).  With bf16 the k' = k + margin candidates are re-scored in fp32
-and a row is accepted only if no discarded candidate could beat its fp32 k-th value given the
-bf16 error bound; rows that fail are recomputed in fp32.  The result is therefore the fp32 answer.
+is followed by an exact top-k that only sorts the best k' groups of ``GROUP`` strided columns (the
+k'-th largest group maximum bounds the k'-th largest value, so the top-k' values lie in the k'
+best groups).  With bf16 the k' = k + margin candidates are re-scored in fp32 and each result
+carries a certified upper bound (a left-out candidate scored <= the k'-th bf16 score, so its fp32
+score is at most that plus ``BF16_ERROR_BOUND``).  Filter decisions and labels the bounds do not
+settle are recomputed exactly in fp32 for those rows, so bf16 labels equal fp32 labels.
 """
 
 from __future__ import annotations

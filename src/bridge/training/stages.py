@@ -230,7 +230,7 @@ def train_support(cfg: ExperimentConfig, base_ckpt, paths: Paths, out_dir, resum
     policy = BridgePolicy.from_pretrained(base_ckpt)
     if "support" in policy.experts:
         raise ConfigError(f"{base_ckpt}: already has a support expert; stage 2 starts from a base-only checkpoint")
-    policy.train()
+    policy.eval()  # frozen modules stay in eval mode (the trainer only switches the support expert)
     policy.requires_grad_(False)
     frozen_before = _state_snapshot(policy)
     # the support expert reads inputs through the base-fitted encoder/adapter: base input statistics,

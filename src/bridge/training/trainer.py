@@ -146,6 +146,8 @@ class Trainer:
         self.out_dir = Path(out_dir)
         self.ckpt_root = self.out_dir / "checkpoints"
         self.hooks = list(hooks)
+        if cfg.num_threads:
+            torch.set_num_threads(cfg.num_threads)
         cpu = cfg.device == "cpu" or (cfg.device == "auto" and not torch.cuda.is_available())
         if cfg.device == "cuda" and not torch.cuda.is_available():
             raise ConfigError("train.device: 'cuda' requested but no CUDA device is available")

@@ -14,9 +14,10 @@ onto the flange and the bolt: the ring misses the groove and springs back (the p
 top of the pulley and misses the groove").  A teleoperator, who watches the ring, commands the end
 past the target until it is where it should be: the *desired* path carries the gap and succeeds.
 
-Success (1.0) is read from the ring's vertices only: at least ``WRAP_B_DEG`` of B's circumference
-covered by ring vertices seated in B's groove and at least ``WRAP_A_DEG`` of A's, with the gripper
-no longer touching the ring.  Anything else is a failure (0.0).
+Success (1.0) is read from the ring's vertices only: the ring's projection winds once round each
+pulley's axis, every vertex within reach of either pulley's flanges is down in its groove (none
+resting on a flange or the bolt), and the gripper no longer touches the ring.  Anything else is a
+failure (0.0).
 """
 
 from __future__ import annotations
@@ -107,8 +108,6 @@ class PulleyTask(Task):
     spec = SPEC
     object_body = "ring_0"
     fixture_body = "rig"
-    WRAP_B_DEG = 150.0
-    WRAP_A_DEG = 150.0
     SEAT_TOL = 0.0025  # radial slack of a seated vertex beyond groove + ring radius
     PHASE_RADIUS = 0.05  # m: ring end this close to B's axis (horizontally) ...
     PHASE_STRETCH = 1.15  # ... with the ring stretched this much: loaded routing
@@ -225,10 +224,26 @@ class PulleyTask(Task):
         w = np.exp((dist - dist.max()) / 0.004)
         return (w[:, None] * v).sum(0) / w.sum()
 
+    def winding(self, center_xy: np.ndarray) -> int:
+        """How many times the ring (projected on the table) goes round a pulley's axis."""
+        rel = self.verts()[:, :2] - (self.rig_xy() + center_xy)
+        ang = np.arctan2(rel[:, 1], rel[:, 0])
+        step = np.diff(np.r_[ang, ang[:1]])
+        step = (step + np.pi) % (2 * np.pi) - np.pi
+        return int(round(abs(step.sum()) / (2 * np.pi)))
+
+    def seated_on(self, center_xy: np.ndarray, flange: float) -> bool:
+        """Every vertex within the flange's reach is down in the groove (none on top of a flange)."""
+        v = self.verts()
+        near = np.linalg.norm(v[:, :2] - (self.rig_xy() + center_xy), axis=1) < flange + RING_R + 0.002
+        z = v[near, 2] - self.rig_z()
+        return bool(near.sum() >= 2 and np.all((z > GROOVE_LO) & (z < GROOVE_HI)))
+
     def evaluate(self) -> Outcome:
+        """Routed: the ring goes once round each pulley, seated in both grooves, and is let go."""
         r = self.spec.rubric
-        routed = (self._wrap_deg(B_POS, B_GROOVE) >= self.WRAP_B_DEG and self._wrap_deg(A_POS, A_GROOVE) >= self.WRAP_A_DEG
-                  and not self.ring_touches_gripper())
+        routed = (self.winding(B_POS) == 1 and self.winding(A_POS) == 1 and self.seated_on(B_POS, B_FLANGE)
+                  and self.seated_on(A_POS, A_FLANGE) and not self.ring_touches_gripper())
         label = "routed" if routed else "failed"
         return Outcome(label, r[label], routed)
 

@@ -1,6 +1,9 @@
-"""Tiny policy configs and observation windows shared by the policy tests."""
+"""Tiny policy configs and observation windows shared by the policy tests (fixture ``kit``)."""
+
+import types
 
 import numpy as np
+import pytest
 
 from bridge.policy import AdapterConfig, EncoderConfig, ExpertConfig, HeadConfig, PolicyConfig, RouterConfig
 
@@ -36,3 +39,8 @@ def make_window(rng, mode="lowdim", start=None, shift=0.0):
     else:
         w["camera0_rgb"] = rng.integers(0, 255, size=(1, 48, 48, 3), dtype=np.uint8)
     return w
+
+
+@pytest.fixture
+def kit():
+    return types.SimpleNamespace(SCENE_DIM=SCENE_DIM, TINY_DINO=TINY_DINO, tiny_cfg=tiny_cfg, make_window=make_window)

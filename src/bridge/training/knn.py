@@ -150,28 +150,27 @@ def _chunk_sizes(n_query: int, n_bank: int, chunk_bytes: int, elt: int) -> tuple
     return q, min(b, -(-n_bank // GROUP) * GROUP)
 
 
-def _pad_rows(x: torch.Tensor) -> torch.Tensor:
-    """Zero rows appended so that the bank has a whole number of GROUP-column blocks."""
-    pad = -x.shape[0] % GROUP
-    return torch.cat([x, x.new_zeros(pad, x.shape[1])]) if pad else x
+def _blocks(n_bank: int, bc: int) -> list[tuple[int, int]]:
+    """Bank column blocks of width bc (a multiple of GROUP), then a tail narrower than GROUP."""
+    main = n_bank - n_bank % GROUP
+    out = [(b0, min(main, b0 + bc)) for b0 in range(0, main, bc)]
+    if main < n_bank:
+        out.append((main, n_bank))
+    return out
 
 
 def _scan_chunk(
-    q: torch.Tensor, bank: torch.Tensor, n_bank: int, k: int, self_index: torch.Tensor | None, bc: int,
+    q: torch.Tensor, bank: torch.Tensor, k: int, self_index: torch.Tensor | None, bc: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Top-k (scores as fp32, bank indices; -inf / -1 where absent) of a block of queries.
 
-    ``q`` and ``bank`` are already in the matmul dtype; ``bank`` is padded (``_pad_rows``) and
-    ``n_bank`` is its real size.
+    ``q`` and ``bank`` are already in the matmul dtype.
     """
     nq = q.shape[0]
     run_v = torch.full((nq, k), -math.inf)
     run_i = torch.full((nq, k), -1, dtype=torch.long)
-    for b0 in range(0, bank.shape[0], bc):
-        b1 = min(bank.shape[0], b0 + bc)
+    for b0, b1 in _blocks(bank.shape[0], bc):
         sims = q @ bank[b0:b1].T
-        if b1 > n_bank:
-            sims[:, n_bank - b0:] = -math.inf
         if self_index is not None:
             rows = torch.nonzero((self_index >= b0) & (self_index < b1)).squeeze(1)
             if rows.numel():
@@ -191,13 +190,13 @@ def _scan(
     """Top-k (scores promoted to fp32, bank indices) of every query, chunked."""
     nq, nb = queries.shape[0], bank.shape[0]
     qc, bc = _chunk_sizes(nq, nb, chunk_bytes, torch.finfo(dtype).bits // 8)
-    bd = _pad_rows(bank).to(dtype)
+    bd = bank.to(dtype)
     out_v = torch.empty((nq, k))
     out_i = torch.empty((nq, k), dtype=torch.long)
     for q0 in range(0, nq, qc):
         q1 = min(nq, q0 + qc)
         si = None if self_index is None else self_index[q0:q1]
-        out_v[q0:q1], out_i[q0:q1] = _scan_chunk(queries[q0:q1].to(dtype), bd, nb, k, si, bc)
+        out_v[q0:q1], out_i[q0:q1] = _scan_chunk(queries[q0:q1].to(dtype), bd, k, si, bc)
     return out_v, out_i
 
 
@@ -261,13 +260,13 @@ def _bf16_rescored(q, b, kk, si, chunk_bytes) -> tuple[torch.Tensor, torch.Tenso
     kk = min(kk, b.shape[0])
     nq, nb = q.shape[0], b.shape[0]
     qc, bc = _chunk_sizes(nq, nb, chunk_bytes, 2)
-    bd = _pad_rows(b).to(torch.bfloat16)
+    bd = b.to(torch.bfloat16)
     exact = torch.empty((nq, kk))
     upper = torch.empty(nq)
     for q0 in range(0, nq, qc):
         q1 = min(nq, q0 + qc)
         sic = None if si is None else si[q0:q1]
-        v16, i16 = _scan_chunk(q[q0:q1].to(torch.bfloat16), bd, nb, kk, sic, bc)
+        v16, i16 = _scan_chunk(q[q0:q1].to(torch.bfloat16), bd, kk, sic, bc)
         valid = i16 >= 0
         ex = torch.bmm(b[i16.clamp_min(0)], q[q0:q1].unsqueeze(2)).squeeze(2)
         exact[q0:q1] = ex.masked_fill(~valid, -math.inf).sort(dim=1, descending=True).values

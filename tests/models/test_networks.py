@@ -7,7 +7,7 @@ from bridge.models import (
     ConditionalUnet1D, DiffusionHead, DinoV2Encoder, LatentAdapter, LatentRefiner, PerceiverAdapter,
     ResidualMLPAdapter, Router, SceneTokenizer,
 )
-from bridge.models.unet1d import MatmulConv1d
+from bridge.models.unet1d import MatmulConv1d, MatmulConvTranspose1d
 
 torch.set_num_threads(1)
 
@@ -42,10 +42,14 @@ def test_paper_unet_sizes_and_bf16_path_matches_fp32():
     assert (low.float() - ref).abs().max() < 0.1 * ref.abs().max()
 
 
-@pytest.mark.parametrize("kernel,bias", [(5, True), (1, True), (3, False)])
-def test_packed_matmul_conv_equals_the_native_conv(kernel, bias):
+@pytest.mark.parametrize("kind,kernel,stride,bias", [
+    ("conv", 5, 1, True), ("conv", 1, 1, True), ("conv", 3, 1, False), ("conv", 3, 2, True), ("up", 4, 2, True)])
+def test_packed_matmul_conv_equals_the_native_conv(kind, kernel, stride, bias):
     torch.manual_seed(0)
-    conv = MatmulConv1d(24, 16, kernel, padding=kernel // 2, bias=bias)
+    if kind == "conv":
+        conv = MatmulConv1d(24, 16, kernel, stride=stride, padding=kernel // 2, bias=bias)
+    else:
+        conv = MatmulConvTranspose1d(24, 16, kernel, stride=stride, padding=1, bias=bias)
     x = torch.randn(3, 24, 12)
     with torch.no_grad():
         ref = conv(x)  # unpacked: the native kernel

@@ -68,6 +68,11 @@ def test_pipeline_yields_a_loadable_bridge_checkpoint(pipeline, data):
     assert set(policy.experts) == {"base", "support"} and policy.router is not None
     assert policy.experts["support"].gains.stiffness == [500.0] * 3 + [20.0] * 3  # from the support metadata
     assert policy.experts["base"].gains.stiffness[0] == 1000.0  # teleop profile
+    # the support expert reads inputs through the base encoder: base input statistics, its own actions
+    nb, ns = policy.experts["base"].normalizer.params, policy.experts["support"].normalizer.params
+    for key in ("state", "scene"):
+        assert all(np.array_equal(nb[key][p], ns[key][p]) for p in nb[key])
+    assert not np.array_equal(nb["action"]["scale"], ns["action"]["scale"])
     stats = json.loads((pipeline["out"] / "router" / "label_stats.json").read_text())
     k = stats["knn"]
     assert k["base_bank_before_filter"] == 480 and k["support_bank"] == 240

@@ -46,17 +46,19 @@ class Crash(RuntimeError):
     pass
 
 
-def test_resume_after_exception_is_bit_identical(tmp_path):
-    ref_model, ref = _run(tmp_path / "ref")
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_resume_after_exception_is_bit_identical(tmp_path, precision):
+    cfg = _cfg(precision=precision)
+    ref_model, ref = _run(tmp_path / "ref", cfg=cfg)
 
     def crash(step, loss):
         if step == 10:  # after the step-8 checkpoint, before the step-12 one
             raise Crash()
 
     with pytest.raises(Crash):
-        _run(tmp_path / "run", hooks=[crash])
+        _run(tmp_path / "run", hooks=[crash], cfg=cfg)
     assert latest_checkpoint(tmp_path / "run" / "checkpoints").name == "step_00000008"
-    model, res = _run(tmp_path / "run", resume=True)
+    model, res = _run(tmp_path / "run", resume=True, cfg=cfg)
     assert res.step == STEPS
     for (n, a), (_, b) in zip(ref_model.state_dict().items(), model.state_dict().items()):
         assert torch.equal(a, b), n

@@ -15,7 +15,7 @@ from torch import nn
 import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler
 
-from bridge.models.unet1d import ConditionalUnet1D, MatmulConv1d
+from bridge.models.unet1d import ConditionalUnet1D, MatmulConv1d, MatmulConvTranspose1d
 
 
 class DiffusionHead(nn.Module):
@@ -71,7 +71,7 @@ class DiffusionHead(nn.Module):
             return
         unet = copy.deepcopy(self.unet).to(inf.get("dtype", torch.float32)).eval().requires_grad_(False)
         for m in unet.modules():
-            if isinstance(m, MatmulConv1d):
+            if isinstance(m, (MatmulConv1d, MatmulConvTranspose1d)):
                 m.pack()
         inf.update(unet=unet, call=torch.compile(unet) if inf.get("compile") else unet, source=self._weights_key())
         inf.pop("step_films", None)

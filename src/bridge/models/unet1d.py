@@ -58,17 +58,47 @@ class MatmulConv1d(nn.Conv1d):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         packed = self.__dict__.get("_packed")
-        if packed is None or packed.dtype != x.dtype or self.stride[0] != 1 or self.groups != 1 or self.dilation[0] != 1:
+        if packed is None or packed.dtype != x.dtype or self.groups != 1 or self.dilation[0] != 1:
             return super().forward(x)
-        k, p = self.kernel_size[0], self.padding[0]
+        k, p, stride = self.kernel_size[0], self.padding[0], self.stride[0]
         B, C, L = x.shape
-        cols = (F.pad(x, (p, p)).unfold(2, k, 1) if k > 1 else x.unsqueeze(-1))  # (B, C, L, k)
-        cols = cols.permute(0, 2, 1, 3).reshape(B * L, C * k)
-        if packed.dtype == torch.bfloat16:
-            y = F.linear(cols, packed, self.bias)
-        else:
-            y = torch.addmm(self.bias, cols, packed) if self.bias is not None else cols @ packed
-        return y.reshape(B, L, self.out_channels).transpose(1, 2)
+        cols = F.pad(x, (p, p)).unfold(2, k, stride) if (k > 1 or stride > 1) else x.unsqueeze(-1)  # (B, C, Lout, k)
+        Lout = cols.shape[2]
+        cols = cols.permute(0, 2, 1, 3).reshape(B * Lout, C * k)
+        return _packed_matmul(cols, packed, self.bias).reshape(B, Lout, self.out_channels).transpose(1, 2)
+
+
+class MatmulConvTranspose1d(nn.ConvTranspose1d):
+    """A ConvTranspose1d that, once :meth:`pack`-ed, runs as one matmul + overlap-add (col2im).
+
+    Same role as :class:`MatmulConv1d` for the U-Net's upsampling layers.
+    """
+
+    def pack(self) -> None:
+        w = self.weight.detach()  # (C_in, C_out, k)
+        w = w.reshape(w.shape[0], -1)  # (C_in, C_out * k)
+        self.__dict__["_packed"] = w.t().contiguous() if w.dtype == torch.bfloat16 else w.contiguous()
+
+    def forward(self, x: torch.Tensor, output_size=None) -> torch.Tensor:
+        packed = self.__dict__.get("_packed")
+        if (packed is None or packed.dtype != x.dtype or output_size is not None or self.groups != 1
+                or self.dilation[0] != 1 or self.output_padding[0] != 0):
+            return super().forward(x, output_size)
+        k, s, p = self.kernel_size[0], self.stride[0], self.padding[0]
+        B, C, L = x.shape
+        cols = _packed_matmul(x.transpose(1, 2).reshape(B * L, C), packed, None)  # (B*L, C_out*k)
+        cols = cols.reshape(B, L, self.out_channels * k).transpose(1, 2)  # (B, C_out*k, L)
+        full = (L - 1) * s + k
+        y = F.fold(cols, (1, full), (1, k), stride=(1, s))  # overlap-add the k taps of every input step
+        y = y[:, :, 0, p:full - p]
+        return y + self.bias[None, :, None] if self.bias is not None else y
+
+
+def _packed_matmul(cols: torch.Tensor, packed: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """cols (M, K) times packed weights: bf16 (N, K) via F.linear, fp32 (K, N) via addmm/mm."""
+    if packed.dtype == torch.bfloat16:
+        return F.linear(cols, packed, bias)
+    return torch.addmm(bias, cols, packed) if bias is not None else cols @ packed
 
 
 class Conv1dBlock(nn.Sequential):
@@ -149,7 +179,7 @@ class ConditionalUnet1D(nn.Module):
             self.down.append(nn.ModuleList([
                 block(d_in, d_out),
                 block(d_out, d_out),
-                nn.Conv1d(d_out, d_out, 3, stride=2, padding=1) if not last else nn.Identity(),
+                MatmulConv1d(d_out, d_out, 3, stride=2, padding=1) if not last else nn.Identity(),
             ]))
         mid = down_dims[-1]
         self.mid = nn.ModuleList([block(mid, mid), block(mid, mid)])
@@ -158,7 +188,7 @@ class ConditionalUnet1D(nn.Module):
             self.up.append(nn.ModuleList([
                 block(2 * d_in, d_out),
                 block(d_out, d_out),
-                nn.ConvTranspose1d(d_out, d_out, 4, stride=2, padding=1),
+                MatmulConvTranspose1d(d_out, d_out, 4, stride=2, padding=1),
             ]))
         self.final = nn.Sequential(
             Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups),

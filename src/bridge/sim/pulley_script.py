@@ -95,7 +95,7 @@ class PulleyScript(Script):
                   self.wait("hold", st.pause),
                   self.wait("open", 0.4, w1=0.02),
                   self.move("twist", twist, min_time=0.7),
-                  self.move("release", out_of_loop, speed=0.5 * st.speed, min_time=0.6),
+                  self.move("release", out_of_loop, min_time=0.6),
                   self.wait("end", 0.3)]
         return steps
 

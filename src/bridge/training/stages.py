@@ -235,9 +235,9 @@ def train_support(cfg: ExperimentConfig, base_ckpt, paths: Paths, out_dir, resum
     frozen_before = _state_snapshot(policy)
     # the support expert reads inputs through the base-fitted encoder/adapter: base input statistics,
     # its own (support data) action statistics
-    fitted = _dataset(cfg, paths, "desired")
-    normalizer = merge_normalizers(policy.experts["base"].normalizer, fitted.normalizer)
-    ds = _dataset(cfg, paths, "desired", normalizer=normalizer)
+    ds = _dataset(cfg, paths, "desired")
+    normalizer = merge_normalizers(policy.experts["base"].normalizer, ds.normalizer)
+    ds.normalizer = normalizer  # before the split, which shares it
     train_set, val_set = ds.split(cfg.train.val_fraction, seed=cfg.train.seed)
     if len(train_set) == 0:
         train_set, val_set = ds, None

@@ -161,6 +161,7 @@ class PulleyTask(Task):
         for i in range(self.n_verts):
             d.qpos[self.vert_qadr[i]:self.vert_qadr[i] + 3] = q[i]
             d.qvel[self.vert_vadr[i]:self.vert_vadr[i] + 3] = 0.0
+        mujoco.mj_forward(self.env.model, d)  # vertex positions and contacts for read-outs
 
     def rig_xy(self) -> np.ndarray:
         return self.env.data.xpos[self.rig_id][:2]

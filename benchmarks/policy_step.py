@@ -1,6 +1,6 @@
 """Policy step latency: BRIDGE vs a base-only diffusion policy of the same config, one run.
 
-    python benchmarks/policy_step.py [--steps 15] [--threads 2] [--scene-dim 18] [--compile]
+    python benchmarks/policy_step.py [--steps 15] [--threads 1] [--scene-dim 18] [--compile]
 
 Low-dim BRIDGE with the paper's heads (base U-Net 128/256/512, support 96/192/384, D = 384,
 Z_latent 4 x 384, H = 24, DDIM 16) against the same network without support expert and router.
@@ -42,7 +42,7 @@ def force_gate(policy, logit):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=15)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1, help="1 on a shared machine: oversubscribed OpenMP threads spin")
     ap.add_argument("--scene-dim", type=int, default=18)
     ap.add_argument("--compile", action="store_true", help="also time torch.compile'd heads (compilation takes minutes on 2 cores)")
     args = ap.parse_args()

@@ -1,6 +1,6 @@
 """Training step time of the base expert (low-dim, paper head) at batch 64: fp32 and bf16 autocast.
 
-    python benchmarks/policy_train_step.py [--steps 6] [--threads 2] [--batch 64]
+    python benchmarks/policy_train_step.py [--steps 6] [--threads 1] [--batch 64]
 
 compute_loss + backward + AdamW step on random normalised data, the work one stage-1 iteration
 does (no data loading).  Reference: LeRobot's DiffusionPolicy with the same head, 344 ms per step
@@ -22,7 +22,7 @@ from bridge.policy import BridgePolicy, PolicyConfig
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=6)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1, help="1 on a shared machine: oversubscribed OpenMP threads spin")
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--scene-dim", type=int, default=18)
     args = ap.parse_args()

@@ -21,7 +21,8 @@ pytestmark = pytest.mark.timeout(600)
 @pytest.fixture(scope="module")
 def tiny_bench(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench")
-    results = bench.run(task="battery", preset="tiny", out=out, seed=0, command="pytest", progress=False)
+    results = bench.run(task="battery", preset="tiny", out=out, seed=0, command="pytest", progress=False,
+                        studies=("switching",))
     return out, results
 
 
@@ -41,6 +42,14 @@ def test_tiny_bench_writes_every_table_and_figure(tiny_bench):
         assert (out / f).is_file(), f
     for f in ("success", "pr", "tsne", "tracking", "coverage"):
         assert (out / "figures" / f"{f}_battery.png").is_file(), f
+    # the optional hard-vs-smooth switching study: same checkpoint, same trial seeds
+    sw = task["studies"]["switching"]
+    assert set(sw) == {"bridge", "bridge_smooth"}
+    first = lambda trials: {(t["position"], t["trial"]): t["seed"] for t in trials if t["attempt"] == 0}  # noqa: E731
+    smooth = json.loads((out / "battery" / "eval" / "bridge_smooth.json").read_text())
+    assert first(task["bridge"]["trials_detail"]) == first(smooth) == first(task["base_teleop"]["trials_detail"])
+    assert len(first(smooth)) == 3
+    assert "Study: switching" in (out / "report.md").read_text()
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["preset"]["name"] == "tiny" and manifest["versions"]["torch"]
 
@@ -48,7 +57,7 @@ def test_tiny_bench_writes_every_table_and_figure(tiny_bench):
 def test_tiny_bench_resume_redoes_nothing(tiny_bench, capsys):
     out, _ = tiny_bench
     before = dict(Ledger(out).entries)
-    bench.run(task="battery", preset="tiny", out=out, seed=0, command="pytest", progress=False)
+    bench.run(task="battery", preset="tiny", out=out, seed=0, command="pytest", progress=False, studies=("switching",))
     after = Ledger(out).entries
     assert {k: v["finished"] for k, v in after.items() if k in before} == {k: v["finished"] for k, v in before.items()}
     err = capsys.readouterr().err

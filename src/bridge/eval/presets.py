@@ -53,14 +53,16 @@ PRESETS: dict[str, Preset] = {
                    steps={"base": 3, "support": 3, "router": 3, "teleop": 3, "mix": 3}, batch_size=8,
                    trials_per_position=1, max_fault_retries=1, max_episode_s=3.0),
     # `bridge demo`: battery only, about 15 minutes on 2 cores (sized from measured stage times,
-    # docs/experiments.md): ~2 min data, ~7 min training, ~6 min for 12 rollouts of 40 s sim time
+    # docs/experiments.md): ~1.5 min data, ~9 min training (~0.19 s per batch-64 step), ~3 min for
+    # 12 rollouts of up to 40 s sim time
     "demo": Preset("demo", scale=0.1, min_demos=6, eval_demos=4, max_teleop=12,
-                   steps={"base": 400, "support": 300, "router": 200, "teleop": 400, "mix": 400},
+                   steps={"base": 800, "support": 500, "router": 200, "teleop": 800, "mix": 800},
                    trials_per_position=1, max_fault_retries=2, replan_period_s=0.4),
     # `bridge bench --task all --preset cpu`: all three tasks in about two hours on 2 cores
+    # (per task ~3-9 min data, ~22 min training, ~12-17 min evaluation; pulley's physics is slowest)
     "cpu": Preset("cpu", scale=0.2, min_demos=10, eval_demos=6, max_teleop=40,
-                  steps={"base": 800, "support": 600, "router": 300, "teleop": 800, "mix": 800},
-                  trials_per_position={"pipe": 3, "battery": 3, "pulley": 2}, max_fault_retries=3,
+                  steps={"base": 2000, "support": 1200, "router": 400, "teleop": 2000, "mix": 2000},
+                  trials_per_position={"pipe": 3, "battery": 3, "pulley": 1}, max_fault_retries=3,
                   replan_period_s=0.4),
     # the paper's sizes (GPU): Table 1 counts, 300 epochs-scale training
     "paper": Preset("paper", scale=1.0, min_demos=1, eval_demos=20, max_teleop=None,

@@ -36,9 +36,7 @@ class SinusoidalStepEmbedding(nn.Module):
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:
         arg = t.float()[:, None] * self.freqs[None, :]
-        return torch.cat([arg.sin(), arg.cos()], dim=-1)
-
-    # output dtype follows the first linear after it (see ConditionalUnet1D.forward)
+        return torch.cat([arg.sin(), arg.cos()], dim=-1)  # float32; callers cast to the net's dtype
 
 
 class MatmulConv1d(nn.Conv1d):
@@ -46,7 +44,8 @@ class MatmulConv1d(nn.Conv1d):
 
     At batch 1 the U-Net is bound by streaming its weights.  PyTorch's CPU conv takes a slow
     unfold + GEMM path for tiny batches (and a slower one for bf16); a matmul against weights
-    pre-arranged for it reads them about twice as fast, and in bf16 reads half the bytes.  Same
+    pre-arranged for it ran 1.7-2.5x faster per convolution here (weights in cache), and in bf16 reads
+    half the bytes.  Same
     parameters and result as ``nn.Conv1d``; unpacked (training) modules use the native kernel.
     """
 

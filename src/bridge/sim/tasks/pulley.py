@@ -4,10 +4,13 @@ NIST task board #2 style: an elastic O-ring lies in the groove of a large pulley
 slightly stretched, over two short pins; it must be grasped at its free end (the straight span
 between the pins), stretched over a small flanged pulley (B) and let go in B's groove, so that it
 ends wrapped around both pulleys.  The ring is a real 1-D ``flexcomp`` (a loop of spring edges with
-capsule contacts), so routing, slipping and snapping back are simulated, not scripted.
+capsule contacts), so routing, slipping and snapping back are simulated, not scripted.  Closing on
+the span puts the inner pad inside the loop: the ring hangs on it (the tension is taken by the
+pad's normal force, the squeeze keeps it from sliding down the pad) and is let go by a wrist twist.
+Details and measurements: docs/sim_pulley.md.
 
 Why the task has the paper's action-validity gap: while the ring is stretched towards B its tension
-(two strands, a few newtons each) pulls the gripper back towards A.  A rigid hand (the handheld
+(two strands, ~10 N each at the peak stretch) pulls the gripper back towards A.  A rigid hand (the handheld
 device) goes where the person wants; an impedance controller lags by ``Delta = F / K``.  A handheld
 *observed* path, replayed at teleop stiffness, therefore lowers the ring end short of B's far side,
 onto the flange and the bolt: the ring misses the groove and springs back (the paper's "touches the
@@ -21,8 +24,6 @@ failure (0.0).
 """
 
 from __future__ import annotations
-
-import math
 
 import mujoco
 import numpy as np
@@ -100,7 +101,8 @@ def _pulley(tag: str, xy: np.ndarray, groove: float, flange: float, rgba: str) -
     ])
 
 
-PARK_CIRCLES = [(A_POS[0], A_POS[1], A_GROOVE + RING_R), (PIN_X, PIN_Y, PIN_R + RING_R), (PIN_X, -PIN_Y, PIN_R + RING_R)]
+PARK_CIRCLES = [(A_POS[0], A_POS[1], A_GROOVE + RING_R),  # rig-frame (x, y, r) of the ring's centre line
+                (PIN_X, PIN_Y, PIN_R + RING_R), (PIN_X, -PIN_Y, PIN_R + RING_R)]
 ROUTED_CIRCLES = [(A_POS[0], A_POS[1], A_GROOVE + RING_R), (B_POS[0], B_POS[1], B_GROOVE + RING_R)]
 
 
@@ -141,6 +143,7 @@ class PulleyTask(Task):
         adr, n = m.flex_vertadr[self.flex_id], m.flex_vertnum[self.flex_id]
         self.vert_body = m.flex_vertbodyid[adr:adr + n].copy()
         self.n_verts = int(n)
+        self.vert_adr = int(adr)
         self.vert_qadr = np.array([m.jnt_qposadr[m.body_jntadr[b]] for b in self.vert_body])
         self.vert_vadr = np.array([m.jnt_dofadr[m.body_jntadr[b]] for b in self.vert_body])
         self.vert_pos0 = m.body_pos[self.vert_body].copy()  # the slide joints measure from here (world)
@@ -151,8 +154,8 @@ class PulleyTask(Task):
 
     # --- ring state ---------------------------------------------------------------------------
     def verts(self) -> np.ndarray:
-        return self.env.data.flexvert_xpos[:self.n_verts] if self.flex_id == 0 else \
-            self.env.data.flexvert_xpos[self.env.model.flex_vertadr[self.flex_id]:][:self.n_verts]
+        """World positions of the ring's vertices (n, 3), as of the last forward pass."""
+        return self.env.data.flexvert_xpos[self.vert_adr:self.vert_adr + self.n_verts]
 
     def set_ring(self, xyz: np.ndarray) -> None:
         """Place the ring's vertices at world positions (n, 3), at rest."""
@@ -178,7 +181,7 @@ class PulleyTask(Task):
     def ring_length(self) -> float:
         return loop_length(self.verts()[:, :2])
 
-    def _wrap_deg(self, center_xy: np.ndarray, groove: float) -> float:
+    def wrap_deg(self, center_xy: np.ndarray, groove: float) -> float:
         """Degrees of the pulley's circumference covered by vertices seated in its groove."""
         v = self.verts()
         rel = v[:, :2] - (self.rig_xy() + center_xy)
@@ -212,10 +215,6 @@ class PulleyTask(Task):
             self.env.set_grip_force(ROBOT_GRIP_FORCE)
         mujoco.mj_kinematics(m, d)
         self.set_ring(self.ring_on_circles(PARK_CIRCLES))
-        self.released_routed = False
-
-    def update(self) -> None:
-        pass
 
     def ring_end(self) -> np.ndarray:
         """World position of the ring's far end (the part that is grasped and routed): a soft arg-max
@@ -290,7 +289,8 @@ class PulleyTask(Task):
         """Initial TCP pose: above the parked ring, pointing down, with a little spread."""
         from bridge.sim.tasks.battery import down_rotvec
 
-        p = np.r_[self.rig_xy() + [PIN_X, 0.0], self.rig_z() + 0.12] + rng.uniform([-0.03, -0.03, -0.02], [0.03, 0.03, 0.02])
+        p = np.r_[self.rig_xy() + [PIN_X, 0.0], self.rig_z() + 0.12]
+        p = p + rng.uniform([-0.03, -0.03, -0.02], [0.03, 0.03, 0.02])
         return np.r_[p, down_rotvec(rng.uniform(-0.2, 0.2))]
 
     def hold_ring_at(self, tcp: np.ndarray) -> None:

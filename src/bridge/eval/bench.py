@@ -357,16 +357,10 @@ def _load_existing_results(out: Path) -> dict:
 
 
 def episode_durations(path) -> np.ndarray:
-    """Seconds per episode of a replay buffer (timestamps if stored, else length / fps)."""
-    from bridge.data.replay_buffer import ReplayBuffer
+    """Seconds per episode of a replay buffer (frames / fps)."""
+    from bridge.eval.analysis import durations
 
-    rb = ReplayBuffer.open(str(path))
-    out = []
-    for i in range(rb.n_episodes):
-        meta = rb.episode_meta(i)
-        n = int(rb.episode_lengths[i])
-        out.append(n / float(meta.fps or 30.0))
-    return np.asarray(out, dtype=np.float64)
+    return durations(path)
 
 
 def run(task: str = "all", preset: str = "cpu", out: str | os.PathLike = "runs/bench", seed: int = 0,

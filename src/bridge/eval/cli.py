@@ -96,7 +96,15 @@ def _report(args: argparse.Namespace) -> int:
 
     results = report.load_results(path)
     out = Path(args.out) if args.out else (path if path.is_dir() else path.parent)
-    md = report.render(out, results) if args.out is None else report.write(results, out)
+    if args.out is None:
+        md = report.render(out, results)
+    else:  # export: results, report, CSVs, figures and the manifest; never datasets or checkpoints
+        md = report.write(results, out)
+        src = path if path.is_dir() else path.parent
+        if (src / "manifest.json").is_file() and src.resolve() != out.resolve():
+            import shutil
+
+            shutil.copyfile(src / "manifest.json", out / "manifest.json")
     print(report.results_table_text(results))
     print(f"report: {md}")
     return 0

@@ -59,10 +59,11 @@ PRESETS: dict[str, Preset] = {
                    steps={"base": 800, "support": 500, "router": 200, "teleop": 800, "mix": 800},
                    trials_per_position=1, max_fault_retries=2, replan_period_s=0.4),
     # `bridge bench --task all --preset cpu`: all three tasks in about two hours on 2 cores
-    # (per task ~3-9 min data, ~22 min training, ~12-17 min evaluation; pulley's physics is slowest)
+    # (measured rates: per task ~2-7 min data, ~14 min training, ~8-17 min evaluation; pulley's
+    # physics is the slowest) -> ~1.5 h at light load, ~2 h on a busy shared machine
     "cpu": Preset("cpu", scale=0.2, min_demos=10, eval_demos=6, max_teleop=40,
                   steps={"base": 2000, "support": 1200, "router": 400, "teleop": 2000, "mix": 2000},
-                  trials_per_position={"pipe": 3, "battery": 3, "pulley": 1}, max_fault_retries=3,
+                  trials_per_position={"pipe": 5, "battery": 5, "pulley": 2}, max_fault_retries=3,
                   replan_period_s=0.4),
     # the paper's sizes (GPU): Table 1 counts, 300 epochs-scale training
     "paper": Preset("paper", scale=1.0, min_demos=1, eval_demos=20, max_teleop=None,

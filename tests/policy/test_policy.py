@@ -232,3 +232,16 @@ def test_bf16_inference_is_close_to_fp32(kit):
     policy.set_inference("fp32")
     policy.reset(seed=0)
     np.testing.assert_array_equal(policy.step(w, 0.0).actions, ref)
+
+
+def test_from_pretrained_accepts_a_training_output_folder(kit, tmp_path):
+    torch.manual_seed(0)
+    policy = BridgePolicy(kit.tiny_cfg(support=False, router=False))
+    policy.save_pretrained(tmp_path / "run" / "policy")
+    w = kit.make_window(np.random.default_rng(0))
+    loaded = BridgePolicy.from_pretrained(tmp_path / "run")
+    for p in (policy, loaded):
+        p.reset(seed=3)
+    np.testing.assert_array_equal(policy.step(w, 0.0).actions, loaded.step(w, 0.0).actions)
+    with pytest.raises(BridgeError, match="no config.json"):
+        BridgePolicy.from_pretrained(tmp_path)

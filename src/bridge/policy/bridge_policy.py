@@ -250,6 +250,8 @@ class BridgePolicy(nn.Module):
         from safetensors.torch import load_file
 
         path = Path(path)
+        if not (path / "config.json").is_file() and (path / "policy" / "config.json").is_file():
+            path = path / "policy"  # a `bridge train` output folder
         cfg_file = path / "config.json"
         if not cfg_file.is_file():
             raise BridgeError(f"{path}: not a policy checkpoint (no config.json)")

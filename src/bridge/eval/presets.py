@@ -52,15 +52,14 @@ PRESETS: dict[str, Preset] = {
     "tiny": Preset("tiny", scale=0.0, min_demos=3, eval_demos=2, max_teleop=3,
                    steps={"base": 3, "support": 3, "router": 3, "teleop": 3, "mix": 3}, batch_size=8,
                    trials_per_position=1, max_fault_retries=1, max_episode_s=3.0),
-    # `bridge demo`: battery only, about 15 minutes on 2 cores (sized from measured stage times,
-    # docs/experiments.md): ~1.5 min data, ~9 min training (~0.19 s per batch-64 step), ~3 min for
-    # 12 rollouts of up to 40 s sim time
+    # `bridge demo`: battery only, within 15 minutes on 2 cores; measured 8.3 min (docs/experiments.md):
+    # 79 s data, 358 s training (0.1-0.17 s per batch-64 step), 48 s for 12 trials + fault re-runs
     "demo": Preset("demo", scale=0.1, min_demos=6, eval_demos=4, max_teleop=12,
                    steps={"base": 800, "support": 500, "router": 200, "teleop": 800, "mix": 800},
                    trials_per_position=1, max_fault_retries=2, replan_period_s=0.4),
     # `bridge bench --task all --preset cpu`: all three tasks in about two hours on 2 cores
     # (measured rates: per task ~2-7 min data, ~14 min training, ~8-17 min evaluation; pulley's
-    # physics is the slowest) -> ~1.5 h at light load, ~2 h on a busy shared machine
+    # physics is the slowest) -> pipe measured 31 min; all three ~1 h 50 min (docs/experiments.md)
     "cpu": Preset("cpu", scale=0.2, min_demos=10, eval_demos=6, max_teleop=40,
                   steps={"base": 2000, "support": 1200, "router": 400, "teleop": 2000, "mix": 2000},
                   trials_per_position={"pipe": 5, "battery": 5, "pulley": 2}, max_fault_retries=3,

@@ -186,3 +186,17 @@ def test_async_inference_keeps_a_realtime_arm_streaming(async_inference, tmp_pat
     else:
         assert gaps.max() > 0.25  # synchronous: the loop stalls for the whole step ...
         assert moved < 0.005  # ... and every chunk is replaced before its first on-time action
+
+
+@pytest.mark.parametrize("stop_on_success", [False, True])
+def test_sim_backend_ends_a_trial_at_success_only_when_asked(stop_on_success):
+    sim = pytest.importorskip("bridge.sim")
+    env = sim.make_env("battery", seed=0)
+    backend = SimBackend(env, reset_seed=0, stop_on_success=stop_on_success)
+    goal = backend.get_state().pose.copy()
+    cfg = LoopConfig(max_duration_s=0.5, safety=backend.default_safety())
+    first = run_episode(ScriptedPolicy(goal=goal, speed=0.05), backend, cfg, reset_policy=True)
+    assert first.frames == 15 and not backend.done  # nothing succeeded yet: both run the full time
+    backend.info["success"] = True  # as the env reports once the task's rubric says "done"
+    assert backend.done is stop_on_success
+    backend.close()

@@ -76,7 +76,7 @@ def _evaluate(policy, task, trials_per_position, seed, positions, method, max_re
             cfg.max_duration_s = float(limit) + 1.0
     if replan_period_s is not None:
         cfg.replan_period_s = float(replan_period_s)
-    backend = SimBackend(env)
+    backend = SimBackend(env, stop_on_success=True)
     results = list(done)
     finished = {(r.position, r.trial, r.attempt): r for r in results}
     bar = _bar(len(positions) * trials_per_position, f"{task} {method}".strip(), progress)

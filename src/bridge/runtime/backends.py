@@ -75,8 +75,10 @@ class SimBackend:
     controller sees exactly the 100 Hz reference the interpolator produced.
     """
 
-    def __init__(self, env, reset_seed: int | None = None, reset_options: dict | None = None):
+    def __init__(self, env, reset_seed: int | None = None, reset_options: dict | None = None,
+                 stop_on_success: bool = False):
         self.env = env
+        self.stop_on_success = stop_on_success  # evaluation: a trial ends once the task is done
         self.frame_dt = 1.0 / float(getattr(env, "fps", 30))
         self._pending: list[tuple[float, np.ndarray, float]] = []
         self._state: RobotState | None = None
@@ -103,6 +105,8 @@ class SimBackend:
 
     @property
     def done(self) -> bool:
+        if self.stop_on_success and bool(self.info.get("success", False)):
+            return True
         return self.terminated or self.truncated
 
     def default_safety(self):

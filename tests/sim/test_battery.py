@@ -161,3 +161,27 @@ def test_validity_physics_observed_vs_desired(tmp_path):
     # and the desired trajectory (which pushes past the seat) faults the reflex at high stiffness
     assert r["desired", "high"].faults >= 1
     assert (tmp_path / "validity.json").exists() and (tmp_path / "validity.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("task", ["battery", "pipe"])
+def test_scene_state_ignores_the_parts_invisible_roll(task):
+    import mujoco
+    from scipy.spatial.transform import Rotation
+
+    env = make_env(task, seed=0)
+    env.reset(seed=0, options={"fixture": "C"})
+    t = env.task
+    pos = env.data.xpos[t.obj_id].copy()
+    q0 = Rotation.from_matrix(env.data.xmat[t.obj_id].reshape(3, 3))
+    states = []
+    for roll in (0.0, 1.3):  # spin the part about its own symmetry axis
+        q = (q0 * Rotation.from_rotvec([0.0, 0.0, roll])).as_quat()  # x y z w
+        t.place_object(pos, (q[3], q[0], q[1], q[2]))
+        mujoco.mj_forward(env.model, env.data)
+        states.append(env.scene_state())
+    np.testing.assert_allclose(states[0], states[1], atol=1e-5)
+    # ...while tilting the axis is seen
+    q = (q0 * Rotation.from_rotvec([0.3, 0.0, 0.0])).as_quat()
+    t.place_object(pos, (q[3], q[0], q[1], q[2]))
+    mujoco.mj_forward(env.model, env.data)
+    assert np.abs(env.scene_state()[9:] - states[0][9:]).max() > 0.1

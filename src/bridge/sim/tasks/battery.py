@@ -120,6 +120,22 @@ class BatteryTask(Task):
     def battery_axis(self) -> np.ndarray:
         return self.env.data.xmat[self.obj_id].reshape(3, 3)[:, 2]
 
+    def object_pose(self) -> np.ndarray:
+        """The part as the wrist camera sees it: position and symmetry axis.
+
+        Its roll about its own axis is invisible (and irrelevant to the task), so the frame is built
+        from the axis alone; with the body's full rotation, support segments (which start with the
+        part already in hand) and full episodes differed in that unobservable roll, which made
+        their scene states separable for no physical reason.
+        """
+        T = super().object_pose()
+        z = T[:3, 2]
+        ref = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.99 else np.array([0.0, 1.0, 0.0])
+        x = ref - np.dot(ref, z) * z
+        x /= np.linalg.norm(x)
+        T[:3, 0], T[:3, 1] = x, np.cross(z, x)
+        return T
+
     def battery_ends(self) -> tuple[np.ndarray, np.ndarray]:
         c = self.env.data.xpos[self.obj_id]
         a = self.battery_axis()

@@ -22,7 +22,10 @@ train:
   optim: {warmup_steps: 100}
   logging: {every_steps: 25}
 router:
-  knn: {k: 16, epsilon: 0.75, eta_rho: 0.0, use_privileged: true, precision: auto}
+  # Measured on the demo's battery data (docs/experiments.md): without centring every base latent lies
+  # within epsilon = 0.75 of the support bank; with the privileged start pose the labels reproduce
+  # bank membership and the router reached 0.0 validation recall, against 0.986 centred without it.
+  knn: {k: 16, epsilon: 0.75, eta_rho: 0.0, use_privileged: false, center: true, precision: auto}
   steps: 1000
   batch_size: 256
   lr: 1.0e-3

@@ -26,6 +26,7 @@ import json
 import os
 import shutil
 import tempfile
+from contextlib import contextmanager
 from fractions import Fraction
 from pathlib import Path
 
@@ -84,6 +85,23 @@ def _commit_dir(tmp: Path, dst: Path) -> None:
         shutil.rmtree(old) if old.is_dir() else old.unlink()
     else:
         os.replace(tmp, dst)
+
+
+@contextmanager
+def _replacing_buffer(dst: Path):
+    """Yield a temp path beside ``dst`` for a replay buffer; on success it replaces ``dst``, on error it goes."""
+    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp" + (".zip" if str(dst).endswith(".zip") else ""))
+    if tmp.exists():
+        shutil.rmtree(tmp) if tmp.is_dir() else tmp.unlink()
+    try:
+        yield tmp
+        if dst.exists():
+            shutil.rmtree(dst) if dst.is_dir() else dst.unlink()
+        os.replace(tmp, dst)
+    except BaseException:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True) if tmp.is_dir() else tmp.unlink()
+        raise
 
 
 # ---------------------------------------------------------------------------------------------- video
@@ -278,18 +296,10 @@ def recompress(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bool =
         raise DataError(f"{dst}: already exists (use --overwrite)")
     if dst.resolve() == Path(src).resolve():
         raise DataError(f"{dst}: destination is the source")
-    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp" + (".zip" if str(dst).endswith(".zip") else ""))
-    try:
+    with _replacing_buffer(dst) as tmp:
         with ReplayBuffer.create(tmp, overwrite=True, image_codec=image_codec) as out:
             for i in range(rb.n_episodes):
                 out.add_episode(rb.get_episode(i), rb.episode_meta(i))
-        if dst.exists():
-            shutil.rmtree(dst) if dst.is_dir() else dst.unlink()
-        os.replace(tmp, dst)
-    except BaseException:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True) if tmp.is_dir() else tmp.unlink()
-        raise
     return dst
 
 
@@ -333,10 +343,7 @@ def lerobot_to_umi(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bo
     if dst.exists() and not overwrite:
         raise DataError(f"{dst}: already exists (use --overwrite)")
     dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp" + (".zip" if str(dst).endswith(".zip") else ""))
-    if tmp.exists():
-        shutil.rmtree(tmp) if tmp.is_dir() else tmp.unlink()
-    try:
+    with _replacing_buffer(dst) as tmp:
         with ReplayBuffer.create(tmp, image_codec=image_codec) as rb:
             for _, ep in episodes.iterrows():
                 e = int(ep["episode_index"])
@@ -373,11 +380,4 @@ def lerobot_to_umi(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bo
                     src_kind = "teleop" if schema.ACTION in data else "handheld"
                     meta = EpisodeMeta(source=src_kind, role="full_teleop" if src_kind == "teleop" else "base", task=task, fps=fps)
                 rb.add_episode(data, meta)
-        if dst.exists():
-            shutil.rmtree(dst) if dst.is_dir() else dst.unlink()
-        os.replace(tmp, dst)
-    except BaseException:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True) if tmp.is_dir() else tmp.unlink()
-        raise
     return dst

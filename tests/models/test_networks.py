@@ -108,6 +108,12 @@ def test_tiny_diffusion_head_overfits_and_samples_back_toy_trajectories():
     # seeded sampling is reproducible
     again = head.sample(cond.repeat(4, 1), torch.Generator().manual_seed(1))
     torch.testing.assert_close(out, again)
+    # stochastic DDIM (eta = 1) lands on the same trajectories, reproducibly, along a different path
+    head.ddim_eta = 1.0
+    noisy = head.sample(cond.repeat(4, 1), torch.Generator().manual_seed(1))
+    assert (noisy - traj.repeat(4, 1, 1)).abs().mean() < 0.04
+    assert not torch.allclose(noisy, out)
+    torch.testing.assert_close(noisy, head.sample(cond.repeat(4, 1), torch.Generator().manual_seed(1)))
 
 
 def test_dinov2_random_init_patch_tokens_and_cls():

@@ -2,8 +2,9 @@
 
 Paper defaults: 50 training timesteps, 16 DDIM inference steps, ``squaredcos_cap_v2`` betas
 (beta_start 1e-4, beta_end 0.02 are recorded but unused by that schedule), epsilon prediction,
-clipped samples.  Schedulers come from ``diffusers``; the loss is masked by ``action_is_pad`` so
-steps past the episode end do not train the head.
+clipped samples.  DDIM's eta is configurable (``ddim_eta``; 0, deterministic, by default).
+Schedulers come from ``diffusers``; the loss is masked by ``action_is_pad`` so steps past the
+episode end do not train the head.
 """
 
 from __future__ import annotations
@@ -37,12 +38,16 @@ class DiffusionHead(nn.Module):
         beta_end: float = 0.02,
         prediction_type: str = "epsilon",
         clip_sample: bool = True,
+        ddim_eta: float = 0.0,
     ):
         super().__init__()
         if prediction_type not in ("epsilon", "sample"):
             raise ValueError(f"prediction_type must be 'epsilon' or 'sample', got {prediction_type!r}")
         if not 0 < num_inference_steps <= num_train_timesteps:
             raise ValueError(f"need 0 < num_inference_steps ({num_inference_steps}) <= num_train_timesteps ({num_train_timesteps})")
+        if not 0.0 <= ddim_eta <= 1.0:
+            raise ValueError(f"ddim_eta must be in [0, 1], got {ddim_eta}")
+        self.ddim_eta = float(ddim_eta)
         self.action_dim, self.horizon, self.cond_dim = action_dim, horizon, cond_dim
         self.num_inference_steps = num_inference_steps
         self.prediction_type = prediction_type
@@ -98,7 +103,7 @@ class DiffusionHead(nn.Module):
 
     @torch.no_grad()
     def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """DDIM (eta 0) from Gaussian noise; seeded by ``generator``.
+        """DDIM from Gaussian noise (``ddim_eta`` 0: deterministic, 1: DDPM-like); seeded by ``generator``.
 
         The U-Net runs as an inference copy configured by :meth:`set_inference` (fp32 by
         default); the scheduler arithmetic stays in float32.
@@ -114,7 +119,7 @@ class DiffusionHead(nn.Module):
         sched = self.sample_scheduler
         for k, t in enumerate(sched.timesteps):
             out = call(x.to(dtype), t, film=[f[k] for f in films]).float()
-            x = sched.step(out, t, x).prev_sample
+            x = sched.step(out, t, x, eta=self.ddim_eta, generator=generator).prev_sample
         return x
 
     def _step_films(self, unet: ConditionalUnet1D, dtype: torch.dtype, device) -> list[torch.Tensor]:

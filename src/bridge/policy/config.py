@@ -63,6 +63,10 @@ class HeadConfig:
     beta_end: float = 0.02
     prediction_type: str = "epsilon"
     clip_sample: bool = True
+    # DDIM's eta: 0 is the deterministic sampler (diffusers' default), 1 adds the DDPM posterior noise
+    # at each step.  Measured on the CPU battery base (docs/experiments.md): with an undertrained
+    # noise model eta = 1 gives 8 mm first-action error against 31 mm for eta = 0.
+    ddim_eta: float = 0.0
 
 
 @dataclass

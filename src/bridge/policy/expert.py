@@ -50,7 +50,7 @@ class DiffusionExpert(nn.Module):
         self.head = DiffusionHead(
             policy_cfg.action_dim, policy_cfg.action_horizon, self.adapter.out_dim, tuple(h.down_dims), h.kernel_size,
             h.n_groups, h.step_embed_dim, h.num_train_timesteps, h.num_inference_steps, h.beta_schedule, h.beta_start,
-            h.beta_end, h.prediction_type, h.clip_sample,
+            h.beta_end, h.prediction_type, h.clip_sample, h.ddim_eta,
         )
         self.gains = gains_from_config(cfg.gains)
         self.normalizer = normalizer

@@ -1,16 +1,17 @@
 # Stage 1 for the CPU sim benchmark: low-dim mode (scene-state tokens instead of DINOv2 images),
-# a small encoder (D = 64) and U-Net, fp32; a few minutes on 2 cores.
+# a small encoder (D = 64) and U-Net, fp32; a few minutes on 2 cores.  ddim_eta 1: stochastic DDIM,
+# measured 3x smaller first-action error than deterministic DDIM for these undertrained heads.
 stage: base
 policy:
   mode: lowdim
   encoder: {dim: 64, n_heads: 4, n_queries: 4, perceiver_blocks: 1, weights: null, scene_dim: 0}
   base:
     adapter: {n_tokens: 4, n_blocks: 1, n_heads: 4}
-    head: {down_dims: [32, 64, 128], step_embed_dim: 32}
+    head: {down_dims: [32, 64, 128], step_embed_dim: 32, ddim_eta: 1.0}
     gains: {profile: teleop}
   support:
     adapter: {n_tokens: 4, n_blocks: 1, n_heads: 4}
-    head: {down_dims: [24, 48, 96]}
+    head: {down_dims: [24, 48, 96], ddim_eta: 1.0}
   router: {dim: 64, hidden: 64}
 train:
   batch_size: 64

@@ -6,7 +6,7 @@ policy:
   encoder: {dim: 64, n_heads: 4, n_queries: 4, perceiver_blocks: 1, weights: null, scene_dim: 0}
   base:
     adapter: {n_tokens: 4, n_blocks: 1, n_heads: 4}
-    head: {down_dims: [32, 64, 128]}
+    head: {down_dims: [32, 64, 128], ddim_eta: 1.0}
     gains: {profile: high}
     target: observed
   support: null

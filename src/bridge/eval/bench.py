@@ -54,7 +54,8 @@ class BenchOptions:
     command: str = ""
     studies: tuple[str, ...] = ()
     progress: bool = True
-    threads: int | None = 1  # torch intra-op threads (None: torch's default); see rollout.evaluate
+    threads: int | None = 1  # torch intra-op threads for data and training (None: torch's default);
+    # rollouts always use one (rollout.evaluate)
     overrides: dict = field(default_factory=dict)  # e.g. {"max_teleop": 5} for tests
 
 
@@ -263,7 +264,7 @@ class Bench:
             trials = evaluate(policy, task, trials_per_position=self.preset.trials(task), seed=self.opts.seed,
                               method=method, max_retries=self.preset.max_fault_retries, done=done, on_trial=keep,
                               max_episode_s=self.preset.max_episode_s, replan_period_s=self.preset.replan_period_s,
-                              progress=self.opts.progress, threads=self.opts.threads)
+                              progress=self.opts.progress, threads=1)  # batch-1 steps: see evaluate
             report_mod.write_json_atomic(final, [t.to_dict() for t in trials])
             partial.unlink(missing_ok=True)
             return final, {"trials": len(trials)}

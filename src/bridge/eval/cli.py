@@ -34,7 +34,7 @@ def register(subparsers) -> None:
                    help="optional studies: switching (hard vs smooth expert switching)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--threads", type=int, default=1,
-                   help="torch threads (default 1: on a shared 2-core machine a second thread was 6-9x slower; 0 = torch default)")
+                   help="torch threads for data and training (default 1: on a loaded 2-core machine a second thread was 6-9x slower; 0 = torch default); rollouts always use 1")
     p.set_defaults(func=_bench)
 
     p = subparsers.add_parser("demo", help="the main job: a reduced bench on the battery task (~15 min on 2 cores)")

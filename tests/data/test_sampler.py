@@ -241,3 +241,15 @@ def test_index_arithmetic_matches_brute_force(tmp_path):
         assert s["state_is_pad"].tolist() == (s_idx < 0).tolist()
 
     check()
+
+
+def test_sampler_config_from_a_policy_config():
+    """The windows a checkpoint was trained on come from its policy config, not a second copy."""
+    from bridge.policy.config import PolicyConfig
+
+    pc = PolicyConfig(mode="lowdim", action_horizon=16, action_step=2, state_horizon=4, state_step=5, latency_steps=1.4)
+    sc = SamplerConfig.from_policy(pc, extra_latency_steps=2, jitter=None)
+    assert (sc.action_horizon, sc.action_step, sc.state_horizon, sc.state_step) == (16, 2, 4, 5)
+    assert sc.latency_steps == 3 and sc.use_images is False and sc.image_horizon == 0 and sc.jitter is None
+    rgb = SamplerConfig.from_policy(PolicyConfig(mode="rgb", image_horizon=2, image_step=4))
+    assert rgb.use_images is True and (rgb.image_horizon, rgb.image_step) == (2, 4)

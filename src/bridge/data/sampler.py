@@ -55,6 +55,17 @@ class SamplerConfig:
     mask_path: str | None = None  # gripper-body mask (.json polygons, .npy or .png)
     validate: bool = True  # run bridge.data.validate on every buffer first
 
+    @classmethod
+    def from_policy(cls, policy_cfg, **rest) -> "SamplerConfig":
+        """Horizons, steps, latency and inputs from a policy config (``bridge.policy.PolicyConfig``, or
+        anything with its fields): the windows a checkpoint was trained on; ``rest`` sets the others."""
+        c = policy_cfg
+        rgb = c.mode == "rgb"
+        return cls(action_horizon=c.action_horizon, action_step=c.action_step, state_horizon=c.state_horizon,
+                   state_step=c.state_step, image_horizon=c.image_horizon if rgb else 0, image_step=c.image_step,
+                   latency_steps=int(round(c.latency_steps)) + int(rest.pop("extra_latency_steps", 0)),
+                   use_force=c.use_force, use_images=rgb, **rest)
+
     def __post_init__(self):
         for name in ("action_horizon", "action_step", "state_horizon", "state_step", "image_step"):
             if int(getattr(self, name)) < 1:

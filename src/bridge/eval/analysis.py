@@ -154,15 +154,9 @@ def policy_frames(policy, path, batch_size: int):
     """Sampler batches of ``path`` with the policy's own sampler config and normaliser."""
     import torch
 
-    from bridge.data.sampler import SequenceDataset
+    from bridge.data.sampler import SamplerConfig, SequenceDataset
 
-    from bridge.data.sampler import SamplerConfig
-
-    c = policy.cfg
-    scfg = SamplerConfig(action_horizon=c.action_horizon, action_step=c.action_step, state_horizon=c.state_horizon,
-                         state_step=c.state_step, image_horizon=c.image_horizon, image_step=c.image_step,
-                         latency_steps=int(round(c.latency_steps)), use_force=c.use_force,
-                         use_images=(c.mode != "lowdim"), jitter=None, validate=False)
+    scfg = SamplerConfig.from_policy(policy.cfg, jitter=None, validate=False)
     ds = SequenceDataset([str(path)], scfg, target="observed", normalizer=policy.experts["base"].normalizer, train=False)
     return torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=False)
 

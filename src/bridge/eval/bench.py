@@ -37,7 +37,13 @@ from bridge.eval.stats import TrialResult, aggregate
 
 METHODS = report_mod.METHODS
 SMOOTH_S = 0.25  # ramp and blend duration of the smooth-switching study (s), as long as the debounce
-DATASET_SEEDS = {"eval": 1, "base": 2, "support": 3, "full_teleop": 4}
+DATASET_SEEDS = {"eval": 1, "base": 2, "support": 3, "full_teleop": 4, "base_extra": 5, "support_more": 6,
+                 "support_robotB": 7, "full_teleop_rgb": 4}  # the rgb re-recording repeats the full-teleop episodes
+STUDIES = ("switching", "data_scaling", "cross_robot", "tokens")
+# appendix ratios: handheld 100 -> 200 demos, support 81 -> 200, cross-robot support 50 (vs 81 on robot A)
+HANDHELD_SCALE = 2
+SUPPORT_SCALE = 200 / 81
+CROSS_ROBOT_SUPPORT = 50 / 81
 DATASET_KIND = {"eval": "eval", "base": "handheld", "support": "support", "full_teleop": "teleop"}
 
 
@@ -96,8 +102,12 @@ def _check_or_write_manifest(opts: BenchOptions, training_config: dict | None) -
             raise ConfigError(
                 f"{path}: this directory holds a bench with preset {old.get('preset', {}).get('name')!r} "
                 f"seed {old.get('seed')}; resume it with the same --preset/--seed or choose another --out")
-        if old.get("preset") != new["preset"]:
-            raise ConfigError(f"{path}: preset {opts.preset.name!r} changed since this bench started; use another --out")
+        old_p, new_p = old.get("preset", {}), new["preset"]
+        changed = sorted(k for k in old_p if old_p[k] != new_p.get(k))  # fields added since are fine
+        if changed:
+            raise ConfigError(f"{path}: preset {opts.preset.name!r} changed since this bench started "
+                              f"({', '.join(changed)}); use another --out")
+        old["preset"] = {**new_p, **old_p}
         old["tasks"] = sorted(set(old.get("tasks", [])) | set(opts.tasks), key=TASKS.index)
         old.setdefault("resumed", []).append({"at": new["created"], "command": opts.command, "versions": new["versions"]})
         report_mod.write_json_atomic(path, old)
@@ -109,9 +119,9 @@ def _check_or_write_manifest(opts: BenchOptions, training_config: dict | None) -
 # ------------------------------------------------------------------------------- parts (lazy)
 
 
-def training_config(preset: Preset, stage: str, seed: int = 0, progress: bool = True):
-    """``configs/<preset.config>/<stage>.yaml`` with the preset's step count (and batch size)."""
-    from bridge.training.config import load_config
+def training_config(preset: Preset, stage: str, seed: int = 0, progress: bool = True, extra: dict | None = None):
+    """``configs/<preset.config>/<stage>.yaml`` with the preset's step count (and batch size), then ``extra``."""
+    from bridge.training.config import _merge, load_config
 
     steps = preset.steps.get(stage)
     train: dict = {"seed": int(seed), "logging": {"progress_bar": bool(progress)}}
@@ -129,6 +139,8 @@ def training_config(preset: Preset, stage: str, seed: int = 0, progress: bool = 
                 train["val_every_steps"] = int(max(1, min(base.val_every_steps, steps)))
             if base.optim.warmup_steps > steps // 5:  # tiny runs: keep a warm-up shorter than the run
                 train["optim"] = {"warmup_steps": int(steps // 5)}
+    if extra:
+        over = _merge(over, extra)
     return load_config(f"{preset.config}/{stage}", overrides=over)
 
 
@@ -173,22 +185,30 @@ class Bench:
         return self.opts.seed * 100_000 + TASKS.index(task) * 1000 + DATASET_SEEDS.get(what, 0) * 10
 
     # -- 1. datasets
-    def dataset(self, task: str, role: str, n: int) -> Path:
+    def dataset(self, task: str, role: str, n: int, kind: str | None = None, robot: str = "A",
+                image_size: int | None = None) -> Path:
+        """``n`` scripted demos of ``kind`` (default: the role's) collected on sim ``robot``
+        (with wrist-camera images of ``image_size`` pixels when given)."""
         from bridge.sim import demos
 
+        kind = kind or DATASET_KIND[role]
         final = self.task_dir(task) / "data" / f"{role}.zarr"
+        on_robot = {} if robot == "A" else {"robot": robot}
+        if image_size:
+            on_robot["image_size"] = int(image_size)
 
         def make():
             with staged_output(final) as tmp:
-                rep = demos.generate(task, DATASET_KIND[role], int(n), self.seed_for(task, role), str(tmp),
-                                     progress=self.opts.progress)
+                rep = demos.generate(task, kind, int(n), self.seed_for(task, role), str(tmp),
+                                     progress=self.opts.progress, **on_robot)
             if getattr(rep, "kept", n) < n:
-                raise BridgeError(f"{task}: the {DATASET_KIND[role]} demonstrator kept {rep.kept} of {n} demos "
+                raise BridgeError(f"{task}: the {kind} demonstrator kept {rep.kept} of {n} demos "
                                   f"in {rep.attempts} attempts (outcomes {getattr(rep, 'outcomes', {})})")
-            return final, {"n": int(n), "kind": DATASET_KIND[role], "seed": self.seed_for(task, role),
+            return final, {"n": int(n), "kind": kind, "seed": self.seed_for(task, role), "robot": robot,
                            "attempts": getattr(rep, "attempts", None), "wall_s": getattr(rep, "wall_s", None)}
 
-        self._step(f"{task}/data/{role}", make, f"{task}: generate {n} {DATASET_KIND[role]} demos ({role})")
+        where = "" if robot == "A" else f" on robot {robot}"
+        self._step(f"{task}/data/{role}", make, f"{task}: generate {n} {kind} demos ({role}){where}")
         return final
 
     def datasets(self, task: str) -> dict[str, Path]:
@@ -217,19 +237,22 @@ class Bench:
         return (min(n, cap) if cap else n), budget
 
     # -- 2. training
-    def train(self, task: str, stage: str, fn: Callable[[object, Path], str]) -> Path:
-        out_dir = self.task_dir(task) / "ckpt" / stage
+    def train(self, task: str, name: str, fn: Callable[[object, Path], str], stage: str | None = None,
+              overrides: dict | None = None) -> Path:
+        """Train ``name`` (checkpoint folder and ledger key) with the ``stage`` config (default: name)."""
+        stage = stage or name
+        out_dir = self.task_dir(task) / "ckpt" / name
 
         def run():
-            cfg = training_config(self.preset, stage, self.opts.seed, self.opts.progress)
+            cfg = training_config(self.preset, stage, self.opts.seed, self.opts.progress, overrides)
             ckpt = Path(fn(cfg, out_dir))
-            return ckpt, {"steps": self.preset.steps.get(stage)}
+            return ckpt, {"steps": self.preset.steps.get(stage), "stage": stage}
 
-        entry = self._step(f"{task}/train/{stage}", run,
-                           f"{task}: train {stage} ({self.preset.steps.get(stage)} steps)")
+        entry = self._step(f"{task}/train/{name}", run, f"{task}: train {name} ({self.preset.steps.get(stage)} steps)")
         return self.out / entry["output"]
 
     def trainings(self, task: str, data: dict[str, Path]) -> dict[str, Path]:
+        """Every stage's checkpoint, keyed by stage (base support router teleop mix)."""
         from bridge.training import stages
 
         base, sup, tele = [str(data["base"])], [str(data["support"])], [str(data["full_teleop"])]
@@ -241,10 +264,20 @@ class Bench:
             cfg, str(ck["base"]), str(ck["support"]), base, sup, str(d), resume=True))
         ck["teleop"] = self.train(task, "teleop", lambda cfg, d: stages.train_teleop(cfg, tele, str(d), resume=True))
         ck["mix"] = self.train(task, "mix", lambda cfg, d: stages.train_mix(cfg, base, sup, str(d), resume=True))
-        return {"base_handheld": ck["base"], "naive_mix": ck["mix"], "bridge": ck["router"], "base_teleop": ck["teleop"]}
+        return ck
+
+    def bridge_on(self, task: str, tag: str, base_ckpt: Path, base_paths: list[str], support_paths: list[str]) -> Path:
+        """Stages 2-3 on other support data (the base stays the given, frozen one): the BRIDGE checkpoint."""
+        from bridge.training import stages
+
+        sup = self.train(task, f"support_{tag}", lambda cfg, d: stages.train_support(
+            cfg, str(base_ckpt), support_paths, str(d), resume=True), stage="support")
+        return self.train(task, f"router_{tag}", lambda cfg, d: stages.train_router(
+            cfg, str(base_ckpt), str(sup), base_paths, support_paths, str(d), resume=True), stage="router")
 
     # -- 3. evaluation
-    def evaluation(self, task: str, method: str, ckpt: Path, smooth: bool = False) -> list[TrialResult]:
+    def evaluation(self, task: str, method: str, ckpt: Path, smooth: bool = False, robot: str = "A",
+                   image_size: int | None = None) -> list[TrialResult]:
         from bridge.eval.rollout import evaluate
         from bridge.policy import BridgePolicy
 
@@ -264,12 +297,13 @@ class Bench:
             trials = evaluate(policy, task, trials_per_position=self.preset.trials(task), seed=self.opts.seed,
                               method=method, max_retries=self.preset.max_fault_retries, done=done, on_trial=keep,
                               max_episode_s=self.preset.max_episode_s, replan_period_s=self.preset.replan_period_s,
-                              progress=self.opts.progress, threads=1)  # batch-1 steps: see evaluate
+                              progress=self.opts.progress, threads=1,  # batch-1 steps: see evaluate
+                              env_kwargs=_env_kwargs(robot, image_size))
             report_mod.write_json_atomic(final, [t.to_dict() for t in trials])
             partial.unlink(missing_ok=True)
             return final, {"trials": len(trials)}
 
-        entry = self._step(f"{task}/eval/{method}", run, f"{task}: evaluate {method}")
+        entry = self._step(f"{task}/eval/{method}", run, f"{task}: evaluate {method}" + ("" if robot == "A" else f" on robot {robot}"))
         return _load_trials(self.out / entry["output"])
 
     # -- 4. analysis
@@ -290,7 +324,8 @@ class Bench:
     # -- the whole task
     def run_task(self, task: str) -> dict:
         data = self.datasets(task)
-        ckpts = self.trainings(task, data)
+        ck = self.trainings(task, data)
+        ckpts = {"base_handheld": ck["base"], "naive_mix": ck["mix"], "bridge": ck["router"], "base_teleop": ck["teleop"]}
         from bridge.sim import make_env
 
         env = make_env(task)
@@ -301,13 +336,79 @@ class Bench:
             trials = self.evaluation(task, m, ckpts[m])
             res[m] = aggregate(trials, positions, rubric)
             res[m]["trials_detail"] = [t.to_dict() for t in trials]
+        studies = {}
+        agg = lambda trials: aggregate(trials, positions, rubric)  # noqa: E731
         if "switching" in self.opts.studies:
-            hard = res["bridge"]
             smooth = self.evaluation(task, "bridge_smooth", ckpts["bridge"], smooth=True)
-            res["studies"] = {"switching": {"bridge": hard, "bridge_smooth": aggregate(smooth, positions, rubric)}}
+            studies["switching"] = {"bridge": res["bridge"], "bridge_smooth": agg(smooth)}
+        if "data_scaling" in self.opts.studies:
+            studies["data_scaling"] = self.study_data_scaling(task, data, ck, res, agg)
+        if "cross_robot" in self.opts.studies:
+            studies["cross_robot"] = self.study_cross_robot(task, data, ck, res, agg)
+        if "tokens" in self.opts.studies:
+            studies["tokens"] = self.study_tokens(task, agg)
+        if studies:
+            res["studies"] = studies
         res["analysis"] = self.analysis(task, data, ckpts["bridge"])
         res["analysis"]["time_match"] = self.ledger.get(f"{task}/time_match")
         return res
+
+    # -- 5. optional studies (appendix)
+    def study_data_scaling(self, task: str, data: dict[str, Path], ck: dict[str, Path], res: dict, agg) -> dict:
+        """More handheld demos for the base vs more support demos for BRIDGE (appendix, pipe: 100 -> 200
+        handheld; 81 -> 200 support), from the same starting point."""
+        from bridge.training import stages
+
+        n_base, n_support = self.preset.counts(task)
+        extra = self.dataset(task, "base_extra", n_base * (HANDHELD_SCALE - 1), kind="handheld")
+        more = self.dataset(task, "support_more", max(n_support + 1, round(n_support * SUPPORT_SCALE)), kind="support")
+        base, both = [str(data["base"])], [str(data["base"]), str(extra)]
+        base_x2 = self.train(task, "base_more", lambda cfg, d: stages.train_base(cfg, both, str(d), resume=True), stage="base")
+        bridge_more = self.bridge_on(task, "more", ck["base"], base, [str(more)])
+        out = {"base_handheld": res["base_handheld"],
+               "base_handheld_more": agg(self.evaluation(task, "base_handheld_more", base_x2)),
+               "bridge": res["bridge"],
+               "bridge_more_support": agg(self.evaluation(task, "bridge_more_support", bridge_more))}
+        out["_note"] = (f"Base on {n_base} vs {n_base * HANDHELD_SCALE} handheld demos; BRIDGE (same {n_base}-demo base) "
+                        f"with {n_support} vs {max(n_support + 1, round(n_support * SUPPORT_SCALE))} support demos.")
+        return out
+
+    def study_cross_robot(self, task: str, data: dict[str, Path], ck: dict[str, Path], res: dict, agg) -> dict:
+        """Policies trained on sim robot A evaluated on robot B (calibration error, other controller
+        dynamics), then BRIDGE adapted with a small support set collected on B (appendix)."""
+        n_support = self.preset.counts(task)[1]
+        n_b = max(self.preset.min_demos, round(n_support * CROSS_ROBOT_SUPPORT))
+        sup_b = self.dataset(task, "support_robotB", n_b, kind="support", robot="B")
+        adapted = self.bridge_on(task, "robotB", ck["base"], [str(data["base"])], [str(sup_b)])
+        on_b = lambda name, path: agg(self.evaluation(task, name, path, robot="B"))  # noqa: E731
+        out = {"base_teleop": res["base_teleop"], "base_teleop_robotB": on_b("base_teleop_robotB", ck["teleop"]),
+               "bridge": res["bridge"], "bridge_robotB": on_b("bridge_robotB", ck["router"]),
+               "bridge_adapted_robotB": on_b("bridge_adapted_robotB", adapted)}
+        out["_note"] = (f"Trained on robot A; evaluated on robot B; adapted: the robot-A base with {n_b} support "
+                        "demos collected on robot B (support expert and router retrained).")
+        return out
+
+    def study_tokens(self, task: str, agg) -> dict:
+        """CLS token vs all spatial patch tokens (appendix): the teleop baseline trained on the same
+        full-teleop demos re-recorded with wrist-camera images, once per visual conditioning."""
+        from bridge.training import stages
+
+        p = self.preset
+        n_tele = self.ledger.get(f"{task}/time_match")["n_teleop"]
+        rgb = self.dataset(task, "full_teleop_rgb", n_tele, kind="teleop", image_size=p.image_size)
+        out = {}
+        for name, cls_only in (("base_teleop_spatial", False), ("base_teleop_cls", True)):
+            over = {"policy": {"mode": "rgb", "encoder": {**p.vision, "cls_only": cls_only, "scene_dim": 0}}}
+            if not p.vision.get("weights"):  # a random-init backbone learns at the policy's rate, not a fine-tuning one
+                over["train"] = {"optim": {"encoder_lr": training_config(p, "teleop").train.optim.lr}}
+            ck = self.train(task, f"teleop_rgb_{'cls' if cls_only else 'spatial'}", lambda cfg, d: stages.train_teleop(
+                cfg, [str(rgb)], str(d), resume=True), stage="teleop", overrides=over)
+            out[name] = agg(self.evaluation(task, name, ck, image_size=p.image_size))
+        enc = {k: v for k, v in p.vision.items() if k != "dino_overrides"}
+        out["_note"] = (f"Teleop baseline on {n_tele} full-teleop demos with {p.image_size}-px wrist images, "
+                        f"encoder {json.dumps(enc)}" + (" (random-init small ViT: no pretrained weights at this size)"
+                                                        if not p.vision.get("weights") else "") + ".")
+        return out
 
     def run(self) -> dict:
         import torch
@@ -341,6 +442,13 @@ class Bench:
                          "Simulated benchmark (bridge.sim), low-dim observations.")}
 
 
+def _env_kwargs(robot: str, image_size: int | None) -> dict:
+    kw: dict = {} if robot == "A" else {"robot": robot}
+    if image_size:
+        kw.update(obs_mode="rgb", image_size=int(image_size))
+    return kw
+
+
 def _load_trials(path: Path) -> list[TrialResult]:
     if not path.exists():
         return []
@@ -368,6 +476,9 @@ def run(task: str = "all", preset: str = "cpu", out: str | os.PathLike = "runs/b
         studies=(), command: str = "", progress: bool = True, threads: int | None = 1, **overrides) -> dict:
     """Run (or resume) a bench; returns the results dict also written to ``out/results.json``."""
     tasks = TASKS if task == "all" else (task,)
+    bad = [x for x in studies if x not in STUDIES]
+    if bad:
+        raise ConfigError(f"unknown study {bad[0]!r}; choose from {STUDIES}")
     for t in tasks:
         if t not in TASKS:
             raise ConfigError(f"unknown task {t!r}; choose one of {TASKS} or 'all'")

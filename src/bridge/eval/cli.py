@@ -30,8 +30,10 @@ def register(subparsers) -> None:
     p.add_argument("--preset", default="cpu", choices=("tiny", "demo", "cpu", "paper"))
     p.add_argument("--out", required=True, help="bench directory (an existing one is resumed)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--study", action="append", default=[], choices=("switching",),
-                   help="optional studies: switching (hard vs smooth expert switching)")
+    p.add_argument("--study", action="append", default=[], choices=("switching", "data_scaling", "cross_robot", "tokens"),
+                   help="optional studies (repeatable): switching (hard vs smooth expert switching), data_scaling "
+                        "(more handheld vs more support demos), cross_robot (evaluate on sim robot B, then adapt "
+                        "with support demos collected on it), tokens (CLS vs spatial visual tokens, image observations)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads for data and training (default 1: on a loaded 2-core machine a second thread was 6-9x slower; 0 = torch default); rollouts always use 1")

@@ -16,6 +16,11 @@ TASKS = ("pipe", "battery", "pulley")
 # Table 1: base #, support #, full-teleop # (time-matched).
 PAPER_COUNTS = {"pulley": (201, 50, 60), "pipe": (100, 81, 60), "battery": (290, 59, 100)}
 PAPER_TRIALS = {"pulley": 5, "pipe": 10, "battery": 10}
+# CPU sizes have no pretrained DINOv2 (nothing is downloaded at run time): a small random-init ViT,
+# 56-px images -> 16 patch tokens of 14 px
+SMALL_VIT = {"weights": None, "image_size": 56, "dim": 64,
+             "dino_overrides": {"hidden_size": 64, "num_hidden_layers": 2, "num_attention_heads": 4,
+                                "intermediate_size": 128, "patch_size": 14}}
 
 
 @dataclass(frozen=True)
@@ -32,6 +37,9 @@ class Preset:
     max_fault_retries: int = 3  # re-runs of a faulted trial before it is given up (and reported)
     max_episode_s: float | None = None  # rollout time limit; None: the env's own
     replan_period_s: float | None = None  # policy call period in rollouts; None: the runtime's default (0.2 s)
+    # the image-observation study (CLS vs spatial tokens): wrist-camera size and encoder settings
+    image_size: int = 56
+    vision: dict = field(default_factory=lambda: dict(SMALL_VIT))
 
     def counts(self, task: str) -> tuple[int, int]:
         base, support, _ = PAPER_COUNTS[task]
@@ -67,7 +75,8 @@ PRESETS: dict[str, Preset] = {
     # the paper's sizes (GPU): Table 1 counts, 300 epochs-scale training
     "paper": Preset("paper", scale=1.0, min_demos=1, eval_demos=20, max_teleop=None,
                     steps={"base": 200_000, "support": 60_000, "router": 20_000, "teleop": 200_000, "mix": 200_000},
-                    trials_per_position=None, config="paper", max_fault_retries=5),
+                    trials_per_position=None, config="paper", max_fault_retries=5, image_size=224,
+                    vision={"weights": "facebook/dinov2-small", "image_size": 518}),
 }
 
 

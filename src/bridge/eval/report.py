@@ -34,6 +34,13 @@ METHOD_NAMES = {
     "bridge": "BRIDGE (Ours)",
     "base_teleop": "Base Policy (Teleoperated)",
     "bridge_smooth": "BRIDGE, smooth switching",
+    "base_handheld_more": "Base Policy (Handheld, more demos)",
+    "bridge_more_support": "BRIDGE (more support demos)",
+    "base_teleop_robotB": "Base Policy (Teleoperated) on robot B",
+    "bridge_robotB": "BRIDGE on robot B",
+    "bridge_adapted_robotB": "BRIDGE adapted with robot-B support, on robot B",
+    "base_teleop_spatial": "Base Policy (Teleoperated), spatial tokens",
+    "base_teleop_cls": "Base Policy (Teleoperated), CLS only",
 }
 TASK_NAMES = {"pulley": "NIST Pulley Routing", "pipe": "Pipe Insertion", "battery": "Battery Insertion"}
 TASK_ORDER = ("pulley", "pipe", "battery")
@@ -445,7 +452,7 @@ def render(out_dir: str | os.PathLike, results: dict | None = None) -> Path:
             fig_tsne(task, router, fig_dir / f"tsne_{task}.png")
             md += [f"![PR {task}](figures/pr_{task}.png) ![t-SNE {task}](figures/tsne_{task}.png)", ""]
         for study, sres in (tr.get("studies") or {}).items():
-            h, rows = eval_table_rows({"info": info, **sres}, methods=tuple(sres))
+            h, rows = eval_table_rows({"info": info, **sres}, methods=tuple(k for k, v in sres.items() if isinstance(v, dict)))
             md += [f"### Study: {study}", "", sres.get("_note", "") if isinstance(sres.get("_note"), str) else "",
                    "", md_table(h, rows), ""]
         if an.get("tracking"):

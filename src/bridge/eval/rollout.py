@@ -35,11 +35,13 @@ def evaluate(policy, task: str, trials_per_position: int, seed: int = 0, positio
              method: str = "", max_retries: int = 3, done: Iterable[TrialResult] = (),
              on_trial: Callable[[list[TrialResult]], None] | None = None, max_episode_s: float | None = None,
              replan_period_s: float | None = None, progress: bool = False, log_dir=None,
-             threads: int | None = 1) -> list[TrialResult]:
+             threads: int | None = 1, env_kwargs: dict | None = None) -> list[TrialResult]:
     """Roll ``policy`` out on ``task``; returns every attempt (faulted ones included, flagged).
 
     ``done`` holds attempts finished earlier (resume): they are kept and not re-run.  ``on_trial``
     is called with the list so far after every attempt (the bench saves progress there).
+    ``env_kwargs`` go to ``make_env`` (e.g. ``{"robot": "B"}``, the second sim robot, or
+    ``{"obs_mode": "rgb", "image_size": 56}`` for an image policy).
     ``threads``: torch intra-op threads during the rollouts (None: leave as is).  One is the default
     because batch-1 steps of the low-dim networks gain nothing from more, and on a loaded 2-core
     machine a second thread made a step 9x slower (80 ms -> 740 ms measured).
@@ -51,18 +53,18 @@ def evaluate(policy, task: str, trials_per_position: int, seed: int = 0, positio
         torch.set_num_threads(int(threads))
     try:
         return _evaluate(policy, task, trials_per_position, seed, positions, method, max_retries, done, on_trial,
-                         max_episode_s, replan_period_s, progress, log_dir)
+                         max_episode_s, replan_period_s, progress, log_dir, env_kwargs or {})
     finally:
         torch.set_num_threads(saved_threads)
 
 
 def _evaluate(policy, task, trials_per_position, seed, positions, method, max_retries, done, on_trial,
-              max_episode_s, replan_period_s, progress, log_dir) -> list[TrialResult]:
+              max_episode_s, replan_period_s, progress, log_dir, env_kwargs) -> list[TrialResult]:
     from bridge.runtime.backends import SimBackend
     from bridge.runtime.loop import LoopConfig, run_episode
     from bridge.sim import make_env
 
-    env = make_env(task, obs_mode="lowdim", seed=seed)
+    env = make_env(task, **{"obs_mode": "lowdim", "seed": seed, **env_kwargs})
     positions = list(positions or env.positions)
     bad = [p for p in positions if p not in env.positions]
     if bad:

@@ -45,11 +45,8 @@ def sampler_config(cfg: ExperimentConfig):
 
     p, s = cfg.policy, cfg.sampler
     rgb = p.mode == "rgb"
-    return SamplerConfig(
-        action_horizon=p.action_horizon, action_step=p.action_step, state_horizon=p.state_horizon,
-        state_step=p.state_step, image_horizon=p.image_horizon if rgb else 0, image_step=p.image_step,
-        latency_steps=int(round(p.latency_steps)) + s.latency_steps, use_force=p.use_force,
-        image_size=(s.image_size or p.encoder.image_size) if rgb else None, use_images=rgb,
+    return SamplerConfig.from_policy(
+        p, extra_latency_steps=s.latency_steps, image_size=(s.image_size or p.encoder.image_size) if rgb else None,
         jitter=JitterConfig() if s.jitter else None, mask_path=s.mask_path, validate=s.validate,
     )
 

@@ -16,13 +16,14 @@ from bridge.eval import bench  # noqa: E402
 from bridge.eval.ledger import Ledger  # noqa: E402
 
 pytestmark = pytest.mark.timeout(600)
+STUDIES = ("switching", "data_scaling", "cross_robot", "tokens")
 
 
 @pytest.fixture(scope="module")
 def tiny_bench(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench")
     results = bench.run(task="battery", preset="tiny", out=out, seed=0, command="pytest", progress=False,
-                        studies=("switching",))
+                        studies=STUDIES)
     return out, results
 
 
@@ -57,8 +58,65 @@ def test_tiny_bench_writes_every_table_and_figure(tiny_bench):
 def test_tiny_bench_resume_redoes_nothing(tiny_bench, capsys):
     out, _ = tiny_bench
     before = dict(Ledger(out).entries)
-    bench.run(task="battery", preset="tiny", out=out, seed=0, command="pytest", progress=False, studies=("switching",))
+    bench.run(task="battery", preset="tiny", out=out, seed=0, command="pytest", progress=False, studies=STUDIES)
     after = Ledger(out).entries
     assert {k: v["finished"] for k, v in after.items() if k in before} == {k: v["finished"] for k, v in before.items()}
     err = capsys.readouterr().err
     assert "done earlier, skipped (battery/train/router)" in err and "done earlier, skipped (battery/eval/bridge)" in err
+    assert "done earlier, skipped (battery/eval/bridge_adapted_robotB)" in err
+
+
+def test_data_scaling_study_trains_on_more_demos(tiny_bench):
+    """More handheld demos for a new base; more support demos for a new support expert on the old base."""
+    out, results = tiny_bench
+    ds = results["battery"]["studies"]["data_scaling"]
+    assert set(k for k in ds if not k.startswith("_")) == {"base_handheld", "base_handheld_more", "bridge", "bridge_more_support"}
+    led = Ledger(out).entries
+    assert led["battery/data/base_extra"]["n"] == 3 and led["battery/data/base_extra"]["kind"] == "handheld"
+    assert led["battery/data/support_more"]["n"] == 7  # 3 support demos x 200/81
+    cfg = json.loads((out / "battery" / "ckpt" / "router_more" / "label_stats.json").read_text())
+    assert cfg  # the router of the more-support BRIDGE was trained on its own kNN labels
+    from bridge.data.replay_buffer import ReplayBuffer
+    assert ReplayBuffer.open(out / "battery" / "data" / "base_extra.zarr").n_episodes == 3
+    for m in ("base_handheld_more", "bridge_more_support"):
+        assert ds[m]["trials"] + ds[m]["faults"] >= 3
+    assert "Study: data_scaling" in (out / "report.md").read_text()
+
+
+def test_cross_robot_study_evaluates_on_robot_b_and_adapts(tiny_bench):
+    out, results = tiny_bench
+    cr = results["battery"]["studies"]["cross_robot"]
+    assert {"base_teleop_robotB", "bridge_robotB", "bridge_adapted_robotB"} <= set(cr)
+    led = Ledger(out).entries
+    assert led["battery/data/support_robotB"]["robot"] == "B"
+    assert led["battery/train/support_robotB"]["stage"] == "support"
+    # the same fixed trial seeds on both robots: only the robot differs
+    seeds = lambda m: sorted(t["seed"] for t in json.loads((out / "battery" / "eval" / f"{m}.json").read_text()) if t["attempt"] == 0)  # noqa: E731
+    assert seeds("bridge_robotB") == seeds("bridge") == seeds("bridge_adapted_robotB")
+    assert "BRIDGE on robot B" in (out / "report.md").read_text()
+
+
+def test_tokens_study_trains_cls_and_spatial_image_policies(tiny_bench):
+    """Same re-recorded teleop demos (now with images), two visual conditionings, rgb rollouts."""
+    from bridge.data.replay_buffer import ReplayBuffer
+    from bridge.policy import BridgePolicy
+
+    out, results = tiny_bench
+    tk = results["battery"]["studies"]["tokens"]
+    assert {"base_teleop_spatial", "base_teleop_cls"} <= set(tk)
+    rgb = ReplayBuffer.open(out / "battery" / "data" / "full_teleop_rgb.zarr")
+    low = ReplayBuffer.open(out / "battery" / "data" / "full_teleop.zarr")
+    assert "camera0_rgb" in rgb and rgb.array("camera0_rgb").shape[1:] == (56, 56, 3)
+    assert rgb.n_frames == low.n_frames  # the same episodes, recorded again with the camera
+    cls = BridgePolicy.from_pretrained(out / "battery" / "ckpt" / "teleop_rgb_cls")
+    spatial = BridgePolicy.from_pretrained(out / "battery" / "ckpt" / "teleop_rgb_spatial")
+    assert cls.cfg.mode == spatial.cfg.mode == "rgb"
+    assert cls.cfg.encoder.cls_only and not spatial.cfg.encoder.cls_only
+    for m in ("base_teleop_spatial", "base_teleop_cls"):
+        assert tk[m]["trials"] + tk[m]["faults"] >= 3
+
+
+def test_unknown_study_is_refused(tmp_path):
+    from bridge.errors import ConfigError
+    with pytest.raises(ConfigError, match="unknown study 'nope'"):
+        bench.run(task="battery", preset="tiny", out=tmp_path / "b", studies=("nope",))

@@ -1,8 +1,8 @@
 """MuJoCo benchmark of the paper's contact-rich tasks on a simulated Cartesian-impedance robot.
 
-``make_env(task, obs_mode, image_size, seed)`` builds one; importing this package also registers
+``make_env(task, obs_mode, image_size, seed, robot)`` builds one; importing this package also registers
 ``bridge/BatteryInsertion-v0``, ``bridge/PipeInsertion-v0`` and ``bridge/PulleyRouting-v0`` with
-gymnasium.
+gymnasium (``gymnasium.make(id, robot="B")`` picks the robot).
 """
 
 from __future__ import annotations
@@ -15,10 +15,12 @@ GYM_IDS = {"battery": "bridge/BatteryInsertion-v0", "pipe": "bridge/PipeInsertio
            "pulley": "bridge/PulleyRouting-v0"}
 
 
-def make_env(task: str = "battery", obs_mode: str = "lowdim", image_size: int = 96, seed: int | None = None, **kw):
+def make_env(task: str = "battery", obs_mode: str = "lowdim", image_size: int = 96, seed: int | None = None,
+             robot: str | None = None, **kw):
+    """``robot``: a name in ``bridge.sim.config.ROBOTS`` (None: the config's, by default "A")."""
     from bridge.sim.env import BridgeSimEnv
 
-    return BridgeSimEnv(task=task, obs_mode=obs_mode, image_size=image_size, seed=seed, **kw)
+    return BridgeSimEnv(task=task, obs_mode=obs_mode, image_size=image_size, seed=seed, robot=robot, **kw)
 
 
 def _register() -> None:

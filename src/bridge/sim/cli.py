@@ -16,6 +16,8 @@ def register(subparsers) -> None:
     d.add_argument("--out", required=True, help="output replay buffer (*.zarr directory or *.zarr.zip)")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--image-size", type=int, default=None, help="also record the wrist camera at this size")
+    d.add_argument("--robot", default="A", help="simulated arm to collect on: A (default) or B, the "
+                   "cross-robot study's second arm (see docs/sim.md)")
     d.add_argument("--overwrite", action="store_true")
     d.set_defaults(func=_demos)
 
@@ -42,8 +44,9 @@ def _demos(args: argparse.Namespace) -> int:
     from bridge.sim.demos import generate
 
     r = generate(args.task, args.kind, args.n, seed=args.seed, out=args.out, image_size=args.image_size,
-                 overwrite=args.overwrite)
-    print(f"{r.task}/{r.kind}: kept {r.kept}/{r.attempts} (yield {r.yield_rate:.2f}); outcomes {r.outcomes}; "
+                 overwrite=args.overwrite, robot=args.robot)
+    on = "" if r.robot == "A" else f" on robot {r.robot}"
+    print(f"{r.task}/{r.kind}{on}: kept {r.kept}/{r.attempts} (yield {r.yield_rate:.2f}); outcomes {r.outcomes}; "
           f"episode {r.mean_duration_s:.1f} +- {r.std_duration_s:.1f} s; wall {r.wall_s:.1f} s -> {r.path}")
     return 0 if r.kept == args.n else 1
 

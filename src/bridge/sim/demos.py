@@ -5,7 +5,9 @@ error model, no actions); ``teleop`` -> full-task teleop (desired ``action`` + o
 ``support`` -> teleop of the contact-sensitive phase only, from an intermediate state near contact,
 at the stiffness that phase wants; ``eval`` -> held-out full teleop on the paper's exact fixture
 positions (cycled), with phase labels.  A success filter keeps only episodes that succeeded
-(no fault, no physics error); the yield is reported.
+(no fault, no physics error); the yield is reported.  ``robot`` picks the arm the teleop kinds
+are collected on (``bridge.sim.config.ROBOTS``; robot B for the cross-robot study); its name is kept
+in each episode's ``extra["robot"]``.  Handheld demos involve no robot, so it does not alter them.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ class GenerationReport:
     kind: str
     kept: int
     attempts: int
+    robot: str = "A"
     outcomes: dict = field(default_factory=dict)
     mean_duration_s: float = 0.0
     std_duration_s: float = 0.0
@@ -73,7 +76,8 @@ def run_episode(env, task: str, kind: str, ep_seed: int, fixture: str | None = N
     env.reset(seed=ep_seed, options=options)
     frames, info, script = run_script(env, rng, kind, rgb=rgb)
     extra = {"seed": ep_seed, "outcome": info["outcome"], "score": info["score"], "faulted": info["faulted"],
-             "error": info["error"], "duration_s": float(frames["timestamp"][-1]), "kind": kind}
+             "error": info["error"], "duration_s": float(frames["timestamp"][-1]), "kind": kind,
+             "robot": getattr(env, "robot", "A")}
     out = {k: v for k, v in frames.items() if k != "contact_force"}
     if kind == "handheld":
         slam = slam or SlamErrorModel()
@@ -93,7 +97,7 @@ def run_episode(env, task: str, kind: str, ep_seed: int, fixture: str | None = N
 
 def generate(task: str, kind: str, n: int, seed: int = 0, out: str | Path = "demos.zarr", *,
              image_size: int | None = None, overwrite: bool = False, progress: bool = True,
-             max_attempts: int | None = None) -> GenerationReport:
+             max_attempts: int | None = None, robot: str = "A") -> GenerationReport:
     """Write ``n`` successful scripted episodes to a replay buffer at ``out``; returns the report."""
     from bridge.data.replay_buffer import ReplayBuffer
     from bridge.data.schema import EpisodeMeta
@@ -101,17 +105,17 @@ def generate(task: str, kind: str, n: int, seed: int = 0, out: str | Path = "dem
 
     if n <= 0:
         raise ConfigError(f"--n must be positive, got {n}")
-    env = make_env(task, obs_mode="lowdim", image_size=image_size or 96, seed=seed)
+    env = make_env(task, obs_mode="lowdim", image_size=image_size or 96, seed=seed, robot=robot)
     rgb = image_size is not None
     max_attempts = max_attempts or 3 * n + 5
-    report = GenerationReport(path=str(out), task=task, kind=kind, kept=0, attempts=0)
+    report = GenerationReport(path=str(out), task=task, kind=kind, kept=0, attempts=0, robot=env.robot)
     durations = []
     t0 = time.time()
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=n, desc=f"{task}/{kind}", unit="demo")
+        bar = tqdm(total=n, desc=f"{task}/{kind}" + ("" if env.robot == "A" else f"@{env.robot}"), unit="demo")
     rb = ReplayBuffer.create(out, overwrite=overwrite)
     try:
         i = 0

@@ -7,6 +7,16 @@ physics steps at 1 kHz in one call, the impedance law F = K (x_d - x) + D (v_d -
 position actuators' own.  After each batch the contact wrench on the gripper (and a held object)
 is checked against the task's reflex thresholds (-> *faulted*), and the state against NaN,
 solver warnings and deep penetration (-> *error*); neither is ever silently continued.
+
+Robots (``robot=``, :data:`bridge.sim.config.ROBOTS`) differ in calibration and controller
+dynamics.  A kinematic calibration error E (``SimConfig.tcp_offset`` / ``tcp_rot_offset``) splits
+the TCP in two: the robot *believes* its TCP is at B while it really is at T = B E.  Commands,
+``desired_pose`` and proprioception (``robot0_eef_pos``/``rot``, the force's frame) live in the
+believed frame; physics, ``tcp_pose()`` and everything the wrist camera sees (``camera0_rgb``,
+``scene_state``) come from the true pose, since the camera is bolted to the real flange.  The
+reference is converted to the true frame once per chunk, so the 1 kHz loop is unchanged.  The
+error, gain scaling and command latency apply to the ``robot`` device only: the handheld device is
+a person's hand, with no robot kinematics in it.
 """
 
 from __future__ import annotations
@@ -24,7 +34,7 @@ from bridge.data import poses as P
 from bridge.errors import ConfigError
 from bridge.sim import fastrot as R
 from bridge.sim import model as M
-from bridge.sim.config import SimConfig
+from bridge.sim.config import ROBOTS, SimConfig, robot_config
 from bridge.sim.tasks import TASKS
 from bridge.sim.tasks.base import Outcome
 
@@ -54,18 +64,47 @@ def mat_to_rotvec(R: np.ndarray) -> np.ndarray:
     return q[1:] / s * (2.0 * math.atan2(s, q[0]))
 
 
+def pose6_to_mat(pose6: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    m = np.zeros(9)
+    mujoco.mju_quat2Mat(m, quat_wxyz_from_rotvec(pose6[3:6]))
+    T[:3, :3] = m.reshape(3, 3)
+    T[:3, 3] = pose6[:3]
+    return T
+
+
+def mat_to_pose6(T: np.ndarray) -> np.ndarray:
+    return np.concatenate([T[:3, 3], mat_to_rotvec(T[:3, :3])])
+
+
+def _quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate the vector ``v`` by each quaternion (N,4) wxyz."""
+    w, u = q[:, :1], q[:, 1:]
+    c = np.cross(u, v)
+    return v + 2.0 * w * c + 2.0 * np.cross(u, c)
+
+
 class BridgeSimEnv(gym.Env):
     """One of the paper's tasks (``battery``, ``pipe``, ``pulley``) on a simulated impedance robot."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
 
     def __init__(self, task: str = "battery", obs_mode: str = "lowdim", image_size: int = 96, seed: int | None = None,
-                 config: SimConfig | None = None, render_mode: str | None = None, obs_noise: float = 0.0):
+                 config: SimConfig | None = None, render_mode: str | None = None, obs_noise: float = 0.0,
+                 robot: str | None = None):
+        """``robot``: a name in ``ROBOTS`` whose calibration/dynamics replace those of ``config``
+        (None: ``config``'s own, by default robot A)."""
         if task not in TASKS:
             raise ConfigError(f"unknown sim task {task!r}; choose one of {sorted(TASKS)}")
         if obs_mode not in ("lowdim", "rgb"):
             raise ConfigError(f"obs_mode={obs_mode!r}: use 'lowdim' or 'rgb'")
+        if robot is not None and robot not in ROBOTS:
+            raise ConfigError(f"robot={robot!r} is unknown; choose one of {sorted(ROBOTS)}")
         self.cfg = config or SimConfig()
+        if robot is not None:
+            self.cfg = robot_config(robot, self.cfg)
+        self.robot = self.cfg.robot
+        self._init_calibration()
         self.task = TASKS[task]()
         self.task_name = task
         self.obs_mode = obs_mode
@@ -96,6 +135,17 @@ class BridgeSimEnv(gym.Env):
         self._seed = seed
         self.np_random = np.random.default_rng(seed)
         self._ready = False
+
+    def _init_calibration(self) -> None:
+        """Tables for the believed <-> true TCP maps (true = believed @ E, in the believed TCP frame)."""
+        cfg = self.cfg
+        self._E = pose6_to_mat(np.r_[cfg.tcp_offset, cfg.tcp_rot_offset])
+        self._E_inv = P.invert(self._E)
+        self._E_t = np.asarray(cfg.tcp_offset, dtype=np.float64)
+        self._E_q = quat_wxyz_from_rotvec(np.asarray(cfg.tcp_rot_offset, dtype=np.float64))[None]
+        self._calib = False  # the error in force now: the robot device only (set_device)
+        self._lag_steps = 0
+        self._pending: list = []
 
     # --- ids and static tables -----------------------------------------------------------------
     def _ids(self) -> None:
@@ -143,18 +193,24 @@ class BridgeSimEnv(gym.Env):
                       damping=None if D is None else list(np.asarray(D, dtype=float).reshape(-1)))
         except ValueError as e:
             raise ConfigError(f"set_impedance: {e}") from None
-        self._apply_gains(g)
+        self._apply_gains(g, robot=self.device == "robot")
         if self.device == "robot":
             self.gains = g
 
-    def _apply_gains(self, g: Gains) -> None:
+    def _apply_gains(self, g: Gains, robot: bool = True) -> None:
+        """Write gains to the actuators; the robot's controller realises them scaled (its dynamics)."""
         m = self.model
+        K, D = g.K, g.D
+        if robot and self.cfg.stiffness_scale != 1.0:
+            K = K * self.cfg.stiffness_scale
+        if robot and self.cfg.damping_scale != 1.0:
+            D = D * self.cfg.damping_scale
         for i, a in enumerate(self.imp_act):
-            m.actuator_gainprm[a, 0] = g.K[i]
-            m.actuator_biasprm[a, 1] = -g.K[i]
-            m.actuator_biasprm[a, 2] = -g.D[i]
+            m.actuator_gainprm[a, 0] = K[i]
+            m.actuator_biasprm[a, 1] = -K[i]
+            m.actuator_biasprm[a, 2] = -D[i]
         self._active_gains = g
-        self._ff_gain = np.where(g.K > 0, g.D / np.maximum(g.K, 1e-9), 0.0)
+        self._ff_gain = np.where(K > 0, D / np.maximum(K, 1e-9), 0.0)
 
     def set_grip_force(self, force: float) -> None:
         """Per-finger force limit (N): the robot's gripper, or a human's squeeze on the handheld device."""
@@ -166,10 +222,13 @@ class BridgeSimEnv(gym.Env):
             raise ConfigError(f"device={device!r}: use one of {DEVICES}")
         self.device = device
         self.model.geom_rgba[:] = self._rgba[device]
+        robot = device == "robot"
+        self._calib = robot and not self.cfg.calibrated
+        self._lag_steps = int(round(self.cfg.command_latency / self.cfg.timestep)) if robot else 0
         if device == "handheld":
             K = np.asarray(self.cfg.hand_stiffness)
             D = 2.0 * np.sqrt(K * np.asarray(Gains.NOMINAL_MASS))
-            self._apply_gains(Gains(stiffness=list(K), damping=list(D)))
+            self._apply_gains(Gains(stiffness=list(K), damping=list(D)), robot=False)
         else:
             self._apply_gains(self.gains)
             self.set_grip_force(self.cfg.finger_force_limit)
@@ -205,7 +264,7 @@ class BridgeSimEnv(gym.Env):
         self.task.reset(rng, self.fixture_offset_xyz, options)
         start = options.get("gripper_pose")
         start = self.task.start_pose(rng) if start is None else np.asarray(start, dtype=float)
-        self._place_gripper(start, options.get("gripper_width", 0.08))
+        self._place_gripper(self.believed_to_true(start), options.get("gripper_width", 0.08))
         self._t0 = 0.0
         self._ready = True
         self._terminal = None
@@ -217,6 +276,7 @@ class BridgeSimEnv(gym.Env):
         self._peak_force = 0.0
         self._wrench = np.zeros(6)
         self._grasped = False
+        self._pending = []
         mujoco.mj_forward(m, d)
         if options.get("start", "initial") != "initial":
             self.task.intermediate_start(rng, options)
@@ -228,6 +288,7 @@ class BridgeSimEnv(gym.Env):
         return self._obs(), self._info()
 
     def _place_gripper(self, pose6: np.ndarray, width: float) -> None:
+        """Put the real gripper (its true TCP) at ``pose6``, at rest on its reference."""
         d = self.data
         q = quat_wxyz_from_rotvec(pose6[3:6])
         d.qpos[self.g_qadr:self.g_qadr + 3] = pose6[:3]
@@ -241,12 +302,22 @@ class BridgeSimEnv(gym.Env):
         d.ctrl[self.imp_act] = 0.0
 
     def _hold_reference(self) -> None:
-        """Reference stream = the current reference pose, held."""
+        """Reference stream = the current reference pose, held.
+
+        ``_ref_pose``/``_ref_quat`` are the stream in the robot's believed frame (what it was told),
+        ``_ref_mpos``/``_ref_mquat`` the same stream for the true TCP (what drives the physics).
+        """
         d = self.data
-        pose = np.r_[d.mocap_pos[self.mocap_id], mat_to_rotvec(self._mocap_mat())]
         self._ref_t0 = self._step_count
+        self._ref_mpos = d.mocap_pos[self.mocap_id][None].copy()
+        self._ref_mquat = d.mocap_quat[self.mocap_id][None].copy()
+        if self._calib:
+            pose = self.desired_pose()
+            self._ref_quat = quat_wxyz_from_rotvec(pose[3:])[None]
+        else:
+            pose = np.r_[d.mocap_pos[self.mocap_id], mat_to_rotvec(self._mocap_mat())]
+            self._ref_quat = self._ref_mquat.copy()
         self._ref_pose = pose[None]
-        self._ref_quat = d.mocap_quat[self.mocap_id][None].copy()
         self._ref_grip = np.array([2 * d.ctrl[self.finger_act[0]]])
         self._ref_vel = np.zeros((1, 6))
 
@@ -260,7 +331,11 @@ class BridgeSimEnv(gym.Env):
         self._events.append({"type": kind, "t": round(self.time, 4), **kw})
 
     def set_action_chunk(self, timestamps, poses, gripper) -> bool:
-        """Absolute EE targets (N,6) + widths (N,) at env-clock times (N,); returns False if rejected."""
+        """Absolute EE targets (N,6) + widths (N,) at env-clock times (N,); returns False if rejected.
+
+        Poses are in the robot's believed frame.  With a command latency the chunk reaches the
+        controller ``command_latency`` s later and its whole schedule runs that much late.
+        """
         t = np.asarray(timestamps, dtype=np.float64).reshape(-1)
         p = np.asarray(poses, dtype=np.float64)
         g = np.asarray(gripper, dtype=np.float64).reshape(-1)
@@ -282,6 +357,20 @@ class BridgeSimEnv(gym.Env):
         gc = np.clip(g, 0.0, self.cfg.max_gripper_width)
         if np.any(gc != g):
             self._event("clamped", reason="gripper width out of range")
+        if self._lag_steps:
+            self._pending.append((self._step_count + self._lag_steps, t + self._lag_steps * self.cfg.timestep, p, gc))
+            return True
+        self._install_chunk(t, p, gc)
+        return True
+
+    def _install_pending(self) -> None:
+        """Install the chunks whose latency has elapsed (called on control ticks only)."""
+        while self._pending and self._pending[0][0] <= self._step_count:
+            _, t, p, gc = self._pending.pop(0)
+            self._install_chunk(t, p, gc)
+
+    def _install_chunk(self, t: np.ndarray, p: np.ndarray, gc: np.ndarray) -> None:
+        """Interpolate a validated chunk to the 100 Hz reference stream, starting now."""
         now_tick = self._step_count // self.steps_per_tick
         tick_dt = 1.0 / self.cfg.control_hz
         t_now = now_tick * tick_dt
@@ -298,17 +387,22 @@ class BridgeSimEnv(gym.Env):
         rpos, rquat = R.interpolate(t, pos, quat, q)
         grip = np.interp(q, t, gc)
         rpos, rquat = self._limit_speed(cur[:3], self._ref_quat[self._ref_index()], rpos, rquat)
+        if self._calib:  # the controller's reference for the true TCP: believed @ E
+            mquat = R.quat_mul(rquat, self._E_q)
+            mpos = rpos + _quat_rotate(rquat, self._E_t)
+        else:
+            mpos, mquat = rpos, rquat
         vel = np.zeros((n, 6))
         if n > 1:
-            vel[:-1, :3] = np.diff(rpos, axis=0) / tick_dt
-            dq = R.quat_mul(rquat[1:], R.quat_conj(rquat[:-1]))
+            vel[:-1, :3] = np.diff(mpos, axis=0) / tick_dt
+            dq = R.quat_mul(mquat[1:], R.quat_conj(mquat[:-1]))
             vel[:-1, 3:] = R.quat_to_rotvec(dq) / tick_dt  # world-frame angular velocity
         self._ref_t0 = now_tick * self.steps_per_tick
         self._ref_pose = np.concatenate([rpos, R.quat_to_rotvec(rquat)], axis=1)
         self._ref_quat = rquat
+        self._ref_mpos, self._ref_mquat = mpos, mquat
         self._ref_grip = grip
         self._ref_vel = vel
-        return True
 
     def _limit_speed(self, p0: np.ndarray, q0: np.ndarray, pos: np.ndarray, quat: np.ndarray):
         """Slow down reference motion faster than the configured limits (a huge jump becomes a ramp)."""
@@ -344,8 +438,8 @@ class BridgeSimEnv(gym.Env):
     def _apply_reference(self) -> None:
         d = self.data
         i = self._ref_index()
-        d.mocap_pos[self.mocap_id] = self._ref_pose[i, :3]
-        d.mocap_quat[self.mocap_id] = self._ref_quat[i]
+        d.mocap_pos[self.mocap_id] = self._ref_mpos[i]
+        d.mocap_quat[self.mocap_id] = self._ref_mquat[i]
         # velocity feed-forward through ctrl: K (ctrl - len) - D len' = K (x_d - x) + D (v_d - v)
         vel = self._ref_vel[i]
         if vel.any():
@@ -369,6 +463,8 @@ class BridgeSimEnv(gym.Env):
             frame_end = int(round(self._frame / (self.fps * self.cfg.timestep)))
             while self._step_count < frame_end and self._terminal is None:
                 if self._step_count % self.steps_per_tick == 0:
+                    if self._pending:
+                        self._install_pending()
                     self._apply_reference()
                 n = min(self.steps_per_tick - self._step_count % self.steps_per_tick, frame_end - self._step_count)
                 mujoco.mj_step(m, d, nstep=n)
@@ -492,10 +588,53 @@ class BridgeSimEnv(gym.Env):
         return T
 
     def tcp_pose(self) -> np.ndarray:
+        """The true TCP pose (physics, what the wrist camera moves with)."""
         T = self.tcp_mat()
         return np.concatenate([T[:3, 3], mat_to_rotvec(T[:3, :3])])
 
+    def eef_mat(self) -> np.ndarray:
+        """The TCP pose the robot reports (4x4, believed frame): the true pose with the error removed."""
+        T = self.tcp_mat()
+        return T @ self._E_inv if self._calib else T
+
+    def eef_pose(self) -> np.ndarray:
+        return mat_to_pose6(self.eef_mat())
+
+    def believed_to_true(self, pose6: np.ndarray) -> np.ndarray:
+        """Where the true TCP is when the robot believes it is at ``pose6``."""
+        return mat_to_pose6(pose6_to_mat(pose6) @ self._E) if self._calib else np.asarray(pose6, dtype=np.float64)
+
+    def true_to_believed(self, pose6: np.ndarray) -> np.ndarray:
+        """The command that puts the true TCP at ``pose6`` (needs the error itself: sim-only knowledge)."""
+        return mat_to_pose6(pose6_to_mat(pose6) @ self._E_inv) if self._calib else np.asarray(pose6, dtype=np.float64)
+
+    def view_to_command(self, pose6: np.ndarray) -> np.ndarray:
+        """The command an operator gives for a TCP goal they see at world pose ``pose6``.
+
+        They see the goal relative to the real gripper (the wrist camera: T^-1 G) and command that
+        relative move from where the robot says it is (B): B T^-1 G.  This uses nothing the
+        operator could not observe; replanned as the gripper moves it converges on the goal (its
+        fixed point is T = G), one move errs by ~rotation error x move length.
+        """
+        if not self._calib:
+            return np.asarray(pose6, dtype=np.float64)
+        T = self.tcp_mat()
+        return mat_to_pose6(self.eef_mat() @ P.invert(T) @ pose6_to_mat(pose6))
+
+    def command_to_view(self, pose6: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`view_to_command` at the current pose (a command -> where it is seen to lead)."""
+        if not self._calib:
+            return np.asarray(pose6, dtype=np.float64)
+        T = self.tcp_mat()
+        return mat_to_pose6(T @ P.invert(self.eef_mat()) @ pose6_to_mat(pose6))
+
     def desired_pose(self) -> np.ndarray:
+        """The reference the controller tracks now, in the robot's believed frame."""
+        if self._calib:
+            T = np.eye(4)
+            T[:3, :3] = self._mocap_mat()
+            T[:3, 3] = self.data.mocap_pos[self.mocap_id]
+            return mat_to_pose6(T @ self._E_inv)
         return np.concatenate([self.data.mocap_pos[self.mocap_id], mat_to_rotvec(self._mocap_mat())])
 
     def desired_gripper(self) -> float:
@@ -503,7 +642,11 @@ class BridgeSimEnv(gym.Env):
         return float(self._ref_grip[self._ref_index()])
 
     def scene_state(self) -> np.ndarray:
-        """Fixture and object poses in the EE frame (pos3 + rot6d each): what the wrist camera reveals."""
+        """Fixture and object poses in the EE frame (pos3 + rot6d each): what the wrist camera reveals.
+
+        Relative to the true TCP: the camera is rigidly mounted on the real gripper, so a
+        calibration error does not enter what it sees.
+        """
         T_inv = P.invert(self.tcp_mat())
         fx = P.mat_to_pose9(T_inv @ self.task.fixture_pose())
         ob = P.mat_to_pose9(T_inv @ self.task.object_pose())
@@ -513,7 +656,7 @@ class BridgeSimEnv(gym.Env):
         return s.astype(np.float32)
 
     def _obs(self) -> dict[str, Any]:
-        T = self.tcp_mat()
+        T = self.eef_mat()  # proprioception: the believed pose (and the force in that frame)
         pose = np.concatenate([T[:3, 3], mat_to_rotvec(T[:3, :3])])
         force_ee = T[:3, :3].T @ self._wrench[:3]
         obs = {"robot0_eef_pos": pose[:3].astype(np.float32),

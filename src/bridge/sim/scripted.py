@@ -11,6 +11,11 @@ point.  They differ where the paper's two data sources differ:
 * ``teleop``: the operator commands *desired* poses to the impedance controller at teleop
   stiffness and, watching the scene, keeps pushing past the contact surface until the part seats;
   slower and less varied than handheld (the paper's timing table), both x_d and x are recorded.
+
+On a robot with a calibration error (robot B) the people plan in the world they see — the wrist
+camera shows the parts relative to the real gripper — and turn each goal into a command through
+``env.view_to_command`` (from where the robot reports it is); replanning at each segment closes
+the loop, as a teleoperator's eyes do.  On a calibrated robot both maps are the identity.
 """
 
 from __future__ import annotations
@@ -172,13 +177,16 @@ class BatteryScript(Script):
         rot = down_rotvec(yaw)
         wp = task.waypoints
 
+        cmd = env.view_to_command  # a goal seen in the world -> the command that reaches it
+        seen = env.command_to_view  # a command -> where it is seen to put the gripper
+
         def above_object():
             top = wp()["object_top"]
-            return np.r_[top[:2], top[2] + st.approach_height, rot]
+            return cmd(np.r_[top[:2], top[2] + st.approach_height, rot])
 
         def grasp():
             top = wp()["object_top"]
-            return np.r_[top[:2], top[2] - st.grasp_depth, rot]
+            return cmd(np.r_[top[:2], top[2] - st.grasp_depth, rot])
 
         def in_hand_offset():
             """TCP minus battery bottom, as seen now (the person looks at the battery in the hand)."""
@@ -186,28 +194,29 @@ class BatteryScript(Script):
 
         def lift():
             w = wp()
-            return np.r_[self.cmd_pose[:2], w["rim_z"] + st.transfer_height + 0.01 + in_hand_offset()[2], rot]
+            z = w["rim_z"] + st.transfer_height + 0.01 + in_hand_offset()[2]
+            return cmd(np.r_[seen(self.cmd_pose)[:2], z, rot])
 
         def over_hole():
             w = wp()
             off = in_hand_offset()
-            return np.r_[w["hole"][:2] + off[:2], self.cmd_pose[2], rot]
+            return cmd(np.r_[w["hole"][:2] + off[:2], seen(self.cmd_pose)[2], rot])
 
         def align():
             w = wp()
             off = in_hand_offset()
-            return np.r_[w["hole"][:2] + off[:2], w["rim_z"] + 0.008 + off[2], rot]
+            return cmd(np.r_[w["hole"][:2] + off[:2], w["rim_z"] + 0.008 + off[2], rot])
 
         def enter():
             w = wp()
             off = in_hand_offset()
-            return np.r_[w["hole"][:2] + off[:2], w["contact_z"] - 0.0005 + off[2], rot]
+            return cmd(np.r_[w["hole"][:2] + off[:2], w["contact_z"] - 0.0005 + off[2], rot])
 
         def push(t: float) -> Segment:
             w = wp()
             start = self.cmd_pose.copy()
             seat_tcp = w["seat_z"] + in_hand_offset()[2]
-            limit = max(0.0, start[2] - seat_tcp) + st.push_past
+            limit = max(0.0, seen(start)[2] - seat_tcp) + st.push_past
             return Segment("push", t, limit / st.push_rate, start, start.copy(), self.cmd_width, self.cmd_width,
                            push_rate=st.push_rate, push_limit=limit)
 

@@ -44,6 +44,8 @@ STUDIES = ("switching", "data_scaling", "cross_robot", "tokens")
 HANDHELD_SCALE = 2
 SUPPORT_SCALE = 200 / 81
 CROSS_ROBOT_SUPPORT = 50 / 81
+# the scripted pulley operator does not yet plan through robot B's calibration error (docs/sim.md)
+CROSS_ROBOT_TASKS = ("pipe", "battery")
 DATASET_KIND = {"eval": "eval", "base": "handheld", "support": "support", "full_teleop": "teleop"}
 
 
@@ -343,8 +345,10 @@ class Bench:
             studies["switching"] = {"bridge": res["bridge"], "bridge_smooth": agg(smooth)}
         if "data_scaling" in self.opts.studies:
             studies["data_scaling"] = self.study_data_scaling(task, data, ck, res, agg)
-        if "cross_robot" in self.opts.studies:
+        if "cross_robot" in self.opts.studies and task in CROSS_ROBOT_TASKS:
             studies["cross_robot"] = self.study_cross_robot(task, data, ck, res, agg)
+        elif "cross_robot" in self.opts.studies:
+            _say(f"[bench] {task}: cross_robot study skipped (runs on {', '.join(CROSS_ROBOT_TASKS)})")
         if "tokens" in self.opts.studies:
             studies["tokens"] = self.study_tokens(task, agg)
         if studies:

@@ -58,3 +58,28 @@ def test_bench_refuses_a_different_preset(tmp_path):
     bench._check_or_write_manifest(BenchOptions(out=tmp_path, tasks=("battery",), preset=get_preset("tiny")), None)
     with pytest.raises(ConfigError, match="preset"):
         bench._check_or_write_manifest(BenchOptions(out=tmp_path, tasks=("battery",), preset=get_preset("demo")), None)
+
+
+def test_two_processes_sharing_a_ledger_keep_each_others_entries(tmp_path):
+    """Two bench processes on one directory (a study beside the main run) must not clobber entries."""
+    import multiprocessing as mp
+
+    first, second = Ledger(tmp_path), Ledger(tmp_path)  # both loaded before either wrote
+    first.record("pipe/train/base", None, 1.0)
+    second.record("pipe/train/base_more", None, 2.0)
+    ctx = mp.get_context("spawn")
+    procs = [ctx.Process(target=_record_many, args=(str(tmp_path), f"p{i}")) for i in range(2)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(60)
+        assert p.exitcode == 0
+    keys = set(Ledger(tmp_path).entries)
+    assert {"pipe/train/base", "pipe/train/base_more"} <= keys
+    assert {f"p{i}/unit{k}" for i in range(2) for k in range(20)} <= keys
+
+
+def _record_many(root: str, prefix: str) -> None:
+    led = Ledger(root)
+    for k in range(20):
+        led.record(f"{prefix}/unit{k}", None, 0.0)

@@ -426,20 +426,25 @@ class Bench:
             except Exception as e:  # recorded; the training step raises it properly
                 cfg[stage] = {"error": str(e)}
         manifest = _check_or_write_manifest(self.opts, cfg)
-        results = _load_existing_results(self.out)
+        mine: dict = {}
         for task in self.opts.tasks:
-            results[task] = self.run_task(task)
-            results["_meta"] = self._meta(manifest)
+            mine[task] = self.run_task(task)
+            # re-read before writing: another process on this directory may have reported other tasks
+            results = {**_load_existing_results(self.out), **mine}
+            results["_meta"] = self._meta(manifest, results)
             report_mod.write(results, self.out)  # after every task: finished parts are reportable
-        results["_meta"] = self._meta(manifest)
+        results = {**_load_existing_results(self.out), **mine}
+        results["_meta"] = self._meta(manifest, results)
         report_mod.write(results, self.out)
         return results
 
-    def _meta(self, manifest: dict) -> dict:
+    def _meta(self, manifest: dict, results: dict) -> dict:
         p = self.preset
+        ledger = Ledger(self.out)  # as on disk: includes what another process on this directory recorded
+        tasks = [t for t in TASKS if t in results or t in self.opts.tasks]
         sizes = {t: {"base": p.counts(t)[0], "support": p.counts(t)[1], "eval": p.eval_demos,
-                     "full_teleop": self.ledger.entries.get(f"{t}/time_match", {}).get("n_teleop"),
-                     "trials_per_position": p.trials(t)} for t in self.opts.tasks}
+                     "full_teleop": ledger.entries.get(f"{t}/time_match", {}).get("n_teleop"),
+                     "trials_per_position": p.trials(t)} for t in tasks}
         return {"preset": p.name, "seed": self.opts.seed, "command": self.opts.command,
                 "version": manifest.get("versions", {}).get("bridge-policy"), "steps": dict(p.steps), "sizes": sizes,
                 "note": (f"Sizes: {json.dumps(sizes)}; training steps per stage: {json.dumps(p.steps)}. "

@@ -4,7 +4,9 @@ The ledger is ``DIR/ledger.json``: one entry per finished unit of work (a datase
 evaluation, an analysis) with its output path and duration.  A unit is written into a temporary
 path and renamed into place *before* its entry is recorded, and the ledger itself is replaced
 atomically, so after a crash at any instant every recorded entry points to a complete output, and
-an unrecorded unit is simply redone (its partial temp output is discarded).
+an unrecorded unit is simply redone (its partial temp output is discarded).  Two bench processes
+may share a directory (e.g. an optional study beside the main run, on disjoint units): every
+record re-reads the file under a lock and merges, so neither loses the other's entries.
 """
 
 from __future__ import annotations
@@ -49,15 +51,35 @@ class Ledger:
 
     def record(self, key: str, output: str | os.PathLike | None = None, seconds: float = 0.0, **info) -> None:
         rel = None if output is None else os.path.relpath(Path(output), self.root)
-        self.entries[key] = {"output": rel, "seconds": round(float(seconds), 3),
-                             "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **info}
-        self._save()
+        entry = {"output": rel, "seconds": round(float(seconds), 3),
+                 "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **info}
+        self.root.mkdir(parents=True, exist_ok=True)
+        with _locked(self.root / f".{LEDGER}.lock"):  # another bench process may share this directory
+            if self.path.exists():
+                try:
+                    self.entries = {**self.entries, **json.loads(self.path.read_text())["entries"]}
+                except (json.JSONDecodeError, KeyError, TypeError):
+                    pass  # ours is complete for what this process knows; rewrite it
+            self.entries[key] = entry
+            self._save()
 
     def _save(self) -> None:
-        self.root.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(f".{LEDGER}.tmp{os.getpid()}")
         tmp.write_text(json.dumps({"entries": self.entries}, indent=1, sort_keys=True))
         os.replace(tmp, self.path)
+
+
+@contextmanager
+def _locked(path: Path):
+    """An exclusive advisory lock (POSIX flock) for a read-modify-write of the ledger."""
+    import fcntl
+
+    with open(path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 @contextmanager

@@ -95,3 +95,18 @@ def test_interpolate_poses_hits_knots_and_clamps():
     np.testing.assert_allclose(out[3], ps[1], atol=1e-12)
     np.testing.assert_allclose(out[0], ps[0], atol=1e-12)
     np.testing.assert_allclose(out[2], [0.5, 0, 0, 0, 0, np.pi / 4], atol=1e-12)
+
+
+def test_rot6d_of_degenerate_outputs_is_still_a_rotation():
+    """Parallel rows (a rollout produced [-0.06, 0.06, 0.06] twice) or a zero row must not give a
+    singular matrix: the pose conversion downstream would raise mid-episode."""
+    bad = np.array([[-0.056, 0.056, 0.056, -0.056, 0.056, 0.056],    # identical rows
+                     [0.3, 0.0, 0.0, -0.6, 0.0, 0.0],                # antiparallel
+                     [0.0, 0.0, 0.0, 0.0, 1.0, 0.0],                 # zero first row
+                     [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])                # nothing at all
+    m = poses.rot6d_to_mat(bad)
+    np.testing.assert_allclose(m @ np.swapaxes(m, -1, -2), np.broadcast_to(np.eye(3), m.shape), atol=1e-9)
+    np.testing.assert_allclose(np.linalg.det(m), 1.0, atol=1e-9)
+    np.testing.assert_allclose(m[0, 0], np.array([-1.0, 1.0, 1.0]) / np.sqrt(3), atol=1e-9)  # known row kept
+    np.testing.assert_allclose(m[2, 1], [0.0, 1.0, 0.0], atol=1e-9)
+    poses.mat_to_rotvec(m)  # scipy accepts them

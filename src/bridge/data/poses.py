@@ -30,12 +30,29 @@ def mat_to_rot6d(mat: np.ndarray) -> np.ndarray:
     return mat[..., :2, :].reshape(mat.shape[:-2] + (6,)).copy()
 
 
+DEGENERATE = 1e-6  # below this a 6-D row (or its part orthogonal to the first) carries no direction
+
+
 def rot6d_to_mat(d6: np.ndarray) -> np.ndarray:
+    """Gram-Schmidt of the first two rows; any input gives a rotation.
+
+    A network can output a zero first row or two parallel rows (seen in a rollout: rows clipped to
+    the same corner of [-1, 1]); the missing direction is then completed with the world axis least
+    aligned with what is known, so the result stays a proper rotation instead of a singular matrix.
+    """
     d6 = np.asarray(d6, dtype=np.float64)
     a1, a2 = d6[..., :3], d6[..., 3:6]
-    b1 = a1 / np.linalg.norm(a1, axis=-1, keepdims=True).clip(1e-12)
+    n1 = np.linalg.norm(a1, axis=-1, keepdims=True)
+    b1 = np.where(n1 > DEGENERATE, a1 / np.maximum(n1, DEGENERATE), np.array([1.0, 0.0, 0.0]))
     a2 = a2 - np.sum(b1 * a2, axis=-1, keepdims=True) * b1
-    b2 = a2 / np.linalg.norm(a2, axis=-1, keepdims=True).clip(1e-12)
+    n2 = np.linalg.norm(a2, axis=-1, keepdims=True)
+    if np.any(n2 <= DEGENERATE):
+        axis = np.eye(3)[np.argmin(np.abs(b1), axis=-1)]  # least aligned with b1
+        fill = axis - np.sum(b1 * axis, axis=-1, keepdims=True) * b1
+        fill /= np.linalg.norm(fill, axis=-1, keepdims=True)
+        a2 = np.where(n2 > DEGENERATE, a2, fill)
+        n2 = np.linalg.norm(a2, axis=-1, keepdims=True)
+    b2 = a2 / n2
     b3 = np.cross(b1, b2)
     return np.stack([b1, b2, b3], axis=-2)
 

@@ -22,9 +22,25 @@ def test_fit_ranges_identity_dims_and_constant_dims():
     np.testing.assert_allclose(y[:, [0, 1, 2, 9]].min(0), -1, atol=1e-6)
     np.testing.assert_allclose(y[:, [0, 1, 2, 9]].max(0), 1, atol=1e-6)
     np.testing.assert_allclose(y[:, 3:9], action[:, 3:9], atol=1e-6)  # rot6d untouched
-    np.testing.assert_allclose(n.normalize("scene", scene)[:, 2], 0.0, atol=1e-6)  # constant dim -> 0
+    np.testing.assert_allclose(n.normalize("scene", scene)[:, 2], 0.0, atol=1e-6)  # constant dim -> 0, centred
     np.testing.assert_allclose(n.unnormalize("action", y), action, atol=1e-5)
     np.testing.assert_allclose(n.unnormalize("scene", n.normalize("scene", scene)), scene, atol=1e-5)
+
+
+def test_nearly_constant_dims_do_not_amplify_small_deviations():
+    """A scene dimension 0.0008 wide in training (the fixture's tilt) must not turn a 0.007 live
+    deviation into an input of ~20: the range floor keeps it below 1."""
+    rng = np.random.default_rng(3)
+    scene = np.c_[rng.uniform(0.0, 0.15, 400), rng.uniform(-0.0004, 0.0004, 400)]
+    n = Normalizer.fit({"scene": scene, "state": np.c_[rng.uniform(-0.002, 0.002, (400, 16))]})
+    live = np.array([[0.075, 0.0073]])
+    assert abs(n.normalize("scene", live)[0, 1]) < 0.5
+    np.testing.assert_allclose(n.normalize("scene", scene)[:, 0].min(), -1, atol=1e-3)  # wide dims keep [-1, 1]
+    np.testing.assert_allclose(n.normalize("scene", scene)[:, 0].max(), 1, atol=1e-3)
+    assert np.abs(n.normalize("state", np.full((1, 16), 0.003))[0, :3]).max() < 1.0  # 1 cm floor on state
+    raw = Normalizer.fit({"scene": scene}, min_range={"scene": 0.0})  # no floor: the old min-max
+    assert abs(raw.normalize("scene", live)[0, 1]) > 15
+    np.testing.assert_allclose(n.unnormalize("scene", n.normalize("scene", scene)), scene, atol=1e-6)
 
 
 def test_batches_reduce_like_one_array():

@@ -1,8 +1,8 @@
 """Per-dimension affine normalisation: positions, gripper and force to [-1, 1], rot6d left as is.
 
 Fitted on training data (min/max per feature dimension), saved as plain JSON next to a checkpoint.
-``y = x * scale + offset``; a dimension whose range is (near) zero maps to 0 (Diffusion Policy's
-convention), identity dimensions have scale 1 and offset 0.  Works on numpy arrays and torch tensors.
+``y = x * scale + offset``; each range is floored (``MIN_RANGE``) so a nearly constant dimension
+cannot amplify small live deviations, identity dimensions have scale 1 and offset 0.  Works on numpy arrays and torch tensors.
 """
 
 from __future__ import annotations
@@ -22,7 +22,13 @@ IDENTITY_DIMS: dict[str, tuple[int, ...]] = {
     "state": tuple(range(3, 15)),  # pos3 | rot6d (vs current) | rot6d (vs start) | grip [| force3]
     "scene": (),
 }
-RANGE_EPS = 1e-4
+RANGE_EPS = 1e-4  # without a floor (min_range 0): a dimension narrower than this maps to 0
+# Floors on the fitted range, per key.  A dimension that barely varies in the training data (the
+# fixture's tilt in the gripper frame: 0.0008 wide in the battery teleop set) would otherwise get a
+# scale in the thousands, and the 0.4-degree tilt a rollout adds turned into inputs of +-20 to
+# +-1000 that sent the policy off (docs/experiments.md).  Positions are in m, rot6d is unitless.
+MIN_RANGE = {"scene": 0.05}
+MIN_RANGE_DEFAULT = 0.01
 FORMAT = "bridge-normalizer/1"
 
 
@@ -41,7 +47,8 @@ class Normalizer:
 
     # ----------------------------------------------------------------- fitting
     @classmethod
-    def fit(cls, source, identity_dims: Mapping[str, Iterable[int]] | None = None) -> "Normalizer":
+    def fit(cls, source, identity_dims: Mapping[str, Iterable[int]] | None = None,
+            min_range: Mapping[str, float] | None = None) -> "Normalizer":
         """From a ``SequenceDataset`` (its raw features over every sample) or ``{key: (N, D) array}``
         (or an iterable of such dicts, reduced batch by batch)."""
         identity_dims = {**IDENTITY_DIMS, **(identity_dims or {})}
@@ -67,8 +74,9 @@ class Normalizer:
         if not lo:
             raise DataError("Normalizer.fit: no data to fit on")
         params = {}
+        floors = {**MIN_RANGE, **(min_range or {})}
         for k in lo:
-            params[k] = _range_params(lo[k], hi[k], identity_dims.get(k, ()))
+            params[k] = _range_params(lo[k], hi[k], identity_dims.get(k, ()), floors.get(k, MIN_RANGE_DEFAULT))
         return cls(params)
 
     @classmethod
@@ -144,11 +152,15 @@ class Normalizer:
         return "Normalizer(" + ", ".join(f"{k}[{len(p['scale'])}]" for k, p in self.params.items()) + ")"
 
 
-def _range_params(lo: np.ndarray, hi: np.ndarray, identity: Iterable[int]) -> dict[str, np.ndarray]:
+def _range_params(lo: np.ndarray, hi: np.ndarray, identity: Iterable[int], min_range: float = 0.0) -> dict[str, np.ndarray]:
     rng = hi - lo
-    flat = rng < RANGE_EPS
-    scale = np.where(flat, 1.0, 2.0 / np.where(flat, 1.0, rng))
-    offset = np.where(flat, -(hi + lo) / 2.0, -1.0 - lo * scale)
+    if min_range > 0:  # the range is at least min_range, centred on the data
+        scale = 2.0 / np.maximum(rng, min_range)
+        offset = -(hi + lo) / 2.0 * scale
+    else:
+        flat = rng < RANGE_EPS
+        scale = np.where(flat, 1.0, 2.0 / np.where(flat, 1.0, rng))
+        offset = np.where(flat, -(hi + lo) / 2.0, -1.0 - lo * scale)
     ident = [i for i in identity if i < len(lo)]
     scale[ident] = 1.0
     offset[ident] = 0.0

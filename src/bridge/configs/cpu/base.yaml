@@ -1,6 +1,8 @@
 # Stage 1 for the CPU sim benchmark: low-dim mode (scene-state tokens instead of DINOv2 images),
 # a small encoder (D = 64) and U-Net, fp32; a few minutes on 2 cores.  ddim_eta 1: stochastic DDIM,
 # measured 3x smaller first-action error than deterministic DDIM for these undertrained heads.
+# Constant LR after warm-up: at 2000 steps a cosine to zero left the teleop head at validation loss
+# 0.0305 against 0.0209 with a constant rate (battery, docs/experiments.md); EMA does the averaging.
 stage: base
 policy:
   mode: lowdim
@@ -20,5 +22,5 @@ train:
   precision: fp32
   checkpoint_every_steps: 500
   val_every_steps: 500
-  optim: {warmup_steps: 100}
+  optim: {warmup_steps: 100, schedule: constant}
   logging: {every_steps: 25}

@@ -19,7 +19,7 @@ train:
   precision: fp32
   checkpoint_every_steps: 500
   val_every_steps: 500
-  optim: {warmup_steps: 100}
+  optim: {warmup_steps: 100, schedule: constant}
   logging: {every_steps: 25}
 router:
   # Measured on the demo's battery data (docs/experiments.md): without centring every base latent lies

@@ -17,5 +17,5 @@ train:
   precision: fp32
   checkpoint_every_steps: 500
   val_every_steps: 500
-  optim: {warmup_steps: 100}
+  optim: {warmup_steps: 100, schedule: constant}
   logging: {every_steps: 25}

@@ -195,14 +195,14 @@ class Bench:
 
         kind = kind or DATASET_KIND[role]
         final = self.task_dir(task) / "data" / f"{role}.zarr"
-        on_robot = {} if robot == "A" else {"robot": robot}
+        gen_kw: dict = {} if robot == "A" else {"robot": robot}
         if image_size:
-            on_robot["image_size"] = int(image_size)
+            gen_kw["image_size"] = int(image_size)
 
         def make():
             with staged_output(final) as tmp:
                 rep = demos.generate(task, kind, int(n), self.seed_for(task, role), str(tmp),
-                                     progress=self.opts.progress, **on_robot)
+                                     progress=self.opts.progress, **gen_kw)
             if getattr(rep, "kept", n) < n:
                 raise BridgeError(f"{task}: the {kind} demonstrator kept {rep.kept} of {n} demos "
                                   f"in {rep.attempts} attempts (outcomes {getattr(rep, 'outcomes', {})})")

@@ -123,7 +123,7 @@ def _check_or_write_manifest(opts: BenchOptions, training_config: dict | None) -
 
 def training_config(preset: Preset, stage: str, seed: int = 0, progress: bool = True, extra: dict | None = None):
     """``configs/<preset.config>/<stage>.yaml`` with the preset's step count (and batch size), then ``extra``."""
-    from bridge.training.config import _merge, load_config
+    from bridge.training.config import load_config, merge_overrides
 
     steps = preset.steps.get(stage)
     train: dict = {"seed": int(seed), "logging": {"progress_bar": bool(progress)}}
@@ -142,7 +142,7 @@ def training_config(preset: Preset, stage: str, seed: int = 0, progress: bool = 
             if base.optim.warmup_steps > steps // 5:  # tiny runs: keep a warm-up shorter than the run
                 train["optim"] = {"warmup_steps": int(steps // 5)}
     if extra:
-        over = _merge(over, extra)
+        over = merge_overrides(over, extra)
     return load_config(f"{preset.config}/{stage}", overrides=over)
 
 
@@ -365,7 +365,8 @@ class Bench:
 
         n_base, n_support = self.preset.counts(task)
         extra = self.dataset(task, "base_extra", n_base * (HANDHELD_SCALE - 1), kind="handheld")
-        more = self.dataset(task, "support_more", max(n_support + 1, round(n_support * SUPPORT_SCALE)), kind="support")
+        n_more = max(n_support + 1, round(n_support * SUPPORT_SCALE))
+        more = self.dataset(task, "support_more", n_more, kind="support")
         base, both = [str(data["base"])], [str(data["base"]), str(extra)]
         base_x2 = self.train(task, "base_more", lambda cfg, d: stages.train_base(cfg, both, str(d), resume=True), stage="base")
         bridge_more = self.bridge_on(task, "more", ck["base"], base, [str(more)])
@@ -374,7 +375,7 @@ class Bench:
                "bridge": res["bridge"],
                "bridge_more_support": agg(self.evaluation(task, "bridge_more_support", bridge_more))}
         out["_note"] = (f"Base on {n_base} vs {n_base * HANDHELD_SCALE} handheld demos; BRIDGE (same {n_base}-demo base) "
-                        f"with {n_support} vs {max(n_support + 1, round(n_support * SUPPORT_SCALE))} support demos.")
+                        f"with {n_support} vs {n_more} support demos.")
         return out
 
     def study_cross_robot(self, task: str, data: dict[str, Path], ck: dict[str, Path], res: dict, agg) -> dict:

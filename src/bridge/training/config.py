@@ -243,15 +243,16 @@ def _policy_from_partial(d: dict, where: str) -> PolicyConfig:
     # the lowdim mode's encoder defaults (no weights) unless the file says otherwise
     if d.get("mode") == "lowdim":
         base["encoder"]["weights"] = None
-    merged = _merge(base, d)
+    merged = merge_overrides(base, d)
     return PolicyConfig.from_dict(merged)
 
 
-def _merge(defaults: Any, override: Any) -> Any:
+def merge_overrides(defaults: Any, override: Any) -> Any:
+    """``override`` deep-merged onto ``defaults`` (dicts merge key by key; anything else replaces)."""
     if isinstance(defaults, dict) and isinstance(override, dict):
         out = dict(defaults)
         for k, v in override.items():
-            out[k] = _merge(defaults.get(k), v) if k in defaults else v
+            out[k] = merge_overrides(defaults.get(k), v) if k in defaults else v
         return out
     return override
 
@@ -288,7 +289,7 @@ def load_config(path_or_preset: str | Path, overrides: dict | None = None) -> Ex
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
     if overrides:
-        data = _merge(data, overrides)
+        data = merge_overrides(data, overrides)
     return config_from_dict(data, str(path))
 
 

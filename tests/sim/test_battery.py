@@ -17,46 +17,36 @@ def env():
     e.close()
 
 
-def _park_gripper(env):
-    env._place_gripper(np.r_[0.0, 0.25, 0.3, np.pi, 0, 0], 0.08)
-    env._hold_reference()
-
-
-def _settle(env, seconds=0.5):
-    for _ in range(int(seconds * env.fps)):
-        env.step_frame()
-
-
-def test_rubric_on_constructed_states(env):
+def test_rubric_on_constructed_states(env, parked_pose):
     env.reset(seed=0, options={"fixture": "C"})
     assert env.evaluate().label == "missed_pick"  # battery untouched in its tray
-    _settle(env, 0.3)
+    env.settle(0.3)
     assert env.evaluate().label == "missed_pick"
 
     # upright in the hole, resting on the (uncompressed) spring terminal
     env.reset(seed=0, options={"fixture": "C"})
-    _park_gripper(env)
+    env.place_gripper(parked_pose, 0.08)
     hole = env.task.hole_pos()
     env.task.place_object(np.r_[hole[:2], env.data.xpos[env.task.rig_id][2] + B.PLUNGER_TOP + B.LENGTH / 2 + 1e-4])
-    _settle(env)
+    env.settle()
     assert env.evaluate().label == "not_fully_inserted" and env.evaluate().score == 0.75
 
     # lying across the top of the compartment
     env.reset(seed=0, options={"fixture": "C"})
-    _park_gripper(env)
+    env.place_gripper(parked_pose, 0.08)
     env.task.place_object(np.r_[hole[:2], hole[2] + B.RADIUS + 1e-4], (np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0))
-    _settle(env)
+    env.settle()
     out = env.evaluate()
     assert out.label == "improperly_placed" and out.score == 0.5
 
     # pushed down onto the seat: the latch clicks and keeps it after the push stops
     env.reset(seed=0, options={"fixture": "C"})
-    _park_gripper(env)
+    env.place_gripper(parked_pose, 0.08)
     env.task.place_object(np.r_[hole[:2], env.data.xpos[env.task.rig_id][2] + B.PLUNGER_TOP + B.LENGTH / 2 + 1e-4])
     env.data.xfrc_applied[env.task.obj_id, 2] = -30.0
-    _settle(env, 0.4)
+    env.settle(0.4)
     env.data.xfrc_applied[env.task.obj_id, 2] = 0.0
-    _settle(env, 0.5)
+    env.settle(0.5)
     out = env.evaluate()
     assert out.label == "full" and out.success and out.score == 1.0
 
@@ -67,7 +57,7 @@ def test_dropped_battery_scores_a_quarter(env):
     p = env.tcp_pose()
     away = np.r_[p[0] - 0.08, p[1] + 0.08, p[2] + 0.02, p[3:]]
     env.set_action_chunk([env.time + 1.0, env.time + 1.4], np.stack([away, away]), [0.0, 0.06])
-    _settle(env, 2.5)
+    env.settle(2.5)
     assert env.evaluate().label == "ejected_or_dropped"
 
 
@@ -83,7 +73,7 @@ def _hold_battery_target(env, K, bottom_target_above_seat):
     tgt[:2] += hole[:2] - bottom[:2]
     tgt[2] = seat + bottom_target_above_seat + offset
     env.set_action_chunk([env.time + 2.0], tgt[None], [0.0])
-    _settle(env, 3.0)
+    env.settle(3.0)
     bottom, _ = env.task.battery_ends()
     gap = bottom[2] - (seat + bottom_target_above_seat)
     tcp_gap = float(env.tcp_pose()[2] - env.desired_pose()[2])  # Delta = x - x_d at the TCP

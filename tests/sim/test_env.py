@@ -146,3 +146,30 @@ def test_handheld_device_looks_different(env):
     hand = env.model.geom_rgba[env.geom_is_gripper].copy()
     assert np.abs(robot - hand).max() > 0.3
     env.reset(seed=0, options={"device": "robot"})
+
+
+def test_place_gripper_and_settle_hold_a_hand_built_state(parked_pose):
+    """On B (calibration error, 20 ms latency) the true TCP goes where asked and stays; in-flight chunks are dropped."""
+    e = make_env("battery", seed=0, robot="B")
+    with pytest.raises(ConfigError, match="reset"):
+        e.place_gripper(parked_pose, 0.08)
+    e.reset(seed=0)
+    t0 = e.time
+    start = e.desired_pose()
+    far = start + [0.05, 0.0, 0.0, 0.0, 0.0, 0.0]
+    e.set_action_chunk([e.time + 0.1], far[None], [0.0])  # still pending: B's latency
+    e.place_gripper(parked_pose, 0.06)
+    info = e.settle(0.5)
+    assert e.time == pytest.approx(t0 + 0.5, abs=1e-9) and info["error"] is None and not info["faulted"]
+    np.testing.assert_allclose(e.tcp_pose()[:3], parked_pose[:3], atol=2e-4)
+    np.testing.assert_allclose(e.desired_pose()[:3], e.true_to_believed(parked_pose)[:3], atol=1e-9)
+    np.testing.assert_allclose(info["desired_pose"], e.desired_pose())
+    assert e.gripper_width() == pytest.approx(0.06, abs=1e-3)
+    assert e.settle(0)["outcome"] == info["outcome"] and e.time == pytest.approx(t0 + 0.5, abs=1e-9)
+    with pytest.raises(ConfigError, match="pose6"):
+        e.place_gripper(parked_pose[:3], 0.08)
+    with pytest.raises(ConfigError, match="width"):
+        e.place_gripper(parked_pose, -0.01)
+    with pytest.raises(ConfigError, match="seconds"):
+        e.settle(-1.0)
+    e.close()

@@ -15,15 +15,9 @@ def env():
     e.close()
 
 
-def _settle(env, seconds=0.5):
-    for _ in range(int(seconds * env.fps)):
-        env.step_frame()
-
-
-def _prepare(env):
+def _prepare(env, parked_pose):
     env.reset(seed=0, options={"fixture": "C"})
-    env._place_gripper(np.r_[0.0, 0.25, 0.3, np.pi, 0, 0], 0.08)
-    env._hold_reference()
+    env.place_gripper(parked_pose, 0.08)
     return env.task.hole_pos(), env.data.xpos[env.task.rig_id][2]
 
 
@@ -36,15 +30,15 @@ def test_pipe_geometry_and_positions(env):
     assert env.rubric == {"full": 1.0, "partial": 0.75, "aligned": 0.5, "failed": 0.0}
 
 
-def test_pipe_rubric_on_constructed_states(env):
-    hole, rz = _prepare(env)
+def test_pipe_rubric_on_constructed_states(env, parked_pose):
+    hole, rz = _prepare(env, parked_pose)
     assert env.evaluate().label == "failed"  # still in its holder
     # dropped into the socket, resting on the collet: partial insert
     env.task.place_object(np.r_[hole[:2], rz + PP.PLUNGER_TOP + PP.LENGTH / 2 + 1e-4])
-    _settle(env)
+    env.settle()
     assert env.evaluate().label == "partial"
     # 7 mm off-axis: sits on the rim, more than half over the opening but not in it
-    hole, rz = _prepare(env)
+    hole, rz = _prepare(env, parked_pose)
     env.task.place_object(np.r_[hole[0] + 0.007, hole[1], hole[2] + PP.LENGTH / 2 + 1e-4])
     env.data.xfrc_applied[env.task.obj_id, 2] = 0.0
     for _ in range(3):  # hold it upright on the rim for a moment (it would topple eventually)
@@ -52,12 +46,12 @@ def test_pipe_rubric_on_constructed_states(env):
     out = env.evaluate()
     assert out.label == "aligned" and out.score == 0.5
     # pushed home: the collet clicks
-    hole, rz = _prepare(env)
+    hole, rz = _prepare(env, parked_pose)
     env.task.place_object(np.r_[hole[:2], rz + PP.PLUNGER_TOP + PP.LENGTH / 2 + 1e-4])
     env.data.xfrc_applied[env.task.obj_id, 2] = -25.0
-    _settle(env, 0.4)
+    env.settle(0.4)
     env.data.xfrc_applied[env.task.obj_id, 2] = 0.0
-    _settle(env, 0.3)
+    env.settle(0.3)
     assert env.evaluate().label == "full" and env.evaluate().success
 
 

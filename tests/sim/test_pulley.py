@@ -20,19 +20,7 @@ def env():
     e.close()
 
 
-def _park_gripper(env):
-    env._place_gripper(np.r_[0.0, 0.25, 0.3, np.pi, 0, 0], 0.08)
-    env._hold_reference()
-
-
-def _settle(env, seconds=0.5):
-    info = None
-    for _ in range(int(seconds * env.fps)):
-        _, _, _, _, info = env.step_frame()
-    return info
-
-
-def test_rubric_on_constructed_states(env):
+def test_rubric_on_constructed_states(env, parked_pose):
     t = env.task
     env.reset(seed=0, options={"fixture": "C"})
     assert env.evaluate().label == "failed"  # parked on pulley A and the pins
@@ -40,16 +28,16 @@ def test_rubric_on_constructed_states(env):
 
     # routed round both pulleys, in the grooves, hand away: success, and it stays (tension holds it)
     env.reset(seed=0, options={"fixture": "T"})
-    _park_gripper(env)
+    env.place_gripper(parked_pose, 0.08)
     t.set_ring(t.ring_on_circles(PM.ROUTED_CIRCLES))
-    info = _settle(env, 0.6)
+    info = env.settle(0.6)
     out = env.evaluate()
     assert out.label == "routed" and out.success and out.score == 1.0 and info["error"] is None
     assert t.ring_length() > 1.3 * PM.RING_REST  # stretched: it pulls itself into the grooves
 
     # the same loop lifted onto the top flanges: winds round B but is not seated -> failure
     env.reset(seed=0, options={"fixture": "C"})
-    _park_gripper(env)
+    env.place_gripper(parked_pose, 0.08)
     ring = t.ring_on_circles(PM.ROUTED_CIRCLES)
     ring[:, 2] = t.rig_z() + PM.GROOVE_HI + PM.FLANGE_T + PM.RING_R + 0.0005
     t.set_ring(ring)
@@ -70,7 +58,7 @@ def _hold_beyond_b(env, K, beyond=0.03):
     tgt = env.tcp_pose()
     tgt[0] = w["b_center"][0] + beyond
     env.set_action_chunk([env.time + 1.5], tgt[None], [0.0])
-    info = _settle(env, 2.5)
+    info = env.settle(2.5)
     lag = float(env.desired_pose()[0] - env.tcp_pose()[0])
     force = float(np.linalg.norm(env.data.actuator_force[env.imp_act[:3]]))
     ok = env.task.ring_touches_gripper() and info["error"] is None

@@ -188,3 +188,57 @@ def test_unknown_robot_and_bad_settings_are_config_errors():
     e = gymnasium.make("bridge/PipeInsertion-v0", robot="B")
     assert e.unwrapped.robot == "B" and e.unwrapped.cfg.stiffness_scale == ROBOTS["B"]["stiffness_scale"]
     e.close()
+
+
+# Robot A, pulley support demo, episode seed 0, recorded before the pulley operator learned robot B's
+# frame (A's frame maps are the identity): frame count and the TCP part of the first commands.
+A_PULLEY_SUPPORT_SEED0 = {"frames": 346, 0: (0.0941430, -0.0111617, 0.0586104), 15: (0.1043466, -0.0113375, 0.0606873),
+                          30: (0.1254864, -0.0114535, 0.0605979), "width": 0.000811918}
+
+
+def test_pulley_demos_succeed_on_b_and_robot_a_is_unchanged(tmp_path):
+    """Support and teleop pulley demos route the ring on B; A's support episode is the one it was."""
+    r = generate("pulley", "support", 2, seed=0, out=tmp_path / "b.zarr", progress=False, robot="B")
+    assert r.kept == 2 and r.attempts == 2 and r.robot == "B"  # episode 0 failed before (plan ignored the frame)
+    m = ReplayBuffer.open(tmp_path / "b.zarr").episode_meta(0)
+    assert m.extra["robot"] == "B" and m.role == "support"
+    env_b = make_env("pulley", seed=0, robot="B")
+    _, _, info = run_episode(env_b, "pulley", "teleop", 2)
+    assert info["success"] and not info["faulted"] and info["error"] is None
+    env_b.close()
+    env_a = make_env("pulley", seed=0)
+    frames, _, info = run_episode(env_a, "pulley", "support", 0)
+    env_a.close()
+    want = A_PULLEY_SUPPORT_SEED0
+    assert info["outcome"] == "routed" and len(frames["timestamp"]) == want["frames"]
+    for i in (0, 15, 30):
+        np.testing.assert_allclose(frames["action"][i, :3], want[i], atol=2e-6)
+    assert frames["action"][0, 6] == pytest.approx(want["width"], abs=1e-8)
+
+
+def _tcp_when_closing(robot: str, seed: int = 2) -> np.ndarray:
+    """True TCP position when the scripted pulley teleoperator starts closing on the ring's span."""
+    from bridge.sim.rollout import CHUNK_EVERY
+    from bridge.sim.scripted import make_script
+
+    env = make_env("pulley", seed=0, robot=robot)
+    g = stiffness_for(env.task.spec, "teleop")
+    env.set_impedance(g.K, g.D)
+    env.reset(seed=seed, options={"device": "robot"})
+    script = make_script(env, np.random.default_rng(seed), "teleop")
+    k = 0
+    while script.seg is None or script.seg.name != "close":
+        if k % CHUNK_EVERY == 0:
+            env.set_action_chunk(*script.chunk(env.time))
+        k += 1
+        assert not env.step_frame()[2] and env.time < 10.0
+    pos = env.tcp_pose()[:3]
+    env.close()
+    return pos
+
+
+def test_pulley_operator_grasps_where_it_sees_on_b():
+    """Same episode on A and B: the real gripper closes on the same spot (commanding the seen goal
+    directly, as before, put B's gripper 3.7 mm off: its calibration error)."""
+    gap = np.linalg.norm(_tcp_when_closing("B") - _tcp_when_closing("A"))
+    assert gap < 0.001, gap

@@ -301,6 +301,44 @@ class BridgeSimEnv(gym.Env):
         d.ctrl[self.finger_act] = w / 2
         d.ctrl[self.imp_act] = 0.0
 
+    def place_gripper(self, pose6, width: float = 0.08) -> None:
+        """Teleport the gripper: its true TCP to world ``pose6`` (pos3 + rotvec3), fingers at ``width``,
+        at rest, and hold the reference there (any chunk still in flight is dropped).
+
+        A test / benchmark utility for building states by hand (e.g. parking the gripper out of the
+        way before placing a part); no real robot can do this, so policies and scripts must not.
+        The pose is the true TCP's, like :meth:`tcp_pose` (on a robot with a calibration error
+        ``desired_pose()`` then reads the believed pose; convert with :meth:`believed_to_true`).
+        Body positions (``tcp_pose()``, contacts) update on the next step.
+        """
+        if not self._ready:
+            raise ConfigError("call reset() before place_gripper()")
+        p = np.asarray(pose6, dtype=np.float64).reshape(-1)
+        if p.shape != (6,) or not np.all(np.isfinite(p)):
+            raise ConfigError(f"place_gripper: pose6 must be 6 finite numbers (pos3, rotvec3), got {pose6!r}")
+        w = float(width)
+        if not math.isfinite(w) or w < 0:
+            raise ConfigError(f"place_gripper: width must be a finite number >= 0 (m), got {width!r}")
+        self._pending = []
+        self._place_gripper(p, w)
+        self._hold_reference()
+
+    def settle(self, seconds: float = 0.5) -> dict[str, Any]:
+        """Step ``int(seconds * fps)`` frames with the reference stream as it is; return the last info.
+
+        The test / benchmark way to let a hand-built state come to rest (with zero frames, the
+        current info).  Frames after a fault or error do not advance the physics, as in step_frame.
+        """
+        s = float(seconds)
+        if not math.isfinite(s) or s < 0:
+            raise ConfigError(f"settle: seconds must be a finite number >= 0, got {seconds!r}")
+        if not self._ready:
+            raise ConfigError("call reset() before settle()")
+        info = None
+        for _ in range(int(s * self.fps)):
+            _, _, _, _, info = self.step_frame()
+        return self._info() if info is None else info
+
     def _hold_reference(self) -> None:
         """Reference stream = the current reference pose, held.
 

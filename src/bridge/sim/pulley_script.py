@@ -11,6 +11,11 @@ is recorded).  ``teleop`` / ``support``: the operator watches the robot, sees it
 ring pulls back, and keeps moving the command further (an integral correction of the observed
 error) until the ring end is where it should be - so the commanded path runs past the target by
 about the tension over the stiffness.  The correction is a smooth function of the observed state.
+
+On a robot with a calibration error (robot B) the person plans in the world the wrist camera shows
+and commands each goal through ``env.view_to_command``, as in :mod:`bridge.sim.scripted`; the lag
+they correct is the seen one (the command's seen position minus the real gripper).  On a
+calibrated robot (A) both maps are the identity and the episodes are unchanged.
 """
 
 from __future__ import annotations
@@ -55,28 +60,32 @@ class PulleyScript(Script):
         lateral = self.rng.uniform(-0.002, 0.002)
         self.twist_angle = self.rng.uniform(1.2, 1.4) if self.kind == "handheld" else self.rng.uniform(1.25, 1.35)
 
+        cmd = env.view_to_command  # a goal seen in the world -> the command that reaches it
+        seen = env.command_to_view  # a command -> where it is seen to put the gripper
+
         def above_span():
             g = wp()["grasp"]
-            return np.r_[g[0], g[1] + lateral, wp()["groove_z"] + st.approach_height, rot]
+            return cmd(np.r_[g[0], g[1] + lateral, wp()["groove_z"] + st.approach_height, rot])
 
         def grasp():
             g = wp()["grasp"]
-            return np.r_[g[0], g[1] + lateral, wp()["groove_z"] + st.grasp_depth, rot]
+            return cmd(np.r_[g[0], g[1] + lateral, wp()["groove_z"] + st.grasp_depth, rot])
 
         def lift():
-            return np.r_[self.cmd_pose[:2], wp()["pin_top"] + st.transfer_height, rot]
+            return cmd(np.r_[seen(self.cmd_pose)[:2], wp()["pin_top"] + st.transfer_height, rot])
 
         def over_b():
             w = wp()
-            return np.r_[w["b_center"][0] + st.push_past, w["b_center"][1], w["b_top"] + st.transfer_height, rot]
+            return cmd(np.r_[w["b_center"][0] + st.push_past, w["b_center"][1], w["b_top"] + st.transfer_height, rot])
 
         def lower():
             w = wp()
-            return np.r_[w["b_center"][0] + st.push_past, w["b_center"][1], w["groove_z"] + st.grasp_depth, rot]
+            return cmd(np.r_[w["b_center"][0] + st.push_past, w["b_center"][1], w["groove_z"] + st.grasp_depth, rot])
 
         def twist():
             # turn the wrist: the inner pad's face swings round and the ring slides off its edge
-            return np.r_[self.cmd_pose[:3] + [0.0, 0.0, 0.002], down_rotvec(st.yaw_jitter + self.twist_angle)]
+            turned = down_rotvec(st.yaw_jitter + self.twist_angle)
+            return cmd(np.r_[seen(self.cmd_pose)[:3] + [0.0, 0.0, 0.002], turned])
 
         def out_of_loop():
             return np.r_[self.cmd_pose[:3] + [0.0, 0.0, 0.05], self.cmd_pose[3:6]]
@@ -111,7 +120,8 @@ class PulleyScript(Script):
         times = t + np.arange(0.0, self.lookahead + 1e-9, 0.01)
         poses, widths = self.seg.at(times)
         if corrected:
-            err = poses[0, :3] - self.env.tcp_pose()[:3]  # where it should be minus where it is
+            # where it should be minus where it is, both as seen (the camera shows the real gripper)
+            err = self.env.command_to_view(poses[0])[:3] - self.env.tcp_pose()[:3]
             self.bias = np.clip(self.bias + self.GAIN * err * dt, -self.MAX_CORRECTION, self.MAX_CORRECTION)
             poses = poses.copy()
             poses[:, :3] += self.bias

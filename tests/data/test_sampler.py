@@ -253,3 +253,22 @@ def test_sampler_config_from_a_policy_config():
     assert sc.latency_steps == 3 and sc.use_images is False and sc.image_horizon == 0 and sc.jitter is None
     rgb = SamplerConfig.from_policy(PolicyConfig(mode="rgb", image_horizon=2, image_step=4))
     assert rgb.use_images is True and (rgb.image_horizon, rgb.image_step) == (2, 4)
+
+
+def test_action_rot6d_range_normalisation_round_trips(tmp_path):
+    """``action_rot6d="range"`` spreads the small rotations of the data over [-1, 1] (identity keeps
+    them within a few hundredths) and unnormalising gives back exactly the raw relative actions."""
+    path = make_buffer(tmp_path / "d.zarr", n_episodes=6, lengths=[40] * 6)
+    idx = range(0, 200, 5)
+    raw = SequenceDataset(path, SamplerConfig(), normalizer=RAW)
+    plain = SequenceDataset(path, SamplerConfig())
+    ranged = SequenceDataset(path, SamplerConfig(action_rot6d="range"))
+    r6 = torch.stack([raw[i]["action"] for i in idx])[..., 3:9]
+    spread = lambda x: float((x.amax(dim=(0, 1)) - x.amin(dim=(0, 1))).min())
+    assert spread(torch.stack([plain[i]["action"] for i in idx])[..., 3:9]) == pytest.approx(spread(r6))
+    a = torch.stack([ranged[i]["action"] for i in idx])
+    assert a[..., 3:9].abs().max() <= 1.0 + 1e-5 and spread(a[..., 3:9]) > 10 * spread(r6)
+    back = ranged.normalizer.unnormalize("action", a)
+    np.testing.assert_allclose(back[..., 3:9].numpy(), r6.numpy(), atol=1e-5)
+    with pytest.raises(DataError, match="action_rot6d: 'minmax'"):
+        SamplerConfig(action_rot6d="minmax")

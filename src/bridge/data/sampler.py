@@ -36,6 +36,9 @@ from bridge.errors import DataError
 TARGETS = ("observed", "desired", "auto")
 
 
+ACTION_ROT6D = ("identity", "range")
+
+
 @dataclass(frozen=True)
 class SamplerConfig:
     """Horizons and steps in frames of the recorded stream (paper defaults at 30 Hz)."""
@@ -54,6 +57,11 @@ class SamplerConfig:
     jitter: JitterConfig | None = field(default_factory=JitterConfig)
     mask_path: str | None = None  # gripper-body mask (.json polygons, .npy or .png)
     validate: bool = True  # run bridge.data.validate on every buffer first
+    # How the action's rot6d dimensions are normalised: "identity" keeps them as they are (UMI's
+    # convention, the default); "range" scales them to [-1, 1] over their fitted range like the
+    # positions, so a small network resolves the few hundredths of rot6d a task's rotations span
+    # (docs/experiments.md: the CPU battery experts' rotation error drove them off the path).
+    action_rot6d: str = "identity"
 
     @classmethod
     def from_policy(cls, policy_cfg, **rest) -> "SamplerConfig":
@@ -72,6 +80,8 @@ class SamplerConfig:
                 raise DataError(f"SamplerConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.image_horizon < 0 or self.latency_steps < 0:
             raise DataError("SamplerConfig.image_horizon and latency_steps must be >= 0")
+        if self.action_rot6d not in ACTION_ROT6D:
+            raise DataError(f"SamplerConfig.action_rot6d: {self.action_rot6d!r} is not one of {ACTION_ROT6D}")
 
 
 @dataclass
@@ -218,7 +228,9 @@ class SequenceDataset(Dataset):
         self.image_transform = ImageTransform(cfg.image_size, cfg.jitter, mask)
         self._image_handles: dict[int, object] = {}
         self._handles_pid: int | None = None
-        self.normalizer = normalizer if normalizer is not None else (Normalizer.fit(self) if len(self) else None)
+        identity = {"action": ()} if cfg.action_rot6d == "range" else None
+        self.normalizer = normalizer if normalizer is not None else (
+            Normalizer.fit(self, identity_dims=identity) if len(self) else None)
 
     # ------------------------------------------------------------------ indexing
     def _build_index(self) -> None:

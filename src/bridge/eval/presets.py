@@ -72,6 +72,14 @@ PRESETS: dict[str, Preset] = {
                   steps={"base": 2000, "support": 1200, "router": 400, "teleop": 2000, "mix": 2000},
                   trials_per_position={"pipe": 5, "battery": 5, "pulley": 2}, max_fault_retries=3,
                   replan_period_s=0.4),
+    # the cpu data and trials with 5x the training steps: what the experts need to be precise enough
+    # to succeed on this machine (battery teleop head, 2 x L-C-R: 2000 steps no pick, 4000 steps
+    # 3 picks, docs/experiments.md); ~1 h of training per task on one core, so run tasks side by side
+    # (one `bridge bench --task T` per core into the same --out) and resume across sessions
+    "cpu_long": Preset("cpu_long", scale=0.2, min_demos=10, eval_demos=6, max_teleop=40,
+                       steps={"base": 10000, "support": 5000, "router": 400, "teleop": 10000, "mix": 10000},
+                       trials_per_position={"pipe": 5, "battery": 5, "pulley": 2}, max_fault_retries=3,
+                       replan_period_s=0.4),
     # the paper's sizes (GPU): Table 1 counts, 300 epochs-scale training
     "paper": Preset("paper", scale=1.0, min_demos=1, eval_demos=20, max_teleop=None,
                     steps={"base": 200_000, "support": 60_000, "router": 20_000, "teleop": 200_000, "mix": 200_000},

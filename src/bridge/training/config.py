@@ -121,6 +121,7 @@ class SamplerSection:
     jitter: bool = True  # the paper's colour jitter during training
     mask_path: str | None = None  # gripper-body mask
     validate: bool = True
+    action_rot6d: str = "identity"  # "range": normalise the action's rot6d like positions (SamplerConfig)
 
 
 @dataclass

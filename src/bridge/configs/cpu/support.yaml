@@ -12,6 +12,9 @@ policy:
     adapter: {n_tokens: 4, n_blocks: 1, n_heads: 4}
     head: {down_dims: [24, 48, 96], ddim_eta: 1.0}
   router: {dim: 64, hidden: 64}
+# Rotations normalised over their fitted range: with rot6d left as is (UMI's convention) these small
+# heads missed the ~0.01 rad the tasks need and drifted off the path in closed loop (docs/experiments.md).
+sampler: {action_rot6d: range}
 train:
   batch_size: 64
   epochs: 300

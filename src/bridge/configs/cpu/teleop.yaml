@@ -11,6 +11,9 @@ policy:
     target: desired
   support: null
   router: null
+# Rotations normalised over their fitted range: with rot6d left as is (UMI's convention) these small
+# heads missed the ~0.01 rad the tasks need and drifted off the path in closed loop (docs/experiments.md).
+sampler: {action_rot6d: range}
 train:
   batch_size: 64
   max_steps: 1500

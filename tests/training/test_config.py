@@ -47,6 +47,7 @@ def test_unknown_policy_key_names_the_field(tmp_path):
     ({"router": {"knn": {"k": 0}}}, "router.knn.k"),
     ({"train": {"optim": {"betas": [0.9]}}}, "train.optim.betas"),
     ({"support_stiffness": [1.0, 2.0]}, "support_stiffness"),
+    ({"sampler": {"action_rot6d": "minmax"}}, "sampler.action_rot6d"),
     ({"policy": {"base": {"head": {"down_dims": [30, 64]}}}}, "down_dims"),
 ])
 def test_bad_values_name_the_field(data, field):

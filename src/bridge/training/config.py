@@ -154,7 +154,8 @@ class ExperimentConfig:
                          ("router.knn.k", self.router.knn.k >= 1),
                          ("router.knn.precision", self.router.knn.precision in ("auto", "bf16", "fp32")),
                          ("router.targets", self.router.targets in ("future", "broadcast")),
-                         ("router.steps", self.router.steps >= 1)):
+                         ("router.steps", self.router.steps >= 1),
+                         ("sampler.action_rot6d", self.sampler.action_rot6d in ("identity", "range"))):
             if not ok:
                 raise ConfigError(f"{where}: {name}: invalid value {_get(self, name)!r}")
         if self.support_stiffness is not None and len(self.support_stiffness) != 6:

@@ -60,6 +60,31 @@ def test_bench_refuses_a_different_preset(tmp_path):
         bench._check_or_write_manifest(BenchOptions(out=tmp_path, tasks=("battery",), preset=get_preset("demo")), None)
 
 
+def test_bench_refuses_changed_training_configs(tmp_path):
+    """A resumed bench whose training configs changed would mix old and new trainings: refused,
+    naming the field.  A field the old manifest lacks counts as its default (so adding one is fine)."""
+    import json
+
+    from bridge.errors import ConfigError
+    from bridge.eval import bench
+
+    opts = BenchOptions(out=tmp_path, tasks=("battery",), preset=get_preset("tiny"))
+    cfg = {"base": bench._config_as_dict(bench.training_config(opts.preset, "base"))}
+    bench._check_or_write_manifest(opts, cfg)
+    bench._check_or_write_manifest(opts, cfg)  # unchanged: resumes
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    del m["training_config"]["base"]["sampler"]["action_rot6d"]  # an older run, before the field existed
+    (tmp_path / "manifest.json").write_text(json.dumps(m))
+    default = json.loads(json.dumps(cfg))
+    default["base"]["sampler"]["action_rot6d"] = "identity"
+    bench._check_or_write_manifest(opts, default)  # the default is what the old run used
+    changed = json.loads(json.dumps(cfg))
+    changed["base"]["sampler"]["action_rot6d"] = "range"
+    changed["base"]["train"]["batch_size"] = 7
+    with pytest.raises(ConfigError, match=r"base\.sampler\.action_rot6d, base\.train\.batch_size"):
+        bench._check_or_write_manifest(opts, changed)
+
+
 def test_two_processes_sharing_a_ledger_keep_each_others_entries(tmp_path):
     """Two bench processes on one directory (a study beside the main run) must not clobber entries."""
     import multiprocessing as mp

@@ -23,6 +23,7 @@ import os
 import platform
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -36,6 +37,7 @@ from bridge.eval.presets import TASKS, Preset, get_preset
 from bridge.eval.stats import TrialResult, aggregate
 
 METHODS = report_mod.METHODS
+BESIDE_METHODS = ("naive_mix", "base_teleop")  # with jobs=2 evaluated in the second process
 SMOOTH_S = 0.25  # ramp and blend duration of the smooth-switching study (s), as long as the debounce
 DATASET_SEEDS = {"eval": 1, "base": 2, "support": 3, "full_teleop": 4, "base_extra": 5, "support_more": 6,
                  "support_robotB": 7, "full_teleop_rgb": 4}  # the rgb re-recording repeats the full-teleop episodes
@@ -65,6 +67,7 @@ class BenchOptions:
     threads: int | None = 1  # torch intra-op threads for data and training (None: torch's default);
     # rollouts always use one (rollout.evaluate)
     overrides: dict = field(default_factory=dict)  # e.g. {"max_teleop": 5} for tests
+    jobs: int = 1  # 2: the baselines' trainings and evaluations run in a second process beside BRIDGE's
 
 
 # ---------------------------------------------------------------------------------- manifest
@@ -109,6 +112,16 @@ def _check_or_write_manifest(opts: BenchOptions, training_config: dict | None) -
         if changed:
             raise ConfigError(f"{path}: preset {opts.preset.name!r} changed since this bench started "
                               f"({', '.join(changed)}); use another --out")
+        from bridge.training.config import ExperimentConfig
+
+        as_json = lambda d: json.loads(json.dumps(d or {}))  # noqa: E731  (tuples read back as lists)
+        default, now = as_json(ExperimentConfig().to_dict()), as_json(new["training_config"])
+        drift = _changed_leaves(old.get("training_config") or {}, now, {stage: default for stage in now})
+        if drift:
+            more = f" and {len(drift) - 3} more" if len(drift) > 3 else ""
+            raise ConfigError(f"{path}: the training configs changed since this bench started "
+                              f"({', '.join(drift[:3])}{more}); its finished trainings used the old ones, "
+                              f"so use another --out")
         old["preset"] = {**new_p, **old_p}
         old["tasks"] = sorted(set(old.get("tasks", [])) | set(opts.tasks), key=TASKS.index)
         old.setdefault("resumed", []).append({"at": new["created"], "command": opts.command, "versions": new["versions"]})
@@ -116,6 +129,27 @@ def _check_or_write_manifest(opts: BenchOptions, training_config: dict | None) -
         return old
     report_mod.write_json_atomic(path, new)
     return new
+
+
+def _changed_leaves(old: dict, new: dict, default: dict | None = None, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two nested config dicts.  A key the old run did not
+    record (a field added to the code since) counts as its code default there."""
+    out = []
+    default = default if isinstance(default, dict) else {}
+    for k in new:
+        name = f"{prefix}{k}"
+        if k in old:
+            a = old[k]
+        elif k in default:
+            a = default[k]
+        else:
+            continue
+        b = new[k]
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _changed_leaves(a, b, default.get(k), name + ".")
+        elif a != b:
+            out.append(name)
+    return out
 
 
 # ------------------------------------------------------------------------------- parts (lazy)
@@ -175,7 +209,7 @@ class Bench:
         t0 = time.perf_counter()
         output, info = fn()
         dt = time.perf_counter() - t0
-        self.ledger.record(key, output, dt, **(info or {}))
+        self.ledger.record(key, output, dt, **{"pid": os.getpid(), **(info or {})})
         self.timings[key] = dt
         _say(f"[bench] {label}: {dt:.1f} s")
         return self.ledger.get(key)
@@ -257,16 +291,55 @@ class Bench:
         """Every stage's checkpoint, keyed by stage (base support router teleop mix)."""
         from bridge.training import stages
 
-        base, sup, tele = [str(data["base"])], [str(data["support"])], [str(data["full_teleop"])]
+        base, sup = [str(data["base"])], [str(data["support"])]
         ck = {}
-        ck["base"] = self.train(task, "base", lambda cfg, d: stages.train_base(cfg, base, str(d), resume=True))
-        ck["support"] = self.train(task, "support",
-                                   lambda cfg, d: stages.train_support(cfg, str(ck["base"]), sup, str(d), resume=True))
-        ck["router"] = self.train(task, "router", lambda cfg, d: stages.train_router(
-            cfg, str(ck["base"]), str(ck["support"]), base, sup, str(d), resume=True))
-        ck["teleop"] = self.train(task, "teleop", lambda cfg, d: stages.train_teleop(cfg, tele, str(d), resume=True))
-        ck["mix"] = self.train(task, "mix", lambda cfg, d: stages.train_mix(cfg, base, sup, str(d), resume=True))
+        with self._beside(task, "baseline_trainings", data, keys=("train/teleop", "train/mix")):
+            ck["base"] = self.train(task, "base", lambda cfg, d: stages.train_base(cfg, base, str(d), resume=True))
+            ck["support"] = self.train(task, "support",
+                                       lambda cfg, d: stages.train_support(cfg, str(ck["base"]), sup, str(d), resume=True))
+            ck["router"] = self.train(task, "router", lambda cfg, d: stages.train_router(
+                cfg, str(ck["base"]), str(ck["support"]), base, sup, str(d), resume=True))
+        ck.update(self.baseline_trainings(task, data))  # done beside (jobs=2): the ledger skips them
         return ck
+
+    def baseline_trainings(self, task: str, data: dict[str, Path]) -> dict[str, Path]:
+        """The two baselines, which need nothing from BRIDGE's stages."""
+        from bridge.training import stages
+
+        base, sup, tele = [str(data["base"])], [str(data["support"])], [str(data["full_teleop"])]
+        return {"teleop": self.train(task, "teleop", lambda cfg, d: stages.train_teleop(cfg, tele, str(d), resume=True)),
+                "mix": self.train(task, "mix", lambda cfg, d: stages.train_mix(cfg, base, sup, str(d), resume=True))}
+
+    def baseline_evaluations(self, task: str, ckpts: dict[str, Path]) -> None:
+        for m in BESIDE_METHODS:
+            self.evaluation(task, m, ckpts[m])
+
+    @contextmanager
+    def _beside(self, task: str, method: str, *args, keys: tuple[str, ...]):
+        """With ``jobs >= 2``, run ``self.<method>(task, *args)`` in a second process while the body
+        runs here; both write the (locked, merged) ledger, so afterwards the work done beside is
+        found there and skipped.  With one job, or when ``keys`` are all done, nothing happens."""
+        todo = [k for k in keys if not self.ledger.done(f"{task}/{k}")]
+        if self.opts.jobs < 2 or not todo:
+            yield
+            return
+        import multiprocessing as mp
+
+        proc = mp.get_context("spawn").Process(target=_run_beside, args=(self.opts, method, task, args),
+                                               name=f"bench-{task}-{method}")
+        proc.start()
+        _say(f"[bench] {task}: {method.replace('_', ' ')} in a second process (pid {proc.pid})")
+        try:
+            yield
+        except BaseException:
+            proc.terminate()  # its finished parts are in the ledger; a rerun resumes the rest
+            proc.join()
+            raise
+        proc.join()
+        self.ledger = Ledger(self.out)  # what the other process recorded
+        if proc.exitcode != 0:
+            raise BridgeError(f"{self.out}: {task}: {method} in the second process failed (exit code "
+                              f"{proc.exitcode}, its messages are above); rerun the same command to resume")
 
     def bridge_on(self, task: str, tag: str, base_ckpt: Path, base_paths: list[str], support_paths: list[str]) -> Path:
         """Stages 2-3 on other support data (the base stays the given, frozen one): the BRIDGE checkpoint."""
@@ -334,8 +407,11 @@ class Bench:
         positions, rubric = list(env.positions), dict(env.rubric)
         getattr(env, "close", lambda: None)()
         res = {"info": {"positions": positions, "rubric": rubric, "trials_per_position": self.preset.trials(task)}}
+        with self._beside(task, "baseline_evaluations", ckpts, keys=tuple(f"eval/{m}" for m in BESIDE_METHODS)):
+            here = [m for m in METHODS if self.opts.jobs < 2 or m not in BESIDE_METHODS]
+            done_here = {m: self.evaluation(task, m, ckpts[m]) for m in here}
         for m in METHODS:
-            trials = self.evaluation(task, m, ckpts[m])
+            trials = done_here[m] if m in done_here else self.evaluation(task, m, ckpts[m])  # read back
             res[m] = aggregate(trials, positions, rubric)
             res[m]["trials_detail"] = [t.to_dict() for t in trials]
         studies = {}
@@ -452,6 +528,15 @@ class Bench:
                          "Simulated benchmark (bridge.sim), low-dim observations.")}
 
 
+def _run_beside(opts: BenchOptions, method: str, task: str, args: tuple) -> None:
+    """The second process of ``jobs=2``: a Bench on the same directory running one method."""
+    import torch
+
+    if opts.threads:
+        torch.set_num_threads(int(opts.threads))
+    getattr(Bench(opts), method)(task, *args)
+
+
 def _env_kwargs(robot: str, image_size: int | None) -> dict:
     kw: dict = {} if robot == "A" else {"robot": robot}
     if image_size:
@@ -483,7 +568,8 @@ def episode_durations(path) -> np.ndarray:
 
 
 def run(task: str = "all", preset: str = "cpu", out: str | os.PathLike = "runs/bench", seed: int = 0,
-        studies=(), command: str = "", progress: bool = True, threads: int | None = 1, **overrides) -> dict:
+        studies=(), command: str = "", progress: bool = True, threads: int | None = 1, jobs: int = 1,
+        **overrides) -> dict:
     """Run (or resume) a bench; returns the results dict also written to ``out/results.json``."""
     tasks = TASKS if task == "all" else (task,)
     bad = [x for x in studies if x not in STUDIES]
@@ -494,7 +580,9 @@ def run(task: str = "all", preset: str = "cpu", out: str | os.PathLike = "runs/b
             raise ConfigError(f"unknown task {t!r}; choose one of {TASKS} or 'all'")
     opts = BenchOptions(out=Path(out), tasks=tuple(tasks), preset=get_preset(preset), seed=seed,
                         command=command, studies=tuple(studies), progress=progress, threads=threads,
-                        overrides=overrides)
+                        overrides=overrides, jobs=int(jobs))
+    if opts.jobs < 1:
+        raise ConfigError(f"--jobs must be >= 1, got {jobs}")
     if not os.access(opts.out.parent if opts.out.parent.exists() else Path.cwd(), os.W_OK):
         raise BridgeError(f"{opts.out}: cannot write here")
     return Bench(opts).run()

@@ -37,6 +37,9 @@ def register(subparsers) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads for data and training (default 1: on a loaded 2-core machine a second thread was 6-9x slower; 0 = torch default); rollouts always use 1")
+    p.add_argument("--jobs", type=int, default=1, choices=(1, 2),
+                   help="2: train and evaluate the two baselines in a second process beside BRIDGE's stages "
+                        "(one core each; about halves the wall time on 2 cores)")
     p.set_defaults(func=_bench)
 
     p = subparsers.add_parser("demo", help="the main job: a reduced bench on the battery task (~15 min on 2 cores)")
@@ -116,7 +119,8 @@ def _bench(args: argparse.Namespace) -> int:
     from bridge.eval import bench, report
 
     results = bench.run(task=args.task, preset=args.preset, out=args.out, seed=args.seed, studies=args.study,
-                        command=_command(), progress=not args.no_progress, threads=args.threads or None)
+                        command=_command(), progress=not args.no_progress, threads=args.threads or None,
+                        jobs=args.jobs)
     print(report.results_table_text(results))
     print(f"report: {args.out}/report.md")
     return 0

@@ -37,7 +37,8 @@ from bridge.eval.presets import TASKS, Preset, get_preset
 from bridge.eval.stats import TrialResult, aggregate
 
 METHODS = report_mod.METHODS
-BESIDE_METHODS = ("naive_mix", "base_teleop")  # with jobs=2 evaluated in the second process
+BESIDE_METHODS = ("naive_mix", "base_teleop")  # with jobs=2 trained and evaluated in the second process
+CKPT_OF = {"base_handheld": "base", "naive_mix": "mix", "bridge": "router", "base_teleop": "teleop"}
 SMOOTH_S = 0.25  # ramp and blend duration of the smooth-switching study (s), as long as the debounce
 DATASET_SEEDS = {"eval": 1, "base": 2, "support": 3, "full_teleop": 4, "base_extra": 5, "support_more": 6,
                  "support_robotB": 7, "full_teleop_rgb": 4}  # the rgb re-recording repeats the full-teleop episodes
@@ -287,19 +288,17 @@ class Bench:
         entry = self._step(f"{task}/train/{name}", run, f"{task}: train {name} ({self.preset.steps.get(stage)} steps)")
         return self.out / entry["output"]
 
-    def trainings(self, task: str, data: dict[str, Path]) -> dict[str, Path]:
-        """Every stage's checkpoint, keyed by stage (base support router teleop mix)."""
+    def bridge_trainings(self, task: str, data: dict[str, Path]) -> dict[str, Path]:
+        """BRIDGE's three stages: base -> support (base frozen) -> router."""
         from bridge.training import stages
 
         base, sup = [str(data["base"])], [str(data["support"])]
         ck = {}
-        with self._beside(task, "baseline_trainings", data, keys=("train/teleop", "train/mix")):
-            ck["base"] = self.train(task, "base", lambda cfg, d: stages.train_base(cfg, base, str(d), resume=True))
-            ck["support"] = self.train(task, "support",
-                                       lambda cfg, d: stages.train_support(cfg, str(ck["base"]), sup, str(d), resume=True))
-            ck["router"] = self.train(task, "router", lambda cfg, d: stages.train_router(
-                cfg, str(ck["base"]), str(ck["support"]), base, sup, str(d), resume=True))
-        ck.update(self.baseline_trainings(task, data))  # done beside (jobs=2): the ledger skips them
+        ck["base"] = self.train(task, "base", lambda cfg, d: stages.train_base(cfg, base, str(d), resume=True))
+        ck["support"] = self.train(task, "support",
+                                   lambda cfg, d: stages.train_support(cfg, str(ck["base"]), sup, str(d), resume=True))
+        ck["router"] = self.train(task, "router", lambda cfg, d: stages.train_router(
+            cfg, str(ck["base"]), str(ck["support"]), base, sup, str(d), resume=True))
         return ck
 
     def baseline_trainings(self, task: str, data: dict[str, Path]) -> dict[str, Path]:
@@ -310,9 +309,11 @@ class Bench:
         return {"teleop": self.train(task, "teleop", lambda cfg, d: stages.train_teleop(cfg, tele, str(d), resume=True)),
                 "mix": self.train(task, "mix", lambda cfg, d: stages.train_mix(cfg, base, sup, str(d), resume=True))}
 
-    def baseline_evaluations(self, task: str, ckpts: dict[str, Path]) -> None:
+    def baselines(self, task: str, data: dict[str, Path]) -> None:
+        """The two baselines end to end (trainings, then evaluations): what ``jobs=2`` runs beside."""
+        ck = self.baseline_trainings(task, data)
         for m in BESIDE_METHODS:
-            self.evaluation(task, m, ckpts[m])
+            self.evaluation(task, m, ck[CKPT_OF[m]])
 
     @contextmanager
     def _beside(self, task: str, method: str, *args, keys: tuple[str, ...]):
@@ -399,19 +400,21 @@ class Bench:
     # -- the whole task
     def run_task(self, task: str) -> dict:
         data = self.datasets(task)
-        ck = self.trainings(task, data)
-        ckpts = {"base_handheld": ck["base"], "naive_mix": ck["mix"], "bridge": ck["router"], "base_teleop": ck["teleop"]}
+        beside = ("train/teleop", "train/mix", *(f"eval/{m}" for m in BESIDE_METHODS))
+        with self._beside(task, "baselines", data, keys=beside):
+            ck = self.bridge_trainings(task, data)
+            # BRIDGE and the base policy; the baselines come after (jobs=1) or run beside (jobs=2)
+            done = {m: self.evaluation(task, m, ck[CKPT_OF[m]]) for m in METHODS if m not in BESIDE_METHODS}
+        ck.update(self.baseline_trainings(task, data))  # with jobs=2 done beside: the ledger skips them
+        ckpts = {m: ck[CKPT_OF[m]] for m in METHODS}
         from bridge.sim import make_env
 
         env = make_env(task)
         positions, rubric = list(env.positions), dict(env.rubric)
         getattr(env, "close", lambda: None)()
         res = {"info": {"positions": positions, "rubric": rubric, "trials_per_position": self.preset.trials(task)}}
-        with self._beside(task, "baseline_evaluations", ckpts, keys=tuple(f"eval/{m}" for m in BESIDE_METHODS)):
-            here = [m for m in METHODS if self.opts.jobs < 2 or m not in BESIDE_METHODS]
-            done_here = {m: self.evaluation(task, m, ckpts[m]) for m in here}
         for m in METHODS:
-            trials = done_here[m] if m in done_here else self.evaluation(task, m, ckpts[m])  # read back
+            trials = done[m] if m in done else self.evaluation(task, m, ckpts[m])  # jobs=2: read back
             res[m] = aggregate(trials, positions, rubric)
             res[m]["trials_detail"] = [t.to_dict() for t in trials]
         studies = {}

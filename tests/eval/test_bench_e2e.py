@@ -144,3 +144,52 @@ def test_two_jobs_run_the_baselines_beside_and_give_the_same_results(tiny_bench,
                      for t in r["trials_detail"]]
     for m in bench.METHODS:
         assert key(res2["battery"][m]) == key(res1["battery"][m]), m
+
+
+def test_the_second_process_stops_when_the_bench_is_killed(tmp_path):
+    """``jobs=2``: a SIGKILLed bench must not leave its second process training on (Linux /proc)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    code = f"from bridge.eval import bench; bench.run(task='battery', preset='tiny', out={str(tmp_path)!r}, progress=False, jobs=2)"
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def children():
+        out = []
+        for d in filter(str.isdigit, os.listdir("/proc")):
+            try:
+                stat = open(f"/proc/{d}/stat").read()
+                cmd = open(f"/proc/{d}/cmdline").read()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == parent.pid and "spawn_main" in cmd:
+                out.append(int(d))
+        return out
+
+    def alive(pid):
+        try:
+            return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"
+        except OSError:
+            return False
+
+    try:
+        deadline, kids = time.time() + 240, []
+        while not kids and time.time() < deadline and parent.poll() is None:
+            kids = children()
+            time.sleep(0.2)
+        assert kids, "the bench never started its second process"
+        time.sleep(1.0)
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait()
+        deadline = time.time() + 20
+        while any(alive(k) for k in kids) and time.time() < deadline:
+            time.sleep(0.2)
+        assert not any(alive(k) for k in kids), "the second process outlived its killed bench"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+        for k in children():
+            os.kill(k, signal.SIGKILL)

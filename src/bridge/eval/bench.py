@@ -326,7 +326,7 @@ class Bench:
             return
         import multiprocessing as mp
 
-        proc = mp.get_context("spawn").Process(target=_run_beside, args=(self.opts, method, task, args),
+        proc = mp.get_context("spawn").Process(target=_run_beside, args=(self.opts, method, task, args, os.getpid()),
                                                name=f"bench-{task}-{method}")
         proc.start()
         _say(f"[bench] {task}: {method.replace('_', ' ')} in a second process (pid {proc.pid})")
@@ -531,9 +531,21 @@ class Bench:
                          "Simulated benchmark (bridge.sim), low-dim observations.")}
 
 
-def _run_beside(opts: BenchOptions, method: str, task: str, args: tuple) -> None:
-    """The second process of ``jobs=2``: a Bench on the same directory running one method."""
+def _run_beside(opts: BenchOptions, method: str, task: str, args: tuple, parent: int | None = None) -> None:
+    """The second process of ``jobs=2``: a Bench on the same directory running one method.  It
+    stops when its parent goes away (killed, not just interrupted), so no orphan keeps training."""
+    import threading
+
     import torch
+
+    def watch():
+        while True:
+            if os.getppid() != parent:
+                os._exit(1)  # the finished parts are in the ledger; a rerun resumes the rest
+            time.sleep(2.0)
+
+    if parent is not None:
+        threading.Thread(target=watch, daemon=True, name="parent-watch").start()
 
     if opts.threads:
         torch.set_num_threads(int(opts.threads))

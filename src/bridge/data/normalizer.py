@@ -29,6 +29,9 @@ RANGE_EPS = 1e-4  # without a floor (min_range 0): a dimension narrower than thi
 # +-1000 that sent the policy off (docs/experiments.md).  Positions are in m, rot6d is unitless.
 MIN_RANGE = {"scene": 0.05}
 MIN_RANGE_DEFAULT = 0.01
+# How the action's rot6d is treated (SamplerConfig.action_rot6d): "identity" as above, "range"
+# scaled over its fitted range like the positions.
+ACTION_ROT6D = ("identity", "range")
 FORMAT = "bridge-normalizer/1"
 
 

@@ -28,15 +28,12 @@ from torch.utils.data import Dataset
 
 from bridge.data import features, poses, schema
 from bridge.data.images import ImageMask, ImageTransform, JitterConfig
-from bridge.data.normalizer import Normalizer
+from bridge.data.normalizer import ACTION_ROT6D, Normalizer
 from bridge.data.replay_buffer import ReplayBuffer
 from bridge.data.validate import check as validate_check
 from bridge.errors import DataError
 
 TARGETS = ("observed", "desired", "auto")
-
-
-ACTION_ROT6D = ("identity", "range")
 
 
 @dataclass(frozen=True)

@@ -320,8 +320,7 @@ class Bench:
         """With ``jobs >= 2``, run ``self.<method>(task, *args)`` in a second process while the body
         runs here; both write the (locked, merged) ledger, so afterwards the work done beside is
         found there and skipped.  With one job, or when ``keys`` are all done, nothing happens."""
-        todo = [k for k in keys if not self.ledger.done(f"{task}/{k}")]
-        if self.opts.jobs < 2 or not todo:
+        if self.opts.jobs < 2 or all(self.ledger.done(f"{task}/{k}") for k in keys):
             yield
             return
         import multiprocessing as mp

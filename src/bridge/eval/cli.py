@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from bridge.eval.presets import PRESETS
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("eval", help="evaluate a checkpoint on a sim task with the paper's protocol")
@@ -27,7 +29,7 @@ def register(subparsers) -> None:
 
     p = subparsers.add_parser("bench", help="reproduce the paper's experiments in the sim (resumable)")
     p.add_argument("--task", default="all", choices=("pipe", "battery", "pulley", "all"))
-    p.add_argument("--preset", default="cpu", choices=("tiny", "demo", "cpu", "cpu_long", "paper"))
+    p.add_argument("--preset", default="cpu", choices=tuple(PRESETS))
     p.add_argument("--out", required=True, help="bench directory (an existing one is resumed)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--study", action="append", default=[], choices=("switching", "data_scaling", "cross_robot", "tokens"),

@@ -18,6 +18,7 @@ from typing import Any
 
 import yaml
 
+from bridge.data.normalizer import ACTION_ROT6D
 from bridge.errors import ConfigError
 from bridge.policy.config import PolicyConfig
 
@@ -155,7 +156,7 @@ class ExperimentConfig:
                          ("router.knn.precision", self.router.knn.precision in ("auto", "bf16", "fp32")),
                          ("router.targets", self.router.targets in ("future", "broadcast")),
                          ("router.steps", self.router.steps >= 1),
-                         ("sampler.action_rot6d", self.sampler.action_rot6d in ("identity", "range"))):
+                         ("sampler.action_rot6d", self.sampler.action_rot6d in ACTION_ROT6D)):
             if not ok:
                 raise ConfigError(f"{where}: {name}: invalid value {_get(self, name)!r}")
         if self.support_stiffness is not None and len(self.support_stiffness) != 6:

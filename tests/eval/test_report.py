@@ -38,6 +38,11 @@ def _build():
     trials = _trials(PAPER_BASE_HANDHELD, "base_handheld")
     trials.append(TrialResult("battery", "base_handheld", "C", 9, 9, "", 0.0, False, faulted=True))
     task = {"info": {"positions": ["L", "C", "R"], "rubric": BATTERY_RUBRIC, "trials_per_position": 10}}
+    for k, t in enumerate(trials):  # contact records: the seated ones pushed 3 times, 2.5 s
+        seated = t.label == "full"
+        t.extra["contact"] = {"touched": seated or k % 2 == 0, "pushes": 3 if seated else k % 2, "seated": seated,
+                              "contact_to_seat_s": 2.5 if seated else None, "max_compression_mm": 4.0 if seated else 1.25,
+                              "travel_mm": 5.0}
     task["base_handheld"] = aggregate(trials, ["L", "C", "R"], BATTERY_RUBRIC)
     for m in ("naive_mix", "bridge", "base_teleop"):
         task[m] = aggregate(_trials({"full": (3, 4, 3), "missed_pick": (7, 6, 7)}, m), ["L", "C", "R"], BATTERY_RUBRIC)
@@ -70,7 +75,7 @@ def test_report_renders_every_table_and_figure(tmp_path):
     path = report.write(results, tmp_path)
     md = path.read_text()
     for f in ("results.json", "report.md", "table_battery.csv", "dataset_stats.csv", "collection_time.csv",
-              "epsilon_sweep.csv", "eta_sweep.csv"):
+              "epsilon_sweep.csv", "eta_sweep.csv", "contact_battery.csv"):
         assert (tmp_path / f).is_file(), f
     for f in ("success", "pr", "tsne", "tracking", "coverage"):
         png = tmp_path / "figures" / f"{f}_battery.png"
@@ -84,6 +89,9 @@ def test_report_renders_every_table_and_figure(tmp_path):
     assert "| 290 | 59 | 100 | 61.1% | 14.9% |" in md
     assert "11.1 ± 1.7" in md and "| 0.75 | 896 | 88.2% | 95.7% | 77.9% |" in md
     assert "| 0.00 | 0 | -- | -- | -- |" in md
+    # the contact phase: only base-handheld has records; 3 seated of 30, 27 unseated of which 13 touched (even index)
+    assert "| Base Policy (Handheld) | 16/30 | 3/30 | 0/30 | 3.0 | 2.50 | 1.25 of 5.0 |" in md
+    assert md.count("| Naive Mix") == 1  # no contact row for methods without records
     # results.json is the per-task, per-method layout, and re-renders identically
     on_disk = json.loads((tmp_path / "results.json").read_text())
     assert set(on_disk["battery"]) >= set(report.METHODS)

@@ -51,6 +51,24 @@ def test_aggregate_counts_score_and_faults():
     assert agg["ci95"] == pytest.approx(list(wilson(2, 5)))
 
 
+def test_aggregate_pools_contact_records():
+    def c(touched, pushes, seated, t=None, comp=0.0):
+        return {"touched": touched, "pushes": pushes, "seated": seated, "contact_to_seat_s": t,
+                "max_compression_mm": comp, "travel_mm": 6.0}
+
+    trials = [_t("L", "full"), _t("L", "full"), _t("C", "full"), _t("C", "partial"), _t("R", "failed"),
+              _t("R", "", faulted=True)]
+    recs = [c(True, 1, True, 0.5, 4.1), c(True, 5, True, 4.0, 4.0), c(True, 2, True, 1.5, 4.2),
+            c(True, 7, False, None, 2.5), c(False, 0, False), c(True, 9, False, None, 3.5)]
+    for t, r in zip(trials, recs):
+        t.extra["contact"] = r
+    got = aggregate(trials, ["L", "C", "R"], RUBRIC)["contact"]
+    # the faulted trial's record is left out, as its outcome is
+    assert got == {"trials": 5, "touched": 4, "seated": 3, "first_push": 1, "pushes_median": 2.0,
+                   "contact_to_seat_s_median": 1.5, "max_compression_mm_median": 2.5, "travel_mm": 6.0}
+    assert "contact" not in aggregate([_t("L", "full")], ["L", "C", "R"], RUBRIC)  # no records, no summary
+
+
 def test_aggregate_rejects_unknown_label():
     with pytest.raises(ValueError, match="not in the rubric"):
         aggregate([TrialResult("pipe", "b", "L", 0, 0, "bogus", 0.0, False)], ["L"], RUBRIC)

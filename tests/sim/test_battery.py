@@ -101,6 +101,34 @@ def test_spring_gap_matches_impedance_theory(env):
     assert label == "full"
 
 
+def test_contact_stats_count_pushes_until_the_seat(env):
+    """Two pushes that stop short of the seat (as a target near an observed trajectory does), then
+    one far enough past it: three pushes, seated on the third; at the seat itself nothing moves."""
+    env.set_impedance([1000.0] * 3 + [30.0] * 3)
+    env.reset(seed=3, options={"fixture": "C", "start": "pre_insert", "jitter": False})
+    bottom, _ = env.task.battery_ends()
+    offset = env.tcp_pose()[2] - bottom[2]
+    seat = env.data.xpos[env.task.rig_id][2] + B.SEAT_Z
+    tgt = env.tcp_pose()
+    tgt[:2] += env.task.hole_pos()[:2] - bottom[:2]
+    plan = [0.0, -0.006, 0.010, -0.006, 0.010, -0.024]  # battery-bottom targets relative to the seat (m)
+    times = env.time + 1.5 * (1 + np.arange(len(plan)))
+    poses = np.stack([np.r_[tgt[:2], seat + z + offset, tgt[3:]] for z in plan])
+    env.set_action_chunk(times[:1], poses[:1], [0.0])
+    env.settle(1.6)
+    c = env.contact_stats()
+    # K T = 5 N < preload k p = 6.25 N: a target at the seat does not even move the terminal
+    assert not c["touched"] and c["pushes"] == 0 and not c["seated"]
+    env.set_action_chunk(times[1:] - 1.5, poses[1:], [0.0] * (len(plan) - 1))
+    env.settle(1.5 * (len(plan) - 1) + 1.0)
+    c = env.contact_stats()
+    assert env.evaluate().label == "full"
+    assert c["touched"] and c["seated"] and c["pushes"] == 3, c
+    # first touch in the first short push (~1.5 s after the at-seat hold), the click in the third
+    assert 4.5 < c["contact_to_seat_s"] < 7.5, c
+    assert c["max_compression_mm"] < B.TRAVEL * 1e3 and c["travel_mm"] == pytest.approx(B.TRAVEL * 1e3)
+
+
 def test_scripted_demos_write_a_valid_buffer(tmp_path):
     out = tmp_path / "hh.zarr"
     r = generate("battery", "handheld", 3, seed=0, out=out, progress=False)

@@ -170,6 +170,24 @@ def eval_table_rows(task_res: dict, methods=METHODS) -> tuple[list[str], list[li
     return header, rows
 
 
+def contact_rows(task_res: dict, methods=METHODS) -> tuple[list[str], list[list[str]]]:
+    """The contact phase per method (tasks with a spring terminal): who pushed it home, and how."""
+    header = ["Method", "Reached terminal", "Seated", "Seated on first push", "Pushes to seat (median)",
+              "Contact to seat, s (median)", "Unseated: deepest push (median, mm)"]
+    rows = []
+    for m in methods:
+        c = (task_res.get(m) or {}).get("contact")
+        if not c:
+            continue
+        n = c["trials"]
+        travel = c.get("travel_mm")
+        deep = c.get("max_compression_mm_median")
+        rows.append([METHOD_NAMES.get(m, m), f"{c['touched']}/{n}", f"{c['seated']}/{n}", f"{c['first_push']}/{n}",
+                     fmt_num(c.get("pushes_median"), 1), fmt_num(c.get("contact_to_seat_s_median"), 2),
+                     "--" if deep is None else f"{deep:.2f} of {travel:.1f}"])
+    return header, rows
+
+
 def md_table(header, rows) -> str:
     out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     out += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
@@ -436,6 +454,14 @@ def render(out_dir: str | os.PathLike, results: dict | None = None) -> Path:
             _csv(out / f"table_{task}.csv", *eval_csv_rows(tr))
             fig_success(task, tr, fig_dir / f"success_{task}.png")
             md += [f"![success {task}](figures/success_{task}.png)", ""]
+        h, rows = contact_rows(tr)
+        if rows:
+            md += ["### Contact phase: pushes against the spring terminal", "",
+                   "Per valid trial, from the sim's terminal: a push is one compression past 0.5 mm (ended by "
+                   "springing back above 0.2 mm); seated = latched. A command that tracks an observed "
+                   "trajectory stops short of the seat, so a policy that seats must push past what it saw.",
+                   "", md_table(h, rows), ""]
+            _csv(out / f"contact_{task}.csv", h, rows)
         an = tr.get("analysis", {})
         router = an.get("router")
         if router:

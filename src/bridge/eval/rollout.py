@@ -126,7 +126,8 @@ def _one_trial(policy, backend, run_episode, cfg, task, method, pos, pi, i, atte
         score=0.0 if faulted else float(out.get("score", 0.0)), success=(not faulted) and bool(out.get("success", False)),
         faulted=faulted, fault_reason=str(out.get("fault_reason", "")), attempt=attempt, steps=summary.policy_calls,
         sim_time_s=summary.duration_s, wall_time_s=time.perf_counter() - w0, support_fraction=summary.support_fraction,
-        extra={"switches": summary.switches, "safety": summary.safety_counts, "mean_step_ms": summary.mean_step_ms},
+        extra={"switches": summary.switches, "safety": summary.safety_counts, "mean_step_ms": summary.mean_step_ms,
+               **({"contact": out["contact"]} if out.get("contact") else {})},
     )
 
 

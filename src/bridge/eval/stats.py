@@ -12,6 +12,8 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Iterable, Sequence
 
+import numpy as np
+
 Z95 = 1.959963984540054  # two-sided 95 % standard-normal quantile
 
 
@@ -100,6 +102,33 @@ def aggregate(trials: Iterable[TrialResult], positions: Sequence[str], rubric: d
         "counts": counts,
         "trials_by_position": {p: sum(1 for t in valid if t.position == p) for p in positions},
         "support_fraction": (sum(t.support_fraction for t in valid) / n) if n else 0.0,
+        **({"contact": contact} if (contact := contact_summary(valid)) else {}),
+    }
+
+
+def contact_summary(trials: Iterable[TrialResult]) -> dict:
+    """Pool the per-trial contact-phase records (``extra["contact"]``, tasks with a spring terminal).
+
+    touched: trials that reached the terminal; seated; first_push: seated on the first compression;
+    pushes_median and contact_to_seat_s_median over the seated; max_compression_mm_median over the
+    touched but not seated (how far short of ``travel_mm`` a push stopped).  Empty when no trial has
+    a record.
+    """
+    recs = [t.extra["contact"] for t in trials if isinstance(t.extra, dict) and t.extra.get("contact")]
+    if not recs:
+        return {}
+    seated = [r for r in recs if r.get("seated")]
+    short = [r for r in recs if r.get("touched") and not r.get("seated")]
+    med = lambda xs: float(np.median(xs)) if xs else None  # noqa: E731
+    return {
+        "trials": len(recs),
+        "touched": sum(1 for r in recs if r.get("touched")),
+        "seated": len(seated),
+        "first_push": sum(1 for r in seated if int(r.get("pushes", 0)) <= 1),
+        "pushes_median": med([int(r.get("pushes", 0)) for r in seated]),
+        "contact_to_seat_s_median": med([float(r["contact_to_seat_s"]) for r in seated if r.get("contact_to_seat_s") is not None]),
+        "max_compression_mm_median": med([float(r.get("max_compression_mm", 0.0)) for r in short]),
+        "travel_mm": float(recs[0].get("travel_mm", float("nan"))),
     }
 
 

@@ -144,7 +144,8 @@ class SimBackend:
         return self._state
 
     def outcome(self) -> dict:
-        """The env's verdict on the episode (label, score, success, faulted)."""
+        """The env's verdict on the episode (label, score, success, faulted; ``contact``: how the
+        contact phase went, where the task measures it)."""
         out: dict[str, Any] = {}
         try:
             o = self.env.evaluate()
@@ -154,6 +155,9 @@ class SimBackend:
             for k in ("outcome", "score", "success"):
                 if k in self.info:
                     out[k] = self.info[k]
+        contact = getattr(self.env, "contact_stats", None)
+        if contact is not None and (stats := contact()):
+            out["contact"] = stats
         out["faulted"] = bool(self.info.get("faulted", False))
         if self.info.get("fault_reason"):
             out["fault_reason"] = str(self.info["fault_reason"])

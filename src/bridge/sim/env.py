@@ -718,6 +718,10 @@ class BridgeSimEnv(gym.Env):
     def evaluate(self) -> Outcome:
         return self.task.evaluate()
 
+    def contact_stats(self) -> dict:
+        """The task's account of its contact phase so far (e.g. pushes against a spring terminal)."""
+        return self.task.contact_stats()
+
     def state_dict(self) -> dict[str, Any]:
         d = self.data
         return {"time": self.time, "qpos": d.qpos.copy(), "qvel": d.qvel.copy(), "mocap_pos": d.mocap_pos.copy(),

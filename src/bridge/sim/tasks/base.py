@@ -72,6 +72,10 @@ class Task:
     def evaluate(self):
         raise NotImplementedError
 
+    def contact_stats(self) -> dict:
+        """How the episode's contact phase went (task-specific; empty when the task has no terminal)."""
+        return {}
+
     def phase(self) -> int:
         raise NotImplementedError
 

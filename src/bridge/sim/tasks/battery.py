@@ -165,6 +165,7 @@ class BatteryTask(Task):
         self.latched = False
         self.latch_time = None
         self.lifted = False
+        self.pushes = PushCounter()
 
     def place_object(self, pos: np.ndarray, quat_wxyz=(1.0, 0.0, 0.0, 0.0)) -> None:
         """Put the battery at a world pose (constructed states for tests and intermediate starts)."""
@@ -191,8 +192,10 @@ class BatteryTask(Task):
         bottom, _ = self.battery_ends()
         if not self.lifted and bottom[2] > 0.02 and self.env.object_grasped():
             self.lifted = True
-        if not self.latched and self.seated():
-            self._latch()
+        if not self.latched:
+            self.pushes.update(self.env.time, -float(d.qpos[self.spring_qadr]))
+            if self.seated():
+                self._latch()
 
     def _latch(self) -> None:
         m, d = self.env.model, self.env.data
@@ -227,6 +230,16 @@ class BatteryTask(Task):
         else:
             label = "missed_pick"
         return Outcome(label, r[label], label == self.spec.success_label)
+
+    def contact_stats(self) -> dict:
+        """The push against the spring terminal: the paper's contact-phase failure, measured.
+
+        A target that tracks an observed trajectory stops short of the seat (Delta = k (T + p) / (K + k)),
+        so a policy that seats anyway must push harder than the demonstration showed, or push again:
+        ``pushes`` counts compressions of the terminal before the click, ``contact_to_seat_s`` the time
+        from first touching it.
+        """
+        return self.pushes.stats(self.latch_time, self.TRAVEL)
 
     def phase(self) -> int:
         bottom, top = self.battery_ends()
@@ -274,6 +287,33 @@ class BatteryTask(Task):
                 self.place_object(pose)
             mujoco.mj_step(m, d, nstep=10)
         self.lifted = True
+
+
+class PushCounter:
+    """Compressions of a sprung terminal, with hysteresis: a push starts past ``start`` and ends
+    once the terminal springs back above ``end`` (m of compression)."""
+
+    def __init__(self, start: float = 0.0005, end: float = 0.0002):
+        self.start, self.end = start, end
+        self.count = 0
+        self.t_first: float | None = None
+        self.max_compression = 0.0
+        self._inside = False
+
+    def update(self, t: float, compression: float) -> None:
+        if self.t_first is None and compression > self.end:
+            self.t_first = float(t)
+        self.max_compression = max(self.max_compression, compression)
+        if not self._inside and compression > self.start:
+            self.count += 1
+            self._inside = True
+        elif self._inside and compression < self.end:
+            self._inside = False
+
+    def stats(self, t_seated: float | None, travel: float) -> dict:
+        return {"touched": self.t_first is not None, "pushes": self.count, "seated": t_seated is not None,
+                "contact_to_seat_s": None if t_seated is None or self.t_first is None else float(t_seated - self.t_first),
+                "max_compression_mm": 1e3 * self.max_compression, "travel_mm": 1e3 * travel}
 
 
 def down_rotvec(yaw: float) -> np.ndarray:

@@ -90,7 +90,7 @@ def test_report_renders_every_table_and_figure(tmp_path):
     assert "11.1 ± 1.7" in md and "| 0.75 | 896 | 88.2% | 95.7% | 77.9% |" in md
     assert "| 0.00 | 0 | -- | -- | -- |" in md
     # the contact phase: only base-handheld has records; 3 seated of 30, 27 unseated of which 13 touched (even index)
-    assert "| Base Policy (Handheld) | 16/30 | 3/30 | 0/30 | 3.0 | 2.50 | 1.25 of 5.0 |" in md
+    assert "| Base Policy (Handheld) | 16/30 | 3/30 | 0/30 | 3.0 | 2.50 | 0 / 0 / 3 | 1.25 of 5.0 |" in md
     assert md.count("| Naive Mix") == 1  # no contact row for methods without records
     # results.json is the per-task, per-method layout, and re-renders identically
     on_disk = json.loads((tmp_path / "results.json").read_text())

@@ -65,7 +65,8 @@ def test_aggregate_pools_contact_records():
     got = aggregate(trials, ["L", "C", "R"], RUBRIC)["contact"]
     # the faulted trial's record is left out, as its outcome is
     assert got == {"trials": 5, "touched": 4, "seated": 3, "first_push": 1, "pushes_median": 2.0,
-                   "contact_to_seat_s_median": 1.5, "max_compression_mm_median": 2.5, "travel_mm": 6.0}
+                   "contact_to_seat_s_median": 1.5, "max_compression_mm_median": 2.5, "travel_mm": 6.0,
+                   "seated_within_s": {"1": 1, "2": 2, "5": 3}}
     assert "contact" not in aggregate([_t("L", "full")], ["L", "C", "R"], RUBRIC)  # no records, no summary
 
 

@@ -173,7 +173,7 @@ def eval_table_rows(task_res: dict, methods=METHODS) -> tuple[list[str], list[li
 def contact_rows(task_res: dict, methods=METHODS) -> tuple[list[str], list[list[str]]]:
     """The contact phase per method (tasks with a spring terminal): who pushed it home, and how."""
     header = ["Method", "Reached terminal", "Seated", "Seated on first push", "Pushes to seat (median)",
-              "Contact to seat, s (median)", "Unseated: deepest push (median, mm)"]
+              "Contact to seat, s (median)", "Seated within 1 / 2 / 5 s of contact", "Unseated: deepest push (median, mm)"]
     rows = []
     for m in methods:
         c = (task_res.get(m) or {}).get("contact")
@@ -184,6 +184,7 @@ def contact_rows(task_res: dict, methods=METHODS) -> tuple[list[str], list[list[
         deep = c.get("max_compression_mm_median")
         rows.append([METHOD_NAMES.get(m, m), f"{c['touched']}/{n}", f"{c['seated']}/{n}", f"{c['first_push']}/{n}",
                      fmt_num(c.get("pushes_median"), 1), fmt_num(c.get("contact_to_seat_s_median"), 2),
+                     " / ".join(str(v) for v in (c.get("seated_within_s") or {}).values()) or "--",
                      "--" if deep is None else f"{deep:.2f} of {travel:.1f}"])
     return header, rows
 

@@ -106,13 +106,16 @@ def aggregate(trials: Iterable[TrialResult], positions: Sequence[str], rubric: d
     }
 
 
+CONTACT_BUDGETS_S = (1.0, 2.0, 5.0)  # fixed before any result was seen; not tuned
+
+
 def contact_summary(trials: Iterable[TrialResult]) -> dict:
     """Pool the per-trial contact-phase records (``extra["contact"]``, tasks with a spring terminal).
 
     touched: trials that reached the terminal; seated; first_push: seated on the first compression;
     pushes_median and contact_to_seat_s_median over the seated; max_compression_mm_median over the
-    touched but not seated (how far short of ``travel_mm`` a push stopped).  Empty when no trial has
-    a record.
+    touched but not seated (how far short of ``travel_mm`` a push stopped); seated_within_s[b]: seated
+    at most b s after first touch.  Empty when no trial has a record.
     """
     recs = [t.extra["contact"] for t in trials if isinstance(t.extra, dict) and t.extra.get("contact")]
     if not recs:
@@ -129,6 +132,10 @@ def contact_summary(trials: Iterable[TrialResult]) -> dict:
         "contact_to_seat_s_median": med([float(r["contact_to_seat_s"]) for r in seated if r.get("contact_to_seat_s") is not None]),
         "max_compression_mm_median": med([float(r.get("max_compression_mm", 0.0)) for r in short]),
         "travel_mm": float(recs[0].get("travel_mm", float("nan"))),
+        # seated within a budget of time from first touching the terminal: persistence against the
+        # spring pays off only when the episode leaves time to retry (the sim's limit is 40 s)
+        "seated_within_s": {f"{b:g}": sum(1 for r in seated if r.get("contact_to_seat_s") is not None
+                                          and float(r["contact_to_seat_s"]) <= b) for b in CONTACT_BUDGETS_S},
     }
 
 

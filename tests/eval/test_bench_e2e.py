@@ -16,7 +16,7 @@ from bridge.eval import bench  # noqa: E402
 from bridge.eval.ledger import Ledger  # noqa: E402
 
 pytestmark = pytest.mark.timeout(600)
-STUDIES = ("switching", "data_scaling", "cross_robot", "tokens")
+STUDIES = ("switching", "data_scaling", "cross_robot", "tokens", "support_coverage")
 
 
 @pytest.fixture(scope="module")
@@ -81,6 +81,24 @@ def test_data_scaling_study_trains_on_more_demos(tiny_bench):
     for m in ("base_handheld_more", "bridge_more_support"):
         assert ds[m]["trials"] + ds[m]["faults"] >= 3
     assert "Study: data_scaling" in (out / "report.md").read_text()
+
+
+def test_support_coverage_study_retrains_on_wider_support_starts(tiny_bench):
+    """Same support episodes (seeds) from wider intermediate starts; new support expert and router on the old base."""
+    out, results = tiny_bench
+    sc = results["battery"]["studies"]["support_coverage"]
+    assert {"base_handheld", "bridge", "bridge_wide_support", "base_teleop"} <= set(sc)
+    led = Ledger(out).entries
+    wide, default = led["battery/data/support_wide"], led["battery/data/support"]
+    assert wide["start_options"] == {"start_lateral": bench.SUPPORT_COVERAGE_LATERAL} and "start_options" not in default
+    assert wide["seed"] == default["seed"] and wide["n"] == default["n"]
+    assert led["battery/train/support_wide"]["stage"] == "support" and led["battery/train/router_wide"]["stage"] == "router"
+    assert sc["bridge_wide_support"]["trials"] + sc["bridge_wide_support"]["faults"] >= 3
+    # every evaluated method carries the contact-phase record of the spring terminal
+    assert sc["bridge_wide_support"]["contact"]["trials"] == sc["bridge_wide_support"]["trials"]
+    md = (out / "report.md").read_text()
+    assert "Study: support_coverage" in md and "BRIDGE (support from where the base hands over)" in md
+    assert "Contact phase: pushes against the spring terminal" in md
 
 
 def test_cross_robot_study_evaluates_on_robot_b_and_adapts(tiny_bench):

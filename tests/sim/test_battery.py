@@ -101,6 +101,21 @@ def test_spring_gap_matches_impedance_theory(env):
     assert label == "full"
 
 
+def test_support_start_lateral_widens_the_intermediate_start(env):
+    """Support demos start in hand above the opening: within 3 mm by default, within start_lateral when given."""
+    def offsets(**opts):
+        out = []
+        for seed in range(12):
+            env.reset(seed=seed, options={"fixture": "C", "start": "pre_insert", **opts})
+            bottom, _ = env.task.battery_ends()
+            out.append(np.abs(bottom[:2] - env.task.hole_pos()[:2]).max())
+        return np.array(out)
+
+    default, wide = offsets(), offsets(start_lateral=0.010)
+    assert default.max() < 0.0035 and wide.max() < 0.0105
+    assert wide.max() > 0.006 and np.median(wide) > 2 * np.median(default)
+
+
 def test_contact_stats_count_pushes_until_the_seat(env):
     """Two pushes that stop short of the seat (as a target near an observed trajectory does), then
     one far enough past it: three pushes, seated on the third; at the seat itself nothing moves."""

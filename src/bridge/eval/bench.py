@@ -33,7 +33,7 @@ import numpy as np
 from bridge.errors import BridgeError, ConfigError
 from bridge.eval import report as report_mod
 from bridge.eval.ledger import Ledger, staged_output
-from bridge.eval.presets import TASKS, Preset, get_preset
+from bridge.eval.presets import STUDIES, TASKS, Preset, get_preset
 from bridge.eval.stats import TrialResult, aggregate
 
 METHODS = report_mod.METHODS
@@ -41,8 +41,14 @@ BESIDE_METHODS = ("naive_mix", "base_teleop")  # with jobs=2 trained and evaluat
 CKPT_OF = {"base_handheld": "base", "naive_mix": "mix", "bridge": "router", "base_teleop": "teleop"}
 SMOOTH_S = 0.25  # ramp and blend duration of the smooth-switching study (s), as long as the debounce
 DATASET_SEEDS = {"eval": 1, "base": 2, "support": 3, "full_teleop": 4, "base_extra": 5, "support_more": 6,
-                 "support_robotB": 7, "full_teleop_rgb": 4}  # the rgb re-recording repeats the full-teleop episodes
-STUDIES = ("switching", "data_scaling", "cross_robot", "tokens")
+                 "support_robotB": 7, "full_teleop_rgb": 4,  # the rgb re-recording repeats the full-teleop episodes
+                 "support_wide": 3}  # the same support episodes, from wider starts
+# support_coverage: support demos that start up to this far (m, per axis) from the hole instead of the
+# scripted 3 mm.  Measured where the cpu_long battery base enters the contact phase (its first
+# phase frame, 14 of 15 trials on 5 x L-C-R): 1.5-10.4 mm off the hole for 12, >20 mm for 2
+# (docs/experiments.md, session 4); the paper collects support where the base is unreliable.
+SUPPORT_COVERAGE_LATERAL = 0.010
+SUPPORT_COVERAGE_TASKS = ("pipe", "battery")  # the pulley's intermediate start is another shape
 # appendix ratios: handheld 100 -> 200 demos, support 81 -> 200, cross-robot support 50 (vs 81 on robot A)
 HANDHELD_SCALE = 2
 SUPPORT_SCALE = 200 / 81
@@ -223,9 +229,10 @@ class Bench:
 
     # -- 1. datasets
     def dataset(self, task: str, role: str, n: int, kind: str | None = None, robot: str = "A",
-                image_size: int | None = None) -> Path:
+                image_size: int | None = None, start_options: dict | None = None) -> Path:
         """``n`` scripted demos of ``kind`` (default: the role's) collected on sim ``robot``
-        (with wrist-camera images of ``image_size`` pixels when given)."""
+        (with wrist-camera images of ``image_size`` pixels when given; support demos from
+        intermediate starts with ``start_options``)."""
         from bridge.sim import demos
 
         kind = kind or DATASET_KIND[role]
@@ -233,6 +240,8 @@ class Bench:
         gen_kw: dict = {} if robot == "A" else {"robot": robot}
         if image_size:
             gen_kw["image_size"] = int(image_size)
+        if start_options:
+            gen_kw["start_options"] = dict(start_options)
 
         def make():
             with staged_output(final) as tmp:
@@ -242,7 +251,8 @@ class Bench:
                 raise BridgeError(f"{task}: the {kind} demonstrator kept {rep.kept} of {n} demos "
                                   f"in {rep.attempts} attempts (outcomes {getattr(rep, 'outcomes', {})})")
             return final, {"n": int(n), "kind": kind, "seed": self.seed_for(task, role), "robot": robot,
-                           "attempts": getattr(rep, "attempts", None), "wall_s": getattr(rep, "wall_s", None)}
+                           "attempts": getattr(rep, "attempts", None), "wall_s": getattr(rep, "wall_s", None),
+                           **({"start_options": dict(start_options)} if start_options else {})}
 
         where = "" if robot == "A" else f" on robot {robot}"
         self._step(f"{task}/data/{role}", make, f"{task}: generate {n} {kind} demos ({role}){where}")
@@ -429,6 +439,10 @@ class Bench:
             _say(f"[bench] {task}: cross_robot study skipped (runs on {', '.join(CROSS_ROBOT_TASKS)})")
         if "tokens" in self.opts.studies:
             studies["tokens"] = self.study_tokens(task, agg)
+        if "support_coverage" in self.opts.studies and task in SUPPORT_COVERAGE_TASKS:
+            studies["support_coverage"] = self.study_support_coverage(task, data, ck, res, agg)
+        elif "support_coverage" in self.opts.studies:
+            _say(f"[bench] {task}: support_coverage study skipped (runs on {', '.join(SUPPORT_COVERAGE_TASKS)})")
         if studies:
             res["studies"] = studies
         res["analysis"] = self.analysis(task, data, ckpts["bridge"])
@@ -454,6 +468,22 @@ class Bench:
                "bridge_more_support": agg(self.evaluation(task, "bridge_more_support", bridge_more))}
         out["_note"] = (f"Base on {n_base} vs {n_base * HANDHELD_SCALE} handheld demos; BRIDGE (same {n_base}-demo base) "
                         f"with {n_support} vs {n_more} support demos.")
+        return out
+
+    def study_support_coverage(self, task: str, data: dict[str, Path], ck: dict[str, Path], res: dict, agg) -> dict:
+        """BRIDGE with support demos that start where the base hands over: the same number of support
+        episodes (same seeds), from intermediate starts up to SUPPORT_COVERAGE_LATERAL off the opening
+        instead of 3 mm; support expert and router retrained on the same frozen base."""
+        n_support = self.preset.counts(task)[1]
+        wide = self.dataset(task, "support_wide", n_support, kind="support",
+                            start_options={"start_lateral": SUPPORT_COVERAGE_LATERAL})
+        bridge_wide = self.bridge_on(task, "wide", ck["base"], [str(data["base"])], [str(wide)])
+        out = {"base_handheld": res["base_handheld"], "bridge": res["bridge"],
+               "bridge_wide_support": agg(self.evaluation(task, "bridge_wide_support", bridge_wide)),
+               "base_teleop": res["base_teleop"]}
+        out["_note"] = (f"BRIDGE with {n_support} support demos starting within 3 mm of the opening (the default) vs "
+                        f"{n_support} starting within {1e3 * SUPPORT_COVERAGE_LATERAL:.0f} mm (where the base arrives); "
+                        "same base, support expert and router retrained.")
         return out
 
     def study_cross_robot(self, task: str, data: dict[str, Path], ck: dict[str, Path], res: dict, agg) -> dict:

@@ -13,6 +13,8 @@ from dataclasses import asdict, dataclass, field
 from bridge.errors import ConfigError
 
 TASKS = ("pipe", "battery", "pulley")
+# optional studies of `bridge bench --study` (the appendix's, and support_coverage: docs/experiments.md)
+STUDIES = ("switching", "data_scaling", "cross_robot", "tokens", "support_coverage")
 # Table 1: base #, support #, full-teleop # (time-matched).
 PAPER_COUNTS = {"pulley": (201, 50, 60), "pipe": (100, 81, 60), "battery": (290, 59, 100)}
 PAPER_TRIALS = {"pulley": 5, "pipe": 10, "battery": 10}

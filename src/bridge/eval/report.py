@@ -41,6 +41,7 @@ METHOD_NAMES = {
     "bridge_adapted_robotB": "BRIDGE adapted with robot-B support, on robot B",
     "base_teleop_spatial": "Base Policy (Teleoperated), spatial tokens",
     "base_teleop_cls": "Base Policy (Teleoperated), CLS only",
+    "bridge_wide_support": "BRIDGE (support from where the base hands over)",
 }
 TASK_NAMES = {"pulley": "NIST Pulley Routing", "pipe": "Pipe Insertion", "battery": "Battery Insertion"}
 TASK_ORDER = ("pulley", "pipe", "battery")
@@ -482,6 +483,9 @@ def render(out_dir: str | os.PathLike, results: dict | None = None) -> Path:
             h, rows = eval_table_rows({"info": info, **sres}, methods=tuple(k for k, v in sres.items() if isinstance(v, dict)))
             md += [f"### Study: {study}", "", sres.get("_note", "") if isinstance(sres.get("_note"), str) else "",
                    "", md_table(h, rows), ""]
+            ch, crows = contact_rows(sres, methods=tuple(k for k, v in sres.items() if isinstance(v, dict)))
+            if crows:
+                md += ["Contact phase:", "", md_table(ch, crows), ""]
         if an.get("tracking"):
             fig_tracking(task, an["tracking"], fig_dir / f"tracking_{task}.png")
             md += ["### Desired vs observed tracking", "", f"![tracking {task}](figures/tracking_{task}.png)", ""]

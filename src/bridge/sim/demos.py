@@ -59,8 +59,11 @@ def stiffness_for(task_spec, kind: str):
 
 
 def run_episode(env, task: str, kind: str, ep_seed: int, fixture: str | None = None, rgb: bool = False,
-                slam: SlamErrorModel | None = None):
-    """One scripted episode -> (frames dict in the replay-buffer schema, EpisodeMeta kwargs, final info)."""
+                slam: SlamErrorModel | None = None, start_options: dict | None = None):
+    """One scripted episode -> (frames dict in the replay-buffer schema, EpisodeMeta kwargs, final info).
+
+    ``start_options`` go to the env's reset for a support demo's intermediate start (e.g.
+    ``{"start_lateral": 0.01}``)."""
     if kind not in KINDS:
         raise ConfigError(f"unknown demo kind {kind!r}; choose one of {KINDS}")
     source, role = ROLE[kind]
@@ -70,6 +73,7 @@ def run_episode(env, task: str, kind: str, ep_seed: int, fixture: str | None = N
         options["fixture"] = fixture
     if kind == "support":
         options["start"] = "pre_insert"
+        options.update(start_options or {})
     gains = stiffness_for(env.task.spec, kind)
     if gains is not None:
         env.set_impedance(gains.K, gains.D)
@@ -97,8 +101,10 @@ def run_episode(env, task: str, kind: str, ep_seed: int, fixture: str | None = N
 
 def generate(task: str, kind: str, n: int, seed: int = 0, out: str | Path = "demos.zarr", *,
              image_size: int | None = None, overwrite: bool = False, progress: bool = True,
-             max_attempts: int | None = None, robot: str = "A") -> GenerationReport:
-    """Write ``n`` successful scripted episodes to a replay buffer at ``out``; returns the report."""
+             max_attempts: int | None = None, robot: str = "A", start_options: dict | None = None) -> GenerationReport:
+    """Write ``n`` successful scripted episodes to a replay buffer at ``out``; returns the report.
+
+    ``start_options``: reset options of support demos' intermediate starts (see ``run_episode``)."""
     from bridge.data.replay_buffer import ReplayBuffer
     from bridge.data.schema import EpisodeMeta
     from bridge.sim import make_env
@@ -121,7 +127,8 @@ def generate(task: str, kind: str, n: int, seed: int = 0, out: str | Path = "dem
         i = 0
         while report.kept < n and report.attempts < max_attempts:
             fixture = env.positions[i % len(env.positions)] if kind == "eval" else None
-            frames, meta, info = run_episode(env, task, kind, episode_seed(seed, i), fixture=fixture, rgb=rgb)
+            frames, meta, info = run_episode(env, task, kind, episode_seed(seed, i), fixture=fixture, rgb=rgb,
+                                             start_options=start_options)
             i += 1
             report.attempts += 1
             report.outcomes[info["outcome"] if not info["faulted"] else "faulted"] = \

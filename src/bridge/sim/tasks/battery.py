@@ -266,10 +266,15 @@ class BatteryTask(Task):
         return np.r_[p, down_rotvec(rng.uniform(-0.2, 0.2))]
 
     def intermediate_start(self, rng: np.random.Generator, options: dict) -> None:
-        """Battery already in hand a little above the compartment (where support demos begin)."""
+        """Battery already in hand a little above the compartment (where support demos begin).
+
+        ``options["start_lateral"]``: half-width (m) of the uniform lateral offset from the hole,
+        3 mm by default; wider starts cover where a learned base actually hands over.
+        """
         env, m, d = self.env, self.env.model, self.env.data
         hole = self.hole_pos()
-        lat = rng.uniform(-0.003, 0.003, size=2)
+        half = float(options.get("start_lateral", 0.003))
+        lat = rng.uniform(-half, half, size=2)
         height = rng.uniform(0.008, 0.020)
         g = rng.uniform(0.015, 0.018)
         bottom = np.array([hole[0] + lat[0], hole[1] + lat[1], hole[2] + height])

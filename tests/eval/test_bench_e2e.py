@@ -211,3 +211,23 @@ def test_the_second_process_stops_when_the_bench_is_killed(tmp_path):
             parent.kill()
         for k in children():
             os.kill(k, signal.SIGKILL)
+
+
+def test_eval_cli_from_the_support_start(tiny_bench, tmp_path):
+    """`bridge eval --start pre_insert`: every trial begins with the part in hand above the opening,
+    so even a tiny policy cannot end with a missed pick; the contact record comes along."""
+    from bridge.cli import main
+
+    out, _ = tiny_bench
+    ckpt = out / "battery" / "ckpt" / "router" / "policy"
+    dest = tmp_path / "ev"
+    rc = main(["eval", str(ckpt), "--task", "battery", "--trials", "1", "--positions", "L,R", "--start", "pre_insert",
+               "--max-seconds", "1.5", "--replan-period", "0.4", "--max-retries", "0", "--out", str(dest)])
+    assert rc == 0
+    res = json.loads((dest / "results.json").read_text())
+    trials = res["battery"]["bridge"]["trials_detail"]
+    assert [t["position"] for t in trials] == ["L", "R"]
+    assert all(t["label"] != "missed_pick" for t in trials if not t["faulted"])  # started lifted, in hand
+    assert all(t["sim_time_s"] <= 1.6 for t in trials)
+    assert all("contact" in t["extra"] for t in trials if not t["faulted"])
+    assert "pre_insert" in (dest / "report.md").read_text()

@@ -20,6 +20,12 @@ def register(subparsers) -> None:
     p.add_argument("--max-retries", type=int, default=3, help="re-runs of a faulted trial")
     p.add_argument("--out", default="runs/eval", help="directory for results.json and report.md")
     p.add_argument("--logs", action="store_true", help="also save a per-step rollout log (.npz) per trial")
+    p.add_argument("--replan-period", type=float, default=None,
+                   help="seconds between policy calls (default: the runtime's 0.2; the cpu bench presets use 0.4)")
+    p.add_argument("--start", default="initial", choices=("initial", "pre_insert"),
+                   help="pre_insert: every trial starts where support demos do (part in hand near the opening), "
+                        "to evaluate the contact phase alone")
+    p.add_argument("--max-seconds", type=float, default=None, help="episode time limit (default: the task's)")
     p.set_defaults(func=_eval)
 
     p = subparsers.add_parser("report", help="re-render report.md, CSVs and figures from results.json or a run log")
@@ -73,14 +79,17 @@ def _eval(args: argparse.Namespace) -> int:
     out = Path(args.out)
     res = evaluate(policy, args.task, trials_per_position=trials, seed=args.seed, positions=positions,
                    method=args.method, max_retries=args.max_retries, progress=True,
-                   log_dir=str(out / "logs") if args.logs else None)
+                   log_dir=str(out / "logs") if args.logs else None, replan_period_s=args.replan_period,
+                   max_episode_s=args.max_seconds,
+                   reset_options=None if args.start == "initial" else {"start": args.start})
     results = report.load_results(out) if (out / report.RESULTS).exists() else {}
     task = results.setdefault(args.task, {})
     task["info"] = {"positions": positions, "rubric": rubric, "trials_per_position": trials}
     task[args.method] = aggregate(res, positions, rubric)
     task[args.method]["trials_detail"] = [t.to_dict() for t in res]
     task[args.method]["checkpoint"] = str(args.ckpt)
-    results["_meta"] = {"command": _command(), "seed": args.seed, "preset": "eval"}
+    results["_meta"] = {"command": _command(), "seed": args.seed, "preset": "eval",
+                        **({"note": f"Every trial starts at `{args.start}`."} if args.start != "initial" else {})}
     path = report.write(results, out)
     print(report.results_table_text({args.task: task}))
     print(f"report: {path}")

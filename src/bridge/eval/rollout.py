@@ -35,13 +35,15 @@ def evaluate(policy, task: str, trials_per_position: int, seed: int = 0, positio
              method: str = "", max_retries: int = 3, done: Iterable[TrialResult] = (),
              on_trial: Callable[[list[TrialResult]], None] | None = None, max_episode_s: float | None = None,
              replan_period_s: float | None = None, progress: bool = False, log_dir=None,
-             threads: int | None = 1, env_kwargs: dict | None = None) -> list[TrialResult]:
+             threads: int | None = 1, env_kwargs: dict | None = None,
+             reset_options: dict | None = None) -> list[TrialResult]:
     """Roll ``policy`` out on ``task``; returns every attempt (faulted ones included, flagged).
 
     ``done`` holds attempts finished earlier (resume): they are kept and not re-run.  ``on_trial``
     is called with the list so far after every attempt (the bench saves progress there).
     ``env_kwargs`` go to ``make_env`` (e.g. ``{"robot": "B"}``, the second sim robot, or
-    ``{"obs_mode": "rgb", "image_size": 56}`` for an image policy).
+    ``{"obs_mode": "rgb", "image_size": 56}`` for an image policy).  ``reset_options`` are added to
+    every trial's reset (e.g. ``{"start": "pre_insert"}``: start where support demos do).
     ``threads``: torch intra-op threads during the rollouts (None: leave as is).  One is the default
     because batch-1 steps of the low-dim networks gain nothing from more, and on a loaded 2-core
     machine a second thread made a step 9x slower (80 ms -> 740 ms measured).
@@ -53,13 +55,13 @@ def evaluate(policy, task: str, trials_per_position: int, seed: int = 0, positio
         torch.set_num_threads(int(threads))
     try:
         return _evaluate(policy, task, trials_per_position, seed, positions, method, max_retries, done, on_trial,
-                         max_episode_s, replan_period_s, progress, log_dir, env_kwargs or {})
+                         max_episode_s, replan_period_s, progress, log_dir, env_kwargs or {}, reset_options or {})
     finally:
         torch.set_num_threads(saved_threads)
 
 
 def _evaluate(policy, task, trials_per_position, seed, positions, method, max_retries, done, on_trial,
-              max_episode_s, replan_period_s, progress, log_dir, env_kwargs) -> list[TrialResult]:
+              max_episode_s, replan_period_s, progress, log_dir, env_kwargs, reset_options) -> list[TrialResult]:
     from bridge.runtime.backends import SimBackend
     from bridge.runtime.loop import LoopConfig, run_episode
     from bridge.sim import make_env
@@ -88,7 +90,8 @@ def _evaluate(policy, task, trials_per_position, seed, positions, method, max_re
                 for attempt in range(max_retries + 1):
                     prev = finished.get((pos, i, attempt))
                     if prev is None:
-                        prev = _one_trial(policy, backend, run_episode, cfg, task, method, pos, pi, i, attempt, seed, log_dir)
+                        prev = _one_trial(policy, backend, run_episode, cfg, task, method, pos, pi, i, attempt, seed, log_dir,
+                                          reset_options)
                         results.append(prev)
                         finished[(pos, i, attempt)] = prev
                         if on_trial is not None:
@@ -106,9 +109,10 @@ def _evaluate(policy, task, trials_per_position, seed, positions, method, max_re
     return results
 
 
-def _one_trial(policy, backend, run_episode, cfg, task, method, pos, pi, i, attempt, seed, log_dir) -> TrialResult:
+def _one_trial(policy, backend, run_episode, cfg, task, method, pos, pi, i, attempt, seed, log_dir,
+               reset_options) -> TrialResult:
     s = trial_seed(seed, pi, i, attempt)
-    backend.reset(seed=s, options={"fixture": pos})
+    backend.reset(seed=s, options={**reset_options, "fixture": pos})
     _seed_everything(s)
     reset = getattr(policy, "reset")
     try:

@@ -17,6 +17,22 @@ from bridge.eval.presets import get_preset
 TASK = "battery"
 
 
+def size_note(task_res: dict) -> str:
+    """What the demo's numbers mean at its size, naming the methods whose every attempt faulted."""
+    from bridge.eval import report
+
+    faulted = [report.METHOD_NAMES.get(m, m) for m in report.METHODS
+               if m in task_res and task_res[m]["trials"] == 0 and task_res[m]["faults"] > 0]
+    lines = []
+    if faulted:
+        lines.append(f"Every attempt of {', '.join(faulted)} faulted (the sim's contact-force reflex): policies "
+                     "trained for this few steps are not yet precise enough to stay under it.")
+    lines.append("At this size the numbers exercise the pipeline; they are not the paper's result. The same "
+                 "pipeline at 5x the steps succeeds: results/cpu_long, docs/experiments.md, "
+                 "`bridge bench --preset cpu_long --jobs 2`.")
+    return "\n".join(lines)
+
+
 def run_demo(out: str = "runs/demo", seed: int = 0, command: str = "bridge demo") -> int:
     from bridge.eval import bench, report
 
@@ -36,7 +52,6 @@ def run_demo(out: str = "runs/demo", seed: int = 0, command: str = "bridge demo"
     print(f"Sizes used: {meta.get('base')} base, {meta.get('support')} support, {meta.get('full_teleop')} full-teleop "
           f"demos; {preset.trials(TASK)} trials x {len(results[TASK]['info']['positions'])} positions per method; "
           f"steps {preset.steps}.")
-    print("At this size the numbers exercise the pipeline; they are not the paper's result "
-          "(see docs/experiments.md and `bridge bench --preset cpu`).")
+    print(size_note(results[TASK]))
     print(f"report: {Path(out) / 'report.md'}\nfigures: {Path(out) / 'figures'}\ntime: {elapsed / 60:.1f} min")
     return 0

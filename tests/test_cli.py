@@ -21,3 +21,10 @@ def test_user_error_is_one_line_and_exit_2(tmp_path, capsys):
     lines = (captured.out + captured.err).strip().splitlines()
     assert code == 2
     assert any("does-not-exist.zarr" in line and "no such file" in line for line in lines)
+
+
+def test_eval_rejects_a_non_positive_period_before_loading_anything(tmp_path, capsys):
+    code = main(["eval", str(tmp_path / "no-ckpt"), "--task", "battery", "--replan-period", "0"])
+    lines = [x for x in (capsys.readouterr().err).strip().splitlines() if x]
+    assert code == 2
+    assert any("--replan-period must be positive, got 0.0" in line for line in lines)

@@ -71,6 +71,11 @@ def _eval(args: argparse.Namespace) -> int:
     from bridge.policy import BridgePolicy
     from bridge.sim import make_env
 
+    from bridge.errors import ConfigError
+
+    for flag, value in (("--replan-period", args.replan_period), ("--max-seconds", args.max_seconds)):
+        if value is not None and not value > 0:
+            raise ConfigError(f"bridge eval: {flag} must be positive, got {value}")
     policy = BridgePolicy.from_pretrained(args.ckpt)
     env = make_env(args.task)
     positions = args.positions.split(",") if args.positions else list(env.positions)

@@ -480,10 +480,11 @@ def render(out_dir: str | os.PathLike, results: dict | None = None) -> Path:
             fig_tsne(task, router, fig_dir / f"tsne_{task}.png")
             md += [f"![PR {task}](figures/pr_{task}.png) ![t-SNE {task}](figures/tsne_{task}.png)", ""]
         for study, sres in (tr.get("studies") or {}).items():
-            h, rows = eval_table_rows({"info": info, **sres}, methods=tuple(k for k, v in sres.items() if isinstance(v, dict)))
+            study_methods = tuple(k for k, v in sres.items() if isinstance(v, dict))
+            h, rows = eval_table_rows({"info": info, **sres}, methods=study_methods)
             md += [f"### Study: {study}", "", sres.get("_note", "") if isinstance(sres.get("_note"), str) else "",
                    "", md_table(h, rows), ""]
-            ch, crows = contact_rows(sres, methods=tuple(k for k, v in sres.items() if isinstance(v, dict)))
+            ch, crows = contact_rows(sres, methods=study_methods)
             if crows:
                 md += ["Contact phase:", "", md_table(ch, crows), ""]
         if an.get("tracking"):

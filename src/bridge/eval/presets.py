@@ -67,14 +67,15 @@ PRESETS: dict[str, Preset] = {
     "demo": Preset("demo", scale=0.1, min_demos=6, eval_demos=4, max_teleop=12,
                    steps={"base": 800, "support": 500, "router": 200, "teleop": 800, "mix": 800},
                    trials_per_position=1, max_fault_retries=2, replan_period_s=0.4),
-    # `bridge bench --task all --preset cpu`: all three tasks in about two hours on 2 cores
-    # (measured rates: per task ~2-7 min data, ~14 min training, ~8-17 min evaluation; pulley's
-    # physics is the slowest) -> pipe measured 31 min; all three ~1 h 50 min (docs/experiments.md)
+    # `bridge bench --task all --preset cpu --jobs 2`: all three tasks in about two hours on 2 cores.
+    # Half of cpu_long's steps: its ledger gave ~3.4 h for the three tasks with jobs 2 (training is
+    # ~80 % of it, the second process's teleop + mix the longer side); 2000 steps never picked
+    # (docs/experiments.md)
     "cpu": Preset("cpu", scale=0.2, min_demos=10, eval_demos=6, max_teleop=40,
-                  steps={"base": 2000, "support": 1200, "router": 400, "teleop": 2000, "mix": 2000},
+                  steps={"base": 5000, "support": 2500, "router": 400, "teleop": 5000, "mix": 5000},
                   trials_per_position={"pipe": 5, "battery": 5, "pulley": 2}, max_fault_retries=3,
                   replan_period_s=0.4),
-    # the cpu data and trials with 5x the training steps: what the experts need to be precise enough
+    # the cpu data and trials with 2x the training steps: what the experts need to be precise enough
     # to succeed on this machine (battery teleop head, 2 x L-C-R: 2000 steps no pick, 4000 steps
     # 3 picks, docs/experiments.md); ~1 h of training per task on one core, so run tasks side by side
     # (one `bridge bench --task T` per core into the same --out) and resume across sessions

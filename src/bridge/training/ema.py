@@ -20,6 +20,7 @@ class EMA:
         self.cfg = cfg
         self.step = 0
         self.shadow: dict[str, torch.Tensor] = {k: v.detach().clone() for k, v in module.state_dict().items()}
+        self._pairs: tuple | None = None  # (module id, averaged shadows, their sources, copied shadows, sources)
 
     def decay(self, step: int | None = None) -> float:
         c = self.cfg
@@ -29,17 +30,31 @@ class EMA:
         value = 1.0 - (1.0 + step / c.inv_gamma) ** -c.power
         return float(min(max(value, c.min_decay), c.max_decay))
 
+    def _pairs_for(self, module: nn.Module) -> tuple:
+        """Shadow/source tensor lists, built once per module: a state_dict() walk every step costs as
+        much as the update itself for small heads.  Sources are the Parameter objects (they survive
+        ``module.to()``); the trainer does not replace buffers during a run."""
+        if self._pairs is None or self._pairs[0] != id(module):
+            trainable = {n for n, p in module.named_parameters() if p.requires_grad}
+            avg, src, cdst, csrc = [], [], [], []
+            for name, value in module.state_dict(keep_vars=True).items():
+                s = self.shadow[name]
+                if name in trainable and value.is_floating_point() and value.dtype == s.dtype:
+                    avg.append(s), src.append(value)
+                else:
+                    cdst.append(s), csrc.append(value)
+            self._pairs = (id(module), avg, src, cdst, csrc)
+        return self._pairs
+
     @torch.no_grad()
     def update(self, module: nn.Module) -> None:
         d = self.decay()  # of the updates done so far, as Diffusion Policy's EMAModel
         self.step += 1
-        trainable = {n for n, p in module.named_parameters() if p.requires_grad}
-        for name, value in module.state_dict().items():
-            s = self.shadow[name]
-            if name in trainable and value.is_floating_point():
-                s.mul_(d).add_(value.detach().to(s.dtype), alpha=1.0 - d)
-            else:
-                s.copy_(value)
+        _, avg, src, cdst, csrc = self._pairs_for(module)
+        if avg:  # shadow <- d * shadow + (1 - d) * value, in foreach kernels
+            torch._foreach_lerp_(avg, [v.detach() for v in src], 1.0 - d)
+        for s, v in zip(cdst, csrc):
+            s.copy_(v.detach().to(s.dtype) if v.is_floating_point() else v.detach())
 
     @torch.no_grad()
     def copy_to(self, module: nn.Module) -> None:

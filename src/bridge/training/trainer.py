@@ -126,6 +126,14 @@ class TrainResult:
     ema: EMA | None = None
 
 
+def _fused_if_supported(params: list[torch.Tensor], device: torch.device) -> dict:
+    """AdamW's fused kernel where torch has one (CPU and CUDA, floating dense parameters): the
+    per-parameter Python loop of the default is most of the optimiser's time for small heads
+    (benchmarks/train_step_overheads.py)."""
+    ok = device.type in ("cpu", "cuda") and all(p.is_floating_point() and not p.is_sparse for p in params)
+    return {"fused": True} if ok else {}
+
+
 # ---------------------------------------------------------------------- trainer
 class Trainer:
     """Train ``module`` (anything with ``compute_loss(batch)``) on ``train_set``.
@@ -164,17 +172,27 @@ class Trainer:
             raise ConfigError(f"{name}: the module has no trainable parameters")
         groups = param_groups or [{"params": trainable, "lr": cfg.optim.lr}]
         o = cfg.optim
-        self.optimizer = torch.optim.AdamW(groups, lr=o.lr, betas=tuple(o.betas), eps=o.eps, weight_decay=o.weight_decay)
+        self.optimizer = torch.optim.AdamW(groups, lr=o.lr, betas=tuple(o.betas), eps=o.eps, weight_decay=o.weight_decay,
+                                           **_fused_if_supported(trainable, probe))
         self.sampler = ResumableBatchSampler(len(train_set), cfg.batch_size, cfg.seed, acc.process_index, acc.num_processes)
         self.total_steps = cfg.max_steps or cfg.epochs * self.sampler.batches_per_epoch
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, warmup_cosine(o.warmup_steps, self.total_steps, o.schedule))
         self.objective, self.optimizer = acc.prepare(_Objective(module), self.optimizer)
+        self._trainable = trainable  # clipped with foreach kernels: no per-step module traversal
         self.train_set, self.val_set, self.collate_fn = train_set, val_set, collate_fn
         self.ema = EMA(module, cfg.ema) if cfg.ema.enabled else None
         self.step = 0
         self._window: list[float] = []
         self._writers = None
+
+    def _clip_gradients(self, max_norm: float) -> torch.Tensor:
+        from accelerate.utils import DistributedType
+
+        acc = self.accelerator
+        if acc.distributed_type != DistributedType.NO or acc.scaler is not None:
+            return acc.clip_grad_norm_(self._trainable, max_norm)  # unscales / reduces as accelerate must
+        return torch.nn.utils.clip_grad_norm_(self._trainable, max_norm, foreach=True)
 
     # ------------------------------------------------------------------ loaders
     def _loader(self) -> DataLoader:
@@ -220,7 +238,7 @@ class Trainer:
                     raise FloatingPointError(f"{self.name}: loss is {loss.item()} at step {self.step}")
                 acc.backward(loss)
                 if cfg.optim.grad_clip > 0:
-                    grad_norm = float(acc.clip_grad_norm_(self.objective.parameters(), cfg.optim.grad_clip))
+                    grad_norm = float(self._clip_gradients(cfg.optim.grad_clip))
                 self.optimizer.step()
                 self.scheduler.step()
                 self.optimizer.zero_grad(set_to_none=True)

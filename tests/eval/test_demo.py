@@ -11,3 +11,22 @@ def test_size_note_names_methods_whose_every_attempt_faulted():
     assert "BRIDGE" not in note.splitlines()[0] and "Teleoperated" not in note  # some valid trials / no attempts
     assert "results/cpu_long" in note
     assert size_note({"bridge": {"trials": 3, "faults": 0}}).startswith("At this size")
+
+
+def test_the_demo_runs_end_to_end_with_two_jobs_and_states_its_size(tmp_path, monkeypatch, capsys):
+    """`bridge demo` at the tiny preset's size: both processes, the results table, the sizes it used."""
+    from dataclasses import replace
+
+    from bridge.eval import presets
+    from bridge.eval.demo import run_demo
+
+    monkeypatch.setitem(presets.PRESETS, "demo", replace(presets.PRESETS["tiny"], name="demo"))
+    assert run_demo(out=str(tmp_path / "demo"), jobs=2) == 0
+    out = capsys.readouterr()
+    assert "jobs: 2" in out.out and "naive mix in a second process" not in out.out
+    assert "baselines in a second process" in out.err  # the bench's own stage lines
+    for method in ("Base Policy (Handheld)", "Naive Mix", "BRIDGE", "Base Policy (Teleoperated)"):
+        assert method in out.out
+    assert "Sizes used: 3 base, 3 support" in out.out and "1 trials x 3 positions" in out.out
+    ledger = (tmp_path / "demo" / "ledger.json").read_text()
+    assert '"battery/eval/base_teleop"' in ledger and (tmp_path / "demo" / "report.md").exists()

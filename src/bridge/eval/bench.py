@@ -24,7 +24,7 @@ import platform
 import sys
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -578,7 +578,9 @@ def _run_beside(opts: BenchOptions, method: str, task: str, args: tuple, parent:
 
     if opts.threads:
         torch.set_num_threads(int(opts.threads))
-    getattr(Bench(opts), method)(task, *args)
+    # no bars here: two processes' bars on one terminal garble each other; its stages still say
+    # when they start and finish
+    getattr(Bench(replace(opts, progress=False)), method)(task, *args)
 
 
 def _env_kwargs(robot: str, image_size: int | None) -> dict:

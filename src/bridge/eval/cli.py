@@ -54,6 +54,8 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("demo", help="the main job: a reduced bench on the battery task (~15 min on 2 cores)")
     p.add_argument("--out", default="runs/demo", help="output directory (default runs/demo; resumed if present)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--jobs", type=int, default=None, choices=(1, 2),
+                   help="processes (default: 2 on a machine with 2+ cores, the baselines beside BRIDGE's stages)")
     p.set_defaults(func=_demo)
 
 
@@ -146,4 +148,4 @@ def _bench(args: argparse.Namespace) -> int:
 def _demo(args: argparse.Namespace) -> int:
     from bridge.eval.demo import run_demo
 
-    return run_demo(out=args.out, seed=args.seed, command=_command())
+    return run_demo(out=args.out, seed=args.seed, command=_command(), jobs=args.jobs)

@@ -9,6 +9,7 @@ pipeline, not the paper's result.
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -33,9 +34,15 @@ def size_note(task_res: dict) -> str:
     return "\n".join(lines)
 
 
-def run_demo(out: str = "runs/demo", seed: int = 0, command: str = "bridge demo") -> int:
+def default_jobs() -> int:
+    """Two processes where there are two cores: the baselines train beside BRIDGE's stages."""
+    return 2 if (os.cpu_count() or 1) >= 2 else 1
+
+
+def run_demo(out: str = "runs/demo", seed: int = 0, command: str = "bridge demo", jobs: int | None = None) -> int:
     from bridge.eval import bench, report
 
+    jobs = default_jobs() if jobs is None else int(jobs)
     preset = get_preset("demo")
     n_base, n_support = preset.counts(TASK)
     t0 = time.perf_counter()
@@ -43,8 +50,10 @@ def run_demo(out: str = "runs/demo", seed: int = 0, command: str = "bridge demo"
           f"  demos: {n_base} handheld base, {n_support} support, {preset.eval_demos} held-out teleop, "
           f"full teleop time-matched (at most {preset.max_teleop})\n"
           f"  training steps: {preset.steps}\n"
-          f"  evaluation: {preset.trials(TASK)} trials per position (paper: 10), seed {seed}\n", flush=True)
-    results = bench.run(task=TASK, preset="demo", out=out, seed=seed, command=command, progress=True)
+          f"  evaluation: {preset.trials(TASK)} trials per position (paper: 10), seed {seed}\n"
+          + (f"  jobs: 2 (the naive-mix and teleop baselines train and evaluate in a second process, "
+             f"which prints its stages without bars)\n" if jobs > 1 else ""), flush=True)
+    results = bench.run(task=TASK, preset="demo", out=out, seed=seed, command=command, progress=True, jobs=jobs)
     elapsed = time.perf_counter() - t0
     meta = results.get("_meta", {}).get("sizes", {}).get(TASK, {})
     print()

@@ -63,11 +63,11 @@ PRESETS: dict[str, Preset] = {
                    steps={"base": 3, "support": 3, "router": 3, "teleop": 3, "mix": 3}, batch_size=8,
                    trials_per_position=1, max_fault_retries=1, max_episode_s=3.0),
     # `bridge demo`: battery only, within 15 minutes on 2 cores with its default --jobs 2 (the
-    # baselines' 2 x 1600 steps on the second core, BRIDGE's 1600 + 800 + router on the first; with
-    # both cores busy a batch-64 step takes ~0.2 s, not the ~0.1 s of one process alone); timings in
-    # docs/experiments.md.  800 steps per head (session 4) faulted in every attempt.
+    # baselines' 2 x 2000 steps on the second core, BRIDGE's 2000 + 1000 + router on the first; with
+    # both cores training a batch-64 step takes ~0.13 s each); timings in docs/experiments.md.  800
+    # steps per head (session 4) faulted in every attempt.
     "demo": Preset("demo", scale=0.1, min_demos=6, eval_demos=4, max_teleop=12,
-                   steps={"base": 1600, "support": 800, "router": 200, "teleop": 1600, "mix": 1600},
+                   steps={"base": 2000, "support": 1000, "router": 200, "teleop": 2000, "mix": 2000},
                    trials_per_position=1, max_fault_retries=2, replan_period_s=0.4),
     # `bridge bench --task all --preset cpu --jobs 2`: all three tasks in about two hours on 2 cores.
     # Half of cpu_long's steps: its ledger gave ~3.4 h for the three tasks with jobs 2 (training is

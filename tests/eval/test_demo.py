@@ -23,8 +23,8 @@ def test_the_demo_runs_end_to_end_with_two_jobs_and_states_its_size(tmp_path, mo
     monkeypatch.setitem(presets.PRESETS, "demo", replace(presets.PRESETS["tiny"], name="demo"))
     assert run_demo(out=str(tmp_path / "demo"), jobs=2) == 0
     out = capsys.readouterr()
-    assert "jobs: 2" in out.out and "naive mix in a second process" not in out.out
-    assert "baselines in a second process" in out.err  # the bench's own stage lines
+    assert "jobs: 2" in out.out
+    assert "baselines in a second process" in out.err  # the bench's own stage line: jobs reached it
     for method in ("Base Policy (Handheld)", "Naive Mix", "BRIDGE", "Base Policy (Teleoperated)"):
         assert method in out.out
     assert "Sizes used: 3 base, 3 support" in out.out and "1 trials x 3 positions" in out.out

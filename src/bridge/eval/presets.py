@@ -69,10 +69,9 @@ PRESETS: dict[str, Preset] = {
     "demo": Preset("demo", scale=0.1, min_demos=6, eval_demos=4, max_teleop=12,
                    steps={"base": 2000, "support": 1000, "router": 200, "teleop": 2000, "mix": 2000},
                    trials_per_position=1, max_fault_retries=2, replan_period_s=0.4),
-    # `bridge bench --task all --preset cpu --jobs 2`: all three tasks in about two hours on 2 cores.
-    # Half of cpu_long's steps: its ledger gave ~3.4 h for the three tasks with jobs 2 (training is
-    # ~80 % of it, the second process's teleop + mix the longer side); 2000 steps never picked
-    # (docs/experiments.md)
+    # `bridge bench --task all --preset cpu --jobs 2`: all three tasks in about two hours on 2 cores
+    # (measured 1 h 52 min, results/cpu).  Half of cpu_long's steps, whose ledger gave ~3.4 h with
+    # jobs 2 (training ~80 % of it); at 2000 steps the heads never picked (docs/experiments.md)
     "cpu": Preset("cpu", scale=0.2, min_demos=10, eval_demos=6, max_teleop=40,
                   steps={"base": 5000, "support": 2500, "router": 400, "teleop": 5000, "mix": 5000},
                   trials_per_position={"pipe": 5, "battery": 5, "pulley": 2}, max_fault_retries=3,

@@ -54,7 +54,7 @@ class EMA:
         if avg:  # shadow <- d * shadow + (1 - d) * value, in foreach kernels
             torch._foreach_lerp_(avg, [v.detach() for v in src], 1.0 - d)
         for s, v in zip(cdst, csrc):
-            s.copy_(v.detach().to(s.dtype) if v.is_floating_point() else v.detach())
+            s.copy_(v.detach())
 
     @torch.no_grad()
     def copy_to(self, module: nn.Module) -> None:

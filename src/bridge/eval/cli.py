@@ -66,14 +66,13 @@ def _command() -> str:
 def _eval(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from bridge.errors import ConfigError
     from bridge.eval import report
     from bridge.eval.presets import PAPER_TRIALS
     from bridge.eval.rollout import evaluate
     from bridge.eval.stats import aggregate
     from bridge.policy import BridgePolicy
     from bridge.sim import make_env
-
-    from bridge.errors import ConfigError
 
     for flag, value in (("--replan-period", args.replan_period), ("--max-seconds", args.max_seconds)):
         if value is not None and not value > 0:

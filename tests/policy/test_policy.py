@@ -33,7 +33,7 @@ def test_config_json_round_trip_and_errors():
     assert cfg.switching.eta == 0.5 and cfg.switching.debounce_s == 0.25 and cfg.base.head.num_inference_steps == 16
     d = cfg.to_dict()
     d["switching"]["debounse_s"] = 0.3
-    with pytest.raises(ConfigError, match=r"switching: unknown field\(s\) debounse_s"):
+    with pytest.raises(ConfigError, match=r"switching.debounse_s: unknown field"):
         PolicyConfig.from_dict(d)
     with pytest.raises(ConfigError, match="mode"):
         PolicyConfig(mode="depth").validate()

@@ -13,6 +13,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
+from bridge.dataclass_build import build_dataclass
 from bridge.errors import ConfigError
 
 MODES = ("rgb", "lowdim")
@@ -210,29 +211,10 @@ class PolicyConfig:
         return cfg.validate()
 
 
-_NESTED = {
-    (PolicyConfig, "encoder"): EncoderConfig,
-    (PolicyConfig, "base"): ExpertConfig,
-    (PolicyConfig, "support"): ExpertConfig,
-    (PolicyConfig, "router"): RouterConfig,
-    (PolicyConfig, "switching"): SwitchingConfig,
-    (ExpertConfig, "adapter"): AdapterConfig,
-    (ExpertConfig, "head"): HeadConfig,
-}
-
-
 def _build(cls, d, where: str):
     if not isinstance(d, dict):
         raise ConfigError(f"policy config: {where}: expected an object, got {type(d).__name__}")
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - names)
-    if unknown:
-        raise ConfigError(f"policy config: {where}: unknown field(s) {', '.join(unknown)}")
-    kw = {}
-    for k, v in d.items():
-        sub = _NESTED.get((cls, k))
-        kw[k] = _build(sub, v, f"{where}.{k}") if sub is not None and v is not None else v
     try:
-        return cls(**kw)
-    except TypeError as exc:
-        raise ConfigError(f"policy config: {where}: {exc}") from None
+        return build_dataclass(cls, d, where)
+    except ConfigError as exc:
+        raise ConfigError(f"policy config: {exc}") from None

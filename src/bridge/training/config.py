@@ -10,15 +10,15 @@ named ``"paper/base"``, ``"cpu/router"``...
 from __future__ import annotations
 
 import dataclasses
-import difflib
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import yaml
 
+from bridge.atomic_io import write_text_atomic
 from bridge.data.normalizer import ACTION_ROT6D
+from bridge.dataclass_build import build_dataclass
 from bridge.errors import ConfigError
 from bridge.policy.config import PolicyConfig
 
@@ -180,62 +180,16 @@ def _get(obj, dotted: str):
 
 
 # ---------------------------------------------------------------------- building from dicts
+def _policy_hook(value, where: str) -> PolicyConfig:
+    try:
+        return _policy_from_partial(value or {}, where)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
 def _build(cls, data: Any, where: str):
     """``cls`` from a (possibly partial) dict; errors name the dotted field."""
-    if data is None:
-        return cls()
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.name != "source"}
-    kwargs = {}
-    for key, value in data.items():
-        if key not in fields:
-            close = difflib.get_close_matches(str(key), list(fields), n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else f" (known: {', '.join(fields)})"
-            raise ConfigError(f"{where}.{key}: unknown field{hint}")
-        kwargs[key] = _coerce(hints[key], value, f"{where}.{key}")
-    return cls(**kwargs)
-
-
-def _coerce(tp, value, where: str):
-    if tp is PolicyConfig:
-        try:
-            return _policy_from_partial(value or {}, where)
-        except ConfigError as exc:
-            raise ConfigError(f"{where}: {exc}") from None
-    if dataclasses.is_dataclass(tp):
-        return _build(tp, value, where)
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if origin in (typing.Union, getattr(__import__("types"), "UnionType", typing.Union)):
-        if value is None and type(None) in args:
-            return None
-        inner = [a for a in args if a is not type(None)]
-        return _coerce(inner[0], value, where)
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where}: expected true/false, got {value!r}")
-        return value
-    if tp in (int, float):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or (tp is int and not float(value).is_integer()):
-            raise ConfigError(f"{where}: expected {tp.__name__}, got {value!r}")
-        return tp(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
-        return value
-    if origin in (list, tuple):
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{where}: expected a list, got {value!r}")
-        elem = args[0] if args else Any
-        if origin is tuple and args and args[-1] is not Ellipsis:
-            if len(value) != len(args):
-                raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
-            return tuple(_coerce(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
-        out = [_coerce(elem, v, f"{where}[{i}]") for i, v in enumerate(value)]
-        return tuple(out) if origin is tuple else out
-    return value
+    return build_dataclass(cls, data, where, hooks={PolicyConfig: _policy_hook}, skip=("source",))
 
 
 def _policy_from_partial(d: dict, where: str) -> PolicyConfig:
@@ -298,10 +252,7 @@ def load_config(path_or_preset: str | Path, overrides: dict | None = None) -> Ex
 
 def save_config(cfg: ExperimentConfig, path: str | Path) -> Path:
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(yaml.safe_dump(_plain(cfg.to_dict()), sort_keys=False))
-    tmp.replace(path)
-    return path
+    return write_text_atomic(path, yaml.safe_dump(_plain(cfg.to_dict()), sort_keys=False))
 
 
 def _plain(x):

@@ -12,7 +12,7 @@ import websockets.sync.client
 from bridge.control.gains import profile
 from bridge.errors import BridgeError, ConfigError
 from bridge.runtime.client import PolicyClient, RemotePolicy, ServerError
-from bridge.runtime.protocol import StepOutput
+from bridge.policy.interface import PolicyOutput
 from bridge.runtime.scripted import ScriptedPolicy
 from bridge.runtime.server import PolicyServer, ServerConfig, check_bind, is_loopback
 
@@ -42,7 +42,7 @@ class EchoPolicy:
         actions[:, :3] = pos
         gate = np.zeros(len(pos), np.float32)
         gate[0] = self.calls
-        return StepOutput(actions, t + 0.1 * np.arange(len(pos)), "base", gate, gate > 0.5, profile("teleop"))
+        return PolicyOutput(actions, t + 0.1 * np.arange(len(pos)), "base", gate, gate > 0.5, profile("teleop"))
 
 
 def frame(k, x0=0.4, fps=30.0):

@@ -8,7 +8,7 @@ from bridge.control.safety import SafetyConfig
 from bridge.runtime.backends import KinematicBackend, SimBackend
 from bridge.runtime.client import RemotePolicy
 from bridge.runtime.loop import LoopConfig, load_log, run_episode
-from bridge.runtime.protocol import StepOutput
+from bridge.policy.interface import PolicyOutput
 from bridge.runtime.scripted import ScriptedPolicy
 from bridge.runtime.server import PolicyServer, ServerConfig
 from bridge.runtime.timing import TimingConfig
@@ -76,7 +76,7 @@ class FailingPolicy:
         self.calls += 1
         out = self.inner.step(window, t)
         if self.calls > self.good:
-            out = StepOutput(np.full_like(out.actions, np.nan), out.timestamps, out.expert, out.gate, out.mask, out.gains)
+            out = PolicyOutput(np.full_like(out.actions, np.nan), out.timestamps, out.expert, out.gate, out.mask, out.gains)
         return out
 
 

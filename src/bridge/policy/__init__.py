@@ -1,14 +1,15 @@
 """BRIDGE policy: experts, the gated policy, switching, processing, save/load."""
 
-from bridge.policy.bridge_policy import BridgePolicy, PolicyOutput
+from bridge.policy.bridge_policy import BridgePolicy
 from bridge.policy.config import (
     AdapterConfig, EncoderConfig, ExpertConfig, HeadConfig, PolicyConfig, RouterConfig, SwitchingConfig,
     support_expert_config,
 )
 from bridge.policy.expert import DiffusionExpert
+from bridge.policy.interface import Policy, PolicyOutput
 from bridge.policy.switching import Switcher
 
 __all__ = [
     "AdapterConfig", "BridgePolicy", "DiffusionExpert", "EncoderConfig", "ExpertConfig", "HeadConfig", "PolicyConfig",
-    "PolicyOutput", "RouterConfig", "Switcher", "SwitchingConfig", "support_expert_config",
+    "Policy", "PolicyOutput", "RouterConfig", "Switcher", "SwitchingConfig", "support_expert_config",
 ]

@@ -17,7 +17,6 @@ import json
 import os
 import shutil
 import tempfile
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping
 
@@ -33,23 +32,10 @@ from bridge.policy import processing
 from bridge.policy.config import ExpertConfig, PolicyConfig, RouterConfig, support_expert_config
 from bridge.policy.encoder import ObservationEncoder
 from bridge.policy.expert import DiffusionExpert
+from bridge.policy.interface import PolicyOutput
 from bridge.policy.switching import Switcher, blend_chunks
 
 FORMAT = "bridge-policy/1"
-
-
-@dataclass
-class PolicyOutput:
-    """One control step's result; actions are absolute pos3 + rotvec3 + gripper at ``timestamps``."""
-
-    actions: np.ndarray            # (H, 7)
-    timestamps: np.ndarray         # (H,) seconds, observation clock
-    expert: str                    # "base" | "support"
-    gate: np.ndarray               # (H,) support probabilities g_{t:t+H} (zeros without a router)
-    mask: np.ndarray               # (H,) bool, m = 1[g > eta]
-    gains: Gains                   # stiffness/damping to command with this chunk
-    switched: bool = False         # the active expert changed at this step
-    extra: dict = field(default_factory=dict)  # compute_both: per-expert actions and the per-step mix
 
 
 class BridgePolicy(nn.Module):

@@ -14,6 +14,7 @@ import inspect
 import numpy as np
 
 from bridge.errors import BridgeError
+from bridge.policy.interface import PolicyOutput
 from bridge.runtime import protocol
 
 
@@ -109,7 +110,7 @@ class RemotePolicy:
         else:  # openpi-client's reset() is local only: send ours through infer
             self.client.infer(msg)
 
-    def step(self, window: dict, t: float) -> protocol.StepOutput:
+    def step(self, window: dict, t: float) -> PolicyOutput:
         win = {k: np.asarray(v) for k, v in window.items()}
         return protocol.reply_to_output(self.client.infer({"window": win, "timestamp": float(t)}))
 

@@ -14,12 +14,11 @@ that a robot PC needs nothing else.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import msgpack
 import numpy as np
 
 from bridge.errors import DataError
+from bridge.policy.interface import PolicyOutput
 
 _ND, _NG = b"__ndarray__", b"__npgeneric__"
 _REFUSED_KINDS = ("V", "O", "c")
@@ -87,18 +86,6 @@ def keys_to_str(d: dict) -> dict:
     return {(k.decode() if isinstance(k, bytes) else k): v for k, v in d.items()}
 
 
-@dataclass
-class StepOutput:
-    """What a policy step returns (the fields of `bridge.policy.PolicyOutput`)."""
-
-    actions: np.ndarray  # (H, 7) absolute pos3 + rotvec3 + gripper
-    timestamps: np.ndarray  # (H,)
-    expert: str = "base"
-    gate: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.float32))
-    mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
-    gains: object = None  # bridge.control.gains.Gains
-
-
 def output_to_reply(out, infer_ms: float | None = None) -> dict:
     """Policy output -> the action map sent to clients (openpi's ``actions`` + BRIDGE's extras)."""
     gains = getattr(out, "gains", None)
@@ -117,7 +104,7 @@ def output_to_reply(out, infer_ms: float | None = None) -> dict:
     return reply
 
 
-def reply_to_output(reply: dict) -> StepOutput:
+def reply_to_output(reply: dict) -> PolicyOutput:
     """The inverse of :func:`output_to_reply` (client side)."""
     from bridge.control.gains import Gains
 
@@ -130,5 +117,5 @@ def reply_to_output(reply: dict) -> StepOutput:
                       damping=np.asarray(reply["damping"]).tolist() if "damping" in reply else None)
     actions = np.asarray(reply["actions"], dtype=np.float64)
     ts = np.asarray(reply.get("timestamps", np.zeros(len(actions))), dtype=np.float64)
-    return StepOutput(actions, ts, str(reply.get("expert", "base")), np.asarray(reply.get("gate", np.zeros(0))),
+    return PolicyOutput(actions, ts, str(reply.get("expert", "base")), np.asarray(reply.get("gate", np.zeros(0))),
                       np.asarray(reply.get("mask", np.zeros(0)), dtype=bool), gains)

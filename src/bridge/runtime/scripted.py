@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from scipy.special import expit
 
 from bridge.control.gains import Gains, profile
-from bridge.runtime.protocol import StepOutput
+from bridge.policy.interface import PolicyOutput
 
 
 class ScriptedPolicy:
@@ -67,5 +67,5 @@ class ScriptedPolicy:
         gate = expit((self.support_radius - remaining) / 0.005)
         mask = gate > self.eta
         expert = "support" if mask[0] else "base"
-        return StepOutput(actions, float(t) + k * self.action_dt, expert, gate.astype(np.float32), mask,
+        return PolicyOutput(actions, float(t) + k * self.action_dt, expert, gate.astype(np.float32), mask,
                           Gains(**self.gains[expert].to_dict()))

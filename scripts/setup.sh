@@ -14,8 +14,15 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ scripts/constraints
   python -m pip install -q --upgrade pip >/dev/null
   python -m pip install -q -c scripts/constraints-cpu.txt "torch==2.13.0"
   python -m pip install -q -c scripts/constraints-cpu.txt -e ".[dev,faiss]"
-  # openpi-client pins numpy<2 but runs on numpy 2; it is only used to prove wire compatibility.
-  python -m pip install -q --no-deps "openpi-client==0.1.2" || echo "note: openpi-client not installed (its compatibility test will skip)"
+  # openpi-client proves wire compatibility in the tests.  It declares numpy<2 but runs on numpy 2,
+  # so it goes in without its declared dependencies; what it imports is installed here with numpy
+  # held at the version already present (typing_extensions is imported but not declared).
+  numpy_version=$(python -c "import numpy; print(numpy.__version__)")
+  python -m pip install -q --no-deps "openpi-client==0.1.2"
+  python -m pip install -q -c scripts/constraints-cpu.txt "numpy==$numpy_version" \
+    "dm-tree>=0.1.8" "msgpack>=1.0.5" "pillow>=9" "typing_extensions>=4" "websockets>=11"
+  python -c "import openpi_client.websocket_client_policy, openpi_client.action_chunk_broker" \
+    || { echo "error: openpi-client is installed but does not import" >&2; exit 1; }
   touch "$stamp"
 fi
 # Offscreen rendering for camera observations (optional: low-dim runs need none of it).

@@ -40,11 +40,26 @@ def data(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def pipeline(data, tmp_path_factory):
+    from bridge.policy import BridgePolicy
+
     out = tmp_path_factory.mktemp("runs")
     b = stages.train_base(load_config("cpu/base", TINY), [data["base"]], out / "base", steps=30)
-    s = stages.train_support(load_config("cpu/support", TINY), out / "base", [data["support"]], out / "support", steps=30)
+    # record the support expert's initial weights and its per-step training loss
+    support_init, support_losses = {}, []
+    add_support = BridgePolicy.add_support
+
+    def recording_add_support(self, *args, **kwargs):
+        expert = add_support(self, *args, **kwargs)
+        support_init.update({k: v.detach().clone() for k, v in expert.state_dict().items()})
+        return expert
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(BridgePolicy, "add_support", recording_add_support)
+        s = stages.train_support(load_config("cpu/support", TINY), out / "base", [data["support"]], out / "support",
+                                 steps=30, hooks=[lambda step, loss: support_losses.append(loss)])
     r = stages.train_router(load_config("cpu/router", TINY), b, s, [data["base"]], [data["support"]], out / "router", steps=150)
-    return {"out": out, "base": b, "support": s, "router": r}
+    return {"out": out, "base": b, "support": s, "router": r, "support_init": support_init,
+            "support_losses": support_losses}
 
 
 def test_stage2_leaves_base_and_encoder_bit_identical(pipeline):
@@ -55,9 +70,18 @@ def test_stage2_leaves_base_and_encoder_bit_identical(pipeline):
             assert before.keys() == after.keys()
             for k in before:
                 assert torch.equal(before[k], after[k]), (stage, f, k)
-    # and the support expert did train (it is not its initialisation)
-    log = (pipeline["out"] / "support" / "train" / "log.csv").read_text().strip().splitlines()
-    assert len(log) > 2
+
+
+def test_stage2_trains_the_support_expert(pipeline):
+    losses = pipeline["support_losses"]
+    assert len(losses) == 30
+    assert np.mean(losses[-5:]) < 0.95 * np.mean(losses[:5]), losses  # about 0.88 on the tiny set
+    init = pipeline["support_init"]
+    trained = load_file(str(pipeline["support"] / "expert_support.safetensors"))
+    assert init.keys() == trained.keys()
+    moved = [k for k in init if init[k].is_floating_point() and not torch.allclose(init[k], trained[k], rtol=0, atol=1e-6)]
+    weights = [k for k in init if k.endswith("weight")]
+    assert weights and set(weights) <= set(moved), sorted(set(weights) - set(moved))[:5]
 
 
 def test_pipeline_yields_a_loadable_bridge_checkpoint(pipeline, data):

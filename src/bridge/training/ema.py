@@ -16,8 +16,8 @@ from bridge.training.config import EMAConfig
 
 
 class EMA:
-    def __init__(self, module: nn.Module, cfg: EMAConfig = EMAConfig()):
-        self.cfg = cfg
+    def __init__(self, module: nn.Module, cfg: EMAConfig | None = None):
+        self.cfg = cfg if cfg is not None else EMAConfig()
         self.step = 0
         self.shadow: dict[str, torch.Tensor] = {k: v.detach().clone() for k, v in module.state_dict().items()}
         self._pairs: tuple | None = None  # (module id, averaged shadows, their sources, copied shadows, sources)

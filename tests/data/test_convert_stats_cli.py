@@ -119,7 +119,7 @@ def test_table1_support_fractions_by_hand(tmp_path):
     assert s["demos_per_role"] == {"base": 2, "full_teleop": 1, "support": 1}
     assert s["support_temporal_pct_median"] == pytest.approx(100 * 6.1 / 14.1, rel=1e-6)
     assert s["support_distance_pct_median"] == pytest.approx(100 * 0.1 / 0.9, rel=1e-4)
-    assert s["duration_s"]["base"]["mean"] == pytest.approx(10.1) and s["duration_s"]["base"]["std"] == 0.0
+    assert s["duration_s"]["base"]["mean"] == pytest.approx(10.1) and s["duration_s"]["base"]["std"] == pytest.approx(0.0, abs=1e-9)
     assert s["path_length_m"]["support"]["mean"] == pytest.approx(0.1, rel=1e-4)
     assert s["support_phase_time_pct_median"]["full_teleop"] == pytest.approx(40.0)
     assert s["support_phase_path_pct_median"]["full_teleop"] == pytest.approx(100 * 20 / 49, rel=1e-4)

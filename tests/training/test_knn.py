@@ -100,7 +100,8 @@ def test_privileged_features_are_weighted_and_unit_norm():
     ps = (p - p.mean(0)) / p.std(0)
     pu = ps / np.linalg.norm(ps, axis=1, keepdims=True)
     np.testing.assert_allclose(f[0] @ f[1], 0.5 * (zu[0] @ zu[1] + pu[0] @ pu[1]), rtol=1e-4)
-    assert np.array_equal(knn.labelling_features(z), zu.astype(np.float32)) or np.allclose(knn.labelling_features(z), zu)
+    # without privileged features: the unit-normalised latents
+    np.testing.assert_allclose(knn.labelling_features(z), zu, rtol=1e-6, atol=1e-7)
 
 
 def test_bad_precision_is_a_config_error():

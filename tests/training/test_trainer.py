@@ -158,7 +158,11 @@ def test_ema_schedule_and_frozen_copy():
 def test_sampler_order_is_seeded_and_resumable():
     s = ResumableBatchSampler(50, 8, seed=1)
     full = list(s)
-    assert len(full) == 6 and sorted(sum(full, [])) != list(range(48))  # a permutation, not sorted
+    flat = sum(full, [])
+    # six full batches of distinct indices, shuffled, the same for the same seed and not for another
+    assert len(full) == 6 and all(len(b) == 8 for b in full)
+    assert len(set(flat)) == 48 and set(flat) <= set(range(50)) and flat != sorted(flat)
+    assert list(ResumableBatchSampler(50, 8, seed=1)) == full and list(ResumableBatchSampler(50, 8, seed=2)) != full
     s2 = ResumableBatchSampler(50, 8, seed=1)
     s2.load_state_dict({"epoch": 0, "position": 4})
     assert list(s2) == full[4:]

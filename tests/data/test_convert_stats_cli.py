@@ -91,6 +91,24 @@ def test_convert_refuses_and_keeps_existing(teleop_buffer, tmp_path):
     assert ReplayBuffer.open(tmp_path / "u.zarr.zip").n_episodes == 3
 
 
+@pytest.mark.parametrize("name", ["old.zarr", "old.zarr.zip"])
+def test_failed_overwrite_keeps_the_existing_buffer(teleop_buffer, tmp_path, monkeypatch, name):
+    lr = convert.umi_to_lerobot(teleop_buffer, tmp_path / "lr")
+    old = make_buffer(tmp_path / name, n_episodes=1, lengths=[9])
+
+    def fail(self, data, meta):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(ReplayBuffer, "add_episode", fail)
+    with pytest.raises(RuntimeError, match="disk full"):
+        convert.lerobot_to_umi(lr, old, overwrite=True)
+    monkeypatch.undo()
+    assert ReplayBuffer.open(old).n_episodes == 1
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp left behind
+    convert.lerobot_to_umi(lr, old, overwrite=True)
+    assert ReplayBuffer.open(old).n_episodes == 3
+
+
 def _line_episode(T, x0, x1, fps=10.0, role="base", source="handheld", task="t", label=None):
     pos = np.zeros((T, 3), np.float32)
     pos[:, 0] = np.linspace(x0, x1, T)

@@ -121,6 +121,16 @@ def test_refuses_to_overwrite_without_resume(tmp_path):
         _run(tmp_path / "a", cfg=_cfg(max_steps=4))
 
 
+def test_checkpoint_save_clears_debris_of_a_killed_save(tmp_path):
+    root = tmp_path / "a" / "checkpoints"
+    for debris in (".step_00000004.k1ll3d.tmp", ".step_00000004.old"):
+        (root / debris).mkdir(parents=True)
+        (root / debris / "model.safetensors").write_bytes(b"half")
+    _, res = _run(tmp_path / "a", cfg=_cfg(max_steps=4), resume=True)
+    assert sorted(p.name for p in root.iterdir()) == ["step_00000004"]
+    assert res.checkpoint == root / "step_00000004"
+
+
 def test_training_reduces_loss(tmp_path):
     model, res = _run(tmp_path / "fit", cfg=_cfg(max_steps=150, checkpoint_every_steps=150, val_every_steps=0,
                                                  logging=LoggingConfig(every_steps=25, progress_bar=False)))

@@ -24,16 +24,14 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
-from contextlib import contextmanager
 from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 
+from bridge.atomic_io import atomic_dir, atomic_path, json_default
 from bridge.data import schema
-from bridge.data.replay_buffer import ReplayBuffer
+from bridge.data.replay_buffer import ReplayBuffer, is_zip
 from bridge.data.schema import EpisodeMeta
 from bridge.errors import DataError
 
@@ -67,41 +65,15 @@ def camera_key(feature: str) -> str:
     return name if name.endswith("_rgb") else name + "_rgb"
 
 
-def _atomic_dir(dst: Path, overwrite: bool):
-    dst = Path(dst)
+def _refuse_existing(dst: Path, overwrite: bool) -> None:
     if dst.exists() and not overwrite:
         raise DataError(f"{dst}: already exists (use --overwrite)")
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{dst.name}.", suffix=".tmp", dir=dst.parent))
 
 
-def _commit_dir(tmp: Path, dst: Path) -> None:
-    if dst.exists():
-        old = dst.with_name(f".{dst.name}.old")
-        if old.exists():
-            shutil.rmtree(old) if old.is_dir() else old.unlink()
-        os.replace(dst, old)
-        os.replace(tmp, dst)
-        shutil.rmtree(old) if old.is_dir() else old.unlink()
-    else:
-        os.replace(tmp, dst)
-
-
-@contextmanager
 def _replacing_buffer(dst: Path):
-    """Yield a temp path beside ``dst`` for a replay buffer; on success it replaces ``dst``, on error it goes."""
-    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp" + (".zip" if str(dst).endswith(".zip") else ""))
-    if tmp.exists():
-        shutil.rmtree(tmp) if tmp.is_dir() else tmp.unlink()
-    try:
-        yield tmp
-        if dst.exists():
-            shutil.rmtree(dst) if dst.is_dir() else dst.unlink()
-        os.replace(tmp, dst)
-    except BaseException:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True) if tmp.is_dir() else tmp.unlink()
-        raise
+    """A temp path beside ``dst`` for ``ReplayBuffer.create`` (a folder, or a zip by its suffix); it
+    replaces ``dst`` only once the buffer is complete, so a failed conversion leaves ``dst`` as it was."""
+    return atomic_path(dst, suffix=".zip") if is_zip(dst) else atomic_dir(dst)
 
 
 # ---------------------------------------------------------------------------------------------- video
@@ -163,8 +135,8 @@ def umi_to_lerobot(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bo
         raise DataError(f"{src}: episodes have different fps {sorted(fps_set)}; LeRobot needs one fps per dataset")
     fps = fps_set.pop()
     n = rb.n_frames
-    tmp = _atomic_dir(dst, overwrite)
-    try:
+    _refuse_existing(dst, overwrite)
+    with atomic_dir(dst) as tmp:
         lengths = rb.episode_lengths
         starts = rb.episode_starts
         ep_index = np.repeat(np.arange(rb.n_episodes), lengths)
@@ -253,7 +225,7 @@ def umi_to_lerobot(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bo
                            "std": np.nanstd(x, 0), "count": np.array([n])}
         for feat, s in video_stats.items():
             stats[feat] = {k: (v.reshape(3, 1, 1) if k != "count" else v) for k, v in s.items()}
-        (tmp / "meta" / "stats.json").write_text(json.dumps({f: {k: v.tolist() for k, v in s.items()} for f, s in stats.items()}, indent=1))
+        (tmp / "meta" / "stats.json").write_text(json.dumps(stats, indent=1, default=json_default))
         info = {
             "codebase_version": CODEBASE_VERSION,
             "robot_type": "umi",
@@ -271,10 +243,6 @@ def umi_to_lerobot(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bo
             "bridge": {"source": str(src), "repo_id": repo_id or dst.name, "schema_version": schema.SCHEMA_VERSION},
         }
         (tmp / "meta" / "info.json").write_text(json.dumps(info, indent=2))
-        _commit_dir(tmp, dst)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return dst
 
 
@@ -292,8 +260,7 @@ def recompress(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bool =
     """Copy a replay buffer episode by episode into a new one with our chunking and ``image_codec``."""
     rb = ReplayBuffer.open(src)
     dst = Path(dst)
-    if dst.exists() and not overwrite:
-        raise DataError(f"{dst}: already exists (use --overwrite)")
+    _refuse_existing(dst, overwrite)
     if dst.resolve() == Path(src).resolve():
         raise DataError(f"{dst}: destination is the source")
     with _replacing_buffer(dst) as tmp:
@@ -340,11 +307,9 @@ def lerobot_to_umi(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bo
             return np.stack([np.asarray(v) for v in values])
         return np.asarray(values)
 
-    if dst.exists() and not overwrite:
-        raise DataError(f"{dst}: already exists (use --overwrite)")
-    dst.parent.mkdir(parents=True, exist_ok=True)
+    _refuse_existing(dst, overwrite)
     with _replacing_buffer(dst) as tmp:
-        with ReplayBuffer.create(tmp, image_codec=image_codec) as rb:
+        with ReplayBuffer.create(tmp, overwrite=True, image_codec=image_codec) as rb:  # tmp: an empty placeholder
             for _, ep in episodes.iterrows():
                 e = int(ep["episode_index"])
                 lo, hi = int(ep["dataset_from_index"]), int(ep["dataset_to_index"])

@@ -26,6 +26,7 @@ import numcodecs
 import numpy as np
 import zarr
 
+from bridge.atomic_io import atomic_path
 from bridge.data import schema
 from bridge.data.schema import EpisodeMeta
 from bridge.errors import DataError
@@ -90,8 +91,7 @@ class ReplayBuffer:
         image_compressor(image_codec)  # fail early on a bad codec name
         path.parent.mkdir(parents=True, exist_ok=True)
         if is_zip(path):
-            build = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".build", dir=path.parent))
-            root = zarr.open_group(zarr.DirectoryStore(str(build)), mode="w")
+            root = zarr.open_group(zarr.DirectoryStore(str(_build_dir(path))), mode="w")
             _init_layout(root)
             return cls(root, path, "a", zip_target=path, image_codec=image_codec)
         if path.exists():
@@ -118,7 +118,7 @@ class ReplayBuffer:
                 if mode == "r":
                     store = zarr.ZipStore(str(path), mode="r")
                 else:
-                    build = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".build", dir=path.parent))
+                    build = _build_dir(path)
                     with zarr.ZipStore(str(path), mode="r") as src:
                         zarr.copy_store(src, zarr.DirectoryStore(str(build)))
                     store = zarr.DirectoryStore(str(build))
@@ -400,18 +400,15 @@ def _init_layout(root: zarr.Group) -> None:
     root.attrs.update({schema.EPISODES_ATTR: [], schema.VERSION_ATTR: schema.SCHEMA_VERSION})
 
 
+def _build_dir(zip_target: Path) -> Path:
+    """A fresh directory beside a zip target in which the buffer is built until it is zipped."""
+    return Path(tempfile.mkdtemp(prefix=f".{zip_target.name}.", suffix=".build", dir=zip_target.parent))
+
+
 def _write_zip(build_dir: str, target: str) -> None:
-    target_dir = os.path.dirname(os.path.abspath(target))
-    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(target)}.", suffix=".tmp", dir=target_dir)
-    os.close(fd)
-    os.unlink(tmp)
-    try:
-        with zarr.ZipStore(tmp, mode="w") as dst:
+    with atomic_path(target) as tmp:
+        with zarr.ZipStore(str(tmp), mode="w") as dst:
             zarr.copy_store(zarr.DirectoryStore(build_dir), dst)
-        os.replace(tmp, target)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def _finish_zip(build_dir: str, target: str) -> None:

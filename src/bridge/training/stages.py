@@ -20,7 +20,6 @@ Baselines: ``train_teleop`` (base architecture, full-teleop desired actions) and
 from __future__ import annotations
 
 import copy
-import json
 import os
 from dataclasses import replace
 from pathlib import Path
@@ -30,6 +29,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from bridge.atomic_io import write_json_atomic
 from bridge.errors import ConfigError, DataError
 from bridge.training.config import ExperimentConfig, TrainConfig, save_config
 
@@ -448,7 +448,5 @@ def train_router(cfg: ExperimentConfig, base_ckpt, support_ckpt, base_paths: Pat
     if (gtb >= 0).any():  # which base frames the epsilon filter removed, by ground-truth phase
         report["filter_removed_by_phase"] = {
             "support_phase": int((~kept & (gtb > 0.5)).sum()), "free_space": int((~kept & (gtb >= 0) & (gtb <= 0.5)).sum())}
-    tmp = out / ".label_stats.json.tmp"
-    tmp.write_text(json.dumps(report, indent=2))
-    tmp.replace(out / "label_stats.json")
+    write_json_atomic(out / "label_stats.json", report, indent=2)
     return policy.save_pretrained(out / "policy")

@@ -26,7 +26,7 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 
 import numpy as np
 import torch
@@ -34,6 +34,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from bridge.atomic_io import atomic_dir, atomic_open
 from bridge.errors import ConfigError
 from bridge.training.config import TrainConfig
 from bridge.training.ema import EMA
@@ -316,50 +317,44 @@ class Trainer:
         final = self.ckpt_root / f"step_{self.step:08d}"
         acc.wait_for_everyone()
         if acc.is_main_process:
-            self.ckpt_root.mkdir(parents=True, exist_ok=True)
-            tmp = self.ckpt_root / f".tmp-{final.name}-{os.getpid()}"
-            if tmp.exists():
-                shutil.rmtree(tmp)
-            tmp.mkdir()
-            save_file(_plain_tensors(self.module.state_dict()), str(tmp / "model.safetensors"))
-            if self.ema is not None:
-                save_file(_plain_tensors(self.ema.state_dict()), str(tmp / "ema.safetensors"))
-            torch.save({"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict()},
-                       tmp / "optimizer.pt")
-            rng = {"torch": torch.get_rng_state()}
-            if torch.cuda.is_available():
-                rng.update({f"cuda{i}": s for i, s in enumerate(torch.cuda.get_rng_state_all())})
-            save_file(rng, str(tmp / "rng.safetensors"))
-            np_state = np.random.get_state()
-            py_state = random.getstate()
-            state = {
-                "step": self.step, "sampler": self.sampler.state_dict(), "total_steps": self.total_steps,
-                "ema_step": None if self.ema is None else self.ema.step, "window": self._window,
-                "numpy_rng": [np_state[0], np_state[1].tolist(), int(np_state[2]), int(np_state[3]), float(np_state[4])],
-                "python_rng": [py_state[0], list(py_state[1]), py_state[2]],
-                "world_size": acc.num_processes, "precision": self.precision,
-            }
-            (tmp / "trainer_state.json").write_text(json.dumps(state))
-            _fsync_dir(tmp)
-            if final.exists():  # same step saved twice (e.g. final == periodic): replace atomically
-                old = self.ckpt_root / f".old-{final.name}-{os.getpid()}"
-                final.rename(old)
-                tmp.rename(final)
-                shutil.rmtree(old)
-            else:
-                tmp.rename(final)
+            with atomic_dir(final) as tmp:  # the same step saved twice (final == periodic) replaces it
+                self._write_checkpoint(tmp)
+                _fsync_dir(tmp)
             _fsync_dir(self.ckpt_root)
             self._prune()
         acc.wait_for_everyone()
         return final
 
+    def _write_checkpoint(self, tmp: Path) -> None:
+        save_file(_plain_tensors(self.module.state_dict()), str(tmp / "model.safetensors"))
+        if self.ema is not None:
+            save_file(_plain_tensors(self.ema.state_dict()), str(tmp / "ema.safetensors"))
+        torch.save({"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict()},
+                   tmp / "optimizer.pt")
+        rng = {"torch": torch.get_rng_state()}
+        if torch.cuda.is_available():
+            rng.update({f"cuda{i}": s for i, s in enumerate(torch.cuda.get_rng_state_all())})
+        save_file(rng, str(tmp / "rng.safetensors"))
+        # the legacy global generators are what third-party code draws from; resume restores them
+        np_state = np.random.get_state()  # noqa: NPY002
+        py_state = random.getstate()
+        state = {
+            "step": self.step, "sampler": self.sampler.state_dict(), "total_steps": self.total_steps,
+            "ema_step": None if self.ema is None else self.ema.step, "window": self._window,
+            "numpy_rng": [np_state[0], np_state[1].tolist(), int(np_state[2]), int(np_state[3]), float(np_state[4])],
+            "python_rng": [py_state[0], list(py_state[1]), py_state[2]],
+            "world_size": self.accelerator.num_processes, "precision": self.precision,
+        }
+        (tmp / "trainer_state.json").write_text(json.dumps(state))
+
     def _prune(self) -> None:
         ckpts = list_checkpoints(self.ckpt_root)
         for old in ckpts[:-self.cfg.keep_checkpoints]:
             shutil.rmtree(old, ignore_errors=True)
-        for stale in self.ckpt_root.glob(".tmp-*"):
-            if not stale.name.endswith(f"-{os.getpid()}"):
-                shutil.rmtree(stale, ignore_errors=True)
+        # temp and moved-aside folders of a killed save (none is in flight here: only this
+        # process writes checkpoints, one at a time)
+        for stale in [*self.ckpt_root.glob(".step_*.tmp"), *self.ckpt_root.glob(".step_*.old")]:
+            shutil.rmtree(stale, ignore_errors=True)
 
     def _load(self, ckpt: Path) -> None:
         state = json.loads((ckpt / "trainer_state.json").read_text())
@@ -377,7 +372,7 @@ class Trainer:
         if torch.cuda.is_available() and "cuda0" in rng:
             torch.cuda.set_rng_state_all([rng[f"cuda{i}"] for i in range(torch.cuda.device_count()) if f"cuda{i}" in rng])
         n = state["numpy_rng"]
-        np.random.set_state((n[0], np.asarray(n[1], dtype=np.uint32), n[2], n[3], n[4]))
+        np.random.set_state((n[0], np.asarray(n[1], dtype=np.uint32), n[2], n[3], n[4]))  # noqa: NPY002
         p = state["python_rng"]
         random.setstate((p[0], tuple(p[1]), p[2]))
         self.sampler.load_state_dict(state["sampler"])
@@ -455,13 +450,6 @@ def checkpoint_step(path: Path) -> int:
     return int(path.name.split("_")[-1])
 
 
-def load_module_weights(module: nn.Module, ckpt: str | os.PathLike, ema: bool = True) -> None:
-    """Load a trainer checkpoint's EMA (or raw) weights into ``module``."""
-    ckpt = Path(ckpt)
-    f = ckpt / ("ema.safetensors" if ema and (ckpt / "ema.safetensors").exists() else "model.safetensors")
-    module.load_state_dict(load_file(str(f)))
-
-
 def _plain_tensors(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {k: v.detach().to("cpu").contiguous().clone() for k, v in sd.items()}
 
@@ -486,9 +474,7 @@ def _truncate_csv(path: Path, step: int) -> None:
     with open(path, newline="") as fh:
         rows = list(csv.DictReader(fh))
     keep = [r for r in rows if r.get("step", "").isdigit() and int(r["step"]) <= step]
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", newline="") as fh:
+    with atomic_open(path, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
         w.writeheader()
         w.writerows(keep)
-    tmp.replace(path)

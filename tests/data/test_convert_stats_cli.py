@@ -9,7 +9,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from bridge.cli import main
-from bridge.data import convert, stats
+from bridge.data import convert, dataset_stats
 from bridge.data.replay_buffer import ReplayBuffer
 from bridge.data.schema import EpisodeMeta
 from bridge.data.synthetic import make_buffer, make_episode
@@ -133,7 +133,7 @@ def test_table1_support_fractions_by_hand(tmp_path):
         rb.add_episode(*_line_episode(61, 0.8, 0.9, role="support", source="teleop"))
         lab = (np.arange(50) >= 30).astype(np.uint8)
         rb.add_episode(*_line_episode(50, 0.0, 1.0, role="full_teleop", source="teleop", label=lab))
-    s = stats.compute_stats([base, sup])["tasks"]["t"]
+    s = dataset_stats.compute_stats([base, sup])["tasks"]["t"]
     assert s["demos_per_role"] == {"base": 2, "full_teleop": 1, "support": 1}
     assert s["support_temporal_pct_median"] == pytest.approx(100 * 6.1 / 14.1, rel=1e-6)
     assert s["support_distance_pct_median"] == pytest.approx(100 * 0.1 / 0.9, rel=1e-4)
@@ -141,7 +141,7 @@ def test_table1_support_fractions_by_hand(tmp_path):
     assert s["path_length_m"]["support"]["mean"] == pytest.approx(0.1, rel=1e-4)
     assert s["support_phase_time_pct_median"]["full_teleop"] == pytest.approx(40.0)
     assert s["support_phase_path_pct_median"]["full_teleop"] == pytest.approx(100 * 20 / 49, rel=1e-4)
-    text = stats.format_stats(stats.compute_stats([base, sup]))
+    text = dataset_stats.format_stats(dataset_stats.compute_stats([base, sup]))
     assert "43.3%" in text and "11.1%" in text and "10.1 +- 0.0" in text
 
 

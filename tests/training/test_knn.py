@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-import torch
 
 from bridge.errors import ConfigError
 from bridge.training import knn

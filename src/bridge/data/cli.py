@@ -58,7 +58,7 @@ def _validate(args: argparse.Namespace) -> int:
 
 
 def _info(args: argparse.Namespace) -> int:
-    from bridge.data.stats import info_text
+    from bridge.data.dataset_stats import info_text
 
     print(info_text(args.path, episodes=args.episodes))
     return 0
@@ -67,7 +67,7 @@ def _info(args: argparse.Namespace) -> int:
 def _stats(args: argparse.Namespace) -> int:
     import json
 
-    from bridge.data.stats import compute_stats, format_stats
+    from bridge.data.dataset_stats import compute_stats, format_stats
 
     stats = compute_stats(args.paths)
     print(format_stats(stats))

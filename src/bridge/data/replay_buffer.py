@@ -19,8 +19,8 @@ import os
 import shutil
 import tempfile
 import weakref
+from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Iterable, Mapping
 
 import numcodecs
 import numpy as np
@@ -83,7 +83,7 @@ class ReplayBuffer:
 
     # ------------------------------------------------------------------ constructors
     @classmethod
-    def create(cls, path: str | os.PathLike, overwrite: bool = False, image_codec: str = "blosc") -> "ReplayBuffer":
+    def create(cls, path: str | os.PathLike, overwrite: bool = False, image_codec: str = "blosc") -> ReplayBuffer:
         """A new empty buffer at ``path`` (a directory, or ``*.zip`` written at :meth:`close`)."""
         path = Path(path)
         if path.exists() and not overwrite:
@@ -101,7 +101,7 @@ class ReplayBuffer:
         return cls(root, path, "a", image_codec=image_codec)
 
     @classmethod
-    def open(cls, path: str | os.PathLike, mode: str = "r", image_codec: str = "blosc") -> "ReplayBuffer":
+    def open(cls, path: str | os.PathLike, mode: str = "r", image_codec: str = "blosc") -> ReplayBuffer:
         """Open a directory or zip buffer; ``mode='a'`` to append (a zip is rewritten at close).
 
         Checks the structure (``data``, ``meta/episode_ends`` monotonic, array lengths) and raises
@@ -368,7 +368,7 @@ class ReplayBuffer:
         elif isinstance(self.root.store, zarr.ZipStore):
             self.root.store.close()
 
-    def __enter__(self) -> "ReplayBuffer":
+    def __enter__(self) -> ReplayBuffer:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:

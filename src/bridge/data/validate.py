@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import zarr
@@ -187,14 +186,3 @@ def _check(root: zarr.Group, label: str, out: list[Problem], limit: int) -> None
             step_bad[1:] = np.diff(ts) <= 0
             step_bad[starts[starts < n]] = False  # a new episode restarts the clock
         per_episode(schema.TIMESTAMP, step_bad, "timestamps not increasing")
-
-
-def format_problems(problems: list[Problem]) -> str:
-    return "\n".join(str(p) for p in problems)
-
-
-def validate_paths(paths: list[str | Path]) -> list[Problem]:
-    out: list[Problem] = []
-    for p in paths:
-        out.extend(validate(p))
-    return out

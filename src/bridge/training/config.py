@@ -136,7 +136,7 @@ class ExperimentConfig:
     support_stiffness: list[float] | None = None
     source: str = ""  # where it was loaded from (filled by load_config)
 
-    def validate(self) -> "ExperimentConfig":
+    def validate(self) -> ExperimentConfig:
         where = self.source or "config"
         if self.stage not in STAGES:
             raise ConfigError(f"{where}: stage: {self.stage!r} is not one of {STAGES}")

@@ -69,7 +69,7 @@ class TopK:
     mean_upper: np.ndarray
     max_upper: np.ndarray
 
-    def refine(self, rows: np.ndarray, exact: "TopK") -> None:
+    def refine(self, rows: np.ndarray, exact: TopK) -> None:
         """Replace ``rows`` by the exact values in ``exact`` (computed for those rows only)."""
         for name in ("mean", "max", "mean_upper", "max_upper"):
             getattr(self, name)[rows] = getattr(exact, name[:4] if name.startswith("mean") else "max")

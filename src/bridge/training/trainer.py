@@ -24,9 +24,9 @@ import os
 import random
 import shutil
 import time
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from collections.abc import Callable, Iterable, Iterator
 
 import numpy as np
 import torch

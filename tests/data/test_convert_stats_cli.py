@@ -44,7 +44,8 @@ def test_lerobot_v3_layout(teleop_buffer, tmp_path):
     assert info["total_episodes"] == 3 and info["total_frames"] == 60
     f = info["features"]
     assert f["observation.state"]["shape"] == [7] and f["action"]["shape"] == [7]
-    assert f["observation.images.camera0"]["dtype"] == "video" and f["observation.images.camera0"]["shape"] == [32, 32, 3]
+    cam = f["observation.images.camera0"]
+    assert cam["dtype"] == "video" and cam["shape"] == [32, 32, 3]
     data = pq.read_table(out / "data" / "chunk-000" / "file-000.parquet").to_pandas()
     assert len(data) == 60 and {"timestamp", "frame_index", "episode_index", "index", "task_index"} <= set(data.columns)
     np.testing.assert_allclose(data["timestamp"].values[20:23], [0, 1 / 30, 2 / 30], atol=1e-6)
@@ -54,7 +55,8 @@ def test_lerobot_v3_layout(teleop_buffer, tmp_path):
     tasks = pq.read_table(out / "meta" / "tasks.parquet").to_pandas()
     assert tasks.index.tolist() == ["synthetic"] and tasks["task_index"].tolist() == [0]
     st = json.loads((out / "meta" / "stats.json").read_text())
-    assert len(st["observation.state"]["min"]) == 7 and np.array(st["observation.images.camera0"]["mean"]).shape == (3, 1, 1)
+    assert len(st["observation.state"]["min"]) == 7
+    assert np.array(st["observation.images.camera0"]["mean"]).shape == (3, 1, 1)
     assert (out / "videos" / "observation.images.camera0" / "chunk-000" / "file-000.mp4").stat().st_size > 0
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # temp folder renamed away
 
@@ -137,7 +139,8 @@ def test_table1_support_fractions_by_hand(tmp_path):
     assert s["demos_per_role"] == {"base": 2, "full_teleop": 1, "support": 1}
     assert s["support_temporal_pct_median"] == pytest.approx(100 * 6.1 / 14.1, rel=1e-6)
     assert s["support_distance_pct_median"] == pytest.approx(100 * 0.1 / 0.9, rel=1e-4)
-    assert s["duration_s"]["base"]["mean"] == pytest.approx(10.1) and s["duration_s"]["base"]["std"] == pytest.approx(0.0, abs=1e-9)
+    assert s["duration_s"]["base"]["mean"] == pytest.approx(10.1)
+    assert s["duration_s"]["base"]["std"] == pytest.approx(0.0, abs=1e-9)
     assert s["path_length_m"]["support"]["mean"] == pytest.approx(0.1, rel=1e-4)
     assert s["support_phase_time_pct_median"]["full_teleop"] == pytest.approx(40.0)
     assert s["support_phase_path_pct_median"]["full_teleop"] == pytest.approx(100 * 20 / 49, rel=1e-4)
@@ -146,7 +149,8 @@ def test_table1_support_fractions_by_hand(tmp_path):
 
 
 def test_cli_info_and_stats(tmp_path, capsys):
-    path = make_buffer(tmp_path / "d.zarr.zip", n_episodes=2, lengths=[30, 40], image_size=16, source="teleop", role="support")
+    path = make_buffer(tmp_path / "d.zarr.zip", n_episodes=2, lengths=[30, 40], image_size=16, source="teleop",
+                       role="support")
     assert main(["data", "info", str(path), "--episodes"]) == 0
     out = capsys.readouterr().out
     assert "2 episodes, 70 frames" in out and "camera0_rgb" in out and "(70, 16, 16, 3)" in out

@@ -23,7 +23,8 @@ from bridge.errors import DataError
 @pytest.mark.parametrize("name", ["demos.zarr", "demos.zarr.zip"])
 def test_round_trip_dir_and_zip(tmp_path, name):
     path = tmp_path / name
-    episodes = [make_episode(20 + 5 * i, source="teleop", role="support", image_size=16, seed=i, stiffness=[1000] * 3 + [30] * 3)
+    episodes = [make_episode(20 + 5 * i, source="teleop", role="support", image_size=16, seed=i,
+                             stiffness=[1000] * 3 + [30] * 3)
                 for i in range(3)]
     with ReplayBuffer.create(path) as rb:
         for data, meta in episodes:
@@ -216,4 +217,5 @@ def test_append_killed_half_way_leaves_earlier_episodes_readable(tmp_path):
     rb = ReplayBuffer.open(path)
     assert rb.episode_ends.tolist() == [30, 70, 120, 130]
     assert len(rb.root.attrs[schema.EPISODES_ATTR]) == 4
-    np.testing.assert_array_equal(rb.get_episode(3)["camera0_rgb"], make_episode(10, image_size=64, seed=5)[0]["camera0_rgb"])
+    appended = make_episode(10, image_size=64, seed=5)[0]["camera0_rgb"]
+    np.testing.assert_array_equal(rb.get_episode(3)["camera0_rgb"], appended)

@@ -57,7 +57,8 @@ def pipeline(data, tmp_path_factory):
         mp.setattr(BridgePolicy, "add_support", recording_add_support)
         s = stages.train_support(load_config("cpu/support", TINY), out / "base", [data["support"]], out / "support",
                                  steps=30, hooks=[lambda step, loss: support_losses.append(loss)])
-    r = stages.train_router(load_config("cpu/router", TINY), b, s, [data["base"]], [data["support"]], out / "router", steps=150)
+    r = stages.train_router(load_config("cpu/router", TINY), b, s, [data["base"]], [data["support"]], out / "router",
+                            steps=150)
     return {"out": out, "base": b, "support": s, "router": r, "support_init": support_init,
             "support_losses": support_losses}
 
@@ -79,7 +80,8 @@ def test_stage2_trains_the_support_expert(pipeline):
     init = pipeline["support_init"]
     trained = load_file(str(pipeline["support"] / "expert_support.safetensors"))
     assert init.keys() == trained.keys()
-    moved = [k for k in init if init[k].is_floating_point() and not torch.allclose(init[k], trained[k], rtol=0, atol=1e-6)]
+    moved = [k for k in init
+             if init[k].is_floating_point() and not torch.allclose(init[k], trained[k], rtol=0, atol=1e-6)]
     weights = [k for k in init if k.endswith("weight")]
     assert weights and set(weights) <= set(moved), sorted(set(weights) - set(moved))[:5]
 
@@ -105,7 +107,8 @@ def test_pipeline_yields_a_loadable_bridge_checkpoint(pipeline, data):
     # one control step on a real window
     ep = ReplayBuffer.open(data["base"]).get_episode(0)
     idx = [40, 43, 46]
-    window = {key: ep[key][idx] for key in ("robot0_eef_pos", "robot0_eef_rot_axis_angle", "robot0_gripper_width", "scene_state")}
+    keys = ("robot0_eef_pos", "robot0_eef_rot_axis_angle", "robot0_gripper_width", "scene_state")
+    window = {key: ep[key][idx] for key in keys}
     window["start_pose"] = np.concatenate([ep["robot0_eef_pos"][0], ep["robot0_eef_rot_axis_angle"][0]])
     out = policy.step(window, 46 / 30)
     assert out.actions.shape == (24, 7) and np.isfinite(out.actions).all()
@@ -154,7 +157,8 @@ def test_baselines_load_as_single_expert_policies(data, tmp_path):
     from bridge.policy import BridgePolicy
 
     t = stages.train_teleop(load_config("cpu/teleop", TINY_SINGLE), [data["teleop"]], tmp_path / "teleop", steps=5)
-    m = stages.train_mix(load_config("cpu/mix", TINY_SINGLE), [data["base"]], [data["support"]], tmp_path / "mix", steps=5)
+    m = stages.train_mix(load_config("cpu/mix", TINY_SINGLE), [data["base"]], [data["support"]], tmp_path / "mix",
+                         steps=5)
     pt, pm = BridgePolicy.from_pretrained(t), BridgePolicy.from_pretrained(m)
     assert set(pt.experts) == {"base"} and pt.router is None and pt.cfg.name == "teleop"
     assert pt.experts["base"].gains.stiffness[0] == 800.0  # recorded with the teleop episodes
@@ -166,7 +170,8 @@ def test_bad_data_fails_before_training(data, tmp_path):
     with pytest.raises(DataError, match="does not exist"):
         stages.train_base(cfg, [tmp_path / "missing.zarr"], tmp_path / "a", steps=2)
     with pytest.raises(DataError, match="key=action"):
-        stages.train_support(load_config("cpu/support", TINY), tmp_path / "nothing", [data["base"]], tmp_path / "b", steps=2)
+        stages.train_support(load_config("cpu/support", TINY), tmp_path / "nothing", [data["base"]], tmp_path / "b",
+                             steps=2)
     # a corrupted buffer: episode_ends past the data
     import zarr
 
@@ -188,6 +193,7 @@ def test_cli_train_base_and_errors(data, tmp_path, capsys):
     assert (tmp_path / "o" / "policy" / "config.json").is_file() and (tmp_path / "o" / "config.yaml").is_file()
     assert main(args) == 2 and "--resume" in capsys.readouterr().err  # refuses to overwrite
     assert main(args + ["--resume"]) == 0  # already at step 3: just re-exports
-    assert main(["train", "support", "--config", str(cfg_file), "--data", str(data["support"]), "--out", str(tmp_path / "s"),
+    assert main(["train", "support", "--config", str(cfg_file), "--data", str(data["support"]),
+                 "--out", str(tmp_path / "s"),
                  "--base", str(tmp_path / "o")]) == 2
     assert "stage is 'base'" in capsys.readouterr().err

@@ -93,7 +93,8 @@ def test_resume_after_kill9_is_bit_identical(tmp_path):
     out = str(tmp_path / "run")
     code = CHILD.format(tests=str(Path(__file__).parent), steps=STEPS, out=out, stall=True, resume=False)
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env)
     try:
         deadline = time.time() + 120
         line = ""

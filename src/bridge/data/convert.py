@@ -144,7 +144,8 @@ def umi_to_lerobot(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bo
         tasks = sorted({m.task or "default" for m in metas})
         task_of = {t: i for i, t in enumerate(tasks)}
         arrays = {k: np.asarray(rb.array(k)[:n]) for k in rb.keys if k not in schema.camera_keys(rb.keys)}
-        state = np.concatenate([arrays[schema.POS], arrays[schema.ROT], arrays[schema.GRIPPER]], axis=-1).astype(np.float32)
+        state = np.concatenate([arrays[schema.POS], arrays[schema.ROT], arrays[schema.GRIPPER]], axis=-1)
+        state = state.astype(np.float32)
         desired = np.zeros(n, dtype=bool)
         action = state.copy()
         if schema.ACTION in arrays:
@@ -214,7 +215,8 @@ def umi_to_lerobot(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bo
         ep_file = tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
         ep_file.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(pa.Table.from_pylist(rows), ep_file)
-        pd.DataFrame({"task_index": np.arange(len(tasks))}, index=pd.Index(tasks, name="task")).to_parquet(tmp / "meta" / "tasks.parquet")
+        task_table = pd.DataFrame({"task_index": np.arange(len(tasks))}, index=pd.Index(tasks, name="task"))
+        task_table.to_parquet(tmp / "meta" / "tasks.parquet")
 
         stats = {}
         for name, v in columns.items():
@@ -256,7 +258,8 @@ def to_umi(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bool = Fal
     return recompress(src, dst, overwrite=overwrite, image_codec=image_codec)
 
 
-def recompress(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bool = False, image_codec: str = "blosc") -> Path:
+def recompress(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bool = False,
+               image_codec: str = "blosc") -> Path:
     """Copy a replay buffer episode by episode into a new one with our chunking and ``image_codec``."""
     rb = ReplayBuffer.open(src)
     dst = Path(dst)
@@ -294,7 +297,8 @@ def lerobot_to_umi(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bo
     ep_files = sorted((src / "meta" / "episodes").rglob("*.parquet"))
     if not ep_files:
         raise DataError(f"{src}: no meta/episodes/*.parquet")
-    episodes = pd.concat([pq.read_table(f).to_pandas() for f in ep_files]).sort_values("episode_index").reset_index(drop=True)
+    episodes = pd.concat([pq.read_table(f).to_pandas() for f in ep_files])
+    episodes = episodes.sort_values("episode_index").reset_index(drop=True)
     data_files = sorted((src / "data").rglob("*.parquet"))
     if not data_files:
         raise DataError(f"{src}: no data/*.parquet")
@@ -333,7 +337,8 @@ def lerobot_to_umi(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bo
                     elif name.startswith("umi."):
                         data[name[4:]] = column(name, rows)
                 for feat in video_feats:
-                    path = src / info["video_path"].format(video_key=feat, chunk_index=int(ep[f"videos/{feat}/chunk_index"]),
+                    path = src / info["video_path"].format(video_key=feat,
+                                                           chunk_index=int(ep[f"videos/{feat}/chunk_index"]),
                                                            file_index=int(ep[f"videos/{feat}/file_index"]))
                     data[camera_key(feat)] = _decode_range(path, float(ep[f"videos/{feat}/from_timestamp"]),
                                                            float(ep[f"videos/{feat}/to_timestamp"]), fps, hi - lo)
@@ -343,6 +348,7 @@ def lerobot_to_umi(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bo
                     tasks = ep.get("tasks")
                     task = str(tasks[0]) if tasks is not None and len(tasks) else ""
                     src_kind = "teleop" if schema.ACTION in data else "handheld"
-                    meta = EpisodeMeta(source=src_kind, role="full_teleop" if src_kind == "teleop" else "base", task=task, fps=fps)
+                    meta = EpisodeMeta(source=src_kind, role="full_teleop" if src_kind == "teleop" else "base",
+                                       task=task, fps=fps)
                 rb.add_episode(data, meta)
     return dst

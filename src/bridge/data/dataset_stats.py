@@ -118,8 +118,10 @@ def compute_stats(paths: list[str | os.PathLike]) -> dict:
             "path_length_m": {r: _mean_std(v) for r, v in sorted(lengths.items())},
             "support_temporal_pct_median": None if _median(temporal) is None else 100.0 * _median(temporal),
             "support_distance_pct_median": None if _median(distance) is None else 100.0 * _median(distance),
-            "support_phase_time_pct_median": {r: 100.0 * _median(v) for r, v in sorted(phase_time.items()) if _median(v) is not None},
-            "support_phase_path_pct_median": {r: 100.0 * _median(v) for r, v in sorted(phase_path.items()) if _median(v) is not None},
+            "support_phase_time_pct_median": {r: 100.0 * _median(v) for r, v in sorted(phase_time.items())
+                                              if _median(v) is not None},
+            "support_phase_path_pct_median": {r: 100.0 * _median(v) for r, v in sorted(phase_path.items())
+                                              if _median(v) is not None},
         }
     return out
 
@@ -137,12 +139,14 @@ def _pct(v) -> str:
 def format_stats(stats: dict) -> str:
     lines = []
     roles = ("base", "support", "full_teleop", "eval")
-    head = f"{'task':<16} {'base #':>7} {'support #':>9} {'teleop #':>8} {'eval #':>6} {'support temporal %':>18} {'support dist. %':>15}"
+    head = (f"{'task':<16} {'base #':>7} {'support #':>9} {'teleop #':>8} {'eval #':>6} "
+            f"{'support temporal %':>18} {'support dist. %':>15}")
     lines += ["Demonstrations (Table 1)", head, "-" * len(head)]
     for task, s in stats["tasks"].items():
         c = s["demos_per_role"]
         lines.append(f"{task:<16} {c.get('base', 0):>7} {c.get('support', 0):>9} {c.get('full_teleop', 0):>8} "
-                     f"{c.get('eval', 0):>6} {_pct(s['support_temporal_pct_median']):>18} {_pct(s['support_distance_pct_median']):>15}")
+                     f"{c.get('eval', 0):>6} {_pct(s['support_temporal_pct_median']):>18} "
+                     f"{_pct(s['support_distance_pct_median']):>15}")
     lines += ["", "Episode duration, s (mean +- std)"]
     head = f"{'task':<16} " + " ".join(f"{r:>14}" for r in roles)
     lines += [head, "-" * len(head)]
@@ -155,8 +159,9 @@ def format_stats(stats: dict) -> str:
     if labelled:
         lines += ["", "Ground-truth support phase (support_label == 1), median % of time / path"]
         for task, s in labelled.items():
-            parts = [f"{r}: {s['support_phase_time_pct_median'][r]:.1f}% / {s['support_phase_path_pct_median'].get(r, float('nan')):.1f}%"
-                     for r in s["support_phase_time_pct_median"]]
+            time_pct, path_pct = s["support_phase_time_pct_median"], s["support_phase_path_pct_median"]
+            parts = [f"{r}: {time_pct[r]:.1f}% / {path_pct.get(r, float('nan')):.1f}%"
+                     for r in time_pct]
             lines.append(f"{task:<16} " + ", ".join(parts))
     return "\n".join(lines)
 
@@ -170,7 +175,8 @@ def info_text(path: str | os.PathLike, episodes: bool = False) -> str:
              f"{rb.n_episodes} episodes, {rb.n_frames} frames"
              + ("" if rb.has_bridge_meta else " (no bridge metadata: read as handheld/base)")]
     if len(lengths):
-        lines.append(f"episode length: min {lengths.min()}, median {int(np.median(lengths))}, max {lengths.max()} frames")
+        lines.append(f"episode length: min {lengths.min()}, median {int(np.median(lengths))}, "
+                     f"max {lengths.max()} frames")
     roles = defaultdict(int)
     for m in metas:
         roles[(m.source, m.role, m.task)] += 1
@@ -180,7 +186,8 @@ def info_text(path: str | os.PathLike, episodes: bool = False) -> str:
     for k in rb.keys:
         a = rb.array(k)
         codec = a.compressor.codec_id if a.compressor is not None else "none"
-        lines.append(f"  {k:<28} shape={tuple(a.shape)!s:<22} dtype={a.dtype!s:<8} chunks={tuple(a.chunks)!s:<18} codec={codec}")
+        lines.append(f"  {k:<28} shape={tuple(a.shape)!s:<22} dtype={a.dtype!s:<8} "
+                     f"chunks={tuple(a.chunks)!s:<18} codec={codec}")
     if episodes:
         lines.append("episodes:")
         for i, (n, m) in enumerate(zip(lengths, metas)):

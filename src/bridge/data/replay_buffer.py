@@ -291,7 +291,7 @@ class ReplayBuffer:
                 if v.dtype != want:
                     if want.kind == "f" and v.dtype.kind in "fiub":
                         v = v.astype(want)
-                    elif want.kind == "u" and v.dtype.kind in "iub" and (v.size == 0 or (v.min() >= 0 and v.max() <= 255)):
+                    elif want.kind == "u" and v.dtype.kind in "iub" and (v.size == 0 or 0 <= v.min() <= v.max() <= 255):
                         v = v.astype(want)
                     else:
                         raise DataError(f"{key_label(k)}: dtype {v.dtype} cannot be stored as {want}")
@@ -387,7 +387,8 @@ def open_group(path: str | os.PathLike) -> zarr.Group:
     if not path.exists():
         raise DataError(f"{path}: no such file or directory")
     try:
-        store = zarr.ZipStore(str(path), mode="r") if (is_zip(path) or path.is_file()) else zarr.DirectoryStore(str(path))
+        zipped = is_zip(path) or path.is_file()
+        store = zarr.ZipStore(str(path), mode="r") if zipped else zarr.DirectoryStore(str(path))
         return zarr.open_group(store, mode="r")
     except Exception as e:
         raise DataError(f"{path}: not a readable zarr replay buffer ({type(e).__name__}: {e})") from e

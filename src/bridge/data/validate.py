@@ -56,7 +56,9 @@ def check(source: str | os.PathLike | ReplayBuffer) -> None:
     """Raise :class:`DataError` with the first problem (and how many more) if the buffer is invalid."""
     problems = validate(source, max_problems=50)
     if problems:
-        more = f" (+{len(problems) - 1} more problems; run `bridge data validate {problems[0].path}`)" if len(problems) > 1 else ""
+        more = ""
+        if len(problems) > 1:
+            more = f" (+{len(problems) - 1} more problems; run `bridge data validate {problems[0].path}`)"
         raise DataError(f"{problems[0]}{more}")
 
 
@@ -84,7 +86,8 @@ def _check(root: zarr.Group, label: str, out: list[Problem], limit: int) -> None
     starts = np.concatenate([[0], ends[:-1]])
     bad_ends = np.flatnonzero(ends - starts <= 0)
     for e in bad_ends:
-        add(f"episode_ends not strictly increasing: ends[{e}]={ends[e]} after {starts[e]}", key="meta/episode_ends", episode=int(e))
+        add(f"episode_ends not strictly increasing: ends[{e}]={ends[e]} after {starts[e]}", key="meta/episode_ends",
+            episode=int(e))
     if len(bad_ends):
         return  # episode boundaries are meaningless; per-episode checks would only add noise
     n = int(ends[-1]) if len(ends) else 0

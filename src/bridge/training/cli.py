@@ -23,14 +23,16 @@ HELP = {
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("train", help="train BRIDGE stages and baselines",
-                              description="Train the BRIDGE stages (base -> support -> router) and the paper's baselines.")
+                              description="Train the BRIDGE stages (base -> support -> router) and the paper's "
+                                          "baselines.")
     sub = p.add_subparsers(dest="stage", metavar="STAGE", required=True)
     for stage, text in HELP.items():
         s = sub.add_parser(stage, help=text, description=text)
         s.add_argument("--config", default=None,
                        help=f"YAML file or preset name (paper/{stage}, cpu/{stage}); default cpu/{stage}")
         s.add_argument("--data", nargs="+", required=True, metavar="ZARR",
-                       help="replay buffer(s): base data (base, router, mix), support data (support), full teleop (teleop)")
+                       help="replay buffer(s): base data (base, router, mix), support data (support), "
+                            "full teleop (teleop)")
         if stage in ("router", "mix"):
             s.add_argument("--support-data", nargs="+", required=True, metavar="ZARR", help="support replay buffer(s)")
         s.add_argument("--out", required=True, help="output folder (policy/, train/, config.yaml)")

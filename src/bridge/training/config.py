@@ -233,7 +233,8 @@ def resolve_config_path(path_or_preset: str | Path) -> Path:
         return preset
     if p.exists():
         return p
-    raise ConfigError(f"config {str(path_or_preset)!r}: no such file and no such preset (presets: {', '.join(preset_names())})")
+    raise ConfigError(f"config {str(path_or_preset)!r}: no such file and no such preset "
+                      f"(presets: {', '.join(preset_names())})")
 
 
 def load_config(path_or_preset: str | Path, overrides: dict | None = None) -> ExperimentConfig:

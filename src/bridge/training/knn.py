@@ -321,8 +321,10 @@ def pseudo_label(
         rows = _settle(plus.mean - minus.mean_upper, plus.mean_upper - minus.mean, eta_rho)
         if rows.size:
             rt = torch.as_tensor(rows)
-            plus.refine(rows, knn_topk(zq[rt], plus_bank, k, self_index=None if plus_self is None else plus_self[rows], **exact))
-            minus.refine(rows, knn_topk(zq[rt], minus_bank, k, self_index=None if minus_self is None else minus_self[rows], **exact))
+            plus_index = None if plus_self is None else plus_self[rows]
+            minus_index = None if minus_self is None else minus_self[rows]
+            plus.refine(rows, knn_topk(zq[rt], plus_bank, k, self_index=plus_index, **exact))
+            minus.refine(rows, knn_topk(zq[rt], minus_bank, k, self_index=minus_index, **exact))
             refined += rows.size
     base_plus, base_minus = b_plus.mean, b_to_b.mean
     sup_plus, sup_minus = s_to_s.mean, s_to_b.mean

@@ -69,14 +69,16 @@ def validate_datasets(paths: Paths, role: str, need_desired: bool = False) -> li
         if need_desired:
             rb = ReplayBuffer.open(p)
             if "action" not in rb:
-                raise DataError(f"{p}: key=action: the {role} dataset has no desired actions (teleop episodes record them)")
+                raise DataError(f"{p}: key=action: the {role} dataset has no desired actions "
+                                "(teleop episodes record them)")
     return paths
 
 
 def _dataset(cfg: ExperimentConfig, paths: Paths, target: str, normalizer=None, train: bool = True):
     from bridge.data.sampler import SequenceDataset
 
-    ds = SequenceDataset([str(p) for p in paths], sampler_config(cfg), target=target, normalizer=normalizer, train=train)
+    ds = SequenceDataset([str(p) for p in paths], sampler_config(cfg), target=target, normalizer=normalizer,
+                         train=train)
     if len(ds) == 0:
         raise DataError(f"{paths[0]}: no training samples")
     return ds
@@ -86,13 +88,15 @@ def _fit_policy_to_data(pcfg, ds) -> None:
     """Low-dim mode: take scene_dim from the data (0 in the config = 'whatever the data has')."""
     if pcfg.mode != "lowdim":
         if not ds.has_images:
-            raise DataError(f"{ds.source.paths[0]}: key=camera0_rgb: an rgb policy needs images (or use a lowdim config)")
+            raise DataError(f"{ds.source.paths[0]}: key=camera0_rgb: an rgb policy needs images "
+                            "(or use a lowdim config)")
         return
     if pcfg.encoder.scene_dim == 0 and ds.has_scene:
         pcfg.encoder.scene_dim = int(ds.scene_dim)
     elif pcfg.encoder.scene_dim and (not ds.has_scene or ds.scene_dim != pcfg.encoder.scene_dim):
         got = ds.scene_dim if ds.has_scene else "none"
-        raise DataError(f"{ds.source.paths[0]}: key=scene_state: policy.encoder.scene_dim={pcfg.encoder.scene_dim}, data has {got}")
+        raise DataError(f"{ds.source.paths[0]}: key=scene_state: policy.encoder.scene_dim={pcfg.encoder.scene_dim}, "
+                        f"data has {got}")
 
 
 def _recorded_stiffness(ds) -> list[float] | None:
@@ -184,7 +188,8 @@ def _train_single_expert(cfg: ExperimentConfig, paths: Paths, out_dir, resume: b
     tcfg = _train_cfg(cfg, steps)
     from bridge.training.trainer import Trainer
 
-    trainer = Trainer(module, train_set, tcfg, out / "train", val_set, _param_groups(module, tcfg), hooks=hooks, name=name)
+    trainer = Trainer(module, train_set, tcfg, out / "train", val_set, _param_groups(module, tcfg), hooks=hooks,
+                      name=name)
     result = trainer.fit(resume=resume)
     if result.ema is not None:
         result.ema.copy_to(module)
@@ -194,7 +199,8 @@ def _train_single_expert(cfg: ExperimentConfig, paths: Paths, out_dir, resume: b
 def train_base(cfg: ExperimentConfig, paths: Paths, out_dir, resume: bool = False, *, steps: int | None = None,
                hooks: Iterable[Hook] = ()) -> Path:
     """Stage 1: encoder + base adapter + base head on handheld data (observed actions)."""
-    return _train_single_expert(cfg, paths, out_dir, resume, "observed", cfg.policy.name if cfg.policy.name != "bridge" else "base",
+    name = cfg.policy.name if cfg.policy.name != "bridge" else "base"
+    return _train_single_expert(cfg, paths, out_dir, resume, "observed", name,
                                 "base", False, steps, hooks)
 
 
@@ -254,7 +260,8 @@ def train_support(cfg: ExperimentConfig, base_ckpt, paths: Paths, out_dir, resum
     tcfg = _train_cfg(cfg, steps)
     from bridge.training.trainer import Trainer
 
-    trainer = Trainer(module, train_set, tcfg, out / "train", val_set, _param_groups(module, tcfg), hooks=hooks, name="support")
+    trainer = Trainer(module, train_set, tcfg, out / "train", val_set, _param_groups(module, tcfg), hooks=hooks,
+                      name="support")
     result = trainer.fit(resume=resume)
     if result.ema is not None:
         result.ema.copy_to(module)
@@ -412,7 +419,9 @@ def train_router(cfg: ExperimentConfig, base_ckpt, support_ckpt, base_paths: Pat
     is_val = np.isin(episode, val_eps)
     as_t = lambda a: torch.as_tensor(a)  # noqa: E731
     train_set = _TensorSet(z=as_t(z[~is_val]), target=as_t(target[~is_val]), known=as_t(known[~is_val]))
-    val_set = _TensorSet(z=as_t(z[is_val]), target=as_t(target[is_val]), known=as_t(known[is_val])) if is_val.any() else None
+    val_set = None
+    if is_val.any():
+        val_set = _TensorSet(z=as_t(z[is_val]), target=as_t(target[is_val]), known=as_t(known[is_val]))
 
     torch.manual_seed(cfg.train.seed)
     router = policy.add_router(copy.deepcopy(cfg.policy.router) if cfg.policy.router is not None else None)
@@ -447,6 +456,7 @@ def train_router(cfg: ExperimentConfig, base_ckpt, support_ckpt, base_paths: Pat
     gtb = zb["support_label"]
     if (gtb >= 0).any():  # which base frames the epsilon filter removed, by ground-truth phase
         report["filter_removed_by_phase"] = {
-            "support_phase": int((~kept & (gtb > 0.5)).sum()), "free_space": int((~kept & (gtb >= 0) & (gtb <= 0.5)).sum())}
+            "support_phase": int((~kept & (gtb > 0.5)).sum()),
+            "free_space": int((~kept & (gtb >= 0) & (gtb <= 0.5)).sum())}
     write_json_atomic(out / "label_stats.json", report, indent=2)
     return policy.save_pretrained(out / "policy")

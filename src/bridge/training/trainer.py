@@ -173,9 +173,11 @@ class Trainer:
             raise ConfigError(f"{name}: the module has no trainable parameters")
         groups = param_groups or [{"params": trainable, "lr": cfg.optim.lr}]
         o = cfg.optim
-        self.optimizer = torch.optim.AdamW(groups, lr=o.lr, betas=tuple(o.betas), eps=o.eps, weight_decay=o.weight_decay,
+        self.optimizer = torch.optim.AdamW(groups, lr=o.lr, betas=tuple(o.betas), eps=o.eps,
+                                           weight_decay=o.weight_decay,
                                            **_fused_if_supported(trainable, probe))
-        self.sampler = ResumableBatchSampler(len(train_set), cfg.batch_size, cfg.seed, acc.process_index, acc.num_processes)
+        self.sampler = ResumableBatchSampler(len(train_set), cfg.batch_size, cfg.seed, acc.process_index,
+                                             acc.num_processes)
         self.total_steps = cfg.max_steps or cfg.epochs * self.sampler.batches_per_epoch
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, warmup_cosine(o.warmup_steps, self.total_steps, o.schedule))
@@ -251,7 +253,8 @@ class Trainer:
                 samples_since += len(next(iter(batch.values()))) if isinstance(batch, dict) else cfg.batch_size
                 if bar is not None:
                     now = time.perf_counter()
-                    bar.set_postfix(loss=f"{value:.4f}", sps=f"{samples_since / max(1e-9, now - t_last):.0f}", refresh=False)
+                    sps = samples_since / max(1e-9, now - t_last)
+                    bar.set_postfix(loss=f"{value:.4f}", sps=f"{sps:.0f}", refresh=False)
                     bar.update(1)
                 val_loss = None
                 if self._val_due():
@@ -370,7 +373,8 @@ class Trainer:
         rng = load_file(str(ckpt / "rng.safetensors"))
         torch.set_rng_state(rng["torch"])
         if torch.cuda.is_available() and "cuda0" in rng:
-            torch.cuda.set_rng_state_all([rng[f"cuda{i}"] for i in range(torch.cuda.device_count()) if f"cuda{i}" in rng])
+            cuda = [rng[f"cuda{i}"] for i in range(torch.cuda.device_count()) if f"cuda{i}" in rng]
+            torch.cuda.set_rng_state_all(cuda)
         n = state["numpy_rng"]
         np.random.set_state((n[0], np.asarray(n[1], dtype=np.uint32), n[2], n[3], n[4]))  # noqa: NPY002
         p = state["python_rng"]

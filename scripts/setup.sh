@@ -16,7 +16,9 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ scripts/constraints
   python -m pip install -q -c scripts/constraints-cpu.txt -e ".[dev,faiss]"
   # openpi-client proves wire compatibility in the tests.  It declares numpy<2 but runs on numpy 2,
   # so it goes in without its declared dependencies; what it imports is installed here with numpy
-  # held at the version already present (typing_extensions is imported but not declared).
+  # held at the version already present (typing_extensions is imported but not declared); pip's
+  # note that openpi-client wants numpy<2 is expected.  Any failure here stops the set-up, so CI
+  # never runs without the client and skips its test.
   numpy_version=$(python -c "import numpy; print(numpy.__version__)")
   python -m pip install -q --no-deps "openpi-client==0.1.2"
   python -m pip install -q -c scripts/constraints-cpu.txt "numpy==$numpy_version" \

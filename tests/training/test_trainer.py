@@ -93,7 +93,8 @@ def test_resume_after_kill9_is_bit_identical(tmp_path):
     out = str(tmp_path / "run")
     code = CHILD.format(tests=str(Path(__file__).parent), steps=STEPS, out=out, stall=True, resume=False)
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env)
     try:
         deadline = time.time() + 120
         line = ""
@@ -119,6 +120,16 @@ def test_refuses_to_overwrite_without_resume(tmp_path):
     _run(tmp_path / "a", cfg=_cfg(max_steps=4))
     with pytest.raises(ConfigError, match="--resume"):
         _run(tmp_path / "a", cfg=_cfg(max_steps=4))
+
+
+def test_checkpoint_save_clears_debris_of_a_killed_save(tmp_path):
+    root = tmp_path / "a" / "checkpoints"
+    for debris in (".step_00000004.k1ll3d.tmp", ".step_00000004.old"):
+        (root / debris).mkdir(parents=True)
+        (root / debris / "model.safetensors").write_bytes(b"half")
+    _, res = _run(tmp_path / "a", cfg=_cfg(max_steps=4), resume=True)
+    assert sorted(p.name for p in root.iterdir()) == ["step_00000004"]
+    assert res.checkpoint == root / "step_00000004"
 
 
 def test_training_reduces_loss(tmp_path):
@@ -158,7 +169,11 @@ def test_ema_schedule_and_frozen_copy():
 def test_sampler_order_is_seeded_and_resumable():
     s = ResumableBatchSampler(50, 8, seed=1)
     full = list(s)
-    assert len(full) == 6 and sorted(sum(full, [])) != list(range(48))  # a permutation, not sorted
+    flat = sum(full, [])
+    # six full batches of distinct indices, shuffled, the same for the same seed and not for another
+    assert len(full) == 6 and all(len(b) == 8 for b in full)
+    assert len(set(flat)) == 48 and set(flat) <= set(range(50)) and flat != sorted(flat)
+    assert list(ResumableBatchSampler(50, 8, seed=1)) == full and list(ResumableBatchSampler(50, 8, seed=2)) != full
     s2 = ResumableBatchSampler(50, 8, seed=1)
     s2.load_state_dict({"epoch": 0, "position": 4})
     assert list(s2) == full[4:]

@@ -19,13 +19,14 @@ import os
 import shutil
 import tempfile
 import weakref
+from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Iterable, Mapping
 
 import numcodecs
 import numpy as np
 import zarr
 
+from bridge.atomic_io import atomic_path
 from bridge.data import schema
 from bridge.data.schema import EpisodeMeta
 from bridge.errors import DataError
@@ -82,7 +83,7 @@ class ReplayBuffer:
 
     # ------------------------------------------------------------------ constructors
     @classmethod
-    def create(cls, path: str | os.PathLike, overwrite: bool = False, image_codec: str = "blosc") -> "ReplayBuffer":
+    def create(cls, path: str | os.PathLike, overwrite: bool = False, image_codec: str = "blosc") -> ReplayBuffer:
         """A new empty buffer at ``path`` (a directory, or ``*.zip`` written at :meth:`close`)."""
         path = Path(path)
         if path.exists() and not overwrite:
@@ -90,8 +91,7 @@ class ReplayBuffer:
         image_compressor(image_codec)  # fail early on a bad codec name
         path.parent.mkdir(parents=True, exist_ok=True)
         if is_zip(path):
-            build = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".build", dir=path.parent))
-            root = zarr.open_group(zarr.DirectoryStore(str(build)), mode="w")
+            root = zarr.open_group(zarr.DirectoryStore(str(_build_dir(path))), mode="w")
             _init_layout(root)
             return cls(root, path, "a", zip_target=path, image_codec=image_codec)
         if path.exists():
@@ -101,7 +101,7 @@ class ReplayBuffer:
         return cls(root, path, "a", image_codec=image_codec)
 
     @classmethod
-    def open(cls, path: str | os.PathLike, mode: str = "r", image_codec: str = "blosc") -> "ReplayBuffer":
+    def open(cls, path: str | os.PathLike, mode: str = "r", image_codec: str = "blosc") -> ReplayBuffer:
         """Open a directory or zip buffer; ``mode='a'`` to append (a zip is rewritten at close).
 
         Checks the structure (``data``, ``meta/episode_ends`` monotonic, array lengths) and raises
@@ -118,7 +118,7 @@ class ReplayBuffer:
                 if mode == "r":
                     store = zarr.ZipStore(str(path), mode="r")
                 else:
-                    build = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".build", dir=path.parent))
+                    build = _build_dir(path)
                     with zarr.ZipStore(str(path), mode="r") as src:
                         zarr.copy_store(src, zarr.DirectoryStore(str(build)))
                     store = zarr.DirectoryStore(str(build))
@@ -291,7 +291,7 @@ class ReplayBuffer:
                 if v.dtype != want:
                     if want.kind == "f" and v.dtype.kind in "fiub":
                         v = v.astype(want)
-                    elif want.kind == "u" and v.dtype.kind in "iub" and (v.size == 0 or (v.min() >= 0 and v.max() <= 255)):
+                    elif want.kind == "u" and v.dtype.kind in "iub" and (v.size == 0 or 0 <= v.min() <= v.max() <= 255):
                         v = v.astype(want)
                     else:
                         raise DataError(f"{key_label(k)}: dtype {v.dtype} cannot be stored as {want}")
@@ -368,7 +368,7 @@ class ReplayBuffer:
         elif isinstance(self.root.store, zarr.ZipStore):
             self.root.store.close()
 
-    def __enter__(self) -> "ReplayBuffer":
+    def __enter__(self) -> ReplayBuffer:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -387,7 +387,8 @@ def open_group(path: str | os.PathLike) -> zarr.Group:
     if not path.exists():
         raise DataError(f"{path}: no such file or directory")
     try:
-        store = zarr.ZipStore(str(path), mode="r") if (is_zip(path) or path.is_file()) else zarr.DirectoryStore(str(path))
+        zipped = is_zip(path) or path.is_file()
+        store = zarr.ZipStore(str(path), mode="r") if zipped else zarr.DirectoryStore(str(path))
         return zarr.open_group(store, mode="r")
     except Exception as e:
         raise DataError(f"{path}: not a readable zarr replay buffer ({type(e).__name__}: {e})") from e
@@ -400,18 +401,15 @@ def _init_layout(root: zarr.Group) -> None:
     root.attrs.update({schema.EPISODES_ATTR: [], schema.VERSION_ATTR: schema.SCHEMA_VERSION})
 
 
+def _build_dir(zip_target: Path) -> Path:
+    """A fresh directory beside a zip target in which the buffer is built until it is zipped."""
+    return Path(tempfile.mkdtemp(prefix=f".{zip_target.name}.", suffix=".build", dir=zip_target.parent))
+
+
 def _write_zip(build_dir: str, target: str) -> None:
-    target_dir = os.path.dirname(os.path.abspath(target))
-    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(target)}.", suffix=".tmp", dir=target_dir)
-    os.close(fd)
-    os.unlink(tmp)
-    try:
-        with zarr.ZipStore(tmp, mode="w") as dst:
+    with atomic_path(target) as tmp:
+        with zarr.ZipStore(str(tmp), mode="w") as dst:
             zarr.copy_store(zarr.DirectoryStore(build_dir), dst)
-        os.replace(tmp, target)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def _finish_zip(build_dir: str, target: str) -> None:

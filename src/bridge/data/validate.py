@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import zarr
@@ -57,7 +56,9 @@ def check(source: str | os.PathLike | ReplayBuffer) -> None:
     """Raise :class:`DataError` with the first problem (and how many more) if the buffer is invalid."""
     problems = validate(source, max_problems=50)
     if problems:
-        more = f" (+{len(problems) - 1} more problems; run `bridge data validate {problems[0].path}`)" if len(problems) > 1 else ""
+        more = ""
+        if len(problems) > 1:
+            more = f" (+{len(problems) - 1} more problems; run `bridge data validate {problems[0].path}`)"
         raise DataError(f"{problems[0]}{more}")
 
 
@@ -85,7 +86,8 @@ def _check(root: zarr.Group, label: str, out: list[Problem], limit: int) -> None
     starts = np.concatenate([[0], ends[:-1]])
     bad_ends = np.flatnonzero(ends - starts <= 0)
     for e in bad_ends:
-        add(f"episode_ends not strictly increasing: ends[{e}]={ends[e]} after {starts[e]}", key="meta/episode_ends", episode=int(e))
+        add(f"episode_ends not strictly increasing: ends[{e}]={ends[e]} after {starts[e]}", key="meta/episode_ends",
+            episode=int(e))
     if len(bad_ends):
         return  # episode boundaries are meaningless; per-episode checks would only add noise
     n = int(ends[-1]) if len(ends) else 0
@@ -187,14 +189,3 @@ def _check(root: zarr.Group, label: str, out: list[Problem], limit: int) -> None
             step_bad[1:] = np.diff(ts) <= 0
             step_bad[starts[starts < n]] = False  # a new episode restarts the clock
         per_episode(schema.TIMESTAMP, step_bad, "timestamps not increasing")
-
-
-def format_problems(problems: list[Problem]) -> str:
-    return "\n".join(str(p) for p in problems)
-
-
-def validate_paths(paths: list[str | Path]) -> list[Problem]:
-    out: list[Problem] = []
-    for p in paths:
-        out.extend(validate(p))
-    return out

@@ -63,7 +63,8 @@ def coerce(tp: Any, value: Any, where: str, *, hooks: Hooks | None = None) -> An
             raise ConfigError(f"{where}: expected true/false, got {value!r}")
         return value
     if tp in (int, float):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or (tp is int and not float(value).is_integer()):
+        not_number = isinstance(value, bool) or not isinstance(value, (int, float))
+        if not_number or (tp is int and not float(value).is_integer()):
             raise ConfigError(f"{where}: expected {tp.__name__}, got {value!r}")
         return tp(value)
     if tp is str:

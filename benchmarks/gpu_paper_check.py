@@ -146,7 +146,8 @@ def main() -> None:
             if device.type == "cuda":
                 torch.cuda.synchronize()
             dt = time.perf_counter() - t0
-    print(f"inference: encoder + base adapter + DDIM-{policy.cfg.base.head.num_inference_steps} chunk at batch 1: {dt * 1e3:.1f} ms")
+    steps = policy.cfg.base.head.num_inference_steps
+    print(f"inference: encoder + base adapter + DDIM-{steps} chunk at batch 1: {dt * 1e3:.1f} ms")
 
 
 if __name__ == "__main__":

@@ -122,7 +122,8 @@ def main() -> None:
         return
 
     print(f"banks: base ({args.n_base}, {args.dim}), support ({args.n_support}, {args.dim}), k={args.k}, "
-          f"epsilon={args.epsilon}, threads={args.threads}, load avg {os.getloadavg()[0]:.2f}; each method in its own process")
+          f"epsilon={args.epsilon}, threads={args.threads}, load avg {os.getloadavg()[0]:.2f}; "
+          "each method in its own process")
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads))
     results = {}
     with tempfile.TemporaryDirectory() as tmp:

@@ -99,7 +99,8 @@ def main() -> None:
                     s.copy_(value)
 
     ref, new = EMA(module, cfg.train.ema), EMA(module, cfg.train.ema)
-    rows.append(("EMA update", _time(lambda: ema_reference(ref), args.steps), _time(lambda: new.update(module), args.steps)))
+    rows.append(("EMA update", _time(lambda: ema_reference(ref), args.steps),
+                 _time(lambda: new.update(module), args.steps)))
 
     print(f"\n{'per step (median ms)':24s} {'reference':>10s} {'trainer':>10s} {'ratio':>7s}")
     before = after = 0.0

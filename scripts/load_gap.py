@@ -26,7 +26,8 @@ def _row(des: np.ndarray, obs: np.ndarray, force: np.ndarray, axis: int, thr: fl
     if not m.any():
         return None
     gap = (des[m, axis] - obs[m, axis]) * 1e3
-    return (m.sum(), des[m, axis].max() * 1e3, obs[m, axis].max() * 1e3, gap.mean(), np.linalg.norm(force[m], axis=1).max())
+    peak_force = np.linalg.norm(force[m], axis=1).max()
+    return m.sum(), des[m, axis].max() * 1e3, obs[m, axis].max() * 1e3, gap.mean(), peak_force
 
 
 def _episodes(path: str):
@@ -51,7 +52,8 @@ def main() -> None:
     args = ap.parse_args()
     ax = "xyz"[args.axis]
     print(f"loaded = |F| > {args.force:g} N; positions along {ax} in mm")
-    print(f"{'source':40s} {'loaded s':>8s} {'max cmd':>8s} {'max reached':>11s} {'mean cmd-reached':>16s} {'peak F':>7s}")
+    header = ("source", "loaded s", "max cmd", "max reached", "mean cmd-reached", "peak F")
+    print(f"{header[0]:40s} {header[1]:>8s} {header[2]:>8s} {header[3]:>11s} {header[4]:>16s} {header[5]:>7s}")
     if args.logs:
         for f in sorted(glob.glob(os.path.join(args.logs, "*.npz"))):
             d = np.load(f)

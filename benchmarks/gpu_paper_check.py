@@ -49,10 +49,10 @@ def random_batch(policy, batch: int, device, generator):
     c = policy.cfg
     s = c.encoder.image_size
     return {
-        "image": torch.rand(batch, c.image_horizon, 3, s, s, device=device, generator=generator),
-        "state": torch.randn(batch, c.state_horizon, c.state_dim, device=device, generator=generator),
-        "action": torch.rand(batch, c.action_horizon, c.action_dim, device=device, generator=generator) * 2 - 1,
-        "action_is_pad": torch.zeros(batch, c.action_horizon, dtype=torch.bool, device=device),
+        "image": torch.rand(batch, c.window.image_horizon, 3, s, s, device=device, generator=generator),
+        "state": torch.randn(batch, c.window.state_horizon, c.state_dim, device=device, generator=generator),
+        "action": torch.rand(batch, c.window.action_horizon, c.action_dim, device=device, generator=generator) * 2 - 1,
+        "action_is_pad": torch.zeros(batch, c.window.action_horizon, dtype=torch.bool, device=device),
     }
 
 

@@ -56,7 +56,7 @@ def main() -> None:
     n_params = {name: sum(p.numel() for p in ex.parameters()) / 1e6 for name, ex in bridge.experts.items()}
     print(f"torch {torch.__version__}, {args.threads} thread(s), load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cpus")
     print(f"experts (M params): {', '.join(f'{k} {v:.1f}' for k, v in n_params.items())}; router "
-          f"{sum(p.numel() for p in bridge.router.parameters()) / 1e6:.2f}; H={bridge.cfg.action_horizon}, "
+          f"{sum(p.numel() for p in bridge.router.parameters()) / 1e6:.2f}; H={bridge.cfg.window.action_horizon}, "
           f"DDIM {bridge.cfg.base.head.num_inference_steps}")
 
     precisions = ["fp32", "bf16"] + (["bf16+compile", "fp32+compile"] if args.compile else [])

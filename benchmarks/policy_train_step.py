@@ -32,7 +32,7 @@ def main() -> None:
     expert = policy.experts["base"]
     params = list(policy.encoder.parameters()) + list(expert.parameters())
     opt = torch.optim.AdamW(params, lr=5e-4, betas=(0.95, 0.999), eps=1e-8, weight_decay=1e-6)
-    B, H = args.batch, policy.cfg.action_horizon
+    B, H = args.batch, policy.cfg.window.action_horizon
     batch = {"state": torch.randn(B, 3, 16), "scene": torch.randn(B, 3, args.scene_dim),
              "action": torch.rand(B, H, 10) * 2 - 1, "action_is_pad": torch.zeros(B, H, dtype=torch.bool)}
     print(f"torch {torch.__version__}, {args.threads} thread(s), batch {B}, load average {os.getloadavg()[0]:.1f} "

@@ -17,7 +17,7 @@ from bridge.data import schema
 from bridge.policy import BridgePolicy
 
 FIXTURES = Path(__file__).parent / "fixtures" / "ckpt_format1"
-WINDOW_KEYS = {"pos": schema.POS, "rot": schema.ROT, "grip": schema.GRIPPER, "start": "start_pose",
+WINDOW_KEYS = {"pos": schema.POS, "rot": schema.ROT, "grip": schema.GRIPPER, "start": schema.START_POSE,
                "scene": schema.SCENE, "rgb": schema.RGB}
 
 

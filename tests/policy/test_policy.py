@@ -7,8 +7,10 @@ import pytest
 import torch
 
 from bridge.errors import BridgeError, ConfigError, DataError
+from bridge.control.gains import profile
+from bridge.data.schema import WindowSpec
 from bridge.policy import AdapterConfig, BridgePolicy, ExpertConfig, HeadConfig, PolicyConfig, RouterConfig
-from bridge.policy import processing
+from bridge.policy.processor import current_pose
 
 torch.set_num_threads(1)
 
@@ -38,7 +40,7 @@ def test_config_json_round_trip_and_errors():
     with pytest.raises(ConfigError, match="mode"):
         PolicyConfig(mode="depth").validate()
     with pytest.raises(ConfigError, match="action_horizon"):
-        PolicyConfig(action_horizon=10).validate()
+        PolicyConfig(window=WindowSpec(action_horizon=10)).validate()
     with pytest.raises(ConfigError, match="router needs a support"):
         PolicyConfig(support=None).validate()
     lowdim = PolicyConfig.lowdim(12, support=None, router=None)
@@ -81,14 +83,13 @@ def test_support_expert_window_starts_at_the_switch_pose(kit):
     w_switch = kit.make_window(rng, shift=0.3)
     out = policy.step(w_switch, 0.3)
     assert out.switched and out.expert == "support"
-    np.testing.assert_allclose(policy._support_start, processing.current_pose(w_switch))
+    np.testing.assert_allclose(policy._support_start, current_pose(w_switch))
     w_later = kit.make_window(rng, shift=0.35)
     seen.clear()
     policy.step(w_later, 0.4)
     base_state, support_state = seen  # base adapter: router/base input, then phi_b inside phi_s
-    ref_base = processing.window_to_batch(w_later, policy.cfg, policy.experts["base"].normalizer)["state"]
-    ref_sup = processing.window_to_batch(w_later, policy.cfg, policy.experts["support"].normalizer,
-                                         start_pose=processing.current_pose(w_switch))["state"]
+    ref_base = policy.experts["base"].processor.preprocess(w_later)["state"]
+    ref_sup = policy.experts["support"].processor.preprocess(w_later, start_pose=current_pose(w_switch))["state"]
     torch.testing.assert_close(base_state, ref_base)
     torch.testing.assert_close(support_state, ref_sup)
     assert (base_state[..., 9:15] - support_state[..., 9:15]).abs().max() > 1e-3  # orientation vs start differs
@@ -105,8 +106,8 @@ def test_actions_are_absolute_and_timestamped(kit):
     np.testing.assert_allclose(out.timestamps, 10.0 + (2.0 + 3 * np.arange(8)) / 30.0)
     # a zero relative action maps to the current pose (identity normaliser)
     ident = torch.tensor([0, 0, 0, 1, 0, 0, 0, 1, 0, 0.05], dtype=torch.float32).repeat(8, 1)
-    absolute = processing.to_absolute(ident, processing.current_pose(w), policy.experts["base"].normalizer)
-    np.testing.assert_allclose(absolute[:, :6], np.tile(processing.current_pose(w), (8, 1)), atol=1e-6)
+    absolute, _ = policy.experts["base"].processor.postprocess(ident, w, 10.0)
+    np.testing.assert_allclose(absolute[:, :6], np.tile(current_pose(w), (8, 1)), atol=1e-6)
     with pytest.raises(DataError, match="robot0_eef_pos: 2 frames"):
         policy.step({**w, "robot0_eef_pos": w["robot0_eef_pos"][:2]}, 11.0)
     with pytest.raises(DataError, match="missing key"):
@@ -114,7 +115,7 @@ def test_actions_are_absolute_and_timestamped(kit):
 
 
 def collated_batch(rng, cfg, scene_dim, B=4):
-    H = cfg.action_horizon
+    H = cfg.window.action_horizon
     pad = np.zeros((B, H), dtype=bool)
     pad[0, -3:] = True
     return {
@@ -156,7 +157,8 @@ def test_checkpoint_round_trip_gives_identical_actions(tmp_path, kit):
     ckpt = policy.save_pretrained(tmp_path / "ckpt")
     assert sorted(p.name for p in ckpt.iterdir()) == [
         "config.json", "encoder.safetensors", "expert_base.safetensors", "expert_support.safetensors",
-        "normalizer_base.json", "normalizer_support.json", "router.safetensors"]
+        "normalizer_base.json", "normalizer_support.json", "processor_base.json", "processor_support.json",
+        "router.safetensors"]
     meta = json.loads((ckpt / "config.json").read_text())
     assert meta["config"]["support"]["gains"]["stiffness"] == policy.experts["support"].gains.stiffness
     loaded = BridgePolicy.from_pretrained(ckpt)

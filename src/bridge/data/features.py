@@ -21,7 +21,7 @@ from typing import Mapping
 import numpy as np
 
 from bridge.data import poses
-from bridge.data.schema import FORCE, GRIPPER, POS, ROT
+from bridge.data.schema import FORCE, GRIPPER, POS, ROT, START_POSE
 
 STATE_DIM = 16
 FORCE_DIM = 3
@@ -62,7 +62,7 @@ def state_features(window: Mapping[str, np.ndarray], use_force: bool = False) ->
     """(To, 16 [+3]) float32 unnormalised state from an observation window (see module doc)."""
     pose6 = np.concatenate([np.asarray(window[POS]), np.asarray(window[ROT])], axis=-1)
     mats = poses.pose_to_mat(pose6)
-    start = poses.pose_to_mat(np.asarray(window["start_pose"]).reshape(6))
+    start = poses.pose_to_mat(np.asarray(window[START_POSE]).reshape(6))
     force = None
     if use_force:
         if FORCE not in window:
@@ -80,7 +80,7 @@ def privileged_from_mats(current_mat: np.ndarray, start_mat: np.ndarray) -> np.n
 def privileged_features(window: Mapping[str, np.ndarray]) -> np.ndarray:
     """(9,) current pose relative to the start pose (pos3 + rot6d): used only for kNN labelling."""
     cur = np.concatenate([np.asarray(window[POS])[-1], np.asarray(window[ROT])[-1]])
-    return privileged_from_mats(poses.pose_to_mat(cur), poses.pose_to_mat(np.asarray(window["start_pose"]).reshape(6)))
+    return privileged_from_mats(poses.pose_to_mat(cur), poses.pose_to_mat(np.asarray(window[START_POSE]).reshape(6)))
 
 
 def actions_to_relative_from_mats(current_mat: np.ndarray, future_mats: np.ndarray, gripper: np.ndarray) -> np.ndarray:

@@ -14,6 +14,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
+from bridge.atomic_io import write_json_atomic
 from bridge.errors import DataError
 
 # Dimensions kept as they are (rot6d is already bounded in [-1, 1]).
@@ -125,13 +126,8 @@ class Normalizer:
         return cls(d["keys"])
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Write JSON atomically (temp file + rename)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(json.dumps(self.to_dict(), indent=1))
-        os.replace(tmp, path)
-        return path
+        """Write JSON atomically."""
+        return write_json_atomic(path, self.to_dict(), indent=1)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Normalizer":

@@ -38,15 +38,10 @@ TARGETS = ("observed", "desired", "auto")
 
 @dataclass(frozen=True)
 class SamplerConfig:
-    """Horizons and steps in frames of the recorded stream (paper defaults at 30 Hz)."""
+    """Which windows to cut (the policy's :class:`~bridge.data.schema.WindowSpec`) and how to load them."""
 
-    action_horizon: int = 24
-    action_step: int = 3
-    state_horizon: int = 3
-    state_step: int = 3
-    image_horizon: int = 1
-    image_step: int = 3
-    latency_steps: int = 0
+    window: schema.WindowSpec = field(default_factory=schema.WindowSpec)
+    extra_latency_steps: int = 0  # frames added to the window's latency when training (a delay augmentation)
     use_force: bool = False
     image_size: int | None = None
     use_images: bool | None = None  # None: when the buffers have camera0_rgb
@@ -62,21 +57,19 @@ class SamplerConfig:
 
     @classmethod
     def from_policy(cls, policy_cfg, **rest) -> "SamplerConfig":
-        """Horizons, steps, latency and inputs from a policy config (``bridge.policy.PolicyConfig``, or
-        anything with its fields): the windows a checkpoint was trained on; ``rest`` sets the others."""
+        """The window and inputs of a policy config (``bridge.policy.PolicyConfig``): the windows a
+        checkpoint was trained on; ``rest`` sets the others."""
         c = policy_cfg
-        rgb = c.mode == "rgb"
-        return cls(action_horizon=c.action_horizon, action_step=c.action_step, state_horizon=c.state_horizon,
-                   state_step=c.state_step, image_horizon=c.image_horizon if rgb else 0, image_step=c.image_step,
-                   latency_steps=int(round(c.latency_steps)) + int(rest.pop("extra_latency_steps", 0)),
-                   use_force=c.use_force, use_images=rgb, **rest)
+        return cls(window=c.window, use_force=c.use_force, use_images=c.mode == "rgb", **rest)
+
+    @property
+    def latency_frames(self) -> int:
+        """Frames between a sample's anchor and its first action."""
+        return int(round(self.window.latency_steps)) + int(self.extra_latency_steps)
 
     def __post_init__(self):
-        for name in ("action_horizon", "action_step", "state_horizon", "state_step", "image_step"):
-            if int(getattr(self, name)) < 1:
-                raise DataError(f"SamplerConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.image_horizon < 0 or self.latency_steps < 0:
-            raise DataError("SamplerConfig.image_horizon and latency_steps must be >= 0")
+        if self.extra_latency_steps < 0:
+            raise DataError(f"SamplerConfig.extra_latency_steps must be >= 0, got {self.extra_latency_steps}")
         if self.action_rot6d not in ACTION_ROT6D:
             raise DataError(f"SamplerConfig.action_rot6d: {self.action_rot6d!r} is not one of {ACTION_ROT6D}")
 
@@ -121,7 +114,7 @@ def _load(paths_or_buffers, cfg: SamplerConfig, target: str) -> _Source:
     use_images = cfg.use_images
     have_images = [cfg.image_key in rb for rb in buffers]
     if use_images is None:
-        use_images = all(have_images) and cfg.image_horizon > 0
+        use_images = all(have_images) and cfg.window.image_horizon > 0
     elif use_images and not all(have_images):
         missing = [str(rb.path) for rb, h in zip(buffers, have_images) if not h]
         raise DataError(f"{missing[0]}: key={cfg.image_key}: images requested but missing")
@@ -234,14 +227,14 @@ class SequenceDataset(Dataset):
         """(anchor global frame, episode) for every frame of the selected episodes, vectorised."""
         s = self.source
         lengths = s.lengths[self.episodes]
-        valid = np.maximum(lengths - self.cfg.latency_steps, 0)  # the first action must be a real frame
+        valid = np.maximum(lengths - self.cfg.latency_frames, 0)  # the first action must be a real frame
         self._anchor_episode = np.repeat(self.episodes, valid)
         offsets = np.arange(int(valid.sum())) - np.repeat(np.cumsum(valid) - valid, valid)
         self._anchor_t = offsets.astype(np.int64)
-        cfg = self.cfg
-        self._state_offsets = -np.arange(cfg.state_horizon - 1, -1, -1, dtype=np.int64) * cfg.state_step
-        self._image_offsets = -np.arange(cfg.image_horizon - 1, -1, -1, dtype=np.int64) * cfg.image_step
-        self._action_offsets = cfg.latency_steps + np.arange(cfg.action_horizon, dtype=np.int64) * cfg.action_step
+        w = self.cfg.window
+        self._state_offsets = -np.arange(w.state_horizon - 1, -1, -1, dtype=np.int64) * w.state_step
+        self._image_offsets = -np.arange(w.image_horizon - 1, -1, -1, dtype=np.int64) * w.image_step
+        self._action_offsets = self.cfg.latency_frames + np.arange(w.action_horizon, dtype=np.int64) * w.action_step
 
     def __len__(self) -> int:
         return len(self._anchor_t)
@@ -399,16 +392,6 @@ class SequenceDataset(Dataset):
         val = eps[perm[:n_val]]
         train = eps[perm[n_val:]]
         return self.subset(train, train=self.train), self.subset(val, train=False)
-
-    def episode_support_fraction(self) -> np.ndarray:
-        """Per-episode fraction of frames with support_label == 1 (NaN where unknown)."""
-        s = self.source
-        out = []
-        for e in self.episodes:
-            lab = s.label[s.starts[e]: s.starts[e] + s.lengths[e]]
-            known = lab >= 0
-            out.append(float((lab[known] == 1).mean()) if known.any() else np.nan)
-        return np.asarray(out)
 
     def __repr__(self) -> str:
         return (f"SequenceDataset({len(self.source.paths)} file(s), episodes={self.n_episodes}, samples={len(self)}, "

@@ -1,8 +1,11 @@
-"""What a demonstration episode holds: per-frame keys (shape, dtype) and per-episode metadata.
+"""What a demonstration episode holds (per-frame keys, per-episode metadata) and what a policy's
+observation window holds (:class:`WindowSpec`).
 
 The key names follow UMI's ``dataset.zarr.zip`` so that UMI datasets and ours are interchangeable;
 the per-episode metadata (source, role, task, fixture, controller stiffness) is ours and lives in
-the root attributes under ``bridge_episodes``, which UMI's reader never looks at.
+the root attributes under ``bridge_episodes``, which UMI's reader never looks at.  Every module that
+reads or writes these keys (sampler, policy processor, observation history, server) takes the names
+from here.
 """
 
 from __future__ import annotations
@@ -155,10 +158,6 @@ class EpisodeMeta:
             meta.extra = {**unknown, **meta.extra}
         return meta
 
-    @property
-    def desired_actions_required(self) -> bool:
-        return bool(REQUIRED_BY_SOURCE.get(self.source))
-
 
 def to_jsonable(o: Any) -> Any:
     if isinstance(o, dict):
@@ -176,3 +175,96 @@ def to_jsonable(o: Any) -> Any:
 
 def required_keys(meta: EpisodeMeta) -> tuple[str, ...]:
     return REQUIRED_KEYS + REQUIRED_BY_SOURCE[meta.source]
+
+
+# ---------------------------------------------------------------------- observation windows
+# A window is what a policy step reads: the last ``state_horizon`` frames of the state keys (oldest
+# first), the episode's start pose under START_POSE (one (6,) pose, where an episode stores it on
+# every frame) and, for an rgb policy, the last ``image_horizon`` images.
+WINDOW_STATE_KEYS = (POS, ROT, GRIPPER)
+
+
+@dataclass(frozen=True)
+class WindowSpec:
+    """Window geometry in frames of the recorded stream (paper defaults at 30 Hz).
+
+    One definition for the training sampler, the live observation history and the policy: the
+    policy config owns one and the others are built from it.
+    """
+
+    fps: float = 30.0
+    action_horizon: int = 24
+    action_step: int = 3
+    state_horizon: int = 3
+    state_step: int = 3
+    image_horizon: int = 1
+    image_step: int = 3
+    latency_steps: float = 0.0                   # frames between observation and first action
+
+    def __post_init__(self):
+        for name in ("action_horizon", "action_step", "state_horizon", "state_step", "image_step"):
+            if int(getattr(self, name)) < 1:
+                raise DataError(f"window.{name} must be >= 1, got {getattr(self, name)}")
+        if self.image_horizon < 0 or self.latency_steps < 0:
+            raise DataError("window.image_horizon and window.latency_steps must be >= 0")
+        if not self.fps > 0:
+            raise DataError(f"window.fps must be > 0, got {self.fps}")
+
+    @property
+    def action_dt(self) -> float:
+        """Seconds between two steps of an action chunk."""
+        return self.action_step / self.fps
+
+    def action_times(self, t: float) -> np.ndarray:
+        """Execution times of a chunk's steps observed at ``t``: t + (latency + j * action_step) / fps."""
+        j = np.arange(self.action_horizon, dtype=np.float64)
+        return t + (self.latency_steps + j * self.action_step) / self.fps
+
+    def state_times(self, t: float) -> np.ndarray:
+        """Times of the state slots of a window ending at ``t``, oldest first."""
+        return t - np.arange(self.state_horizon - 1, -1, -1) * (self.state_step / self.fps)
+
+    def image_times(self, t: float) -> np.ndarray:
+        return t - np.arange(self.image_horizon - 1, -1, -1) * (self.image_step / self.fps)
+
+    @property
+    def span_s(self) -> float:
+        """Seconds of history a window reaches back."""
+        return max((self.state_horizon - 1) * self.state_step, (self.image_horizon - 1) * self.image_step) / self.fps
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def observation_keys(self, use_force: bool = False, scene_dim: int = 0, images: bool = False) -> dict[str, list]:
+        """Every key a window for this geometry must carry, with its shape (-1: any size)."""
+        To = self.state_horizon
+        keys: dict[str, list] = {POS: [To, 3], ROT: [To, 3], GRIPPER: [To, 1], START_POSE: [6]}
+        if use_force:
+            keys[FORCE] = [To, 3]
+        if scene_dim > 0:
+            keys[SCENE] = [To, int(scene_dim)]
+        if images:
+            keys[RGB] = [self.image_horizon, -1, -1, 3]
+        return keys
+
+
+def check_window(window, keys: dict[str, list], where: str = "observation window") -> None:
+    """The one window check: every key of ``keys`` present, its shape as declared, finite numbers.
+
+    Raises :class:`DataError` naming the key.  A single image may come without its time axis.
+    """
+    missing = [k for k in keys if k not in window]
+    if missing:
+        raise DataError(f"{where}: missing key(s) {', '.join(missing)}")
+    for k, shape in keys.items():
+        a = np.asarray(window[k])
+        if k == RGB and a.ndim == 3:
+            a = a[None]
+        if a.dtype.kind not in "fiu":
+            raise DataError(f"{where}: key={k}: expected numbers, got dtype {a.dtype}")
+        if a.ndim != len(shape) or any(w >= 0 and w != g for w, g in zip(shape, a.shape)):
+            if k in WINDOW_STATE_KEYS and a.ndim == len(shape) and a.shape[0] != shape[0]:
+                raise DataError(f"{where}: key={k}: {a.shape[0]} frames, the policy needs state_horizon={shape[0]}")
+            raise DataError(f"{where}: key={k}: shape {tuple(a.shape)}, the policy needs {tuple(shape)}")
+        if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+            raise DataError(f"{where}: key={k}: non-finite values")

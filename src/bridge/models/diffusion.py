@@ -10,6 +10,8 @@ episode end do not train the head.
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import torch
 from torch import nn
@@ -19,67 +21,100 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from bridge.models.unet1d import ConditionalUnet1D, MatmulConv1d, MatmulConvTranspose1d
 
 
-class DiffusionHead(nn.Module):
-    """Denoises an action chunk (B, H, A) conditioned on a flat vector (B, cond_dim)."""
+@dataclass
+class HeadConfig:
+    """ConditionalUnet1D + DDPM/DDIM schedulers."""
 
-    def __init__(
-        self,
-        action_dim: int,
-        horizon: int,
-        cond_dim: int,
-        down_dims: tuple[int, ...] = (128, 256, 512),
-        kernel_size: int = 5,
-        n_groups: int = 8,
-        step_embed_dim: int = 32,
-        num_train_timesteps: int = 50,
-        num_inference_steps: int = 16,
-        beta_schedule: str = "squaredcos_cap_v2",
-        beta_start: float = 1e-4,
-        beta_end: float = 0.02,
-        prediction_type: str = "epsilon",
-        clip_sample: bool = True,
-        ddim_eta: float = 0.0,
-    ):
+    down_dims: list[int] = field(default_factory=lambda: [128, 256, 512])
+    kernel_size: int = 5
+    n_groups: int = 8
+    step_embed_dim: int = 32
+    num_train_timesteps: int = 50
+    num_inference_steps: int = 16
+    beta_schedule: str = "squaredcos_cap_v2"
+    beta_start: float = 1e-4
+    beta_end: float = 0.02
+    prediction_type: str = "epsilon"
+    clip_sample: bool = True
+    # DDIM's eta: 0 is the deterministic sampler (diffusers' default), 1 adds the DDPM posterior noise
+    # at each step.  Measured on the CPU battery base (docs/experiments.md): with an undertrained
+    # noise model eta = 1 gives 8 mm first-action error against 31 mm for eta = 0.
+    ddim_eta: float = 0.0
+
+
+@dataclass
+class InferenceCopy:
+    """The U-Net a head samples with (a plain holder, so the copy is no submodule of the head)."""
+
+    unet: ConditionalUnet1D
+    call: Callable
+    step_films: dict = field(default_factory=dict)  # (dtype, device) -> FiLM terms of the DDIM timesteps
+
+
+class DiffusionHead(nn.Module):
+    """Denoises an action chunk (B, H, A) conditioned on a flat vector (B, cond_dim).
+
+    Sampling runs an inference copy of the U-Net (see :meth:`set_inference`).  The copy is rebuilt
+    when it may be stale: after a change between train and eval mode, a ``load_state_dict``, a
+    ``.to()``, or an explicit :meth:`refresh_inference` (for weights edited in place in eval mode).
+    """
+
+    def __init__(self, action_dim: int, horizon: int, cond_dim: int, cfg: HeadConfig | None = None):
         super().__init__()
-        if prediction_type not in ("epsilon", "sample"):
-            raise ValueError(f"prediction_type must be 'epsilon' or 'sample', got {prediction_type!r}")
-        if not 0 < num_inference_steps <= num_train_timesteps:
-            raise ValueError(f"need 0 < num_inference_steps ({num_inference_steps}) <= num_train_timesteps ({num_train_timesteps})")
-        if not 0.0 <= ddim_eta <= 1.0:
-            raise ValueError(f"ddim_eta must be in [0, 1], got {ddim_eta}")
-        self.ddim_eta = float(ddim_eta)
+        cfg = cfg or HeadConfig()
+        if cfg.prediction_type not in ("epsilon", "sample"):
+            raise ValueError(f"prediction_type must be 'epsilon' or 'sample', got {cfg.prediction_type!r}")
+        if not 0 < cfg.num_inference_steps <= cfg.num_train_timesteps:
+            raise ValueError(f"need 0 < num_inference_steps ({cfg.num_inference_steps}) <= num_train_timesteps ({cfg.num_train_timesteps})")
+        if not 0.0 <= cfg.ddim_eta <= 1.0:
+            raise ValueError(f"ddim_eta must be in [0, 1], got {cfg.ddim_eta}")
+        self.cfg = cfg
+        self.ddim_eta = float(cfg.ddim_eta)
         self.action_dim, self.horizon, self.cond_dim = action_dim, horizon, cond_dim
-        self.num_inference_steps = num_inference_steps
-        self.prediction_type = prediction_type
-        self.unet = ConditionalUnet1D(action_dim, cond_dim, down_dims, kernel_size, n_groups, step_embed_dim)
+        self.num_inference_steps = cfg.num_inference_steps
+        self.prediction_type = cfg.prediction_type
+        self.unet = ConditionalUnet1D(action_dim, cond_dim, tuple(cfg.down_dims), cfg.kernel_size, cfg.n_groups, cfg.step_embed_dim)
         sched = dict(
-            num_train_timesteps=num_train_timesteps, beta_schedule=beta_schedule, beta_start=beta_start,
-            beta_end=beta_end, prediction_type=prediction_type, clip_sample=clip_sample,
+            num_train_timesteps=cfg.num_train_timesteps, beta_schedule=cfg.beta_schedule, beta_start=cfg.beta_start,
+            beta_end=cfg.beta_end, prediction_type=cfg.prediction_type, clip_sample=cfg.clip_sample,
         )
         self.train_scheduler = DDPMScheduler(**sched)
         self.sample_scheduler = DDIMScheduler(**sched, set_alpha_to_one=True, steps_offset=0)
-        self.sample_scheduler.set_timesteps(num_inference_steps)
-        self._inference = {"unet": None, "call": None, "dtype": torch.float32, "compile": False}  # see set_inference
+        self.sample_scheduler.set_timesteps(cfg.num_inference_steps)
+        # inference options and the copy built from them (None: build on the next sample)
+        self.inference_dtype: torch.dtype = torch.float32
+        self.inference_compile = False
+        self._inference: InferenceCopy | None = None
+        self.register_load_state_dict_post_hook(lambda module, keys: module.refresh_inference())
 
     def set_inference(self, dtype: torch.dtype = torch.float32, compile: bool = False) -> None:
         """Sample with an inference copy of the U-Net in ``dtype`` (bf16 halves the weight traffic
         that bounds batch-1 CPU inference), its convolutions packed as matmuls, optionally wrapped
-        in ``torch.compile``.  The copy is rebuilt when the training weights change."""
-        self._inference = {"unet": None, "call": None, "dtype": dtype, "compile": compile}
+        in ``torch.compile``."""
+        self.inference_dtype, self.inference_compile = dtype, compile
+        self.refresh_inference()
 
-    def _weights_key(self) -> tuple:
-        return tuple((p._version, p.data_ptr()) for p in self.unet.parameters())
+    def refresh_inference(self) -> None:
+        """Drop the inference copy; the next :meth:`sample` rebuilds it from the current weights."""
+        self._inference = None
 
-    def _refresh_inference_copy(self) -> None:
-        inf = self._inference
-        if inf.get("source") == self._weights_key() and inf["unet"] is not None:
-            return
-        unet = copy.deepcopy(self.unet).to(inf.get("dtype", torch.float32)).eval().requires_grad_(False)
-        for m in unet.modules():
-            if isinstance(m, (MatmulConv1d, MatmulConvTranspose1d)):
-                m.pack()
-        inf.update(unet=unet, call=torch.compile(unet) if inf.get("compile") else unet, source=self._weights_key())
-        inf.pop("step_films", None)
+    def train(self, mode: bool = True):
+        if mode != self.training:
+            self.refresh_inference()
+        return super().train(mode)
+
+    def _apply(self, fn, *args, **kwargs):
+        self.refresh_inference()
+        return super()._apply(fn, *args, **kwargs)
+
+    def _inference_copy(self) -> InferenceCopy:
+        if self._inference is None:
+            unet = copy.deepcopy(self.unet).to(self.inference_dtype).eval().requires_grad_(False)
+            for m in unet.modules():
+                if isinstance(m, (MatmulConv1d, MatmulConvTranspose1d)):
+                    m.pack()
+            self._inference = InferenceCopy(unet, torch.compile(unet) if self.inference_compile else unet)
+        return self._inference
 
     def loss(
         self,
@@ -108,24 +143,23 @@ class DiffusionHead(nn.Module):
         The U-Net runs as an inference copy configured by :meth:`set_inference` (fp32 by
         default); the scheduler arithmetic stays in float32.
         """
-        self._refresh_inference_copy()
-        unet, call = self._inference["unet"], self._inference["call"]
+        inference = self._inference_copy()
+        unet, call = inference.unet, inference.call
         dtype = next(unet.parameters()).dtype
         B = cond.shape[0]
         x = torch.randn((B, self.horizon, self.action_dim), generator=generator, device=cond.device, dtype=torch.float32)
         # FiLM vectors for every (timestep, block), summed ahead of the loop: (T, B, 2C) per block
         films = [s[:, None] if c is None else s[:, None] + c[None]
-                 for s, c in zip(self._step_films(unet, dtype, cond.device), unet.prepare_cond(cond.to(dtype)))]
+                 for s, c in zip(self._films(inference, dtype, cond.device), unet.prepare_cond(cond.to(dtype)))]
         sched = self.sample_scheduler
         for k, t in enumerate(sched.timesteps):
             out = call(x.to(dtype), t, film=[f[k] for f in films]).float()
             x = sched.step(out, t, x, eta=self.ddim_eta, generator=generator).prev_sample
         return x
 
-    def _step_films(self, unet: ConditionalUnet1D, dtype: torch.dtype, device) -> list[torch.Tensor]:
-        """Step FiLM terms of the fixed DDIM timesteps; cleared whenever the inference copy is rebuilt."""
-        cache = self._inference.setdefault("step_films", {})
+    def _films(self, inference: InferenceCopy, dtype: torch.dtype, device) -> list[torch.Tensor]:
+        """Step FiLM terms of the fixed DDIM timesteps, computed once per inference copy."""
         key = (dtype, str(device))
-        if key not in cache:
-            cache[key] = unet.step_films(self.sample_scheduler.timesteps.to(device), dtype)
-        return cache[key]
+        if key not in inference.step_films:
+            inference.step_films[key] = inference.unet.step_films(self.sample_scheduler.timesteps.to(device), dtype)
+        return inference.step_films[key]

@@ -6,17 +6,14 @@ base head's conditioning), the router's gate goes through the debounce of
 samples the other one, for analysis).  A single-expert baseline (teleop-only, naive mix, base-only)
 is the same class with no support expert and no router.
 
-Checkpoint folder (no pickles): ``config.json`` (policy config with each expert's gains),
-``encoder.safetensors``, ``expert_<name>.safetensors``, ``router.safetensors``,
-``normalizer_<name>.json``.  Written to a temporary folder and renamed into place.
+Reading a step: :meth:`BridgePolicy.step` here, each expert's
+:class:`~bridge.policy.processor.ExpertProcessor` (window -> batch, chunk -> absolute actions), and
+the sampler of :class:`~bridge.models.diffusion.DiffusionHead`.  Save/load: :mod:`bridge.policy.checkpoint`.
 """
 
 from __future__ import annotations
 
-import json
 import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Mapping
 
@@ -24,54 +21,147 @@ import numpy as np
 import torch
 from torch import nn
 
-from bridge.control.gains import Gains
 from bridge.data.normalizer import Normalizer
-from bridge.errors import BridgeError, ConfigError
-from bridge.models import Router
-from bridge.policy import processing
+from bridge.errors import ConfigError, DataError
+from bridge.models import DinoV2Encoder, DiffusionHead, LatentAdapter, LatentRefiner, PerceiverAdapter, Router, SceneTokenizer
 from bridge.policy.config import ExpertConfig, PolicyConfig, RouterConfig, support_expert_config
-from bridge.policy.encoder import ObservationEncoder
-from bridge.policy.expert import DiffusionExpert
 from bridge.policy.interface import PolicyOutput
+from bridge.policy.processor import ExpertProcessor, current_pose
 from bridge.policy.switching import Switcher, blend_chunks
 
-FORMAT = "bridge-policy/1"
+
+class ObservationEncoder(nn.Module):
+    """Observations -> Z_vision (B, M, D); one instance shared by all experts, run once per step.
+
+    rgb mode: DINOv2 patch tokens (or CLS) -> Perceiver-IO queries.  lowdim mode: the scene-state
+    tokeniser's tokens are Z_vision directly (a handful of tokens need no bottleneck); with
+    ``scene_dim == 0`` there is no Z_vision and the latent adapter's state tokens attend themselves.
+    """
+
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        enc = cfg.encoder
+        self.mode = cfg.mode
+        self.vision: DinoV2Encoder | None = None
+        self.perceiver: PerceiverAdapter | None = None
+        self.scene: SceneTokenizer | None = None
+        if cfg.mode == "rgb":
+            self.vision = DinoV2Encoder(enc.weights, enc.image_size, enc.cls_only, enc.freeze, enc.dino_overrides)
+            self.perceiver = PerceiverAdapter(self.vision.out_dim, enc.dim, enc.n_queries, enc.perceiver_blocks, enc.n_heads, enc.mlp_ratio)
+        elif enc.scene_dim > 0:
+            self.scene = SceneTokenizer(enc.scene_dim, cfg.window.state_horizon, enc.dim, enc.scene_tokens_per_frame)
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor | None:
+        """Z_vision (B, M, D), or None in low-dim mode without scene tokens."""
+        if self.vision is not None:
+            if "image" not in batch:
+                raise DataError("rgb policy: the batch has no 'image' key (record camera0_rgb or use a lowdim policy)")
+            return self.perceiver(self.vision(batch["image"]))
+        if self.scene is not None:
+            if "scene" not in batch:
+                raise DataError("lowdim policy with scene tokens: the batch has no 'scene' key (the data needs scene_state)")
+            return self.scene(batch["scene"])
+        return None
+
+
+class DiffusionExpert(nn.Module):
+    """One expert: latent adapter + U-Net head, its gains and its pre/post-processor.
+
+    The shared encoder (and, for a support expert reading Z_latent, the base adapter) are
+    *referenced*, not owned: ``expert.parameters()`` are exactly the expert's own trainable
+    parameters, which is what the training stages give the optimiser and freeze.
+    """
+
+    def __init__(self, name: str, cfg: ExpertConfig, policy_cfg: PolicyConfig, processor: ExpertProcessor | None = None,
+                 reads_latent: bool = False):
+        super().__init__()
+        self.name, self.cfg = name, cfg
+        self.reads_latent = reads_latent
+        D = policy_cfg.encoder.dim
+        a = cfg.adapter
+        if reads_latent:  # phi_s(Z_latent): the base adapter's tokens in, same token count out
+            base_tokens = policy_cfg.base.adapter.n_tokens
+            if a.n_tokens != base_tokens:
+                raise ConfigError(f"support.adapter.n_tokens ({a.n_tokens}) must equal base.adapter.n_tokens ({base_tokens}) when support reads Z_latent")
+            self.adapter = LatentRefiner(D, a.n_tokens, a.n_blocks, a.n_heads, a.mlp_ratio)
+        else:
+            self.adapter = LatentAdapter(policy_cfg.state_dim, policy_cfg.window.state_horizon, D, a.n_tokens, a.n_blocks, a.n_heads, a.mlp_ratio)
+        self.head = DiffusionHead(policy_cfg.action_dim, policy_cfg.window.action_horizon, self.adapter.out_dim, cfg.head)
+        self.gains = cfg.gains
+        self.processor = processor or ExpertProcessor.for_policy(policy_cfg)
+        self._refs: dict = {"encoder": None, "base_adapter": None}  # references, not submodules: set by BridgePolicy
+
+    @property
+    def normalizer(self) -> Normalizer:
+        return self.processor.normalizer
+
+    def attach(self, encoder: nn.Module, base_adapter: nn.Module | None = None) -> None:
+        self._refs = {"encoder": encoder, "base_adapter": base_adapter}
+
+    def condition(self, z_vision: torch.Tensor | None, state: torch.Tensor) -> torch.Tensor:
+        """Flattened conditioning (B, n_tokens * D) of this expert from Z_vision and the state."""
+        if self.reads_latent:
+            base_adapter = self._refs["base_adapter"]
+            if base_adapter is None:
+                raise ConfigError(f"expert {self.name!r} reads Z_latent but no base adapter is attached")
+            return self.adapter(base_adapter(state, z_vision)).flatten(1)
+        return self.adapter(state, z_vision).flatten(1)
+
+    def batch_condition(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        encoder = self._refs["encoder"]
+        if encoder is None:
+            raise ConfigError(f"expert {self.name!r} has no encoder attached (build it through BridgePolicy)")
+        frozen = not any(p.requires_grad for p in encoder.parameters())
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not frozen):
+            z_vision = encoder(batch)
+        return self.condition(z_vision, batch["state"])
+
+    def compute_loss(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
+        """Diffusion loss on the batch's normalised relative actions, padded steps masked."""
+        return self.head.loss(batch["action"], self.batch_condition(batch), batch.get("action_is_pad"), generator)
+
+    @torch.no_grad()
+    def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Normalised relative action chunk (B, H, 10) from the conditioning."""
+        return self.head.sample(cond, generator)
 
 
 class BridgePolicy(nn.Module):
-    def __init__(self, cfg: PolicyConfig, normalizers: Mapping[str, Normalizer] | None = None):
+    def __init__(self, cfg: PolicyConfig, normalizers: Mapping[str, Normalizer] | None = None,
+                 processors: Mapping[str, ExpertProcessor] | None = None):
+        """``processors`` (from a checkpoint) win over processors built from ``cfg`` and ``normalizers``."""
         super().__init__()
         cfg.validate()
         self.cfg = cfg
-        normalizers = dict(normalizers or {})
+        self._given = {name: ExpertProcessor.for_policy(cfg, n) for name, n in (normalizers or {}).items()}
+        self._given.update(processors or {})
         self.encoder = ObservationEncoder(cfg)
         self.experts = nn.ModuleDict()
-        self.experts["base"] = DiffusionExpert("base", cfg.base, cfg, normalizers.get("base") or processing.identity_normalizer(cfg))
+        self.experts["base"] = DiffusionExpert("base", cfg.base, cfg, self._given.get("base"))
         self.experts["base"].attach(self.encoder)
         self.router: Router | None = None
         if cfg.support is not None:
-            self._build_support(cfg.support, normalizers.get("support"))
+            self._build_support(cfg.support, self._given.get("support"))
         if cfg.router is not None:
             self._build_router(cfg.router)
         self.switching = Switcher(cfg.switching)
         self.reset()
 
     # ------------------------------------------------------------------ construction
-    def _build_support(self, scfg: ExpertConfig, normalizer: Normalizer | None) -> None:
-        expert = DiffusionExpert("support", scfg, self.cfg, normalizer or processing.identity_normalizer(self.cfg),
-                                 reads_latent=scfg.reads == "latent")
+    def _build_support(self, scfg: ExpertConfig, processor: ExpertProcessor | None) -> None:
+        expert = DiffusionExpert("support", scfg, self.cfg, processor, reads_latent=scfg.reads == "latent")
         expert.attach(self.encoder, self.experts["base"].adapter)
         self.experts["support"] = expert
 
     def _build_router(self, rcfg: RouterConfig) -> None:
-        self.router = Router(self.experts["base"].adapter.out_dim, self.cfg.action_horizon, rcfg.dim, rcfg.hidden, rcfg.per_step)
+        self.router = Router(self.experts["base"].adapter.out_dim, self.cfg.window.action_horizon, rcfg.dim, rcfg.hidden, rcfg.per_step)
 
     def add_support(self, scfg: ExpertConfig | None = None, normalizer: Normalizer | None = None) -> DiffusionExpert:
         """Stage 2: add a (fresh) support expert to a base policy; returns it."""
         scfg = scfg or support_expert_config()
         self.cfg.support = scfg
         self.cfg.validate()
-        self._build_support(scfg, normalizer)
+        self._build_support(scfg, ExpertProcessor.for_policy(self.cfg, normalizer))
         return self.experts["support"]
 
     def add_router(self, rcfg: RouterConfig | None = None) -> Router:
@@ -90,6 +180,17 @@ class BridgePolicy(nn.Module):
     def normalizers(self) -> dict[str, Normalizer]:
         return {name: ex.normalizer for name, ex in self.experts.items()}
 
+    @property
+    def metadata(self) -> dict:
+        """What a client needs: the window (geometry and every observation key with its shape),
+        the experts' gains and the switching rule."""
+        cfg = self.cfg
+        sw = cfg.switching
+        return {"name": cfg.name, "mode": cfg.mode, "use_force": cfg.use_force, **cfg.window.to_dict(),
+                "action_dt": cfg.window.action_dt, "observation": cfg.observation_keys(),
+                "experts": {name: ex.gains.to_dict() for name, ex in self.experts.items()},
+                "switching": {"eta": sw.eta, "debounce_s": sw.debounce_s, "exit_rule": sw.exit_rule}}
+
     # ------------------------------------------------------------------ batched pieces
     def base_latent(self, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """Flattened base Z_latent (B, n_tokens * D): the router's input and the kNN feature."""
@@ -99,7 +200,7 @@ class BridgePolicy(nn.Module):
     def gate(self, z_base: torch.Tensor) -> torch.Tensor:
         """Support probabilities (B, H) from the flattened base latent."""
         if self.router is None:
-            return torch.zeros(z_base.shape[0], self.cfg.action_horizon, device=z_base.device)
+            return torch.zeros(z_base.shape[0], self.cfg.window.action_horizon, device=z_base.device)
         return self.router.probs(z_base)
 
     def set_inference(self, precision: str | None = None, compile: bool = False) -> None:
@@ -131,42 +232,34 @@ class BridgePolicy(nn.Module):
 
     @torch.inference_mode()
     def step(self, window: Mapping[str, np.ndarray], t: float, generator: torch.Generator | None = None) -> PolicyOutput:
-        """One control step on an observation window (see docs/contracts.md) at observation time t."""
+        """One control step on an observation window (keys: ``cfg.observation_keys()``) at time t.
+
+        preprocess -> encode -> gate / switch -> the active expert denoises -> postprocess.
+        """
         cfg = self.cfg
         if self.training:
             self.eval()
-        processing.check_window(window, cfg)
         dev = self.device
         if generator is None and self.generator.device.type != dev.type:  # moved with .to() since reset()
             self.generator = self._new_generator(dev)
         gen = generator if generator is not None else self.generator
         base = self.experts["base"]
-        batch = processing.window_to_batch(window, cfg, base.normalizer, device=dev)
-        z_vision = self.encoder(batch)
-        z_base = base.adapter(batch["state"], z_vision)
-        gate = self.gate(z_base.flatten(1))[0].float().cpu().numpy()
-        now_pose = processing.current_pose(window)
-        if self.router is not None:
-            active = self.switching.update(gate[cfg.switching.gate_index], t)
-        else:
-            active = "base"
+        # preprocess (checks the window) and encode once for every expert
+        obs = base.processor.preprocess(window, device=dev)
+        z_vision = self.encoder(obs)
+        z_base = base.adapter(obs["state"], z_vision).flatten(1)
+        # gate and switch; a support segment's state is relative to the pose at its switch
+        gate = self.gate(z_base)[0].float().cpu().numpy()
+        active = self.switching.update(gate[cfg.switching.gate_index], t) if self.router is not None else "base"
         if self.switching.switched:
-            self._support_start = now_pose.copy() if active == "support" else None
-
-        names = [active]
-        if cfg.compute_both and "support" in self.experts:
-            names.append("support" if active == "base" else "base")
-        chunks = {}
+            self._support_start = current_pose(window) if active == "support" else None
+        # the active expert (and, for analysis, the other one) denoises; postprocess to absolute actions
+        names = [active] + (["support" if active == "base" else "base"] if cfg.compute_both and "support" in self.experts else [])
+        chunks: dict[str, np.ndarray] = {}
         for name in names:
-            if name == "base":
-                cond = z_base.flatten(1)
-            else:
-                cond = self._support_condition(window, z_vision, now_pose)
             expert = self.experts[name]
-            rel = expert.sample(cond, gen)[0]
-            chunks[name] = processing.to_absolute(rel, now_pose, expert.normalizer)
-
-        ts = processing.action_timestamps(t, cfg)
+            cond = z_base if name == "base" else self._support_condition(window, z_vision)
+            chunks[name], ts = expert.processor.postprocess(expert.sample(cond, gen)[0], window, t)
         actions = chunks[active]
         sw = cfg.switching
         if sw.blend_s > 0 and self._last_chunk is not None and self.switching.switch_time is not None:
@@ -181,101 +274,23 @@ class BridgePolicy(nn.Module):
         return PolicyOutput(actions=actions, timestamps=ts, expert=active, gate=gate, mask=mask, gains=gains,
                             switched=self.switching.switched, extra=extra)
 
-    def _support_condition(self, window, z_vision, now_pose) -> torch.Tensor:
-        cfg = self.cfg
+    def _support_condition(self, window: Mapping[str, np.ndarray], z_vision: torch.Tensor | None) -> torch.Tensor:
         support = self.experts["support"]
         start = None
-        if cfg.support_start_pose == "switch":
-            start = self._support_start if self._support_start is not None else now_pose
-        sbatch = processing.window_to_batch(window, cfg, support.normalizer, start_pose=start, device=self.device)
+        if self.cfg.support_start_pose == "switch":
+            start = self._support_start if self._support_start is not None else current_pose(window)
+        sbatch = support.processor.preprocess(window, start_pose=start, device=self.device, check=False)
         return support.condition(z_vision, sbatch["state"])
 
     # ------------------------------------------------------------------ persistence
     def save_pretrained(self, path: str | os.PathLike) -> Path:
-        from safetensors.torch import save_file
+        """Config, weights and each expert's processor in one folder (see :mod:`bridge.policy.checkpoint`)."""
+        from bridge.policy import checkpoint
 
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-        try:
-            cfg = self.cfg.to_dict()
-            for name, ex in self.experts.items():
-                cfg[name]["gains"] = ex.gains.to_dict()  # resolved gains, so a profile change cannot alter a checkpoint
-            meta = {"format": FORMAT, "config": cfg}
-            vision = self.encoder.vision
-            if vision is not None:  # rebuild the backbone from its config, no hub access on load
-                meta["weights_origin"] = cfg["encoder"]["weights"]
-                cfg["encoder"]["weights"] = None
-                cfg["encoder"]["dino_overrides"] = _dino_config_dict(vision.backbone.config)
-            (tmp / "config.json").write_text(json.dumps(meta, indent=2))
-            modules = {"encoder": self.encoder, **{f"expert_{k}": v for k, v in self.experts.items()}}
-            if self.router is not None:
-                modules["router"] = self.router
-            for fname, module in modules.items():
-                tensors = {k: v.detach().float().contiguous().cpu() if v.is_floating_point() else v.detach().contiguous().cpu()
-                           for k, v in module.state_dict().items()}
-                save_file(tensors, str(tmp / f"{fname}.safetensors"), metadata={"format": FORMAT})
-            for name, ex in self.experts.items():
-                ex.normalizer.save(tmp / f"normalizer_{name}.json")
-            if path.exists():
-                old = path.with_name(f".{path.name}.old")
-                if old.exists():
-                    shutil.rmtree(old)
-                os.replace(path, old)
-                os.replace(tmp, path)
-                shutil.rmtree(old)
-            else:
-                os.replace(tmp, path)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        return path
+        return checkpoint.save(self, path)
 
     @classmethod
     def from_pretrained(cls, path: str | os.PathLike, map_location: str | torch.device = "cpu") -> "BridgePolicy":
-        from safetensors.torch import load_file
+        from bridge.policy import checkpoint
 
-        path = Path(path)
-        if not (path / "config.json").is_file() and (path / "policy" / "config.json").is_file():
-            path = path / "policy"  # a `bridge train` output folder
-        cfg_file = path / "config.json"
-        if not cfg_file.is_file():
-            raise BridgeError(f"{path}: not a policy checkpoint (no config.json)")
-        try:
-            meta = json.loads(cfg_file.read_text())
-        except json.JSONDecodeError as exc:
-            raise ConfigError(f"{cfg_file}: not valid JSON ({exc})") from None
-        if meta.get("format") != FORMAT:
-            raise ConfigError(f"{cfg_file}: format {meta.get('format')!r}, expected {FORMAT!r}")
-        cfg = PolicyConfig.from_dict(meta["config"])
-        names = ["base"] + (["support"] if cfg.support is not None else [])
-        normalizers = {}
-        for name in names:
-            f = path / f"normalizer_{name}.json"
-            if not f.is_file():
-                raise BridgeError(f"{path}: missing {f.name}")
-            normalizers[name] = Normalizer.load(f)
-        policy = cls(cfg, normalizers)
-        modules = {"encoder": policy.encoder, **{f"expert_{k}": v for k, v in policy.experts.items()}}
-        if policy.router is not None:
-            modules["router"] = policy.router
-        for fname, module in modules.items():
-            f = path / f"{fname}.safetensors"
-            if not f.is_file():
-                raise BridgeError(f"{path}: missing {f.name}")
-            try:
-                state = load_file(str(f), device=str(map_location))
-                module.load_state_dict(state, strict=True)
-            except (RuntimeError, OSError, ValueError) as exc:
-                raise BridgeError(f"{f}: cannot load weights ({str(exc).splitlines()[0]})") from None
-        policy.to(map_location)
-        policy.eval()
-        policy.set_inference(cfg.precision)
-        return policy
-
-
-def _dino_config_dict(config) -> dict:
-    d = config.to_dict()
-    for k in ("architectures", "transformers_version", "_name_or_path", "model_type", "torch_dtype", "dtype", "_attn_implementation_autoset"):
-        d.pop(k, None)
-    return d
+        return checkpoint.load(cls, path, map_location)

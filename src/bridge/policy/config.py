@@ -3,7 +3,9 @@
 Every default is the paper's (appendix table; see docs/model.md).  ``mode="lowdim"`` replaces the
 DINOv2 + Perceiver path by a scene-state tokeniser for the CPU sim benchmark.  A single-expert
 baseline (teleop-only, naive mix, base-only) is a ``PolicyConfig`` with ``support=None`` and
-``router=None``.
+``router=None``.  The window geometry is one :class:`bridge.data.schema.WindowSpec` (``window``),
+read by the sampler, the observation history and the server; each expert's gains are a
+:class:`bridge.control.gains.Gains`.
 """
 
 from __future__ import annotations
@@ -13,8 +15,11 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
+from bridge.control.gains import Gains, profile
+from bridge.data.schema import WindowSpec
 from bridge.dataclass_build import build_dataclass
-from bridge.errors import ConfigError
+from bridge.errors import ConfigError, DataError
+from bridge.models.diffusion import HeadConfig
 
 MODES = ("rgb", "lowdim")
 
@@ -50,33 +55,12 @@ class AdapterConfig:
 
 
 @dataclass
-class HeadConfig:
-    """ConditionalUnet1D + DDPM/DDIM schedulers."""
-
-    down_dims: list[int] = field(default_factory=lambda: [128, 256, 512])
-    kernel_size: int = 5
-    n_groups: int = 8
-    step_embed_dim: int = 32
-    num_train_timesteps: int = 50
-    num_inference_steps: int = 16
-    beta_schedule: str = "squaredcos_cap_v2"
-    beta_start: float = 1e-4
-    beta_end: float = 0.02
-    prediction_type: str = "epsilon"
-    clip_sample: bool = True
-    # DDIM's eta: 0 is the deterministic sampler (diffusers' default), 1 adds the DDPM posterior noise
-    # at each step.  Measured on the CPU battery base (docs/experiments.md): with an undertrained
-    # noise model eta = 1 gives 8 mm first-action error against 31 mm for eta = 0.
-    ddim_eta: float = 0.0
-
-
-@dataclass
 class ExpertConfig:
     """One diffusion expert: its adapter, its head and the controller gains it is executed with."""
 
     adapter: AdapterConfig = field(default_factory=AdapterConfig)
     head: HeadConfig = field(default_factory=HeadConfig)
-    gains: dict[str, Any] = field(default_factory=lambda: {"profile": "teleop"})  # {"profile": name} or {"stiffness", "damping"}
+    gains: Gains = field(default_factory=lambda: profile("teleop"))  # files: {"profile": name} or {"stiffness", "damping"}
     target: str = "observed"                     # action target it was trained on: observed | desired
     # support only: what phi_s reads. "latent": the frozen base Z_latent (Stage 2, pi_s(phi_s(Z_latent)));
     # "raw": (Z_vision, Z_state) like phi_b (the inference equation's reading).
@@ -117,15 +101,8 @@ class SwitchingConfig:
 @dataclass
 class PolicyConfig:
     mode: str = "rgb"                            # rgb | lowdim
-    fps: float = 30.0                            # frame rate of the recorded stream
-    action_horizon: int = 24
-    action_step: int = 3
-    state_horizon: int = 3
-    state_step: int = 3
-    image_horizon: int = 1
-    image_step: int = 3
+    window: WindowSpec = field(default_factory=WindowSpec)  # horizons, steps, fps, latency
     use_force: bool = False
-    latency_steps: float = 0.0                   # frames between observation and first action
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     base: ExpertConfig = field(default_factory=ExpertConfig)
     support: ExpertConfig | None = field(default_factory=support_expert_config)
@@ -144,9 +121,10 @@ class PolicyConfig:
     def state_dim(self) -> int:
         return 16 + (3 if self.use_force else 0)
 
-    @property
-    def is_bridge(self) -> bool:
-        return self.support is not None
+    def observation_keys(self) -> dict[str, list]:
+        """Every key (and its shape, -1: any size) a window for this policy must carry."""
+        scene = self.encoder.scene_dim if self.mode == "lowdim" else 0
+        return self.window.observation_keys(self.use_force, scene, images=self.mode == "rgb")
 
     def validate(self) -> "PolicyConfig":
         def bad(field_name: str, msg: str):
@@ -162,8 +140,8 @@ class PolicyConfig:
             if ex is None:
                 continue
             levels = len(ex.head.down_dims)
-            if self.action_horizon % (2 ** (levels - 1)):
-                bad(f"{name}.head.down_dims", f"action_horizon {self.action_horizon} must be divisible by 2^{levels - 1}")
+            if self.window.action_horizon % (2 ** (levels - 1)):
+                bad(f"{name}.head.down_dims", f"action_horizon {self.window.action_horizon} must be divisible by 2^{levels - 1}")
             if any(d % ex.head.n_groups for d in ex.head.down_dims):
                 bad(f"{name}.head.down_dims", f"{ex.head.down_dims} not divisible by n_groups={ex.head.n_groups}")
             if ex.reads not in ("latent", "raw"):
@@ -181,8 +159,8 @@ class PolicyConfig:
             bad("switching.eta_exit", f"{sw.exit_threshold()} must not exceed eta {sw.eta}")
         if min(sw.debounce_s, sw.exit_duration(), sw.ramp_s, sw.blend_s) < 0:
             bad("switching", "durations must be >= 0")
-        if not 0 <= sw.gate_index < self.action_horizon:
-            bad("switching.gate_index", f"{sw.gate_index} outside the horizon {self.action_horizon}")
+        if not 0 <= sw.gate_index < self.window.action_horizon:
+            bad("switching.gate_index", f"{sw.gate_index} outside the horizon {self.window.action_horizon}")
         return self
 
     # ------------------------------------------------------------------ JSON
@@ -191,6 +169,11 @@ class PolicyConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "PolicyConfig":
+        """From the JSON of :meth:`to_dict`; the flat window fields of format-1 files (``fps``,
+        ``action_horizon`` ... at the top level) are read into ``window``."""
+        if isinstance(d, dict) and any(k in d for k in WINDOW_FIELDS):
+            window = {**(d.get("window") or {}), **{k: d[k] for k in WINDOW_FIELDS if k in d}}
+            d = {**{k: v for k, v in d.items() if k not in WINDOW_FIELDS}, "window": window}
         return _build(cls, d, "policy").validate()
 
     def to_json(self) -> str:
@@ -211,10 +194,32 @@ class PolicyConfig:
         return cfg.validate()
 
 
+WINDOW_FIELDS = tuple(f.name for f in dataclasses.fields(WindowSpec))
+
+
+def gains_from_dict(d: Any, where: str = "gains") -> Gains:
+    """``{"profile": name}`` or ``{"stiffness": [...], "damping": [...]}`` (damping optional)."""
+    if isinstance(d, Gains):
+        return d
+    if not isinstance(d, dict):
+        raise ConfigError(f"{where}: expected {{'profile': name}} or {{'stiffness', 'damping'}}, got {d!r}")
+    try:
+        return profile(d["profile"]) if "profile" in d else Gains.from_dict(d)
+    except (KeyError, ValueError) as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def _window(d: Any, where: str) -> WindowSpec:
+    try:
+        return build_dataclass(WindowSpec, d, where)
+    except DataError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
 def _build(cls, d, where: str):
     if not isinstance(d, dict):
         raise ConfigError(f"policy config: {where}: expected an object, got {type(d).__name__}")
     try:
-        return build_dataclass(cls, d, where)
+        return build_dataclass(cls, d, where, hooks={Gains: gains_from_dict, WindowSpec: _window})
     except ConfigError as exc:
         raise ConfigError(f"policy config: {exc}") from None

@@ -12,52 +12,56 @@ the window.
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from bridge.data.schema import (
+    FORCE, KEYS, POS, RGB, ROT, SCENE, START_POSE, WINDOW_STATE_KEYS, WindowSpec,
+)
 from bridge.errors import DataError
 
-POS, ROT, GRIP = "robot0_eef_pos", "robot0_eef_rot_axis_angle", "robot0_gripper_width"
-FORCE, SCENE, RGB = "robot0_eef_force", "scene_state", "camera0_rgb"
-STATE_KEYS = (POS, ROT, GRIP)
 OPTIONAL_KEYS = (FORCE, SCENE)
-FRAME_SHAPES = {POS: (3,), ROT: (3,), GRIP: (1,), FORCE: (3,)}
 
 
 @dataclass
 class HistoryConfig:
-    fps: float = 30.0
-    state_horizon: int = 3
-    state_step: int = 3
-    image_horizon: int = 1
-    image_step: int = 3
+    """The window to build (the policy's :class:`WindowSpec`) and whether frames' images go in it."""
+
+    window: WindowSpec = field(default_factory=WindowSpec)
     use_images: bool = True  # include camera0_rgb when frames carry it
+
+    def to_dict(self) -> dict:
+        return {"window": self.window.to_dict(), "use_images": self.use_images}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "HistoryConfig":
+        names = set(WindowSpec.__dataclass_fields__)
+        window = d["window"] if isinstance(d.get("window"), dict) else d  # flat: servers before WindowSpec
+        return cls(WindowSpec(**{k: v for k, v in window.items() if k in names}), bool(d.get("use_images", True)))
 
 
 def history_config_for(policy) -> HistoryConfig:
-    """The window a policy was trained on: from ``policy.cfg`` (BridgePolicy), from a remote
-    server's metadata (``metadata["history"]``), or the contract defaults."""
+    """The window a policy was trained on: from its config (BridgePolicy), from a remote server's
+    metadata (``metadata["history"]``), or the contract defaults."""
     cfg = getattr(policy, "cfg", None)
-    if cfg is not None and hasattr(cfg, "state_horizon"):
-        return HistoryConfig(fps=float(cfg.fps), state_horizon=int(cfg.state_horizon), state_step=int(cfg.state_step),
-                             image_horizon=int(cfg.image_horizon), image_step=int(cfg.image_step),
-                             use_images=getattr(cfg, "mode", "rgb") != "lowdim")
+    if isinstance(getattr(cfg, "window", None), WindowSpec):
+        return HistoryConfig(cfg.window, use_images=cfg.mode != "lowdim")
     meta = getattr(policy, "metadata", None)
     meta = meta() if callable(meta) else meta
     if isinstance(meta, dict) and isinstance(meta.get("history"), dict):
-        names = {"fps", "state_horizon", "state_step", "image_horizon", "image_step", "use_images"}
-        return HistoryConfig(**{k: v for k, v in meta["history"].items() if k in names})
+        return HistoryConfig.from_dict(meta["history"])
     return HistoryConfig()
 
 
 def check_frame(obs: dict, where: str = "observation") -> None:
-    """Raise DataError naming the key if a live frame is incomplete or not finite."""
-    for k in STATE_KEYS:
+    """Raise DataError naming the key if a live frame is incomplete or not finite (shapes: schema.KEYS)."""
+    for k in WINDOW_STATE_KEYS:
         if k not in obs:
             raise DataError(f"{where}: missing key {k!r}")
-    for k, shape in FRAME_SHAPES.items():
+    for k in WINDOW_STATE_KEYS + (FORCE,):
         if k in obs:
+            shape = KEYS[k].frame_shape
             a = np.asarray(obs[k])
             if a.dtype.kind not in "fiu" or a.reshape(-1).shape != (int(np.prod(shape)),):
                 raise DataError(f"{where}: key {k!r} must be {shape} numbers, got shape {a.shape} dtype {a.dtype}")
@@ -78,9 +82,7 @@ class ObsHistory:
 
     def __init__(self, config: HistoryConfig | None = None):
         self.config = config or HistoryConfig()
-        c = self.config
-        span_frames = max((c.state_horizon - 1) * c.state_step, (c.image_horizon - 1) * c.image_step)
-        self._span = span_frames / c.fps  # seconds of history a window needs
+        self._span = self.config.window.span_s  # seconds of history a window needs
         self._frames: deque[tuple[float, dict]] = deque()
         self._start_pose: np.ndarray | None = None
         self._n = 0
@@ -100,19 +102,15 @@ class ObsHistory:
     def set_start_pose(self, pose6: np.ndarray) -> None:
         self._start_pose = np.asarray(pose6, dtype=np.float32).reshape(6).copy()
 
-    @property
-    def latest_time(self) -> float | None:
-        return self._frames[-1][0] if self._frames else None
-
     def push(self, obs: dict, t: float | None = None) -> float:
         """Add one frame (keys as the sim/robot observation); returns its timestamp."""
         check_frame(obs)
         if t is None:
-            t = float(obs["timestamp"]) if "timestamp" in obs else self._n / self.config.fps
+            t = float(obs["timestamp"]) if "timestamp" in obs else self._n / self.config.window.fps
         t = float(t)
         if self._frames and t < self._frames[-1][0] - 1e-9:
             raise DataError(f"observation timestamp {t:.4f} is earlier than the previous one {self._frames[-1][0]:.4f}")
-        frame = {k: np.asarray(obs[k], dtype=np.float32).reshape(-1) for k in STATE_KEYS + OPTIONAL_KEYS if k in obs}
+        frame = {k: np.asarray(obs[k], dtype=np.float32).reshape(-1) for k in WINDOW_STATE_KEYS + OPTIONAL_KEYS if k in obs}
         if self.config.use_images and RGB in obs:
             frame[RGB] = np.asarray(obs[RGB], dtype=np.uint8)
         self._frames.append((t, frame))
@@ -134,16 +132,14 @@ class ObsHistory:
             raise DataError("observation history is empty: push a frame before asking for a window")
         c = self.config
         t = self._frames[-1][0] if t is None else float(t)
-        st = t - np.arange(c.state_horizon - 1, -1, -1) * (c.state_step / c.fps)
-        frames = self._pick(st)
+        frames = self._pick(c.window.state_times(t))
         keys = [k for k in frames[-1] if k != RGB]
         for k in keys:
             if any(k not in f for f in frames):
                 raise DataError(f"observation history: key {k!r} is in the latest frame but missing from an earlier one "
                                 "(send the same keys in every frame, or reset)")
         out = {k: np.stack([f[k] for f in frames]).astype(np.float32) for k in keys}
-        out["start_pose"] = self._start_pose.copy()
+        out[START_POSE] = self._start_pose.copy()
         if c.use_images and RGB in self._frames[-1][1]:
-            it = t - np.arange(c.image_horizon - 1, -1, -1) * (c.image_step / c.fps)
-            out[RGB] = np.stack([f[RGB] for f in self._pick(it)])
+            out[RGB] = np.stack([f[RGB] for f in self._pick(c.window.image_times(t))])
         return out

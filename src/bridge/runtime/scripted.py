@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from scipy.special import expit
 
 from bridge.control.gains import Gains, profile
+from bridge.data.schema import START_POSE
 from bridge.policy.interface import PolicyOutput
 
 
@@ -51,7 +52,7 @@ class ScriptedPolicy:
         self.last_window = window
         goal = self.goal
         if goal is None:
-            goal = np.asarray(window["start_pose"], dtype=np.float64).reshape(6) + [0.0, 0.0, -0.03, 0.0, 0.0, 0.0]
+            goal = np.asarray(window[START_POSE], dtype=np.float64).reshape(6) + [0.0, 0.0, -0.03, 0.0, 0.0, 0.0]
         p0 = np.asarray(window["robot0_eef_pos"], dtype=np.float64)[-1]
         r0 = np.asarray(window["robot0_eef_rot_axis_angle"], dtype=np.float64)[-1]
         d = goal[:3] - p0

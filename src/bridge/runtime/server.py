@@ -36,7 +36,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from bridge import __version__
+from bridge.atomic_io import json_default
 from bridge.errors import BridgeError, ConfigError, DataError
+from bridge.policy.interface import Policy
 from bridge.runtime import protocol
 from bridge.runtime.history import HistoryConfig, ObsHistory, check_frame, history_config_for
 from bridge.runtime.loop import reset_with_seed
@@ -76,7 +78,7 @@ def token_ok(header: str | None, token: str | None) -> bool:
     return hmac.compare_digest(value.strip().encode(), token.encode())
 
 
-def fork_policy(policy):
+def fork_policy(policy: Policy) -> Policy:
     """An independent per-connection copy of a policy that shares its weights.
 
     Uses ``policy.fork()`` when the policy has one; otherwise a shallow copy whose ``switching``
@@ -110,7 +112,7 @@ class ServerConfig:
 class Session:
     """One connection's state: its own policy copy and observation history."""
 
-    def __init__(self, policy, history_cfg: HistoryConfig):
+    def __init__(self, policy: Policy, history_cfg: HistoryConfig):
         self.policy = fork_policy(policy)
         self.history = ObsHistory(history_cfg)
         self.requests = 0
@@ -136,8 +138,7 @@ class Session:
             window = msg["window"]
             if not isinstance(window, dict):
                 raise DataError("'window' must be a map of arrays")
-            window = protocol.keys_to_str(window)
-            _check_window(window)
+            window = protocol.keys_to_str(window)  # the policy checks it against its observation keys
             t = float(msg.get("timestamp", 0.0))
         else:
             check_frame(msg, where="observation")
@@ -151,55 +152,30 @@ class Session:
         return protocol.output_to_reply(out, infer_ms=(time.perf_counter() - w0) * 1000.0)
 
 
-def _check_window(window: dict) -> None:
-    for k in ("robot0_eef_pos", "robot0_eef_rot_axis_angle", "robot0_gripper_width", "start_pose"):
-        if k not in window:
-            raise DataError(f"window: missing key {k!r}")
-    for k in ("robot0_eef_pos", "robot0_eef_rot_axis_angle", "robot0_gripper_width", "start_pose", "robot0_eef_force"):
-        if k in window:
-            a = np.asarray(window[k])
-            if a.dtype.kind not in "fiu" or not np.all(np.isfinite(a)):
-                raise DataError(f"window: key {k!r} must be finite numbers, got dtype {a.dtype}")
-    n = np.asarray(window["robot0_eef_pos"]).shape
-    if len(n) != 2 or n[1] != 3:
-        raise DataError(f"window: 'robot0_eef_pos' must be (To, 3), got {n}")
-
-
-def policy_metadata(policy) -> dict:
-    """What a client needs to know about a BridgePolicy: horizons, rates, experts and their gains."""
-    cfg = getattr(policy, "cfg", None)
-    if cfg is None or not hasattr(cfg, "action_horizon"):
-        return {}
-    out = {k: getattr(cfg, k) for k in ("name", "mode", "fps", "action_horizon", "action_step", "state_horizon",
-                                         "state_step", "image_horizon", "image_step", "use_force") if hasattr(cfg, k)}
-    out["action_dt"] = float(cfg.action_step) / float(cfg.fps)
-    experts = getattr(policy, "experts", None)
-    if experts is not None:
-        out["experts"] = {name: ex.gains.to_dict() for name, ex in experts.items() if hasattr(ex, "gains")}
-    sw = getattr(cfg, "switching", None)
-    if sw is not None:
-        out["switching"] = {"eta": sw.eta, "debounce_s": sw.debounce_s, "exit_rule": sw.exit_rule}
-    return out
+def policy_metadata(policy: Policy) -> dict:
+    """What the policy states about itself (``policy.metadata``: a BridgePolicy gives its window,
+    every observation key with its shape, the experts' gains and the switching rule)."""
+    meta = getattr(policy, "metadata", None)
+    meta = meta() if callable(meta) else meta
+    return dict(meta or {})
 
 
 def _plain(obj):
-    return json.loads(json.dumps(obj, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+    return json.loads(json.dumps(obj, default=json_default))
 
 
 class PolicyServer:
     """Serves one loaded policy to any number of connections (steps run one at a time)."""
 
-    def __init__(self, policy, config: ServerConfig | None = None, metadata: dict | None = None):
+    def __init__(self, policy: Policy, config: ServerConfig | None = None, metadata: dict | None = None):
         self.policy = policy
         self.config = config or ServerConfig()
         self.history = self.config.history or history_config_for(policy)
-        m = getattr(policy, "metadata", None)
-        meta = dict((m() if callable(m) else m) or {})
-        meta.update(policy_metadata(policy))
+        meta = policy_metadata(policy)
         meta.update(metadata or {})
         meta.update({"server": "bridge-policy", "version": __version__, "protocol": PROTOCOL,
                      "max_message_bytes": self.config.max_message_bytes, "reply_keys": list(REPLY_KEYS),
-                     "history": _plain(self.history.__dict__)})
+                     "history": self.history.to_dict()})
         self.metadata = _plain(meta)
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="bridge-policy")
         self.port: int | None = None

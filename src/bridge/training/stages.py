@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from bridge.control.gains import Gains
 from bridge.errors import ConfigError, DataError
 from bridge.training.config import ExperimentConfig, TrainConfig, save_config
 
@@ -176,7 +177,7 @@ def _train_single_expert(cfg: ExperimentConfig, paths: Paths, out_dir, resume: b
     pcfg.base = replace(pcfg.base, target=target if target != "auto" else "mixed")
     _fit_policy_to_data(pcfg, ds)
     if gains_from_data and (k := _recorded_stiffness(ds)) is not None:
-        pcfg.base = replace(pcfg.base, gains={"stiffness": k})
+        pcfg.base = replace(pcfg.base, gains=Gains(stiffness=k))
     out = _prepare_out(out_dir, cfg)
     torch.manual_seed(cfg.train.seed)
     policy = BridgePolicy(pcfg, {"base": ds.normalizer})
@@ -221,7 +222,7 @@ def train_support(cfg: ExperimentConfig, base_ckpt, paths: Paths, out_dir, resum
                   steps: int | None = None, hooks: Iterable[Hook] = ()) -> Path:
     """Stage 2: base expert + shared encoder frozen; support adapter + head on desired actions."""
     from bridge.policy import BridgePolicy
-    from bridge.policy.processing import merge_normalizers
+    from bridge.policy.processor import merge_normalizers
 
     paths = validate_datasets(paths, "support", need_desired=True)
     base_ckpt = resolve_checkpoint(base_ckpt, "base")
@@ -244,7 +245,7 @@ def train_support(cfg: ExperimentConfig, base_ckpt, paths: Paths, out_dir, resum
         raise ConfigError(f"{cfg.source}: policy.support is null; stage 2 needs a support expert config")
     stiffness = _recorded_stiffness(ds) or cfg.support_stiffness
     if stiffness is not None:
-        scfg.gains = {"stiffness": list(stiffness)}
+        scfg.gains = Gains(stiffness=list(stiffness))
     scfg.target = "desired"
     out = _prepare_out(out_dir, cfg)
     torch.manual_seed(cfg.train.seed)
@@ -398,7 +399,7 @@ def train_router(cfg: ExperimentConfig, base_ckpt, support_ckpt, base_paths: Pat
     kept = labels.keep_base
     base_lab = np.full(len(kept), np.nan, np.float32)
     base_lab[kept] = labels.base_labels
-    H, step = policy.cfg.action_horizon, policy.cfg.action_step
+    H, step = policy.cfg.window.action_horizon, policy.cfg.window.action_step
     tb, mb = router_targets(base_lab, zb["episode"], zb["frame"], H, step, rc.targets)
     ts, ms = router_targets(labels.support_labels.astype(np.float32), zs["episode"], zs["frame"], H, step, rc.targets)
     z = np.concatenate([zb["latent"][kept], zs["latent"]])

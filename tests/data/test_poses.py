@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from bridge.data import features, poses
+from bridge.data import features, poses, schema
 
 finite = st.floats(-1.0, 1.0, allow_nan=False, width=64)
 # rotation vectors with |r| < pi (axis-angle is unique there)
@@ -79,7 +79,7 @@ def test_state_features_invariant_to_world_frame(window, start, world):
 
     def feats(w, s):
         return features.state_features({"robot0_eef_pos": w[:, :3], "robot0_eef_rot_axis_angle": w[:, 3:],
-                                        "robot0_gripper_width": g, "start_pose": s})
+                                        "robot0_gripper_width": g, schema.START_POSE: s})
 
     a, b = feats(window, start), feats(moved, moved_start)
     assert a.shape == (3, 16)

@@ -7,11 +7,11 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from bridge.data import features
+from bridge.data import features, schema
 from bridge.data.normalizer import Normalizer
 from bridge.data.replay_buffer import ReplayBuffer
 from bridge.data.sampler import SamplerConfig, SequenceDataset
-from bridge.data.schema import EpisodeMeta
+from bridge.data.schema import EpisodeMeta, WindowSpec
 from bridge.data.synthetic import make_buffer, make_episode
 from bridge.errors import DataError
 
@@ -72,7 +72,7 @@ def test_features_match_the_live_window_function(tmp_path):
         ep = rb.get_episode(e)
         hist = np.clip(t - np.array([6, 3, 0]), 0, None)
         window = {k: ep[k][hist] for k in ("robot0_eef_pos", "robot0_eef_rot_axis_angle", "robot0_gripper_width")}
-        window["start_pose"] = ep["robot0_demo_start_pose"][0]
+        window[schema.START_POSE] = ep[schema.START_POSE][0]
         np.testing.assert_allclose(raw["state"], features.state_features(window), atol=1e-5)
         np.testing.assert_allclose(raw["privileged"], features.privileged_features(window), atol=1e-5)
         fut = np.minimum(t + 3 * np.arange(24), len(ep["robot0_eef_pos"]) - 1)
@@ -103,7 +103,7 @@ def test_short_episode_padding_masks_and_downsampling(ramps):
 
 
 def test_other_steps_and_latency(ramps):
-    cfg = SamplerConfig(action_horizon=4, action_step=2, state_horizon=2, state_step=1, latency_steps=3)
+    cfg = SamplerConfig(window=WindowSpec(action_horizon=4, action_step=2, state_horizon=2, state_step=1, latency_steps=3))
     ds = SequenceDataset(ramps, cfg, normalizer=RAW)
     assert len(ds) == (40 - 3) + (5 - 3) + (30 - 3)  # anchors need their first action in the episode
     s = ds[10]
@@ -176,7 +176,7 @@ def test_images_lazy_workers_jitter_and_mask(tmp_path):
     path = make_buffer(tmp_path / "img.zarr", n_episodes=2, lengths=[12, 10], image_size=32)
     mask = tmp_path / "mask.json"
     mask.write_text('{"polygons": [[[0.0, 0.5], [1.0, 0.5], [1.0, 1.0], [0.0, 1.0]]]}')  # bottom half
-    cfg = SamplerConfig(image_size=24, mask_path=str(mask), image_horizon=2)
+    cfg = SamplerConfig(window=WindowSpec(image_horizon=2), image_size=24, mask_path=str(mask))
     ds = SequenceDataset(path, cfg)
     img = ds[5]["image"]
     assert img.shape == (2, 3, 24, 24) and img.dtype == torch.float32
@@ -192,7 +192,7 @@ def test_images_lazy_workers_jitter_and_mask(tmp_path):
     batch = next(iter(DataLoader(ds, batch_size=4, num_workers=1)))
     assert batch["image"].shape == (4, 2, 3, 24, 24)
     frames = ReplayBuffer.open(path).get_episode(0)["camera0_rgb"]
-    eval_ds = SequenceDataset(path, SamplerConfig(image_horizon=1), train=False, normalizer=ds.normalizer)
+    eval_ds = SequenceDataset(path, SamplerConfig(window=WindowSpec(image_horizon=1)), train=False, normalizer=ds.normalizer)
     np.testing.assert_allclose(eval_ds[4]["image"][0].permute(1, 2, 0).numpy(), frames[4] / 255.0, atol=1e-6)
 
 
@@ -227,7 +227,8 @@ def test_index_arithmetic_matches_brute_force(tmp_path):
     @settings(max_examples=40, deadline=None)
     @given(st.integers(1, 8), st.integers(1, 4), st.integers(1, 4), st.integers(1, 3), st.integers(0, 4), st.data())
     def check(H, a_step, To, s_step, lat, data):
-        cfg = SamplerConfig(action_horizon=H, action_step=a_step, state_horizon=To, state_step=s_step, latency_steps=lat)
+        cfg = SamplerConfig(window=WindowSpec(action_horizon=H, action_step=a_step, state_horizon=To, state_step=s_step,
+                                              latency_steps=lat))
         ds = SequenceDataset(path, cfg, normalizer=RAW)
         assert len(ds) == sum(max(L - lat, 0) for L in lengths)
         s = ds[data.draw(st.integers(0, len(ds) - 1))]
@@ -247,12 +248,15 @@ def test_sampler_config_from_a_policy_config():
     """The windows a checkpoint was trained on come from its policy config, not a second copy."""
     from bridge.policy.config import PolicyConfig
 
-    pc = PolicyConfig(mode="lowdim", action_horizon=16, action_step=2, state_horizon=4, state_step=5, latency_steps=1.4)
+    pc = PolicyConfig(mode="lowdim", window=WindowSpec(action_horizon=16, action_step=2, state_horizon=4, state_step=5,
+                                                       latency_steps=1.4))
     sc = SamplerConfig.from_policy(pc, extra_latency_steps=2, jitter=None)
-    assert (sc.action_horizon, sc.action_step, sc.state_horizon, sc.state_step) == (16, 2, 4, 5)
-    assert sc.latency_steps == 3 and sc.use_images is False and sc.image_horizon == 0 and sc.jitter is None
-    rgb = SamplerConfig.from_policy(PolicyConfig(mode="rgb", image_horizon=2, image_step=4))
-    assert rgb.use_images is True and (rgb.image_horizon, rgb.image_step) == (2, 4)
+    assert sc.window is pc.window  # the same object: no second copy of the geometry
+    w = sc.window
+    assert (w.action_horizon, w.action_step, w.state_horizon, w.state_step) == (16, 2, 4, 5)
+    assert sc.latency_frames == 3 and sc.use_images is False and sc.jitter is None
+    rgb = SamplerConfig.from_policy(PolicyConfig(mode="rgb", window=WindowSpec(image_horizon=2, image_step=4)))
+    assert rgb.use_images is True and (rgb.window.image_horizon, rgb.window.image_step) == (2, 4)
 
 
 def test_action_rot6d_range_normalisation_round_trips(tmp_path):

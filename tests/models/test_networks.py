@@ -7,6 +7,7 @@ from bridge.models import (
     ConditionalUnet1D, DiffusionHead, DinoV2Encoder, LatentAdapter, LatentRefiner, PerceiverAdapter,
     ResidualMLPAdapter, Router, SceneTokenizer,
 )
+from bridge.models.diffusion import HeadConfig
 from bridge.models.unet1d import MatmulConv1d, MatmulConvTranspose1d
 
 torch.set_num_threads(1)
@@ -62,7 +63,7 @@ def test_packed_matmul_conv_equals_the_native_conv(kind, kernel, stride, bias):
 
 def test_diffusion_loss_is_masked_by_action_is_pad():
     torch.manual_seed(0)
-    head = DiffusionHead(4, 8, 16, down_dims=(16, 32), n_groups=8)
+    head = DiffusionHead(4, 8, 16, HeadConfig(down_dims=[16, 32], n_groups=8))
     a, c = torch.randn(2, 8, 4), torch.randn(2, 16)
     pad = torch.zeros(2, 8, dtype=torch.bool)
     pad[0, 5:] = True
@@ -87,7 +88,7 @@ def test_tiny_diffusion_head_overfits_and_samples_back_toy_trajectories():
         torch.stack([-0.7 * s, 0.5 * torch.cos(4 * s)], -1),
     ])  # (2, H, 2), inside [-1, 1] as normalised actions are
     cond = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
-    head = DiffusionHead(2, H, 2, down_dims=(32, 64), n_groups=8, num_inference_steps=16)
+    head = DiffusionHead(2, H, 2, HeadConfig(down_dims=[32, 64], n_groups=8, num_inference_steps=16))
     steps = 600
     opt = torch.optim.AdamW(head.parameters(), lr=2e-3)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: 1 - i / steps)
@@ -180,7 +181,10 @@ def test_router_adapter_starts_as_identity_residual():
     assert router(x).shape == (7, 24)
     chunk = Router(in_dim=40, horizon=24, dim=16, hidden=24, per_step=False)
     p = chunk.probs(x)
-    assert p.shape == (7, 24) and torch.all(p == p[:, :1])
+    # one probability per chunk, broadcast over the horizon (a vectorised sigmoid may round the
+    # columns differently in the last bit, so equal within float tolerance)
+    assert p.shape == (7, 24)
+    torch.testing.assert_close(p, p[:, :1].expand(-1, 24), atol=1e-6, rtol=0)
     assert torch.all((p > 0) & (p < 1))
 
 
@@ -203,17 +207,32 @@ def test_router_learns_a_nonlinear_separable_problem():
 
 def test_bf16_inference_copy_follows_the_training_weights():
     torch.manual_seed(0)
-    head = DiffusionHead(4, 8, 16, down_dims=(16, 32), n_groups=8, num_inference_steps=4).eval()
+    head = DiffusionHead(4, 8, 16, HeadConfig(down_dims=[16, 32], n_groups=8, num_inference_steps=4)).eval()
     cond = torch.randn(2, 16)
     ref = head.sample(cond, torch.Generator().manual_seed(0))
     head.set_inference(torch.bfloat16)
     low = head.sample(cond, torch.Generator().manual_seed(0))
     assert (low - ref).abs().max() < 0.1
-    with torch.no_grad():  # an optimiser step / EMA update / load_state_dict changes weights in place
+    head.train()  # an optimiser step changes the weights in place in train mode
+    with torch.no_grad():
         for p in head.unet.parameters():
             p.mul_(1.5)
+    head.eval()
     low_after = head.sample(cond, torch.Generator().manual_seed(0))  # no set_inference call in between
     head.set_inference(torch.float32)
     new_ref = head.sample(cond, torch.Generator().manual_seed(0))
     assert (new_ref - ref).abs().max() > 0.1
     assert (low_after - new_ref).abs().max() < 0.1
+    # a load_state_dict (EMA weights, a checkpoint) in eval mode is picked up as well
+    state = {k: v * 0.5 for k, v in head.state_dict().items()}
+    head.load_state_dict(state)
+    loaded = head.sample(cond, torch.Generator().manual_seed(0))
+    assert (loaded - new_ref).abs().max() > 0.1
+    # weights edited in place in eval mode: refresh_inference() says so
+    with torch.no_grad():
+        for p in head.unet.parameters():
+            p.mul_(2.0)
+    stale = head.sample(cond, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(stale, loaded)
+    head.refresh_inference()
+    assert (head.sample(cond, torch.Generator().manual_seed(0)) - loaded).abs().max() > 0.1

@@ -1,6 +1,8 @@
 """The policy server end to end on loopback, with the real websocket stack."""
 
+import os
 import threading
+import time
 import urllib.error
 import urllib.request
 
@@ -10,6 +12,7 @@ import pytest
 import websockets.sync.client
 
 from bridge.control.gains import profile
+from bridge.data.schema import START_POSE
 from bridge.errors import BridgeError, ConfigError
 from bridge.runtime.client import PolicyClient, RemotePolicy, ServerError
 from bridge.policy.interface import PolicyOutput
@@ -21,8 +24,12 @@ TOKEN = "s3cret-token"
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used:DeprecationWarning")
 
 
-def WebsocketClientPolicy(*args, **kwargs):  # noqa: N802 - openpi-client's class, when installed
-    mod = pytest.importorskip("openpi_client.websocket_client_policy")
+def WebsocketClientPolicy(*args, **kwargs):  # noqa: N802 - openpi-client's class
+    """openpi-client's own client: required in CI (the dev set-up installs it), skipped elsewhere."""
+    if os.environ.get("CI"):
+        from openpi_client import websocket_client_policy as mod
+    else:
+        mod = pytest.importorskip("openpi_client.websocket_client_policy")
     return mod.WebsocketClientPolicy(*args, **kwargs)
 
 
@@ -78,7 +85,21 @@ def test_openpi_client_drives_the_server_unchanged(scripted_server):
     assert out["gate"].shape == (24,) and out["mask"].dtype == bool
     assert np.allclose(out["stiffness"], profile("high").stiffness)
     assert out["timestamps"][1] - out["timestamps"][0] == pytest.approx(0.1)
-    assert out["server_timing"]["infer_ms"] >= 0
+    assert 0 < out["server_timing"]["infer_ms"] < 1000
+
+
+class SlowPolicy(ScriptedPolicy):
+    def step(self, window, t):
+        time.sleep(0.05)
+        return super().step(window, t)
+
+
+def test_server_timing_measures_the_policy_step():
+    with PolicyServer(SlowPolicy(), ServerConfig(port=0)) as srv, PolicyClient(srv.url, port=None) as c:
+        w0 = time.perf_counter()
+        infer_ms = c.infer(frame(0))["server_timing"]["infer_ms"]
+        round_trip_ms = (time.perf_counter() - w0) * 1000.0
+    assert 50.0 <= infer_ms <= round_trip_ms  # the step's own 50 ms, within what the client waited
 
 
 def _nd(a):
@@ -108,7 +129,7 @@ def test_remote_step_equals_local_step(scripted_server):
     window = {"robot0_eef_pos": np.array([[0.4, 0, 0.3]] * 3, np.float32),
               "robot0_eef_rot_axis_angle": np.array([[np.pi, 0, 0]] * 3, np.float32),
               "robot0_gripper_width": np.full((3, 1), 0.08, np.float32),
-              "start_pose": np.array([0.4, 0, 0.3, np.pi, 0, 0], np.float32)}
+              START_POSE: np.array([0.4, 0, 0.3, np.pi, 0, 0], np.float32)}
     with PolicyClient(scripted_server.url, port=None) as c:
         remote = RemotePolicy(c).step(window, 1.5)
     mine = local.step(window, 1.5)

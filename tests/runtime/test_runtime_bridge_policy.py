@@ -8,6 +8,7 @@ import torch
 
 from bridge.cli import main
 from bridge.control.gains import profile
+from bridge.data.schema import SCENE, START_POSE
 from bridge.policy import AdapterConfig, BridgePolicy, ExpertConfig, HeadConfig, PolicyConfig, RouterConfig
 from bridge.policy.config import EncoderConfig
 from bridge.runtime.backends import SimBackend
@@ -29,7 +30,7 @@ def ckpt(tmp_path_factory):
     torch.manual_seed(0)
     cfg = PolicyConfig(mode="lowdim", encoder=EncoderConfig(weights=None, scene_dim=SCENE_DIM, dim=32, n_queries=4,
                                                             perceiver_blocks=1, n_heads=2, mlp_ratio=2.0),
-                       base=_expert(gains={"profile": "high"}), support=_expert(gains={"profile": "low"}, target="desired"),
+                       base=_expert(gains=profile("high")), support=_expert(gains=profile("low"), target="desired"),
                        router=RouterConfig(dim=32, hidden=32))
     policy = BridgePolicy(cfg)
     with torch.no_grad():  # a router that always says "support": the switch must wait for the debounce
@@ -44,7 +45,7 @@ def _window(x=0.0):
     return {"robot0_eef_pos": np.array([[x, 0, 0.2]] * 3, np.float32),
             "robot0_eef_rot_axis_angle": np.array([[np.pi, 0, 0]] * 3, np.float32),
             "robot0_gripper_width": np.full((3, 1), 0.08, np.float32),
-            "start_pose": np.array([x, 0, 0.2, np.pi, 0, 0], np.float32),
+            START_POSE: np.array([x, 0, 0.2, np.pi, 0, 0], np.float32),
             "scene_state": np.zeros((3, SCENE_DIM), np.float32)}
 
 
@@ -69,6 +70,10 @@ def test_server_metadata_and_independent_seeded_connections(ckpt):
         assert meta["action_horizon"] == 24 and meta["mode"] == "lowdim"
         assert meta["experts"]["support"]["stiffness"] == profile("low").stiffness
         assert meta["history"]["use_images"] is False
+        # every key the policy reads, with its shape: a low-dim client learns it must send scene_state
+        assert meta["observation"][SCENE] == [3, SCENE_DIM]
+        assert set(meta["observation"]) == {"robot0_eef_pos", "robot0_eef_rot_axis_angle", "robot0_gripper_width",
+                                            START_POSE, SCENE}
         for c in clients:
             c.reset(seed=7)
         got = {0: [], 1: []}

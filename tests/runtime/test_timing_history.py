@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from bridge.data import features
+from bridge.data.schema import START_POSE, WindowSpec
 from bridge.errors import ConfigError, DataError
 from bridge.runtime.history import HistoryConfig, ObsHistory
 from bridge.runtime.timing import TimingConfig, action_timestamps, capture_time, schedule
@@ -52,13 +53,13 @@ def test_observation_latency_is_subtracted():
 
 # -- history --------------------------------------------------------------------------------------
 def test_window_takes_frames_state_step_apart():
-    h = ObsHistory(HistoryConfig(fps=30, state_horizon=3, state_step=3))
+    h = ObsHistory(HistoryConfig(WindowSpec(fps=30, state_horizon=3, state_step=3)))
     for k in range(10):
         h.push(frame(k))
     w = h.window()
     assert w["robot0_eef_pos"].shape == (3, 3)
     assert np.allclose(w["robot0_eef_force"][:, 2], [3, 6, 9])  # frames 3, 6, 9
-    assert np.allclose(w["start_pose"][:3], [0.4, 0.0, 0.3])
+    assert np.allclose(w[START_POSE][:3], [0.4, 0.0, 0.3])
     st = features.state_features(w, use_force=True)
     assert st.shape == (3, 19) and np.all(np.isfinite(st))
     assert np.allclose(st[-1, :3], 0.0)  # current pose relative to itself
@@ -82,7 +83,7 @@ def test_window_is_time_based_when_frames_are_missing():
 
 
 def test_images_use_their_own_horizon_and_the_buffer_is_bounded():
-    h = ObsHistory(HistoryConfig(image_horizon=2, image_step=3))
+    h = ObsHistory(HistoryConfig(WindowSpec(image_horizon=2, image_step=3)))
     for k in range(100):
         h.push(frame(k, rgb=True))
     w = h.window()
@@ -95,7 +96,7 @@ def test_reset_and_start_pose():
     h = ObsHistory()
     h.push(frame(5))
     h.set_start_pose(np.array([1, 2, 3, 0, 0, 0]))
-    assert np.allclose(h.window()["start_pose"], [1, 2, 3, 0, 0, 0])
+    assert np.allclose(h.window()[START_POSE], [1, 2, 3, 0, 0, 0])
     h.reset()
     assert len(h) == 0 and h.start_pose is None
     with pytest.raises(DataError, match="empty"):

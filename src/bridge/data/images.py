@@ -31,12 +31,6 @@ class JitterConfig:
     p: float = 0.9
 
 
-def to_float_chw(frames: np.ndarray | torch.Tensor) -> torch.Tensor:
-    """uint8 (..., H, W, 3) -> float32 (..., 3, H, W) in [0, 1]."""
-    x = torch.as_tensor(np.ascontiguousarray(frames)) if isinstance(frames, np.ndarray) else frames
-    return x.movedim(-1, -3).to(torch.float32).div_(255.0)
-
-
 def resize(x: torch.Tensor, size: int | tuple[int, int]) -> torch.Tensor:
     """Bilinear (antialiased when shrinking) resize of (N, 3, H, W) to ``size`` (square if int)."""
     hw = (size, size) if isinstance(size, int) else tuple(size)

@@ -108,12 +108,6 @@ def from_relative(rel_mat: np.ndarray, base_mat: np.ndarray) -> np.ndarray:
     return np.asarray(base_mat, dtype=np.float64) @ rel_mat
 
 
-def rotation_angle(mat: np.ndarray) -> np.ndarray:
-    """Geodesic angle (rad) of rotation matrices."""
-    tr = np.trace(np.asarray(mat)[..., :3, :3], axis1=-2, axis2=-1)
-    return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
-
-
 def interpolate_poses(times: np.ndarray, poses: np.ndarray, query: np.ndarray) -> np.ndarray:
     """Linear position + slerp rotation interpolation of 6-D poses, clamped at the ends."""
     times = np.asarray(times, dtype=np.float64)

@@ -6,10 +6,9 @@ from torch.utils.data import DataLoader
 
 from bridge.data.replay_buffer import ReplayBuffer
 from bridge.data.sampler import SamplerConfig, SequenceDataset
-from bridge.data.synthetic import make_buffer
 from bridge.data.schema import START_POSE
+from bridge.data.synthetic import make_buffer
 from bridge.policy import BridgePolicy
-
 
 torch.set_num_threads(1)
 

@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from bridge.errors import BridgeError, ConfigError, DataError
-from bridge.control.gains import profile
 from bridge.data.schema import WindowSpec
+from bridge.errors import BridgeError, ConfigError, DataError
 from bridge.policy import AdapterConfig, BridgePolicy, ExpertConfig, HeadConfig, PolicyConfig, RouterConfig
 from bridge.policy.processor import current_pose
 
@@ -247,3 +246,50 @@ def test_from_pretrained_accepts_a_training_output_folder(kit, tmp_path):
     np.testing.assert_array_equal(policy.step(w, 0.0).actions, loaded.step(w, 0.0).actions)
     with pytest.raises(BridgeError, match="no config.json"):
         BridgePolicy.from_pretrained(tmp_path)
+
+
+def test_processor_is_saved_with_declared_steps_and_read_back(kit, tmp_path):
+    policy = BridgePolicy(kit.tiny_cfg(mode="rgb", support=False, router=False))
+    proc = policy.experts["base"].processor
+    assert proc.steps == ["check_window", "state_features", "image", "normalize", "to_batch",
+                          "unnormalize", "relative_to_absolute", "timestamps"]
+    ckpt = policy.save_pretrained(tmp_path / "p")
+    saved = json.loads((ckpt / "processor_base.json").read_text())
+    assert [s["step"] for s in saved["preprocess"]] == proc.steps[:5] and saved["normalizer"] == "normalizer_base.json"
+    # a declared image step is what the loaded policy runs: resize to 28 px before the encoder
+    saved["preprocess"][2]["size"] = 28
+    (ckpt / "processor_base.json").write_text(json.dumps(saved))
+    loaded = BridgePolicy.from_pretrained(ckpt)
+    w = kit.make_window(np.random.default_rng(0), mode="rgb")
+    assert loaded.experts["base"].processor.preprocess(w)["image"].shape == (1, 1, 3, 28, 28)
+    assert policy.experts["base"].processor.preprocess(w)["image"].shape == (1, 1, 3, 48, 48)
+    saved["preprocess"][2]["step"] = "colour_jitter"
+    (ckpt / "processor_base.json").write_text(json.dumps(saved))
+    with pytest.raises(ConfigError, match=r"processor_base.json: preprocess\[2\]: unknown processor step 'colour_jitter'"):
+        BridgePolicy.from_pretrained(ckpt)
+
+
+def test_config_reads_gains_dicts_and_flat_window_fields():
+    d = PolicyConfig().to_dict()
+    d["base"]["gains"] = {"profile": "high"}
+    d["support"]["gains"] = {"stiffness": [500.0] * 6}
+    d["action_horizon"] = 16  # a format-1 file: window fields at the top level
+    del d["window"]
+    cfg = PolicyConfig.from_dict(d)
+    assert cfg.base.gains.stiffness == [4000.0] * 3 + [120.0] * 3
+    assert cfg.support.gains.stiffness == [500.0] * 6 and len(cfg.support.gains.damping) == 6
+    assert cfg.window == WindowSpec(action_horizon=16)
+    d["base"]["gains"] = {"profile": "squishy"}
+    with pytest.raises(ConfigError, match="policy.base.gains: unknown stiffness profile 'squishy'"):
+        PolicyConfig.from_dict(d)
+
+
+def test_forks_share_networks_not_episode_state(kit):
+    policy = BridgePolicy(kit.tiny_cfg())
+    force_gate(policy, 10.0)
+    a, b = policy.fork(), policy.fork()
+    assert a.experts["base"].head is policy.experts["base"].head and a.switching is not b.switching
+    rng = np.random.default_rng(0)
+    for t in (0.0, 0.1, 0.2, 0.3):
+        a.step(kit.make_window(rng), t)
+    assert a.switching.active == "support" and b.switching.active == "base"

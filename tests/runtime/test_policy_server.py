@@ -14,8 +14,8 @@ import websockets.sync.client
 from bridge.control.gains import profile
 from bridge.data.schema import START_POSE
 from bridge.errors import BridgeError, ConfigError
-from bridge.runtime.client import PolicyClient, RemotePolicy, ServerError
 from bridge.policy.interface import PolicyOutput
+from bridge.runtime.client import PolicyClient, RemotePolicy, ServerError
 from bridge.runtime.scripted import ScriptedPolicy
 from bridge.runtime.server import PolicyServer, ServerConfig, check_bind, is_loopback
 

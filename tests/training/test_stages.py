@@ -9,6 +9,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from bridge.data.schema import START_POSE
 from bridge.data.synthetic import make_buffer
 from bridge.errors import DataError
 from bridge.training import stages
@@ -82,7 +83,7 @@ def test_pipeline_yields_a_loadable_bridge_checkpoint(pipeline, data):
     ep = ReplayBuffer.open(data["base"]).get_episode(0)
     idx = [40, 43, 46]
     window = {key: ep[key][idx] for key in ("robot0_eef_pos", "robot0_eef_rot_axis_angle", "robot0_gripper_width", "scene_state")}
-    window["start_pose"] = np.concatenate([ep["robot0_eef_pos"][0], ep["robot0_eef_rot_axis_angle"][0]])
+    window[START_POSE] = np.concatenate([ep["robot0_eef_pos"][0], ep["robot0_eef_rot_axis_angle"][0]])
     out = policy.step(window, 46 / 30)
     assert out.actions.shape == (24, 7) and np.isfinite(out.actions).all()
     assert out.gate.shape == (24,) and out.expert in ("base", "support")

@@ -14,9 +14,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
-from torch import nn
 import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler
+from torch import nn
 
 from bridge.models.unet1d import ConditionalUnet1D, MatmulConv1d, MatmulConvTranspose1d
 

@@ -13,6 +13,7 @@ the sampler of :class:`~bridge.models.diffusion.DiffusionHead`.  Save/load: :mod
 
 from __future__ import annotations
 
+import copy
 import os
 from pathlib import Path
 from typing import Mapping
@@ -23,7 +24,7 @@ from torch import nn
 
 from bridge.data.normalizer import Normalizer
 from bridge.errors import ConfigError, DataError
-from bridge.models import DinoV2Encoder, DiffusionHead, LatentAdapter, LatentRefiner, PerceiverAdapter, Router, SceneTokenizer
+from bridge.models import DiffusionHead, DinoV2Encoder, LatentAdapter, LatentRefiner, PerceiverAdapter, Router, SceneTokenizer
 from bridge.policy.config import ExpertConfig, PolicyConfig, RouterConfig, support_expert_config
 from bridge.policy.interface import PolicyOutput
 from bridge.policy.processor import ExpertProcessor, current_pose
@@ -221,6 +222,14 @@ class BridgePolicy(nn.Module):
         self._last_chunk: tuple[np.ndarray, np.ndarray] | None = None
         self._seed = seed
         self.generator = self._new_generator(next(self.parameters()).device)
+
+    def fork(self) -> "BridgePolicy":
+        """A copy for one more episode stream (a server connection): shares the networks and
+        processors, owns its switching state, support start pose and sampler noise."""
+        other = copy.copy(self)
+        other.switching = Switcher(self.cfg.switching)
+        other.reset()
+        return other
 
     def _new_generator(self, device: torch.device) -> torch.Generator:
         gen = torch.Generator(device=device)

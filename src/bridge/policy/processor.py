@@ -216,14 +216,16 @@ class ExpertProcessor:
     post: list = field(default_factory=list)
 
     @classmethod
-    def for_policy(cls, cfg, normalizer: Normalizer | None = None) -> "ExpertProcessor":
-        """The steps a :class:`~bridge.policy.config.PolicyConfig` implies (what format-1 checkpoints did)."""
+    def for_policy(cls, cfg, normalizer: Normalizer | None = None, image_size: int | None = None,
+                   mask_path: str | None = None) -> "ExpertProcessor":
+        """The steps a :class:`~bridge.policy.config.PolicyConfig` implies (what format-1 checkpoints
+        did); ``image_size`` and ``mask_path`` repeat the sampler's image settings at run time."""
         normalizer = normalizer or identity_normalizer(cfg)
         pre: list = [CheckWindow(cfg.observation_keys()), StateFeatures(cfg.use_force)]
         if cfg.mode == "lowdim" and cfg.encoder.scene_dim > 0:
             pre.append(SceneInput(cfg.encoder.scene_dim))
         if cfg.mode == "rgb":
-            pre.append(ImageInput(cfg.window.image_horizon))
+            pre.append(ImageInput(cfg.window.image_horizon, image_size, mask_path))
         pre += [Normalize(normalizer), ToBatch()]
         post = [Unnormalize(normalizer), RelativeToAbsolute(), Timestamps(cfg.window)]
         return cls(normalizer, pre, post)

@@ -16,9 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bridge.data.schema import (
-    FORCE, KEYS, POS, RGB, ROT, SCENE, START_POSE, WINDOW_STATE_KEYS, WindowSpec,
-)
+from bridge.data.schema import FORCE, KEYS, POS, RGB, ROT, SCENE, START_POSE, WINDOW_STATE_KEYS, WindowSpec
 from bridge.errors import DataError
 
 OPTIONAL_KEYS = (FORCE, SCENE)

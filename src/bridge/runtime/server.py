@@ -79,18 +79,10 @@ def token_ok(header: str | None, token: str | None) -> bool:
 
 
 def fork_policy(policy: Policy) -> Policy:
-    """An independent per-connection copy of a policy that shares its weights.
-
-    Uses ``policy.fork()`` when the policy has one; otherwise a shallow copy whose ``switching``
-    state (BridgePolicy's debounce/hysteresis timers) is deep-copied, then ``reset()``.
-    """
+    """An independent per-connection copy of a policy that shares its weights: ``policy.fork()``
+    where it has one (BridgePolicy: own switching state), else a shallow copy; then ``reset()``."""
     fork = getattr(policy, "fork", None)
-    if callable(fork):
-        p = fork()
-    else:
-        p = copy.copy(policy)
-        if hasattr(policy, "switching"):
-            p.switching = copy.deepcopy(policy.switching)
+    p = fork() if callable(fork) else copy.copy(policy)
     p.reset()
     return p
 

@@ -8,8 +8,8 @@ too).  The server sends its metadata map first, then answers each observation ma
 map; an error is a *text* frame (openpi's client raises on text).  Object, void and complex dtypes
 are refused both ways: nothing on the wire can make the server build Python objects.
 
-This module is written from the protocol description; it depends only on msgpack and numpy so
-that a robot PC needs nothing else.
+This module is written from the protocol description; it depends only on msgpack, numpy and the
+light policy interface (``PolicyOutput``, ``Gains``), so that a robot PC needs nothing else.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from __future__ import annotations
 import msgpack
 import numpy as np
 
+from bridge.control.gains import Gains
 from bridge.errors import DataError
 from bridge.policy.interface import PolicyOutput
 
@@ -86,19 +87,18 @@ def keys_to_str(d: dict) -> dict:
     return {(k.decode() if isinstance(k, bytes) else k): v for k, v in d.items()}
 
 
-def output_to_reply(out, infer_ms: float | None = None) -> dict:
+def output_to_reply(out: PolicyOutput, infer_ms: float | None = None) -> dict:
     """Policy output -> the action map sent to clients (openpi's ``actions`` + BRIDGE's extras)."""
-    gains = getattr(out, "gains", None)
     reply = {
         "actions": np.asarray(out.actions, dtype=np.float32),
         "timestamps": np.asarray(out.timestamps, dtype=np.float64),
         "expert": str(out.expert),
-        "gate": np.asarray(getattr(out, "gate", np.zeros(0)), dtype=np.float32),
-        "mask": np.asarray(getattr(out, "mask", np.zeros(0)), dtype=bool),
+        "gate": np.asarray(out.gate, dtype=np.float32),
+        "mask": np.asarray(out.mask, dtype=bool),
     }
-    if gains is not None:
-        reply["stiffness"] = np.asarray(gains.stiffness, dtype=np.float64)
-        reply["damping"] = np.asarray(gains.damping, dtype=np.float64)
+    if out.gains is not None:
+        reply["stiffness"] = np.asarray(out.gains.stiffness, dtype=np.float64)
+        reply["damping"] = np.asarray(out.gains.damping, dtype=np.float64)
     if infer_ms is not None:
         reply["server_timing"] = {"infer_ms": float(infer_ms)}
     return reply
@@ -106,8 +106,6 @@ def output_to_reply(out, infer_ms: float | None = None) -> dict:
 
 def reply_to_output(reply: dict) -> PolicyOutput:
     """The inverse of :func:`output_to_reply` (client side)."""
-    from bridge.control.gains import Gains
-
     reply = keys_to_str(reply)
     if "actions" not in reply:
         raise DataError(f"server reply has no 'actions' (keys: {sorted(reply)})")

@@ -20,6 +20,7 @@ import time
 import numpy as np
 import torch
 
+from bridge.data.schema import START_POSE
 from bridge.policy import BridgePolicy, PolicyConfig
 
 
@@ -28,7 +29,7 @@ def window(rng, scene_dim):
         "robot0_eef_pos": rng.normal(size=(3, 3)) * 0.01 + np.array([0.4, 0.0, 0.3]),
         "robot0_eef_rot_axis_angle": rng.normal(size=(3, 3)) * 0.05 + np.array([np.pi, 0, 0]),
         "robot0_gripper_width": np.full((3, 1), 0.05),
-        "start_pose": np.array([0.3, 0.0, 0.4, np.pi, 0.0, 0.0]),
+        START_POSE: np.array([0.3, 0.0, 0.4, np.pi, 0.0, 0.0]),
         "scene_state": rng.normal(size=(3, scene_dim)),
     }
 

@@ -293,3 +293,20 @@ def test_forks_share_networks_not_episode_state(kit):
     for t in (0.0, 0.1, 0.2, 0.3):
         a.step(kit.make_window(rng), t)
     assert a.switching.active == "support" and b.switching.active == "base"
+
+
+def test_one_window_check_names_the_key_and_the_shape(kit):
+    policy = BridgePolicy(kit.tiny_cfg(support=False, router=False))
+    keys = policy.cfg.observation_keys()
+    assert keys["scene_state"] == [3, kit.SCENE_DIM] and keys["robot0_demo_start_pose"] == [6]
+    w = kit.make_window(np.random.default_rng(0))
+    with pytest.raises(DataError, match=r"key=scene_state: shape \(3, 4\), the policy needs \(3, 6\)"):
+        policy.step({**w, "scene_state": w["scene_state"][:, :4]}, 0.0)
+    with pytest.raises(DataError, match="key=robot0_gripper_width: non-finite"):
+        policy.step({**w, "robot0_gripper_width": np.full((3, 1), np.nan)}, 0.0)
+    with pytest.raises(DataError, match="missing key.*robot0_demo_start_pose"):
+        policy.step({k: v for k, v in w.items() if k != "robot0_demo_start_pose"}, 0.0)
+    d = policy.cfg.to_dict()
+    d["window"]["action_step"] = 0
+    with pytest.raises(ConfigError, match="policy.window: window.action_step must be >= 1"):
+        PolicyConfig.from_dict(d)

@@ -118,3 +118,14 @@ def test_bad_frames_name_the_key():
     h.push(frame(5))
     with pytest.raises(DataError, match="earlier"):
         h.push(frame(4))
+
+
+def test_history_config_round_trips_and_reads_flat_metadata():
+    cfg = HistoryConfig(WindowSpec(fps=15.0, state_horizon=2, state_step=4), use_images=False)
+    assert HistoryConfig.from_dict(cfg.to_dict()) == cfg
+    flat = {"fps": 15.0, "state_horizon": 2, "state_step": 4, "image_horizon": 1, "image_step": 3, "use_images": False}
+    assert HistoryConfig.from_dict(flat) == cfg  # a server from before WindowSpec sent the fields flat
+    h = ObsHistory(cfg)
+    for k in range(12):
+        h.push(frame(k), t=k / 15.0)
+    assert np.allclose(h.window()["robot0_eef_force"][:, 2], [7, 11])  # 4 frames apart at 15 fps

@@ -4,7 +4,9 @@
 one the networks read; ``postprocess`` turns the expert's normalised relative chunk into absolute,
 timestamped actions.  Each step is a small object with a name and a JSON config, so a checkpoint
 states how its inputs were made (``processor_<expert>.json``; the fitted statistics stay in
-``normalizer_<expert>.json``) and the run time rebuilds exactly that pipeline.
+``normalizer_<expert>.json``) and the run time rebuilds exactly that pipeline.  What the policy
+config already defines (window geometry, observation keys, force, scene width) is not repeated in
+the processor file: it is bound from the config when the processor is loaded.
 
 The feature arithmetic is :mod:`bridge.data.features`, the functions the training sampler calls,
 so training and run time cannot drift apart.
@@ -177,31 +179,38 @@ class Timestamps:
 
 STEPS = {cls.name: cls for cls in (CheckWindow, StateFeatures, SceneInput, ImageInput, Normalize, ToBatch,
                                    Unnormalize, RelativeToAbsolute, Timestamps)}
-STATEFUL = ("normalize", "unnormalize")  # steps whose state is the normalizer file, not JSON
+# Step fields the policy config defines: bound from it on load, never written to the processor file.
+FROM_POLICY = {
+    "check_window": lambda c: {"keys": c.observation_keys()},
+    "state_features": lambda c: {"use_force": c.use_force},
+    "scene": lambda c: {"scene_dim": c.encoder.scene_dim},
+    "image": lambda c: {"horizon": c.window.image_horizon},
+    "timestamps": lambda c: {"window": c.window},
+}
+FROM_STATE = ("normalizer",)  # the fitted statistics: normalizer_<expert>.json
 
 
-def _step_config(step) -> dict:
+def _step_config(step, policy_cfg) -> dict:
+    bound = set(FROM_POLICY[step.name](policy_cfg)) if step.name in FROM_POLICY else set()
     cfg = {"step": step.name}
     for k, v in vars(step).items():
-        if k.startswith("_") or k == "normalizer":
-            continue
-        cfg[k] = v.to_dict() if isinstance(v, WindowSpec) else list(v) if isinstance(v, tuple) else v
+        if not (k.startswith("_") or k in FROM_STATE or k in bound):
+            cfg[k] = list(v) if isinstance(v, tuple) else v
     return cfg
 
 
-def _build_step(cfg: Mapping[str, Any], normalizer: Normalizer, where: str):
-    cfg = dict(cfg)
-    name = cfg.pop("step", None)
+def _build_step(saved: Mapping[str, Any], normalizer: Normalizer, policy_cfg, where: str):
+    kw = dict(saved)
+    name = kw.pop("step", None)
     if name not in STEPS:
         raise ConfigError(f"{where}: unknown processor step {name!r} (known: {', '.join(STEPS)})")
-    if name in STATEFUL:
-        cfg["normalizer"] = normalizer
-    if name == "timestamps":
-        cfg["window"] = WindowSpec(**cfg["window"])
-    if name == "normalize" and "keys" in cfg:
-        cfg["keys"] = tuple(cfg["keys"])
+    if name in ("normalize", "unnormalize"):
+        kw["normalizer"] = normalizer
+    if name == "normalize" and "keys" in kw:
+        kw["keys"] = tuple(kw["keys"])
+    kw.update(FROM_POLICY[name](policy_cfg) if name in FROM_POLICY else {})
     try:
-        return STEPS[name](**cfg)
+        return STEPS[name](**kw)
     except (TypeError, DataError) as exc:
         raise ConfigError(f"{where}: step {name!r}: {exc}") from None
 
@@ -212,6 +221,7 @@ class ExpertProcessor:
     """Declared pre/post-processing of one expert; the policy calls ``preprocess`` and ``postprocess``."""
 
     normalizer: Normalizer
+    cfg: Any = field(repr=False)  # the PolicyConfig the steps are bound to
     pre: list = field(default_factory=list)
     post: list = field(default_factory=list)
 
@@ -228,7 +238,7 @@ class ExpertProcessor:
             pre.append(ImageInput(cfg.window.image_horizon, image_size, mask_path))
         pre += [Normalize(normalizer), ToBatch()]
         post = [Unnormalize(normalizer), RelativeToAbsolute(), Timestamps(cfg.window)]
-        return cls(normalizer, pre, post)
+        return cls(normalizer, cfg, pre, post)
 
     @property
     def steps(self) -> list[str]:
@@ -256,7 +266,8 @@ class ExpertProcessor:
         self.normalizer.save(folder / f"normalizer_{expert}.json")
         write_json_atomic(folder / f"processor_{expert}.json", {
             "format": FORMAT, "normalizer": f"normalizer_{expert}.json",
-            "preprocess": [_step_config(s) for s in self.pre], "postprocess": [_step_config(s) for s in self.post]})
+            "preprocess": [_step_config(s, self.cfg) for s in self.pre],
+            "postprocess": [_step_config(s, self.cfg) for s in self.post]})
 
     @classmethod
     def load(cls, folder: str | os.PathLike, expert: str, cfg) -> "ExpertProcessor":
@@ -276,9 +287,9 @@ class ExpertProcessor:
         if d.get("format") != FORMAT:
             raise ConfigError(f"{f}: format {d.get('format')!r}, expected {FORMAT!r}")
         normalizer = Normalizer.load(folder / d.get("normalizer", f"normalizer_{expert}.json"))
-        pre = [_build_step(s, normalizer, f"{f}: preprocess[{i}]") for i, s in enumerate(d.get("preprocess", []))]
-        post = [_build_step(s, normalizer, f"{f}: postprocess[{i}]") for i, s in enumerate(d.get("postprocess", []))]
-        return cls(normalizer, pre, post)
+        pre = [_build_step(s, normalizer, cfg, f"{f}: preprocess[{i}]") for i, s in enumerate(d.get("preprocess", []))]
+        post = [_build_step(s, normalizer, cfg, f"{f}: postprocess[{i}]") for i, s in enumerate(d.get("postprocess", []))]
+        return cls(normalizer, cfg, pre, post)
 
 
 def merge_normalizers(inputs: Normalizer, actions: Normalizer) -> Normalizer:

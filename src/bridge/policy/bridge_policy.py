@@ -134,15 +134,15 @@ class BridgePolicy(nn.Module):
         super().__init__()
         cfg.validate()
         self.cfg = cfg
-        self._given = {name: ExpertProcessor.for_policy(cfg, n) for name, n in (normalizers or {}).items()}
-        self._given.update(processors or {})
+        given = {name: ExpertProcessor.for_policy(cfg, n) for name, n in (normalizers or {}).items()}
+        given.update(processors or {})
         self.encoder = ObservationEncoder(cfg)
         self.experts = nn.ModuleDict()
-        self.experts["base"] = DiffusionExpert("base", cfg.base, cfg, self._given.get("base"))
+        self.experts["base"] = DiffusionExpert("base", cfg.base, cfg, given.get("base"))
         self.experts["base"].attach(self.encoder)
         self.router: Router | None = None
         if cfg.support is not None:
-            self._build_support(cfg.support, self._given.get("support"))
+            self._build_support(cfg.support, given.get("support"))
         if cfg.router is not None:
             self._build_router(cfg.router)
         self.switching = Switcher(cfg.switching)

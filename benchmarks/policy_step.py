@@ -20,6 +20,7 @@ import time
 import numpy as np
 import torch
 
+from bridge.data.schema import START_POSE
 from bridge.policy import BridgePolicy, PolicyConfig
 
 
@@ -28,7 +29,7 @@ def window(rng, scene_dim):
         "robot0_eef_pos": rng.normal(size=(3, 3)) * 0.01 + np.array([0.4, 0.0, 0.3]),
         "robot0_eef_rot_axis_angle": rng.normal(size=(3, 3)) * 0.05 + np.array([np.pi, 0, 0]),
         "robot0_gripper_width": np.full((3, 1), 0.05),
-        "start_pose": np.array([0.3, 0.0, 0.4, np.pi, 0.0, 0.0]),
+        START_POSE: np.array([0.3, 0.0, 0.4, np.pi, 0.0, 0.0]),
         "scene_state": rng.normal(size=(3, scene_dim)),
     }
 
@@ -56,7 +57,7 @@ def main() -> None:
     n_params = {name: sum(p.numel() for p in ex.parameters()) / 1e6 for name, ex in bridge.experts.items()}
     print(f"torch {torch.__version__}, {args.threads} thread(s), load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cpus")
     print(f"experts (M params): {', '.join(f'{k} {v:.1f}' for k, v in n_params.items())}; router "
-          f"{sum(p.numel() for p in bridge.router.parameters()) / 1e6:.2f}; H={bridge.cfg.action_horizon}, "
+          f"{sum(p.numel() for p in bridge.router.parameters()) / 1e6:.2f}; H={bridge.cfg.window.action_horizon}, "
           f"DDIM {bridge.cfg.base.head.num_inference_steps}")
 
     precisions = ["fp32", "bf16"] + (["bf16+compile", "fp32+compile"] if args.compile else [])

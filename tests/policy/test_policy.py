@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 import torch
 
+from bridge.data.schema import WindowSpec
 from bridge.errors import BridgeError, ConfigError, DataError
 from bridge.policy import AdapterConfig, BridgePolicy, ExpertConfig, HeadConfig, PolicyConfig, RouterConfig
-from bridge.policy import processing
+from bridge.policy.processor import current_pose
 
 torch.set_num_threads(1)
 
@@ -38,7 +39,7 @@ def test_config_json_round_trip_and_errors():
     with pytest.raises(ConfigError, match="mode"):
         PolicyConfig(mode="depth").validate()
     with pytest.raises(ConfigError, match="action_horizon"):
-        PolicyConfig(action_horizon=10).validate()
+        PolicyConfig(window=WindowSpec(action_horizon=10)).validate()
     with pytest.raises(ConfigError, match="router needs a support"):
         PolicyConfig(support=None).validate()
     lowdim = PolicyConfig.lowdim(12, support=None, router=None)
@@ -81,14 +82,13 @@ def test_support_expert_window_starts_at_the_switch_pose(kit):
     w_switch = kit.make_window(rng, shift=0.3)
     out = policy.step(w_switch, 0.3)
     assert out.switched and out.expert == "support"
-    np.testing.assert_allclose(policy._support_start, processing.current_pose(w_switch))
+    np.testing.assert_allclose(policy._support_start, current_pose(w_switch))
     w_later = kit.make_window(rng, shift=0.35)
     seen.clear()
     policy.step(w_later, 0.4)
     base_state, support_state = seen  # base adapter: router/base input, then phi_b inside phi_s
-    ref_base = processing.window_to_batch(w_later, policy.cfg, policy.experts["base"].normalizer)["state"]
-    ref_sup = processing.window_to_batch(w_later, policy.cfg, policy.experts["support"].normalizer,
-                                         start_pose=processing.current_pose(w_switch))["state"]
+    ref_base = policy.experts["base"].processor.preprocess(w_later)["state"]
+    ref_sup = policy.experts["support"].processor.preprocess(w_later, start_pose=current_pose(w_switch))["state"]
     torch.testing.assert_close(base_state, ref_base)
     torch.testing.assert_close(support_state, ref_sup)
     assert (base_state[..., 9:15] - support_state[..., 9:15]).abs().max() > 1e-3  # orientation vs start differs
@@ -105,8 +105,8 @@ def test_actions_are_absolute_and_timestamped(kit):
     np.testing.assert_allclose(out.timestamps, 10.0 + (2.0 + 3 * np.arange(8)) / 30.0)
     # a zero relative action maps to the current pose (identity normaliser)
     ident = torch.tensor([0, 0, 0, 1, 0, 0, 0, 1, 0, 0.05], dtype=torch.float32).repeat(8, 1)
-    absolute = processing.to_absolute(ident, processing.current_pose(w), policy.experts["base"].normalizer)
-    np.testing.assert_allclose(absolute[:, :6], np.tile(processing.current_pose(w), (8, 1)), atol=1e-6)
+    absolute, _ = policy.experts["base"].processor.postprocess(ident, w, 10.0)
+    np.testing.assert_allclose(absolute[:, :6], np.tile(current_pose(w), (8, 1)), atol=1e-6)
     with pytest.raises(DataError, match="robot0_eef_pos: 2 frames"):
         policy.step({**w, "robot0_eef_pos": w["robot0_eef_pos"][:2]}, 11.0)
     with pytest.raises(DataError, match="missing key"):
@@ -114,7 +114,7 @@ def test_actions_are_absolute_and_timestamped(kit):
 
 
 def collated_batch(rng, cfg, scene_dim, B=4):
-    H = cfg.action_horizon
+    H = cfg.window.action_horizon
     pad = np.zeros((B, H), dtype=bool)
     pad[0, -3:] = True
     return {
@@ -156,7 +156,8 @@ def test_checkpoint_round_trip_gives_identical_actions(tmp_path, kit):
     ckpt = policy.save_pretrained(tmp_path / "ckpt")
     assert sorted(p.name for p in ckpt.iterdir()) == [
         "config.json", "encoder.safetensors", "expert_base.safetensors", "expert_support.safetensors",
-        "normalizer_base.json", "normalizer_support.json", "router.safetensors"]
+        "normalizer_base.json", "normalizer_support.json", "processor_base.json", "processor_support.json",
+        "router.safetensors"]
     meta = json.loads((ckpt / "config.json").read_text())
     assert meta["config"]["support"]["gains"]["stiffness"] == policy.experts["support"].gains.stiffness
     loaded = BridgePolicy.from_pretrained(ckpt)
@@ -245,3 +246,67 @@ def test_from_pretrained_accepts_a_training_output_folder(kit, tmp_path):
     np.testing.assert_array_equal(policy.step(w, 0.0).actions, loaded.step(w, 0.0).actions)
     with pytest.raises(BridgeError, match="no config.json"):
         BridgePolicy.from_pretrained(tmp_path)
+
+
+def test_processor_is_saved_with_declared_steps_and_read_back(kit, tmp_path):
+    policy = BridgePolicy(kit.tiny_cfg(mode="rgb", support=False, router=False))
+    proc = policy.experts["base"].processor
+    assert proc.steps == ["check_window", "state_features", "image", "normalize", "to_batch",
+                          "unnormalize", "relative_to_absolute", "timestamps"]
+    ckpt = policy.save_pretrained(tmp_path / "p")
+    saved = json.loads((ckpt / "processor_base.json").read_text())
+    assert [s["step"] for s in saved["preprocess"]] == proc.steps[:5] and saved["normalizer"] == "normalizer_base.json"
+    # a declared image step is what the loaded policy runs: resize to 28 px before the encoder
+    saved["preprocess"][2]["size"] = 28
+    (ckpt / "processor_base.json").write_text(json.dumps(saved))
+    loaded = BridgePolicy.from_pretrained(ckpt)
+    w = kit.make_window(np.random.default_rng(0), mode="rgb")
+    assert loaded.experts["base"].processor.preprocess(w)["image"].shape == (1, 1, 3, 28, 28)
+    assert policy.experts["base"].processor.preprocess(w)["image"].shape == (1, 1, 3, 48, 48)
+    saved["preprocess"][2]["step"] = "colour_jitter"
+    (ckpt / "processor_base.json").write_text(json.dumps(saved))
+    with pytest.raises(ConfigError, match=r"processor_base.json: preprocess\[2\]: unknown processor step 'colour_jitter'"):
+        BridgePolicy.from_pretrained(ckpt)
+
+
+def test_config_reads_gains_dicts_and_flat_window_fields():
+    d = PolicyConfig().to_dict()
+    d["base"]["gains"] = {"profile": "high"}
+    d["support"]["gains"] = {"stiffness": [500.0] * 6}
+    d["action_horizon"] = 16  # a format-1 file: window fields at the top level
+    del d["window"]
+    cfg = PolicyConfig.from_dict(d)
+    assert cfg.base.gains.stiffness == [4000.0] * 3 + [120.0] * 3
+    assert cfg.support.gains.stiffness == [500.0] * 6 and len(cfg.support.gains.damping) == 6
+    assert cfg.window == WindowSpec(action_horizon=16)
+    d["base"]["gains"] = {"profile": "squishy"}
+    with pytest.raises(ConfigError, match="policy.base.gains: unknown stiffness profile 'squishy'"):
+        PolicyConfig.from_dict(d)
+
+
+def test_forks_share_networks_not_episode_state(kit):
+    policy = BridgePolicy(kit.tiny_cfg())
+    force_gate(policy, 10.0)
+    a, b = policy.fork(), policy.fork()
+    assert a.experts["base"].head is policy.experts["base"].head and a.switching is not b.switching
+    rng = np.random.default_rng(0)
+    for t in (0.0, 0.1, 0.2, 0.3):
+        a.step(kit.make_window(rng), t)
+    assert a.switching.active == "support" and b.switching.active == "base"
+
+
+def test_one_window_check_names_the_key_and_the_shape(kit):
+    policy = BridgePolicy(kit.tiny_cfg(support=False, router=False))
+    keys = policy.cfg.observation_keys()
+    assert keys["scene_state"] == [3, kit.SCENE_DIM] and keys["robot0_demo_start_pose"] == [6]
+    w = kit.make_window(np.random.default_rng(0))
+    with pytest.raises(DataError, match=r"key=scene_state: shape \(3, 4\), the policy needs \(3, 6\)"):
+        policy.step({**w, "scene_state": w["scene_state"][:, :4]}, 0.0)
+    with pytest.raises(DataError, match="key=robot0_gripper_width: non-finite"):
+        policy.step({**w, "robot0_gripper_width": np.full((3, 1), np.nan)}, 0.0)
+    with pytest.raises(DataError, match="missing key.*robot0_demo_start_pose"):
+        policy.step({k: v for k, v in w.items() if k != "robot0_demo_start_pose"}, 0.0)
+    d = policy.cfg.to_dict()
+    d["window"]["action_step"] = 0
+    with pytest.raises(ConfigError, match="policy.window: window.action_step must be >= 1"):
+        PolicyConfig.from_dict(d)

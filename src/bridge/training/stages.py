@@ -29,11 +29,8 @@ import numpy as np
 import torch
 from torch import nn
 
-<<<<<<< HEAD
 from bridge.atomic_io import write_json_atomic
-=======
 from bridge.control.gains import Gains
->>>>>>> policy
 from bridge.errors import ConfigError, DataError
 from bridge.training.config import ExperimentConfig, TrainConfig, save_config
 

@@ -30,7 +30,7 @@ def main() -> None:
     from bridge.control.safety import SafetyConfig
     from bridge.runtime.backends import FrankyBackend
     from bridge.runtime.loop import LoopConfig, load_log, run_episode
-    from bridge.runtime.scripted import ScriptedPolicy
+    from bridge.runtime.scripted_policy import ScriptedPolicy
 
     rows = []
     for name in ("low", "teleop", "high"):

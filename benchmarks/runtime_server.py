@@ -62,7 +62,7 @@ def main() -> None:
 
     from bridge.runtime.client import PolicyClient
     from bridge.runtime.history import ObsHistory
-    from bridge.runtime.scripted import ScriptedPolicy
+    from bridge.runtime.scripted_policy import ScriptedPolicy
     from bridge.runtime.server import PolicyServer, ServerConfig, Session
 
     policy = ScriptedPolicy()

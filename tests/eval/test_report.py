@@ -6,7 +6,7 @@ import json
 import numpy as np
 
 from bridge.eval import report, router_analysis
-from bridge.eval.stats import TrialResult, aggregate
+from bridge.eval.success_stats import TrialResult, aggregate
 
 BATTERY_RUBRIC = {"full": 1.0, "not_fully_inserted": 0.75, "improperly_placed": 0.5, "ejected_or_dropped": 0.25,
                   "missed_pick": 0.0}

@@ -8,7 +8,7 @@ from bridge.cli import main
 def test_report_plots_a_run_log(tmp_path):
     from bridge.runtime.backends import KinematicBackend
     from bridge.runtime.loop import LoopConfig, run_episode
-    from bridge.runtime.scripted import ScriptedPolicy
+    from bridge.runtime.scripted_policy import ScriptedPolicy
 
     start = np.array([0.40, 0.0, 0.25, np.pi, 0.0, 0.0])
     backend = KinematicBackend(start_pose=start)

@@ -13,7 +13,7 @@ from bridge.control.gains import profile
 from bridge.errors import BridgeError, ConfigError
 from bridge.runtime.client import PolicyClient, RemotePolicy, ServerError
 from bridge.policy.interface import PolicyOutput
-from bridge.runtime.scripted import ScriptedPolicy
+from bridge.runtime.scripted_policy import ScriptedPolicy
 from bridge.runtime.server import PolicyServer, ServerConfig, check_bind, is_loopback
 
 TOKEN = "s3cret-token"
@@ -32,7 +32,7 @@ class EchoPolicy:
     def __init__(self):
         self.calls = 0
 
-    def reset(self):
+    def reset(self, seed=None):
         self.calls = 0
 
     def step(self, window, t):

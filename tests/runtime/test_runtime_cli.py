@@ -10,7 +10,7 @@ import pytest
 
 from bridge.cli import main
 from bridge.runtime.loop import load_log
-from bridge.runtime.scripted import ScriptedPolicy
+from bridge.runtime.scripted_policy import ScriptedPolicy
 from bridge.runtime.server import PolicyServer, ServerConfig
 
 

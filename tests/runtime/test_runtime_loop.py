@@ -9,7 +9,7 @@ from bridge.runtime.backends import KinematicBackend, SimBackend
 from bridge.runtime.client import RemotePolicy
 from bridge.runtime.loop import LoopConfig, load_log, run_episode
 from bridge.policy.interface import PolicyOutput
-from bridge.runtime.scripted import ScriptedPolicy
+from bridge.runtime.scripted_policy import ScriptedPolicy
 from bridge.runtime.server import PolicyServer, ServerConfig
 from bridge.runtime.timing import TimingConfig
 
@@ -69,7 +69,7 @@ class FailingPolicy:
         self.good, self.calls = good, 0
         self.inner = ScriptedPolicy(goal=GOAL, speed=0.05)
 
-    def reset(self):
+    def reset(self, seed=None):
         self.calls = 0
 
     def step(self, window, t):

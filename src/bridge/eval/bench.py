@@ -34,7 +34,7 @@ from bridge.errors import BridgeError, ConfigError
 from bridge.eval import report as report_mod
 from bridge.eval.ledger import Ledger, staged_output
 from bridge.eval.presets import STUDIES, TASKS, Preset, get_preset
-from bridge.eval.stats import TrialResult, aggregate
+from bridge.eval.success_stats import TrialResult, aggregate
 
 METHODS = report_mod.METHODS
 BESIDE_METHODS = ("naive_mix", "base_teleop")  # with jobs=2 trained and evaluated in the second process
@@ -363,7 +363,7 @@ class Bench:
     # -- 3. evaluation
     def evaluation(self, task: str, method: str, ckpt: Path, smooth: bool = False, robot: str = "A",
                    image_size: int | None = None) -> list[TrialResult]:
-        from bridge.eval.rollout import evaluate
+        from bridge.eval.trials import evaluate
         from bridge.policy import BridgePolicy
 
         final = self.task_dir(task) / "eval" / f"{method}.json"

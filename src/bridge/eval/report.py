@@ -25,7 +25,7 @@ import os
 from pathlib import Path
 
 from bridge.errors import BridgeError
-from bridge.eval.stats import rubric_order
+from bridge.eval.success_stats import rubric_order
 
 METHODS = ("base_handheld", "naive_mix", "bridge", "base_teleop")
 METHOD_NAMES = {

@@ -19,7 +19,7 @@ from typing import Sequence
 import numpy as np
 
 from bridge.errors import BridgeError
-from bridge.eval.stats import binary_metrics
+from bridge.eval.success_stats import binary_metrics
 
 ETAS = (0.1, 0.3, 0.5, 0.7, 0.9)
 EPSILONS = (-1.0, -0.5, 0.0, 0.5, 0.75, 1.0)

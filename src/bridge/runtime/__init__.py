@@ -24,7 +24,7 @@ _EXPORTS = {
     "ServerConfig": "bridge.runtime.server",
     "PolicyClient": "bridge.runtime.client",
     "RemotePolicy": "bridge.runtime.client",
-    "ScriptedPolicy": "bridge.runtime.scripted",
+    "ScriptedPolicy": "bridge.runtime.scripted_policy",
 }
 
 __all__ = sorted(_EXPORTS)

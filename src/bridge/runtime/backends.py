@@ -1,9 +1,10 @@
-"""Robot back-ends: the three calls a control loop needs, for the sim and for a real arm.
+"""Robot back-ends: what a control loop needs of a robot, for the sim and for a real arm.
 
 A back-end reports the robot's state, accepts a stream of Cartesian targets (with the time each
 is meant for) and sets the impedance gains; ``advance()`` lets one observation frame pass (the sim
 steps its physics; a real robot waits for the wall clock).  The loop, the teleop recorder and the
-evaluation code talk only to this interface, so the path to a Franka is the path the sim tests.
+evaluation code talk only to the :class:`Backend` protocol, so the path to a Franka is the path the
+sim tests.
 
 - :class:`SimBackend` wraps a `bridge.sim` environment (its 1 kHz impedance controller).
 - :class:`KinematicBackend` is a dependency-free ideal arm (first-order tracking, virtual spring
@@ -21,6 +22,8 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from bridge.control.gains import Gains
+from bridge.control.safety import SafetyConfig
 from bridge.errors import BridgeError
 
 
@@ -33,6 +36,7 @@ class RobotState:
     gripper: float
     force: np.ndarray = field(default_factory=lambda: np.zeros(3))
     obs: dict = field(default_factory=dict)  # full observation (cameras, scene state) as the source gave it
+    phase: int | None = None  # ground-truth contact phase where the source knows it (the sim)
 
     def frame(self) -> dict:
         """The observation as a live frame for :class:`bridge.runtime.history.ObsHistory`."""
@@ -47,24 +51,51 @@ class RobotState:
 
 @runtime_checkable
 class Backend(Protocol):
-    frame_dt: float
+    """A robot as the loop, the teleop recorder and the evaluation drive it."""
+
+    frame_dt: float  # seconds between two observations (``advance`` lets one pass)
+    realtime: bool  # True: the clock runs on while the loop computes (a real arm); False: time is the back-end's state
+
+    def reset(self, seed: int | None = None, options: dict | None = None) -> RobotState:
+        """Start an episode; ``seed`` and ``options`` (e.g. ``fixture``) matter where the back-end has randomness."""
+
+    def now(self) -> float:
+        """The back-end's clock (the sim's time, or the wall clock since reset on a real arm)."""
 
     def get_state(self) -> RobotState: ...
 
-    def set_target(self, pose: np.ndarray, gripper: float, t: float) -> None: ...
+    def set_target(self, pose: np.ndarray, gripper: float, t: float) -> None:
+        """Queue the target pose (pos3 + rotvec3) and gripper width for time ``t`` (back-end clock)."""
 
-    def set_impedance(self, K: np.ndarray, D: np.ndarray) -> None: ...
+    def set_impedance(self, gains: Gains) -> None:
+        """Command the Cartesian stiffness and damping from now on."""
 
-    def advance(self) -> RobotState: ...
+    def advance(self) -> RobotState:
+        """Let one frame pass (sending the queued targets); the new state."""
+
+    @property
+    def done(self) -> bool:
+        """The episode has ended on the back-end's side (the sim terminated it, or the task succeeded)."""
+
+    def default_safety(self) -> SafetyConfig:
+        """Safety limits matching this robot's workspace and gripper."""
+
+    def frame_events(self) -> list[dict]:
+        """The back-end's own interventions during the last ``advance`` (the sim's clamps, rejections)."""
+
+    def outcome(self) -> dict:
+        """The verdict on the episode where the back-end can judge it (the sim's task); else ``{}``."""
 
     def close(self) -> None: ...
 
 
-def _state_from_obs(obs: dict) -> RobotState:
+def _state_from_obs(obs: dict, info: dict) -> RobotState:
     pose = np.concatenate([np.asarray(obs["robot0_eef_pos"], dtype=np.float64).reshape(3),
                            np.asarray(obs["robot0_eef_rot_axis_angle"], dtype=np.float64).reshape(3)])
     force = np.asarray(obs.get("robot0_eef_force", np.zeros(3)), dtype=np.float64).reshape(3)
-    return RobotState(float(obs["timestamp"]), pose, float(np.asarray(obs["robot0_gripper_width"]).reshape(-1)[0]), force, obs)
+    phase = info.get("phase")
+    return RobotState(float(obs["timestamp"]), pose, float(np.asarray(obs["robot0_gripper_width"]).reshape(-1)[0]), force, obs,
+                      None if phase is None else int(phase))
 
 
 class SimBackend:
@@ -75,11 +106,13 @@ class SimBackend:
     controller sees exactly the 100 Hz reference the interpolator produced.
     """
 
+    realtime = False
+
     def __init__(self, env, reset_seed: int | None = None, reset_options: dict | None = None,
                  stop_on_success: bool = False):
         self.env = env
         self.stop_on_success = stop_on_success  # evaluation: a trial ends once the task is done
-        self.frame_dt = 1.0 / float(getattr(env, "fps", 30))
+        self.frame_dt = 1.0 / float(env.fps)
         self._pending: list[tuple[float, np.ndarray, float]] = []
         self._state: RobotState | None = None
         self.info: dict = {}
@@ -100,8 +133,11 @@ class SimBackend:
         self._pending.clear()
         self.info = dict(info)
         self.terminated = self.truncated = False
-        self._state = _state_from_obs(obs)
+        self._state = _state_from_obs(obs, self.info)
         return self._state
+
+    def now(self) -> float:
+        return self.get_state().t
 
     @property
     def done(self) -> bool:
@@ -109,13 +145,9 @@ class SimBackend:
             return True
         return self.terminated or self.truncated
 
-    def default_safety(self):
+    def default_safety(self) -> SafetyConfig:
         """Safety limits matching the env's own workspace and gripper range."""
-        from bridge.control.safety import SafetyConfig
-
-        cfg = getattr(self.env, "cfg", None)
-        if cfg is None:
-            return SafetyConfig()
+        cfg = self.env.cfg
         return SafetyConfig(workspace_low=list(cfg.workspace_low), workspace_high=list(cfg.workspace_high),
                             gripper_max=float(cfg.max_gripper_width))
 
@@ -127,8 +159,8 @@ class SimBackend:
     def set_target(self, pose: np.ndarray, gripper: float, t: float) -> None:
         self._pending.append((float(t), np.asarray(pose, dtype=np.float64).reshape(6), float(gripper)))
 
-    def set_impedance(self, K: np.ndarray, D: np.ndarray) -> None:
-        self.env.set_impedance(np.asarray(K, dtype=np.float64), np.asarray(D, dtype=np.float64))
+    def set_impedance(self, gains: Gains) -> None:
+        self.env.set_impedance(gains.K, gains.D)
 
     def advance(self) -> RobotState:
         if self._pending:
@@ -140,23 +172,18 @@ class SimBackend:
         obs, _reward, terminated, truncated, info = self.env.step_frame()
         self.info = dict(info)
         self.terminated, self.truncated = bool(terminated), bool(truncated)
-        self._state = _state_from_obs(obs)
+        self._state = _state_from_obs(obs, self.info)
         return self._state
+
+    def frame_events(self) -> list[dict]:
+        return [dict(e) for e in self.info.get("safety_events") or []]
 
     def outcome(self) -> dict:
         """The env's verdict on the episode (label, score, success, faulted; ``contact``: how the
         contact phase went, where the task measures it)."""
-        out: dict[str, Any] = {}
-        try:
-            o = self.env.evaluate()
-            out.update({"outcome": getattr(o, "label", str(o)), "score": float(getattr(o, "score", 0.0)),
-                        "success": bool(getattr(o, "success", False))})
-        except Exception:  # env without evaluate(): fall back to the last info
-            for k in ("outcome", "score", "success"):
-                if k in self.info:
-                    out[k] = self.info[k]
-        contact = getattr(self.env, "contact_stats", None)
-        if contact is not None and (stats := contact()):
+        o = self.env.evaluate()
+        out: dict[str, Any] = {"outcome": o.label, "score": float(o.score), "success": bool(o.success)}
+        if stats := self.env.contact_stats():
             out["contact"] = stats
         out["faulted"] = bool(self.info.get("faulted", False))
         if self.info.get("fault_reason"):
@@ -164,9 +191,7 @@ class SimBackend:
         return out
 
     def close(self) -> None:
-        close = getattr(self.env, "close", None)
-        if close is not None:
-            close()
+        self.env.close()
 
 
 class KinematicBackend:
@@ -175,6 +200,9 @@ class KinematicBackend:
     The reported force is the virtual spring force K * (target - pose) in the EE frame, so a loop
     that logs force sees the gap Delta = x_d - x the paper talks about.  No physics, no contact.
     """
+
+    realtime = False
+    done = False  # an ideal arm never ends an episode by itself
 
     def __init__(self, start_pose: np.ndarray | None = None, gripper: float = 0.08, fps: float = 30.0,
                  tau: float = 0.03, rate_hz: float = 1000.0, command_delay_s: float = 0.0, obs_extra: dict | None = None):
@@ -197,6 +225,9 @@ class KinematicBackend:
         self._target = (self.pose.copy(), self.grip)
         return self.get_state()
 
+    def now(self) -> float:
+        return self.t
+
     def get_state(self) -> RobotState:
         tgt = self._target[0]
         r = Rotation.from_rotvec(self.pose[3:6])
@@ -207,9 +238,17 @@ class KinematicBackend:
     def set_target(self, pose: np.ndarray, gripper: float, t: float) -> None:
         self._targets.append((float(t), np.asarray(pose, dtype=np.float64).reshape(6).copy(), float(gripper)))
 
-    def set_impedance(self, K: np.ndarray, D: np.ndarray) -> None:
-        self.K = np.asarray(K, dtype=np.float64).reshape(6).copy()
-        self.D = np.asarray(D, dtype=np.float64).reshape(6).copy()
+    def set_impedance(self, gains: Gains) -> None:
+        self.K, self.D = gains.K, gains.D
+
+    def default_safety(self) -> SafetyConfig:
+        return SafetyConfig()
+
+    def frame_events(self) -> list[dict]:
+        return []
+
+    def outcome(self) -> dict:
+        return {}
 
     def advance(self) -> RobotState:
         t_end = self.t + self.frame_dt
@@ -242,6 +281,8 @@ class RealtimeKinematicBackend(KinematicBackend):
     thinks.  ``advance()`` sleeps to the next frame boundary; a late loop finds the arm having
     moved on (frames are simulated up to now, the last target held).  For checking real-time
     behaviour (async inference, latency) without hardware."""
+
+    realtime = True
 
     def reset(self, seed: int | None = None, options: dict | None = None) -> RobotState:
         self._t0 = time.monotonic()
@@ -284,7 +325,7 @@ class FrankyBackend:  # pragma: no cover - needs a Franka (or franky-sim); docum
 
     def __init__(self, host: str, use_gripper: bool = True, fps: float = 30.0, relative_dynamics_factor: float = 0.1,
                  gripper_speed: float = 0.05, gripper_deadband: float = 0.002, gains_time_constant: float = 0.05,
-                 realtime: bool = True, gains=None):
+                 realtime: bool = True, gains: Gains | None = None):
         from bridge.control.gains import profile
 
         franky = _import_franky()
@@ -295,9 +336,8 @@ class FrankyBackend:  # pragma: no cover - needs a Franka (or franky-sim); docum
         self.robot.relative_dynamics_factor = relative_dynamics_factor
         self.gripper = franky.Gripper(host) if use_gripper else None
         self.frame_dt = 1.0 / fps
-        g = gains or profile("teleop")
-        self.K, self.D = g.K.copy(), g.D.copy()
-        self.tracker = franky.CartesianImpedanceTracker(self.robot, gains=self._gains(self.K, self.D),
+        self.gains = gains or profile("teleop")
+        self.tracker = franky.CartesianImpedanceTracker(self.robot, gains=self._franky_gains(self.gains),
                                                         gains_time_constant=gains_time_constant)
         self._gripper_speed = gripper_speed
         self._deadband = gripper_deadband
@@ -306,8 +346,28 @@ class FrankyBackend:  # pragma: no cover - needs a Franka (or franky-sim); docum
         self._t0 = time.monotonic()
         self._next_frame = self._t0
 
-    def _gains(self, K: np.ndarray, D: np.ndarray):
-        return self._franky.CartesianImpedanceGains.diagonal(np.asarray(K, dtype=np.float64), np.asarray(D, dtype=np.float64))
+    realtime = True
+    done = False  # the operator ends an episode on the robot; a reflex stops ``advance`` with an error
+
+    def _franky_gains(self, gains: Gains):
+        return self._franky.CartesianImpedanceGains.diagonal(gains.K, gains.D)
+
+    def reset(self, seed: int | None = None, options: dict | None = None) -> RobotState:
+        """Clear a reflex and the queued targets; the clock restarts (a real arm has no seed)."""
+        self.robot.recover_from_errors()
+        self._queue.clear()
+        self._t0 = time.monotonic()
+        self._next_frame = self._t0
+        return self.get_state()
+
+    def default_safety(self) -> SafetyConfig:
+        return SafetyConfig()
+
+    def frame_events(self) -> list[dict]:
+        return []
+
+    def outcome(self) -> dict:
+        return {}
 
     def now(self) -> float:
         return time.monotonic() - self._t0
@@ -331,10 +391,9 @@ class FrankyBackend:  # pragma: no cover - needs a Franka (or franky-sim); docum
             self.gripper.move_async(float(gripper), self._gripper_speed)
             self._last_grip_cmd = float(gripper)
 
-    def set_impedance(self, K: np.ndarray, D: np.ndarray) -> None:
-        self.K = np.asarray(K, dtype=np.float64).reshape(6).copy()
-        self.D = np.asarray(D, dtype=np.float64).reshape(6).copy()
-        self.tracker.set_gains(gains=self._gains(self.K, self.D))
+    def set_impedance(self, gains: Gains) -> None:
+        self.gains = gains
+        self.tracker.set_gains(gains=self._franky_gains(gains))
 
     def advance(self) -> RobotState:
         """Stream the queued targets at their times, then wait out the frame."""

@@ -14,7 +14,7 @@ SCRIPTED = "scripted"
 def load_policy(spec: str):
     """A checkpoint folder -> BridgePolicy; ``scripted`` -> the built-in scripted policy."""
     if spec in (SCRIPTED, SCRIPTED + ":"):
-        from bridge.runtime.scripted import ScriptedPolicy
+        from bridge.runtime.scripted_policy import ScriptedPolicy
 
         return ScriptedPolicy()
     path = Path(spec)
@@ -120,12 +120,10 @@ def _record(args) -> int:
         try:
             if isinstance(backend, SimBackend):  # the sim's scripted teleoperator holds the device
                 device = SimOperator(backend.env, seed=args.seed + i)
-                safety = backend.default_safety()
             else:
                 device = ScriptedDevice.demo_pattern(duration=args.duration)
-                safety = None
-            ep = record_episode(backend, device, args.duration, gains=gains, safety=safety)
-            outcome = backend.outcome() if hasattr(backend, "outcome") else {}
+            ep = record_episode(backend, device, args.duration, gains=gains, safety=backend.default_safety())
+            outcome = backend.outcome()
         finally:
             backend.close()
         print(f"episode {i}: {len(ep['timestamp'])} frames, outcome={outcome}", flush=True)

@@ -10,6 +10,8 @@ drives a remote policy exactly as it drives a local one.
 from __future__ import annotations
 
 import inspect
+from collections.abc import Mapping
+from typing import Protocol
 
 import numpy as np
 
@@ -82,14 +84,22 @@ class PolicyClient:
         self.close()
 
 
+class InferenceClient(Protocol):
+    """What :class:`RemotePolicy` needs of a client: ours, or openpi-client's ``WebsocketClientPolicy``."""
+
+    def infer(self, obs: dict) -> dict: ...
+
+    def get_server_metadata(self) -> dict: ...
+
+
 class RemotePolicy:
-    """The policy step interface over a client (ours or openpi-client's ``WebsocketClientPolicy``).
+    """The :class:`~bridge.policy.interface.Policy` over a client (ours or openpi-client's ``WebsocketClientPolicy``).
 
     ``step`` sends the ready window (the loop keeps the history locally at the full frame rate),
     so the server-side result equals a local step on the same window.
     """
 
-    def __init__(self, client):
+    def __init__(self, client: InferenceClient):
         self.client = client
 
     @classmethod
@@ -98,8 +108,7 @@ class RemotePolicy:
 
     @property
     def metadata(self) -> dict:
-        get = getattr(self.client, "get_server_metadata", None)
-        return get() if get else {}
+        return self.client.get_server_metadata()
 
     def reset(self, seed: int | None = None) -> None:
         msg = {"reset": True}
@@ -110,11 +119,10 @@ class RemotePolicy:
         else:  # openpi-client's reset() is local only: send ours through infer
             self.client.infer(msg)
 
-    def step(self, window: dict, t: float) -> PolicyOutput:
+    def step(self, window: Mapping[str, np.ndarray], t: float) -> PolicyOutput:
         win = {k: np.asarray(v) for k, v in window.items()}
         return protocol.reply_to_output(self.client.infer({"window": win, "timestamp": float(t)}))
 
     def close(self) -> None:
-        close = getattr(self.client, "close", None)
-        if close is not None:
-            close()
+        if isinstance(self.client, PolicyClient):  # openpi-client's closes its socket when collected
+            self.client.close()

@@ -39,7 +39,6 @@ from bridge import __version__
 from bridge.errors import BridgeError, ConfigError, DataError
 from bridge.runtime import protocol
 from bridge.runtime.history import HistoryConfig, ObsHistory, check_frame, history_config_for
-from bridge.runtime.loop import reset_with_seed
 
 log = logging.getLogger("bridge.runtime.server")
 
@@ -116,7 +115,7 @@ class Session:
         self.requests = 0
 
     def reset(self, seed: int | None = None) -> None:
-        reset_with_seed(self.policy, seed)
+        self.policy.reset(seed=seed)
         self.history.reset()
 
     def handle(self, msg: dict) -> dict:

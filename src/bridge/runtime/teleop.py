@@ -22,6 +22,7 @@ from bridge.control.gains import Gains
 from bridge.control.interpolation import InterpolatorConfig, TrajectoryInterpolator
 from bridge.control.safety import SafetyConfig, SafetyLayer
 from bridge.errors import BridgeError
+from bridge.runtime.backends import Backend
 
 
 @dataclass
@@ -33,6 +34,8 @@ class DeviceSample:
 
 
 class PoseDevice(Protocol):
+    done: bool  # the device has nothing more to send (a script that finished); a hand-held device: always False
+
     def read(self, t: float) -> DeviceSample: ...
 
 
@@ -42,6 +45,8 @@ class ScriptedDevice:
     Pose and gripper are interpolated between script points; the clutch holds the value of the
     latest point at or before ``t``.  Used by tests and by `bridge record` without hardware.
     """
+
+    done = False  # after the script's end it holds the last point
 
     def __init__(self, times, poses, grippers, engaged):
         self.times = np.asarray(times, dtype=np.float64).reshape(-1)
@@ -165,7 +170,7 @@ class TeleopMapper:
         return self.target.copy(), self.gripper
 
 
-def record_episode(backend, device: PoseDevice, duration_s: float, gains: Gains | None = None,
+def record_episode(backend: Backend, device: PoseDevice, duration_s: float, gains: Gains | None = None,
                    mapper: TeleopMapper | None = None, interpolator: InterpolatorConfig | None = None,
                    safety: SafetyConfig | None = None) -> dict[str, np.ndarray]:
     """Teleoperate ``backend`` from ``device`` for ``duration_s``; return the episode's arrays.
@@ -178,7 +183,7 @@ def record_episode(backend, device: PoseDevice, duration_s: float, gains: Gains 
     mapper = mapper or TeleopMapper(safety=SafetyLayer(safety))
     interp = TrajectoryInterpolator(interpolator)
     if gains is not None:
-        backend.set_impedance(gains.K, gains.D)
+        backend.set_impedance(gains)
     state = backend.get_state()
     t0 = state.t
     mapper.reset(state.pose, state.gripper)
@@ -189,7 +194,7 @@ def record_episode(backend, device: PoseDevice, duration_s: float, gains: Gains 
     n_frames = int(round(duration_s / backend.frame_dt))
     for _ in range(n_frames):
         sample = device.read(state.t - t0)
-        if getattr(device, "done", False) or getattr(backend, "done", False):
+        if device.done or backend.done:
             break
         target, grip = mapper.update(sample)
         cols["robot0_eef_pos"].append(state.pose[:3])
@@ -201,9 +206,8 @@ def record_episode(backend, device: PoseDevice, duration_s: float, gains: Gains 
         for k in ("camera0_rgb", "scene_state"):
             if k in state.obs:
                 extra.setdefault(k, []).append(np.asarray(state.obs[k]))
-        phase = getattr(backend, "info", {}).get("phase")
-        if phase is not None:
-            extra.setdefault("support_label", []).append(int(phase))
+        if state.phase is not None:
+            extra.setdefault("support_label", []).append(state.phase)
         t_next = state.t + backend.frame_dt
         interp.set_chunk([t_next], target[None], [grip], state.t)
         for tk in interp.ticks(state.t, t_next):

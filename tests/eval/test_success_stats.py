@@ -2,7 +2,7 @@
 
 import pytest
 
-from bridge.eval.stats import TrialResult, aggregate, binary_metrics, wilson
+from bridge.eval.success_stats import TrialResult, aggregate, binary_metrics, wilson
 
 
 @pytest.mark.parametrize(

@@ -10,12 +10,14 @@ next fixed retry seed, at most ``max_retries`` times.
 from __future__ import annotations
 
 import time
-from typing import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from bridge.errors import BridgeError
-from bridge.eval.stats import TrialResult
+from bridge.eval.success_stats import TrialResult
+from bridge.policy.interface import Policy
 
 RETRY_STRIDE = 7919  # seed offset of a re-run after a fault
 
@@ -31,7 +33,24 @@ def _seed_everything(s: int) -> None:
     np.random.seed(s % (2**32))
 
 
-def evaluate(policy, task: str, trials_per_position: int, seed: int = 0, positions: Sequence[str] | None = None,
+@dataclass
+class EvalOptions:
+    """How :func:`evaluate` runs a task's trials (everything but the policy and the task)."""
+
+    trials_per_position: int
+    seed: int = 0
+    positions: Sequence[str] | None = None  # None: all of the task's, in its order
+    method: str = ""  # names the trials (and their log files)
+    max_retries: int = 3  # re-runs of a faulted trial
+    max_episode_s: float | None = None  # None: the task's own time limit
+    replan_period_s: float | None = None  # None: the runtime's default
+    progress: bool = False
+    log_dir: str | None = None  # a per-step rollout log per attempt goes here
+    env_kwargs: dict = field(default_factory=dict)  # to make_env
+    reset_options: dict = field(default_factory=dict)  # added to every trial's reset
+
+
+def evaluate(policy: Policy, task: str, trials_per_position: int, seed: int = 0, positions: Sequence[str] | None = None,
              method: str = "", max_retries: int = 3, done: Iterable[TrialResult] = (),
              on_trial: Callable[[list[TrialResult]], None] | None = None, max_episode_s: float | None = None,
              replan_period_s: float | None = None, progress: bool = False, log_dir=None,
@@ -50,48 +69,56 @@ def evaluate(policy, task: str, trials_per_position: int, seed: int = 0, positio
     """
     import torch
 
+    opts = EvalOptions(trials_per_position=trials_per_position, seed=seed, positions=positions, method=method,
+                       max_retries=max_retries, max_episode_s=max_episode_s, replan_period_s=replan_period_s,
+                       progress=progress, log_dir=None if log_dir is None else str(log_dir),
+                       env_kwargs=dict(env_kwargs or {}), reset_options=dict(reset_options or {}))
     saved_threads = torch.get_num_threads()
     if threads:
         torch.set_num_threads(int(threads))
     try:
-        return _evaluate(policy, task, trials_per_position, seed, positions, method, max_retries, done, on_trial,
-                         max_episode_s, replan_period_s, progress, log_dir, env_kwargs or {}, reset_options or {})
+        return _evaluate(policy, task, opts, done, on_trial)
     finally:
         torch.set_num_threads(saved_threads)
 
 
-def _evaluate(policy, task, trials_per_position, seed, positions, method, max_retries, done, on_trial,
-              max_episode_s, replan_period_s, progress, log_dir, env_kwargs, reset_options) -> list[TrialResult]:
+def _loop_config(env, opts: EvalOptions):
+    from bridge.runtime.loop import LoopConfig
+
+    cfg = LoopConfig()
+    if opts.max_episode_s is not None:
+        cfg.max_duration_s = float(opts.max_episode_s)
+    else:  # the env truncates at its task's time limit; the loop must not stop earlier
+        limit = env.task.spec.time_limit
+        if limit:
+            cfg.max_duration_s = float(limit) + 1.0
+    if opts.replan_period_s is not None:
+        cfg.replan_period_s = float(opts.replan_period_s)
+    return cfg
+
+
+def _evaluate(policy: Policy, task: str, opts: EvalOptions, done: Iterable[TrialResult],
+              on_trial: Callable[[list[TrialResult]], None] | None) -> list[TrialResult]:
     from bridge.runtime.backends import SimBackend
-    from bridge.runtime.loop import LoopConfig, run_episode
     from bridge.sim import make_env
 
-    env = make_env(task, **{"obs_mode": "lowdim", "seed": seed, **env_kwargs})
-    positions = list(positions or env.positions)
+    env = make_env(task, **{"obs_mode": "lowdim", "seed": opts.seed, **opts.env_kwargs})
+    positions = list(opts.positions or env.positions)
     bad = [p for p in positions if p not in env.positions]
     if bad:
         raise BridgeError(f"evaluate: task {task!r} has positions {list(env.positions)}, not {bad}")
-    cfg = LoopConfig()
-    if max_episode_s is not None:
-        cfg.max_duration_s = float(max_episode_s)
-    else:  # the env truncates at its task's time limit; the loop must not stop earlier
-        limit = getattr(getattr(getattr(env, "task", None), "spec", None), "time_limit", None)
-        if limit:
-            cfg.max_duration_s = float(limit) + 1.0
-    if replan_period_s is not None:
-        cfg.replan_period_s = float(replan_period_s)
+    cfg = _loop_config(env, opts)
     backend = SimBackend(env, stop_on_success=True)
     results = list(done)
     finished = {(r.position, r.trial, r.attempt): r for r in results}
-    bar = _bar(len(positions) * trials_per_position, f"{task} {method}".strip(), progress)
+    bar = _bar(len(positions) * opts.trials_per_position, f"{task} {opts.method}".strip(), opts.progress)
     try:
         for pi, pos in enumerate(positions):
-            for i in range(trials_per_position):
-                for attempt in range(max_retries + 1):
+            for i in range(opts.trials_per_position):
+                for attempt in range(opts.max_retries + 1):
                     prev = finished.get((pos, i, attempt))
                     if prev is None:
-                        prev = _one_trial(policy, backend, run_episode, cfg, task, method, pos, pi, i, attempt, seed, log_dir,
-                                          reset_options)
+                        prev = _one_trial(policy, backend, cfg, task, opts, pos, pi, i, attempt)
                         results.append(prev)
                         finished[(pos, i, attempt)] = prev
                         if on_trial is not None:
@@ -109,24 +136,22 @@ def _evaluate(policy, task, trials_per_position, seed, positions, method, max_re
     return results
 
 
-def _one_trial(policy, backend, run_episode, cfg, task, method, pos, pi, i, attempt, seed, log_dir,
-               reset_options) -> TrialResult:
-    s = trial_seed(seed, pi, i, attempt)
-    backend.reset(seed=s, options={**reset_options, "fixture": pos})
+def _one_trial(policy: Policy, backend, cfg, task: str, opts: EvalOptions, pos: str, pi: int, i: int,
+               attempt: int) -> TrialResult:
+    from bridge.runtime.loop import run_episode
+
+    s = trial_seed(opts.seed, pi, i, attempt)
+    backend.reset(seed=s, options={**opts.reset_options, "fixture": pos})
     _seed_everything(s)
-    reset = getattr(policy, "reset")
-    try:
-        reset(seed=s)  # BridgePolicy: its own sampling generator, seeded per trial
-    except TypeError:
-        reset()
-    log_path = None if log_dir is None else f"{log_dir}/{task}_{method}_{pos}{i}_a{attempt}.npz"
+    policy.reset(seed=s)  # BridgePolicy: its own sampling generator, seeded per trial
+    log_path = None if opts.log_dir is None else f"{opts.log_dir}/{task}_{opts.method}_{pos}{i}_a{attempt}.npz"
     w0 = time.perf_counter()
     summary = run_episode(policy, backend, cfg, log_path=log_path, reset_policy=False)
     out = summary.outcome or {}
     faulted = bool(out.get("faulted", False))
     label = "" if faulted else str(out.get("outcome", ""))
     return TrialResult(
-        task=task, method=method, position=pos, trial=i, seed=s, label=label,
+        task=task, method=opts.method, position=pos, trial=i, seed=s, label=label,
         score=0.0 if faulted else float(out.get("score", 0.0)), success=(not faulted) and bool(out.get("success", False)),
         faulted=faulted, fault_reason=str(out.get("fault_reason", "")), attempt=attempt, steps=summary.policy_calls,
         sim_time_s=summary.duration_s, wall_time_s=time.perf_counter() - w0, support_fraction=summary.support_fraction,

@@ -8,6 +8,8 @@ scripted:` serves it so a robot integration can be checked before any checkpoint
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 from scipy.special import expit
@@ -46,7 +48,7 @@ class ScriptedPolicy:
         self.resets += 1
         self.last_window = None
 
-    def step(self, window: dict, t: float) -> StepOutput:
+    def step(self, window: Mapping[str, np.ndarray], t: float) -> PolicyOutput:
         self.calls += 1
         self.last_window = window
         goal = self.goal

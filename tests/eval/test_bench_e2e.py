@@ -12,7 +12,7 @@ pytest.importorskip("bridge.sim.demos")
 pytest.importorskip("bridge.training.stages")
 pytest.importorskip("bridge.policy.bridge_policy")
 
-from bridge.eval import bench  # noqa: E402
+from bridge.eval import bench, studies  # noqa: E402
 from bridge.eval.ledger import Ledger  # noqa: E402
 
 pytestmark = pytest.mark.timeout(600)
@@ -74,8 +74,12 @@ def test_data_scaling_study_trains_on_more_demos(tiny_bench):
     led = Ledger(out).entries
     assert led["battery/data/base_extra"]["n"] == 3 and led["battery/data/base_extra"]["kind"] == "handheld"
     assert led["battery/data/support_more"]["n"] == 7  # 3 support demos x 200/81
-    cfg = json.loads((out / "battery" / "ckpt" / "router_more" / "label_stats.json").read_text())
-    assert cfg  # the router of the more-support BRIDGE was trained on its own kNN labels
+    # the router of the more-support BRIDGE was trained on its own kNN labels: a bigger support bank
+    # (7 vs 3 support demos) against the same base bank
+    more = json.loads((out / "battery" / "ckpt" / "router_more" / "label_stats.json").read_text())["knn"]
+    default = json.loads((out / "battery" / "ckpt" / "router" / "label_stats.json").read_text())["knn"]
+    assert more["support_bank"] > default["support_bank"] > 0
+    assert more["base_bank_before_filter"] == default["base_bank_before_filter"]
     from bridge.data.replay_buffer import ReplayBuffer
     assert ReplayBuffer.open(out / "battery" / "data" / "base_extra.zarr").n_episodes == 3
     for m in ("base_handheld_more", "bridge_more_support"):
@@ -90,7 +94,7 @@ def test_support_coverage_study_retrains_on_wider_support_starts(tiny_bench):
     assert {"base_handheld", "bridge", "bridge_wide_support", "base_teleop"} <= set(sc)
     led = Ledger(out).entries
     wide, default = led["battery/data/support_wide"], led["battery/data/support"]
-    assert wide["start_options"] == {"start_lateral": bench.SUPPORT_COVERAGE_LATERAL} and "start_options" not in default
+    assert wide["start_options"] == {"start_lateral": studies.SUPPORT_COVERAGE_LATERAL} and "start_options" not in default
     assert wide["seed"] == default["seed"] and wide["n"] == default["n"]
     assert led["battery/train/support_wide"]["stage"] == "support" and led["battery/train/router_wide"]["stage"] == "router"
     assert sc["bridge_wide_support"]["trials"] + sc["bridge_wide_support"]["faults"] >= 3

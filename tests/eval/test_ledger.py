@@ -3,6 +3,7 @@
 import pytest
 
 from bridge.eval.bench import Bench, BenchOptions
+from bridge.eval.bench_manifest import check_or_write_manifest
 from bridge.eval.ledger import Ledger, staged_output
 from bridge.eval.presets import get_preset
 
@@ -53,11 +54,10 @@ def test_bench_steps_resume_from_the_ledger(tmp_path):
 
 def test_bench_refuses_a_different_preset(tmp_path):
     from bridge.errors import ConfigError
-    from bridge.eval import bench
 
-    bench._check_or_write_manifest(BenchOptions(out=tmp_path, tasks=("battery",), preset=get_preset("tiny")), None)
+    check_or_write_manifest(BenchOptions(out=tmp_path, tasks=("battery",), preset=get_preset("tiny")), None)
     with pytest.raises(ConfigError, match="preset"):
-        bench._check_or_write_manifest(BenchOptions(out=tmp_path, tasks=("battery",), preset=get_preset("demo")), None)
+        check_or_write_manifest(BenchOptions(out=tmp_path, tasks=("battery",), preset=get_preset("demo")), None)
 
 
 def test_bench_refuses_changed_training_configs(tmp_path):
@@ -69,20 +69,20 @@ def test_bench_refuses_changed_training_configs(tmp_path):
     from bridge.eval import bench
 
     opts = BenchOptions(out=tmp_path, tasks=("battery",), preset=get_preset("tiny"))
-    cfg = {"base": bench._config_as_dict(bench.training_config(opts.preset, "base"))}
-    bench._check_or_write_manifest(opts, cfg)
-    bench._check_or_write_manifest(opts, cfg)  # unchanged: resumes
+    cfg = {"base": bench.training_config(opts.preset, "base").to_dict()}
+    check_or_write_manifest(opts, cfg)
+    check_or_write_manifest(opts, cfg)  # unchanged: resumes
     m = json.loads((tmp_path / "manifest.json").read_text())
     del m["training_config"]["base"]["sampler"]["action_rot6d"]  # an older run, before the field existed
     (tmp_path / "manifest.json").write_text(json.dumps(m))
     default = json.loads(json.dumps(cfg))
     default["base"]["sampler"]["action_rot6d"] = "identity"
-    bench._check_or_write_manifest(opts, default)  # the default is what the old run used
+    check_or_write_manifest(opts, default)  # the default is what the old run used
     changed = json.loads(json.dumps(cfg))
     changed["base"]["sampler"]["action_rot6d"] = "range"
     changed["base"]["train"]["batch_size"] = 7
     with pytest.raises(ConfigError, match=r"base\.sampler\.action_rot6d, base\.train\.batch_size"):
-        bench._check_or_write_manifest(opts, changed)
+        check_or_write_manifest(opts, changed)
 
 
 def test_two_processes_sharing_a_ledger_keep_each_others_entries(tmp_path):

@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from bridge.eval.presets import PRESETS, STUDIES
+from bridge.eval.presets import PRESETS
+from bridge.eval.studies import REGISTRY as STUDY_REGISTRY
+from bridge.eval.studies import STUDIES
 
 
 def register(subparsers) -> None:
@@ -39,10 +41,7 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, help="bench directory (an existing one is resumed)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--study", action="append", default=[], choices=STUDIES,
-                   help="optional studies (repeatable): switching (hard vs smooth expert switching), data_scaling "
-                        "(more handheld vs more support demos), cross_robot (evaluate on sim robot B, then adapt "
-                        "with support demos collected on it), tokens (CLS vs spatial visual tokens, image observations), "
-                        "support_coverage (BRIDGE with support demos starting where the base hands over)")
+                   help="optional studies (repeatable): " + ", ".join(f"{s.name} ({s.help})" for s in STUDY_REGISTRY.values()))
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads for data and training (default 1: on a loaded 2-core machine a second thread was 6-9x slower; 0 = torch default); rollouts always use 1")

@@ -18,6 +18,7 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+from bridge.atomic_io import replace_path, write_json_atomic
 from bridge.errors import BridgeError
 
 LEDGER = "ledger.json"
@@ -64,9 +65,7 @@ class Ledger:
             self._save()
 
     def _save(self) -> None:
-        tmp = self.path.with_name(f".{LEDGER}.tmp{os.getpid()}")
-        tmp.write_text(json.dumps({"entries": self.entries}, indent=1, sort_keys=True))
-        os.replace(tmp, self.path)
+        write_json_atomic(self.path, {"entries": self.entries}, indent=1, sort_keys=True)
 
 
 @contextmanager
@@ -100,8 +99,7 @@ def staged_output(final: str | os.PathLike):
         raise
     if not tmp.exists():
         raise BridgeError(f"{final}: the stage finished without writing its output")
-    _remove(final)
-    os.replace(tmp, final)
+    replace_path(tmp, final)
 
 
 def _remove(p: Path) -> None:

@@ -13,8 +13,6 @@ from dataclasses import asdict, dataclass, field
 from bridge.errors import ConfigError
 
 TASKS = ("pipe", "battery", "pulley")
-# optional studies of `bridge bench --study` (the appendix's, and support_coverage: docs/experiments.md)
-STUDIES = ("switching", "data_scaling", "cross_robot", "tokens", "support_coverage")
 # Table 1: base #, support #, full-teleop # (time-matched).
 PAPER_COUNTS = {"pulley": (201, 50, 60), "pipe": (100, 81, 60), "battery": (290, 59, 100)}
 PAPER_TRIALS = {"pulley": 5, "pipe": 10, "battery": 10}
@@ -64,14 +62,14 @@ PRESETS: dict[str, Preset] = {
                    trials_per_position=1, max_fault_retries=1, max_episode_s=3.0),
     # `bridge demo`: battery only, within 15 minutes on 2 cores with its default --jobs 2 (the
     # baselines' 2 x 2000 steps on the second core, BRIDGE's 2000 + 1000 + router on the first; with
-    # both cores training a batch-64 step takes ~0.13 s each); timings in docs/experiments.md.  800
-    # steps per head (session 4) faulted in every attempt.
+    # both cores training a batch-64 step takes ~0.13 s each).  Fewer steps per head (800) faulted in
+    # every attempt.  Timings and outcomes: docs/experiments.md.
     "demo": Preset("demo", scale=0.1, min_demos=6, eval_demos=4, max_teleop=12,
                    steps={"base": 2000, "support": 1000, "router": 200, "teleop": 2000, "mix": 2000},
                    trials_per_position=1, max_fault_retries=2, replan_period_s=0.4),
     # `bridge bench --task all --preset cpu --jobs 2`: all three tasks in about two hours on 2 cores
-    # (measured 1 h 52 min, results/cpu).  Half of cpu_long's steps, whose ledger gave ~3.4 h with
-    # jobs 2 (training ~80 % of it); at 2000 steps the heads never picked (docs/experiments.md)
+    # (results/cpu): half of cpu_long's steps (~3.4 h with jobs 2, training ~80 % of it); at 2000
+    # steps the heads never picked (docs/experiments.md)
     "cpu": Preset("cpu", scale=0.2, min_demos=10, eval_demos=6, max_teleop=40,
                   steps={"base": 5000, "support": 2500, "router": 400, "teleop": 5000, "mix": 5000},
                   trials_per_position={"pipe": 5, "battery": 5, "pulley": 2}, max_fault_retries=3,
@@ -79,7 +77,7 @@ PRESETS: dict[str, Preset] = {
     # the cpu data and trials with 2x the training steps: what the experts need to be precise enough
     # to succeed on this machine (battery teleop head, 2 x L-C-R: 2000 steps no pick, 4000 steps
     # 3 picks, docs/experiments.md); ~1 h of training per task on one core, so run tasks side by side
-    # (one `bridge bench --task T` per core into the same --out) and resume across sessions
+    # (one `bridge bench --task T` per core into the same --out); an interrupted run resumes
     "cpu_long": Preset("cpu_long", scale=0.2, min_demos=10, eval_demos=6, max_teleop=40,
                        steps={"base": 10000, "support": 5000, "router": 400, "teleop": 10000, "mix": 10000},
                        trials_per_position={"pipe": 5, "battery": 5, "pulley": 2}, max_fault_retries=3,

@@ -11,7 +11,7 @@ Everything a figure needs is stored in ``results.json`` (small, subsampled array
                              "epsilon_sweep": [...], "eta_sweep": [...], "tracking": {...},
                              "coverage": {...}}}}
 
-Tables follow the paper's format: per-position sub-task counts ``4--5--2``, score ``11.25/30``,
+The figures are drawn by :mod:`bridge.eval.report_figures`.  Tables follow the paper's format: per-position sub-task counts ``4--5--2``, score ``11.25/30``,
 success rate ``44.0%`` plus a Wilson 95 % interval.
 """
 
@@ -24,6 +24,7 @@ import math
 import os
 from pathlib import Path
 
+from bridge.atomic_io import write_json_atomic, write_text_atomic
 from bridge.errors import BridgeError
 from bridge.eval.success_stats import rubric_order
 
@@ -49,38 +50,6 @@ RESULTS = "results.json"
 
 
 # ----------------------------------------------------------------------------------------- I/O
-
-
-def write_json_atomic(path: str | os.PathLike, obj) -> Path:
-    """Write JSON through a temp file + rename so a crash never leaves a half-written file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, default=_json_default)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    return path
-
-
-def _json_default(o):
-    try:
-        import numpy as np
-
-        if isinstance(o, np.ndarray):
-            return o.tolist()
-        if isinstance(o, np.generic):
-            return o.item()
-    except ImportError:  # pragma: no cover
-        pass
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def load_results(path: str | os.PathLike) -> dict:
@@ -201,7 +170,7 @@ def _csv(path: Path, header, rows) -> None:
     w = csv.writer(buf)
     w.writerow(header)
     w.writerows(rows)
-    _write_text_atomic(path, buf.getvalue())
+    write_text_atomic(path, buf.getvalue())
 
 
 def eval_csv_rows(task_res: dict):
@@ -273,137 +242,6 @@ def eta_rows(results: dict):
     return header, rows
 
 
-# ------------------------------------------------------------------------------------ figures
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig, path: Path) -> None:
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    os.replace(tmp, path)
-    _plt().close(fig)
-
-
-def fig_success(task: str, task_res: dict, path: Path) -> None:
-    plt = _plt()
-    ms = [m for m in METHODS if m in task_res]
-    rates = [100 * task_res[m]["success_rate"] for m in ms]
-    lo = [100 * (task_res[m]["success_rate"] - task_res[m]["ci95"][0]) for m in ms]
-    hi = [100 * (task_res[m]["ci95"][1] - task_res[m]["success_rate"]) for m in ms]
-    score = [100 * task_res[m]["score"] / task_res[m]["max_score"] if task_res[m]["max_score"] else 0 for m in ms]
-    fig, ax = plt.subplots(figsize=(6.4, 3.2))
-    x = range(len(ms))
-    ax.bar([i - 0.2 for i in x], rates, 0.4, yerr=[lo, hi], capsize=3, label="success rate (Wilson 95% CI)")
-    ax.bar([i + 0.2 for i in x], score, 0.4, label="score / max score")
-    ax.set_xticks(list(x), [METHOD_NAMES[m].replace(" Policy", "") for m in ms], fontsize=8)
-    ax.set_ylim(0, 100)
-    ax.set_ylabel("%")
-    ax.set_title(TASK_NAMES.get(task, task))
-    ax.legend(fontsize=7)
-    _save(fig, path)
-
-
-def fig_pr(task: str, router: dict, path: Path) -> None:
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(3.6, 3.2))
-    pr = router.get("pr_curve") or {}
-    if pr.get("recall"):
-        ax.plot(pr["recall"], pr["precision"], lw=1.5)
-    if router.get("recall") is not None and router.get("precision") is not None:
-        ax.plot([router["recall"]], [router["precision"]], "o", color="C3", label=f"eta={router.get('eta', 0.5)}")
-        ax.legend(fontsize=7)
-    ax.set_xlabel("support recall")
-    ax.set_ylabel("support precision")
-    ax.set_xlim(0, 1.02)
-    ax.set_ylim(0, 1.02)
-    ax.set_title(f"Router PR, {TASK_NAMES.get(task, task)}\nAP={fmt_num(router.get('average_precision'))}", fontsize=9)
-    _save(fig, path)
-
-
-def fig_tsne(task: str, router: dict, path: Path) -> None:
-    plt = _plt()
-    ts = router.get("tsne") or {}
-    fig, ax = plt.subplots(figsize=(4.2, 3.6))
-    if ts.get("xy"):
-        import numpy as np
-
-        xy = np.asarray(ts["xy"], dtype=float)
-        phase = np.asarray(ts["phase"], dtype=int)
-        fp = np.asarray(ts.get("false_positive", [0] * len(phase)), dtype=bool)
-        for v, name, c in ((0, "free space", "C0"), (1, "contact-sensitive", "C1")):
-            sel = phase == v
-            ax.scatter(xy[sel, 0], xy[sel, 1], s=5, c=c, label=name, alpha=0.6)
-        if fp.any():
-            ax.scatter(xy[fp, 0], xy[fp, 1], s=18, facecolors="none", edgecolors="k", linewidths=0.7, label="false positive")
-        ax.legend(fontsize=7, markerscale=2)
-    ax.set_xticks([])
-    ax.set_yticks([])
-    ax.set_title(f"t-SNE of base latents, {TASK_NAMES.get(task, task)}", fontsize=9)
-    _save(fig, path)
-
-
-def fig_tracking(task: str, tr: dict, path: Path) -> None:
-    import numpy as np
-
-    plt = _plt()
-    t = np.asarray(tr["t"], dtype=float)
-    xd, x = np.asarray(tr["desired"], dtype=float), np.asarray(tr["observed"], dtype=float)
-    k = float(tr.get("stiffness", 1000.0))
-    phase = np.asarray(tr.get("phase", [0] * len(t)), dtype=int)
-    axis = int(tr.get("axis", 2))
-    gap = np.linalg.norm(xd - x, axis=1) if xd.ndim == 2 else np.abs(xd - x)
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(6.4, 4.2), sharex=True)
-    yd = xd[:, axis] if xd.ndim == 2 else xd
-    yo = x[:, axis] if x.ndim == 2 else x
-    a1.plot(t, yd * 1000, label="desired $x_d$")
-    a1.plot(t, yo * 1000, label="observed $x$")
-    a1.fill_between(t, yd * 1000, yo * 1000, color="orange", alpha=0.3, label=r"$\Delta = x_d - x$")
-    for a in (a1, a2):
-        if phase.any():
-            a.fill_between(t, 0, 1, where=phase > 0, color="C1", alpha=0.08, transform=a.get_xaxis_transform())
-    a1.set_ylabel(f"{'xyz'[axis]} (mm)")
-    a1.legend(fontsize=7)
-    a2.plot(t, gap * 1000, color="C2")
-    a2.set_ylabel(r"$|\Delta|$ (mm)")
-    a2.set_xlabel("time (s)")
-    r = a2.twinx()
-    r.plot(t, gap * k, color="C2", alpha=0)
-    r.set_ylabel(rf"$K|\Delta|$ (N), K={k:.0f} N/m")
-    a1.set_title(f"Desired vs observed EE position, {TASK_NAMES.get(task, task)} ({tr.get('source', 'teleop')})", fontsize=9)
-    _save(fig, path)
-
-
-def fig_coverage(task: str, cov: dict, path: Path) -> None:
-    import numpy as np
-
-    plt = _plt()
-    fig = plt.figure(figsize=(4.4, 4.0))
-    ax = fig.add_subplot(111, projection="3d")
-    pos = np.asarray(cov["pos"], dtype=float)
-    sup = np.asarray(cov["support"], dtype=bool)
-    ax.plot(pos[:, 0], pos[:, 1], pos[:, 2], color="C0", lw=1.2, label="trajectory")
-    if sup.any():
-        p = pos.copy()
-        p[~sup] = np.nan
-        ax.plot(p[:, 0], p[:, 1], p[:, 2], color="C3", lw=2.4, label="support segment")
-    ax.scatter(*pos[0], color="k", s=20, label="start")
-    ax.scatter(*pos[-1], color="gold", marker="*", s=60, label="end")
-    ax.set_xlabel("x")
-    ax.set_ylabel("y")
-    ax.set_zlabel("z")
-    ax.legend(fontsize=6)
-    ax.set_title(f"Support coverage, {TASK_NAMES.get(task, task)}\nsupport = {100 * cov.get('distance_fraction', 0):.1f}% of path", fontsize=9)
-    _save(fig, path)
-
-
 # ------------------------------------------------------------------------------------- report
 
 
@@ -417,11 +255,37 @@ def write(results: dict, out_dir: str | os.PathLike) -> Path:
 
 def render(out_dir: str | os.PathLike, results: dict | None = None) -> Path:
     """(Re-)render ``report.md``, CSV tables and PNG figures from ``results.json``."""
+    from bridge.eval.report_figures import draw_figures
+
     out = Path(out_dir)
     if results is None:
         results = load_results(out)
-    fig_dir = out / "figures"
-    fig_dir.mkdir(parents=True, exist_ok=True)
+    write_csvs(results, out)
+    draw_figures(results, out / "figures")
+    return write_text_atomic(out / "report.md", render_markdown(results))
+
+
+def write_csvs(results: dict, out: Path) -> None:
+    """Every table of the report as a CSV (the evaluation tables with one column per level and position)."""
+    for name, (h, rows) in (("dataset_stats", dataset_rows(results)), ("collection_time", collection_rows(results))):
+        if rows:
+            _csv(out / f"{name}.csv", h, rows)
+    for task in tasks_of(results):
+        tr = results[task]
+        if eval_table_rows(tr)[1]:
+            _csv(out / f"table_{task}.csv", *eval_csv_rows(tr))
+        h, rows = contact_rows(tr)
+        if rows:
+            _csv(out / f"contact_{task}.csv", h, rows)
+    for name, (h, rows) in (("epsilon_sweep", epsilon_rows(results)), ("eta_sweep", eta_rows(results))):
+        if rows:
+            _csv(out / f"{name}.csv", h, rows)
+
+
+def render_markdown(results: dict) -> str:
+    """The text of ``report.md``; figures are linked as ``figures/<kind>_<task>.png``."""
+    from bridge.eval.report_figures import task_figures
+
     meta = results.get("_meta", {})
     md = ["# BRIDGE benchmark report", ""]
     if meta:
@@ -435,75 +299,68 @@ def render(out_dir: str | os.PathLike, results: dict | None = None) -> Path:
     h, rows = dataset_rows(results)
     if rows:
         md += ["## Dataset statistics (Table 1)", "", md_table(h, rows), ""]
-        _csv(out / "dataset_stats.csv", h, rows)
     h, rows = collection_rows(results)
     if rows:
         md += ["## Demonstration duration (collection time, s, mean ± std)", "", md_table(h, rows), ""]
-        _csv(out / "collection_time.csv", h, rows)
     for task in tasks_of(results):
-        tr = results[task]
-        info = tr["info"]
-        n = info.get("trials_per_position", "?")
-        md += [f"## {TASK_NAMES.get(task, task)}", ""]
-        md.append(
-            f"{n} trials in each of the {'-'.join(info['positions'])} positions; per-position sub-task counts "
-            f"({'--'.join(info['positions'])}); faulted trials excluded and re-run (Faults column)."
-        )
-        md.append("")
-        h, rows = eval_table_rows(tr)
-        if rows:
-            md += [md_table(h, rows), ""]
-            _csv(out / f"table_{task}.csv", *eval_csv_rows(tr))
-            fig_success(task, tr, fig_dir / f"success_{task}.png")
-            md += [f"![success {task}](figures/success_{task}.png)", ""]
-        h, rows = contact_rows(tr)
-        if rows:
-            md += ["### Contact phase: pushes against the spring terminal", "",
-                   "Per valid trial, from the sim's terminal: a push is one compression past 0.5 mm (ended by "
-                   "springing back above 0.2 mm); seated = latched. A command that tracks an observed "
-                   "trajectory stops short of the seat, so a policy that seats must push past what it saw.",
-                   "", md_table(h, rows), ""]
-            _csv(out / f"contact_{task}.csv", h, rows)
-        an = tr.get("analysis", {})
-        router = an.get("router")
-        if router:
-            md += [
-                "### Router on held-out teleop episodes (ground-truth phase labels)",
-                "",
-                f"Frames: {router.get('n', '?')}, threshold eta = {router.get('eta', 0.5)}: accuracy "
-                f"{fmt_pct(router.get('accuracy'))}, support precision {fmt_pct(router.get('precision'))}, "
-                f"support recall {fmt_pct(router.get('recall'))}, average precision "
-                f"{fmt_num(router.get('average_precision'))}.",
-                "",
-            ]
-            fig_pr(task, router, fig_dir / f"pr_{task}.png")
-            fig_tsne(task, router, fig_dir / f"tsne_{task}.png")
-            md += [f"![PR {task}](figures/pr_{task}.png) ![t-SNE {task}](figures/tsne_{task}.png)", ""]
-        for study, sres in (tr.get("studies") or {}).items():
-            study_methods = tuple(k for k, v in sres.items() if isinstance(v, dict))
-            h, rows = eval_table_rows({"info": info, **sres}, methods=study_methods)
-            md += [f"### Study: {study}", "", sres.get("_note", "") if isinstance(sres.get("_note"), str) else "",
-                   "", md_table(h, rows), ""]
-            ch, crows = contact_rows(sres, methods=study_methods)
-            if crows:
-                md += ["Contact phase:", "", md_table(ch, crows), ""]
-        if an.get("tracking"):
-            fig_tracking(task, an["tracking"], fig_dir / f"tracking_{task}.png")
-            md += ["### Desired vs observed tracking", "", f"![tracking {task}](figures/tracking_{task}.png)", ""]
-        if an.get("coverage"):
-            fig_coverage(task, an["coverage"], fig_dir / f"coverage_{task}.png")
-            md += ["### Support coverage", "", f"![coverage {task}](figures/coverage_{task}.png)", ""]
+        md += _task_markdown(task, results[task], set(task_figures(task, results[task])))
     h, rows = epsilon_rows(results)
     if rows:
         md += ["## kNN bank filtering (epsilon sweep)", "", md_table(h, rows), ""]
-        _csv(out / "epsilon_sweep.csv", h, rows)
     h, rows = eta_rows(results)
     if rows:
         md += ["## Router threshold sweep (eta)", "", md_table(h, rows), ""]
-        _csv(out / "eta_sweep.csv", h, rows)
-    path = out / "report.md"
-    _write_text_atomic(path, "\n".join(md) + "\n")
-    return path
+    return "\n".join(md) + "\n"
+
+
+def _task_markdown(task: str, tr: dict, figures: set[str]) -> list[str]:
+    info = tr["info"]
+    n = info.get("trials_per_position", "?")
+    md = [f"## {TASK_NAMES.get(task, task)}", ""]
+    md.append(
+        f"{n} trials in each of the {'-'.join(info['positions'])} positions; per-position sub-task counts "
+        f"({'--'.join(info['positions'])}); faulted trials excluded and re-run (Faults column)."
+    )
+    md.append("")
+    h, rows = eval_table_rows(tr)
+    if rows:
+        md += [md_table(h, rows), ""]
+    if "success" in figures:
+        md += [f"![success {task}](figures/success_{task}.png)", ""]
+    h, rows = contact_rows(tr)
+    if rows:
+        md += ["### Contact phase: pushes against the spring terminal", "",
+               "Per valid trial, from the sim's terminal: a push is one compression past 0.5 mm (ended by "
+               "springing back above 0.2 mm); seated = latched. A command that tracks an observed "
+               "trajectory stops short of the seat, so a policy that seats must push past what it saw.",
+               "", md_table(h, rows), ""]
+    an = tr.get("analysis", {})
+    router = an.get("router")
+    if router:
+        md += [
+            "### Router on held-out teleop episodes (ground-truth phase labels)",
+            "",
+            f"Frames: {router.get('n', '?')}, threshold eta = {router.get('eta', 0.5)}: accuracy "
+            f"{fmt_pct(router.get('accuracy'))}, support precision {fmt_pct(router.get('precision'))}, "
+            f"support recall {fmt_pct(router.get('recall'))}, average precision "
+            f"{fmt_num(router.get('average_precision'))}.",
+            "",
+        ]
+    if {"pr", "tsne"} <= figures:
+        md += [f"![PR {task}](figures/pr_{task}.png) ![t-SNE {task}](figures/tsne_{task}.png)", ""]
+    for study, sres in (tr.get("studies") or {}).items():
+        study_methods = tuple(k for k, v in sres.items() if isinstance(v, dict))
+        h, rows = eval_table_rows({"info": info, **sres}, methods=study_methods)
+        md += [f"### Study: {study}", "", sres.get("_note", "") if isinstance(sres.get("_note"), str) else "",
+               "", md_table(h, rows), ""]
+        ch, crows = contact_rows(sres, methods=study_methods)
+        if crows:
+            md += ["Contact phase:", "", md_table(ch, crows), ""]
+    if "tracking" in figures:
+        md += ["### Desired vs observed tracking", "", f"![tracking {task}](figures/tracking_{task}.png)", ""]
+    if "coverage" in figures:
+        md += ["### Support coverage", "", f"![coverage {task}](figures/coverage_{task}.png)", ""]
+    return md
 
 
 def results_table_text(results: dict) -> str:

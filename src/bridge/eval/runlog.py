@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bridge.atomic_io import save_figure_atomic
 from bridge.errors import BridgeError
 
 
@@ -65,9 +66,6 @@ def plot_run_log(log_path: str | os.PathLike, out_dir: str | os.PathLike | None 
     axes[0].set_title(f"{log_path.name}: outcome {outcome.get('outcome', '?')} (score {outcome.get('score', '?')})", fontsize=9)
     out_dir = Path(out_dir) if out_dir is not None else log_path.parent
     out_dir.mkdir(parents=True, exist_ok=True)
-    out = out_dir / f"{log_path.stem}.png"
-    tmp = out.with_name(f".{out.stem}.tmp{os.getpid()}.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    out = save_figure_atomic(fig, out_dir / f"{log_path.stem}.png", dpi=110, bbox_inches="tight")
     plt.close(fig)
-    os.replace(tmp, out)
     return out

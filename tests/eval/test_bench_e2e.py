@@ -66,6 +66,16 @@ def test_tiny_bench_resume_redoes_nothing(tiny_bench, capsys):
     assert "done earlier, skipped (battery/eval/bridge_adapted_robotB)" in err
 
 
+def test_each_study_collects_trains_and_evaluates_what_it_declares(tiny_bench):
+    out, results = tiny_bench
+    led = Ledger(out).entries
+    for study in studies.REGISTRY.values():
+        keys = ([f"battery/data/{r}" for r in study.datasets] + [f"battery/train/{n}" for n in study.trains]
+                + [f"battery/eval/{m}" for m in study.evaluates])
+        assert [k for k in keys if k not in led] == [], study.name
+        assert set(study.evaluates) <= set(results["battery"]["studies"][study.name]), study.name
+
+
 def test_data_scaling_study_trains_on_more_demos(tiny_bench):
     """More handheld demos for a new base; more support demos for a new support expert on the old base."""
     out, results = tiny_bench

@@ -200,3 +200,27 @@ def test_sim_backend_ends_a_trial_at_success_only_when_asked(stop_on_success):
     backend.info["success"] = True  # as the env reports once the task's rubric says "done"
     assert backend.done is stop_on_success
     backend.close()
+
+
+def test_every_backend_and_policy_presents_the_whole_protocol():
+    """The loop calls the protocols' members without probing: every implementation must have all of them."""
+    from bridge.policy.interface import Policy
+    from bridge.runtime.backends import Backend, FrankyBackend, RealtimeKinematicBackend
+
+    sim = pytest.importorskip("bridge.sim")
+    backends = [KinematicBackend(START), RealtimeKinematicBackend(START), SimBackend(sim.make_env("battery", seed=0), reset_seed=0)]
+    for b in backends:
+        assert isinstance(b, Backend), type(b).__name__
+        assert b.now() == pytest.approx(b.get_state().t, abs=0.05)
+        assert b.frame_events() == [] and b.done is False
+    assert [b.realtime for b in backends] == [False, True, False]
+    members = [m for m in dir(Backend) if not m.startswith("_")]
+    assert {"now", "set_impedance", "frame_events", "outcome", "default_safety", "reset", "done"} <= set(members)
+    assert [m for m in members if m not in ("frame_dt",) and not hasattr(FrankyBackend, m)] == []
+    backends[2].close()
+    with PolicyServer(ScriptedPolicy(goal=GOAL), ServerConfig(port=0)) as srv:
+        remote = RemotePolicy.connect(srv.url)
+        try:
+            assert isinstance(ScriptedPolicy(), Policy) and isinstance(remote, Policy)
+        finally:
+            remote.close()

@@ -1,7 +1,7 @@
 """Run time: connect a policy to a robot or the sim.
 
-``ObsHistory`` (frames -> windows), ``run_episode`` (the closed loop), back-ends (``SimBackend``,
-``KinematicBackend``, ``FrankyBackend``), the openpi-protocol ``PolicyServer`` / ``PolicyClient`` /
+``ObsHistory`` (frames -> windows), ``run_episode`` (the closed loop), the ``Backend`` protocol and
+its implementations (``SimBackend``, ``KinematicBackend``, ``FrankyBackend``), the openpi-protocol ``PolicyServer`` / ``PolicyClient`` /
 ``RemotePolicy``, and teleop recording.  Names are imported lazily so ``bridge --help`` stays fast.
 """
 
@@ -15,6 +15,7 @@ _EXPORTS = {
     "LoopConfig": "bridge.runtime.loop",
     "EpisodeSummary": "bridge.runtime.loop",
     "load_log": "bridge.runtime.loop",
+    "Backend": "bridge.runtime.backends",
     "RobotState": "bridge.runtime.backends",
     "SimBackend": "bridge.runtime.backends",
     "KinematicBackend": "bridge.runtime.backends",

@@ -5,13 +5,18 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from bridge.errors import BridgeError
+
+if TYPE_CHECKING:
+    from bridge.policy.interface import Policy
+    from bridge.runtime.backends import Backend
 
 SCRIPTED = "scripted"
 
 
-def load_policy(spec: str):
+def load_policy(spec: str) -> Policy:
     """A checkpoint folder -> BridgePolicy; ``scripted`` -> the built-in scripted policy."""
     if spec in (SCRIPTED, SCRIPTED + ":"):
         from bridge.runtime.scripted_policy import ScriptedPolicy
@@ -27,7 +32,8 @@ def load_policy(spec: str):
     return BridgePolicy.from_pretrained(path)
 
 
-def make_backend(name: str, seed: int, fixture: str | None = None, rgb: bool = False):
+def make_backend(name: str, seed: int, fixture: str | None = None, rgb: bool = False) -> Backend:
+    """``kinematic`` -> the ideal arm; a sim task name -> that task's env, reset with ``seed`` (and ``fixture``)."""
     from bridge.runtime.backends import KinematicBackend, SimBackend
 
     if name == "kinematic":
@@ -68,8 +74,8 @@ def _run(args) -> int:
     from bridge.control.interpolation import InterpolatorConfig
     from bridge.runtime.client import RemotePolicy
     from bridge.runtime.loop import LoopConfig, run_episode
-    from bridge.runtime.timing import TimingConfig
     from bridge.runtime.server import PolicyServer, ServerConfig
+    from bridge.runtime.timing import TimingConfig
 
     server = None
     if args.server:

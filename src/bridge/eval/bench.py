@@ -152,11 +152,11 @@ class Bench:
             with staged_output(final) as tmp:
                 rep = demos.generate(task, kind, int(n), self.seed_for(task, role), str(tmp),
                                      progress=self.opts.progress, **gen_kw)
-            if getattr(rep, "kept", n) < n:
+            if rep.kept < n:
                 raise BridgeError(f"{task}: the {kind} demonstrator kept {rep.kept} of {n} demos "
-                                  f"in {rep.attempts} attempts (outcomes {getattr(rep, 'outcomes', {})})")
+                                  f"in {rep.attempts} attempts (outcomes {rep.outcomes})")
             return final, {"n": int(n), "kind": kind, "seed": self.seed_for(task, role), "robot": robot,
-                           "attempts": getattr(rep, "attempts", None), "wall_s": getattr(rep, "wall_s", None),
+                           "attempts": rep.attempts, "wall_s": rep.wall_s,
                            **({"start_options": dict(start_options)} if start_options else {})}
 
         where = "" if robot == "A" else f" on robot {robot}"

@@ -12,12 +12,17 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from bridge.errors import BridgeError
 from bridge.eval.success_stats import TrialResult
 from bridge.policy.interface import Policy
+
+if TYPE_CHECKING:
+    from bridge.runtime.backends import Backend
+    from bridge.runtime.loop import LoopConfig
 
 RETRY_STRIDE = 7919  # seed offset of a re-run after a fault
 
@@ -82,7 +87,7 @@ def evaluate(policy: Policy, task: str, trials_per_position: int, seed: int = 0,
         torch.set_num_threads(saved_threads)
 
 
-def _loop_config(env, opts: EvalOptions):
+def _loop_config(env, opts: EvalOptions) -> LoopConfig:
     from bridge.runtime.loop import LoopConfig
 
     cfg = LoopConfig()
@@ -136,7 +141,7 @@ def _evaluate(policy: Policy, task: str, opts: EvalOptions, done: Iterable[Trial
     return results
 
 
-def _one_trial(policy: Policy, backend, cfg, task: str, opts: EvalOptions, pos: str, pi: int, i: int,
+def _one_trial(policy: Policy, backend: Backend, cfg: LoopConfig, task: str, opts: EvalOptions, pos: str, pi: int, i: int,
                attempt: int) -> TrialResult:
     from bridge.runtime.loop import run_episode
 

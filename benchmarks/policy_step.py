@@ -5,7 +5,7 @@
 Low-dim BRIDGE with the paper's heads (base U-Net 128/256/512, support 96/192/384, D = 384,
 Z_latent 4 x 384, H = 24, DDIM 16) against the same network without support expert and router.
 Variants are interleaved step by step (the machine is shared; interleaving spreads the noise evenly)
-and the medians are reported, in fp32 and with bf16 inference heads.  Targets (issue 5 / DESIGN):
+and the medians are reported, in fp32 and with bf16 inference heads.  Targets (DESIGN.md):
 BRIDGE <= 1.15x base-only; a whole step well under ~55 ms here (LeRobot's DiffusionPolicy: 162 ms).
 Prints figures and ratios; asserts nothing.
 """

@@ -74,12 +74,12 @@ def main() -> None:
             session = Session(policy, ObsHistory().config)  # the server's own per-request work, in process
             hist = ObsHistory()
 
-            def direct(k, image=image):
+            def direct(k, image=image, hist=hist):
                 f = frame(k, image)
                 t = hist.push(f)
                 policy.step(hist.window(), t)
 
-            def in_process_session(k, image=image):
+            def in_process_session(k, image=image, session=session):
                 session.handle(frame(k, image))
 
             def via_ours(k, image=image):
@@ -133,7 +133,7 @@ def main() -> None:
                 remote.step(hr.window(), t)
 
             d, o = timeit([lambda k: local.step(*win(k)), remote_step], n)
-            rows.append((f"BridgePolicy window", d, (float("nan"), float("nan")), o, (float("nan"), float("nan"))))
+            rows.append(("BridgePolicy window", d, (float("nan"), float("nan")), o, (float("nan"), float("nan"))))
             remote.close()
 
     print(f"server round trip on loopback, scripted policy, n={args.n} (ms: median / p95)")

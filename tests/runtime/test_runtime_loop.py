@@ -5,10 +5,10 @@ import pytest
 
 from bridge.control.gains import profile
 from bridge.control.safety import SafetyConfig
+from bridge.policy.interface import PolicyOutput
 from bridge.runtime.backends import KinematicBackend, SimBackend
 from bridge.runtime.client import RemotePolicy
 from bridge.runtime.loop import LoopConfig, load_log, run_episode
-from bridge.policy.interface import PolicyOutput
 from bridge.runtime.scripted_policy import ScriptedPolicy
 from bridge.runtime.server import PolicyServer, ServerConfig
 from bridge.runtime.timing import TimingConfig

@@ -9,8 +9,14 @@ from bridge.data.replay_buffer import ReplayBuffer
 from bridge.data.schema import EpisodeMeta
 from bridge.data.validate import validate
 from bridge.runtime.backends import KinematicBackend
-from bridge.runtime.teleop import (DeviceSample, ScriptedDevice, TeleopConfig, TeleopMapper, record_episode,
-                                   record_to_buffer)
+from bridge.runtime.teleop import (
+    DeviceSample,
+    ScriptedDevice,
+    TeleopConfig,
+    TeleopMapper,
+    record_episode,
+    record_to_buffer,
+)
 
 ROBOT = np.array([0.4, 0.0, 0.3, np.pi, 0.0, 0.0])
 DEV0 = np.array([1.0, 2.0, 0.5, 0.0, 0.0, 0.3])  # the device lives in its own (SLAM) frame

@@ -68,8 +68,8 @@ def _eval(args: argparse.Namespace) -> int:
     from bridge.errors import ConfigError
     from bridge.eval import report
     from bridge.eval.presets import PAPER_TRIALS
-    from bridge.eval.trials import evaluate
     from bridge.eval.success_stats import aggregate
+    from bridge.eval.trials import evaluate
     from bridge.policy import BridgePolicy
     from bridge.sim import make_env
 

@@ -51,8 +51,8 @@ def run_demo(out: str = "runs/demo", seed: int = 0, command: str = "bridge demo"
           f"full teleop time-matched (at most {preset.max_teleop})\n"
           f"  training steps: {preset.steps}\n"
           f"  evaluation: {preset.trials(TASK)} trials per position (paper: 10), seed {seed}\n"
-          + (f"  jobs: 2 (the naive-mix and teleop baselines train and evaluate in a second process, "
-             f"which prints its stages without bars)\n" if jobs > 1 else ""), flush=True)
+          + ("  jobs: 2 (the naive-mix and teleop baselines train and evaluate in a second process, "
+             "which prints its stages without bars)\n" if jobs > 1 else ""), flush=True)
     results = bench.run(task=TASK, preset="demo", out=out, seed=seed, command=command, progress=True, jobs=jobs)
     elapsed = time.perf_counter() - t0
     meta = results.get("_meta", {}).get("sizes", {}).get(TASK, {})

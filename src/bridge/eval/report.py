@@ -213,13 +213,12 @@ def collection_rows(results: dict):
         c = results[task].get("analysis", {}).get("collection_time")
         if not c:
             continue
-
-        def ms(kind):
-            v = c.get(kind)
-            return "--" if not v else f"{v['mean']:.1f} ± {v['std']:.1f}"
-
-        rows.append([TASK_NAMES.get(task, task), ms("base"), ms("support"), ms("full_teleop")])
+        rows.append([TASK_NAMES.get(task, task), *(_mean_std(c.get(k)) for k in ("base", "support", "full_teleop"))])
     return header, rows
+
+
+def _mean_std(v: dict | None) -> str:
+    return "--" if not v else f"{v['mean']:.1f} ± {v['std']:.1f}"
 
 
 def epsilon_rows(results: dict):
@@ -371,7 +370,7 @@ def results_table_text(results: dict) -> str:
         if not rows:
             continue
         widths = [max(len(str(r[i])) for r in [h] + rows) for i in range(len(h))]
-        line = lambda r: "  ".join(str(c).ljust(w) for c, w in zip(r, widths))  # noqa: E731
+        lines = [h, ["-" * w for w in widths], *rows]
         parts.append(f"{TASK_NAMES.get(task, task)} ({'-'.join(results[task]['info']['positions'])})")
-        parts += [line(h), line(["-" * w for w in widths])] + [line(r) for r in rows] + [""]
+        parts += ["  ".join(str(c).ljust(w) for c, w in zip(r, widths)) for r in lines] + [""]
     return "\n".join(parts)

@@ -14,7 +14,7 @@ phase).  Three analyses, all returning small JSON-able dicts that ``report`` ren
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

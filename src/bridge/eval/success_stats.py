@@ -9,8 +9,8 @@ at 0/n and n/n, where the normal approximation collapses — important at the pa
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -62,7 +62,7 @@ class TrialResult:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TrialResult":
+    def from_dict(cls, d: dict) -> TrialResult:
         return cls(**d)
 
 

@@ -35,7 +35,7 @@ def _seed_everything(s: int) -> None:
     import torch
 
     torch.manual_seed(s)
-    np.random.seed(s % (2**32))
+    np.random.seed(s % (2**32))  # noqa: NPY002  (code that draws from numpy's global generator)
 
 
 @dataclass

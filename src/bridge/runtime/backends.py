@@ -122,7 +122,7 @@ class SimBackend:
             self.reset(seed=reset_seed, options=reset_options)
 
     @classmethod
-    def make(cls, task: str, seed: int = 0, obs_mode: str = "lowdim", image_size: int = 96, **reset_options) -> "SimBackend":
+    def make(cls, task: str, seed: int = 0, obs_mode: str = "lowdim", image_size: int = 96, **reset_options) -> SimBackend:
         from bridge.sim import make_env
 
         env = make_env(task, obs_mode=obs_mode, image_size=image_size, seed=seed)

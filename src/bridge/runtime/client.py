@@ -77,7 +77,7 @@ class PolicyClient:
     def close(self) -> None:
         self._ws.close()
 
-    def __enter__(self) -> "PolicyClient":
+    def __enter__(self) -> PolicyClient:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -103,7 +103,7 @@ class RemotePolicy:
         self.client = client
 
     @classmethod
-    def connect(cls, url: str, token: str | None = None) -> "RemotePolicy":
+    def connect(cls, url: str, token: str | None = None) -> RemotePolicy:
         return cls(PolicyClient(url, port=None, token=token))
 
     @property

@@ -71,7 +71,7 @@ class ScriptedDevice:
 
     @classmethod
     def demo_pattern(cls, duration: float = 6.0, origin=(0.1, -0.2, 1.0, 0.0, 0.0, 0.0), down: float = 0.04,
-                     lateral: float = 0.03, gripper: float = 0.08, close_to: float = 0.06) -> "ScriptedDevice":
+                     lateral: float = 0.03, gripper: float = 0.08, close_to: float = 0.06) -> ScriptedDevice:
         """A generic operator motion: lateral move, clutch release/re-grip (device moves back while
         released), then down while closing the gripper.  Relative motion only matters."""
         o = np.asarray(origin, dtype=np.float64)

@@ -44,7 +44,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=15)
     ap.add_argument("--threads", type=int, default=1, help="1 on a shared machine: oversubscribed OpenMP threads spin")
     ap.add_argument("--scene-dim", type=int, default=18)
-    ap.add_argument("--compile", action="store_true", help="also time torch.compile'd heads (compilation takes minutes on 2 cores)")
+    ap.add_argument("--compile", action="store_true",
+                    help="also time torch.compile'd heads (compilation takes minutes on 2 cores)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -54,7 +55,8 @@ def main() -> None:
     base_only = BridgePolicy(PolicyConfig.lowdim(args.scene_dim, support=None, router=None)).eval()
     base_only.load_state_dict({k: v for k, v in bridge.state_dict().items() if k in base_only.state_dict()})
     n_params = {name: sum(p.numel() for p in ex.parameters()) / 1e6 for name, ex in bridge.experts.items()}
-    print(f"torch {torch.__version__}, {args.threads} thread(s), load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cpus")
+    print(f"torch {torch.__version__}, {args.threads} thread(s), "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cpus")
     print(f"experts (M params): {', '.join(f'{k} {v:.1f}' for k, v in n_params.items())}; router "
           f"{sum(p.numel() for p in bridge.router.parameters()) / 1e6:.2f}; H={bridge.cfg.action_horizon}, "
           f"DDIM {bridge.cfg.base.head.num_inference_steps}")
@@ -103,7 +105,8 @@ def main() -> None:
         ref_cpu = statistics.median(cpu["base-only DP"])
         for name, ts in times.items():
             med, mn, mc = statistics.median(ts), min(ts), statistics.median(cpu[name])
-            print(f"  {name:26s} {med:8.1f} {mn:8.1f} {mc:8.1f}   {med / ref_med:5.2f}x / {mn / ref_min:5.2f}x / {mc / ref_cpu:5.2f}x"
+            print(f"  {name:26s} {med:8.1f} {mn:8.1f} {mc:8.1f}   "
+                  f"{med / ref_med:5.2f}x / {mn / ref_min:5.2f}x / {mc / ref_cpu:5.2f}x"
                   f"                  {162.0 / mn:5.2f}x")
     print(f"\nload average at the end: {os.getloadavg()[0]:.1f}")
 

@@ -46,8 +46,9 @@ def main() -> None:
                     goal[2] -= 0.05
                     g = profile(name)
                     policy = ScriptedPolicy(goal=goal, speed=0.05, gripper=0.04, gains={"base": g, "support": g})
-                    cfg = LoopConfig(max_duration_s=args.duration, async_inference=True,
-                                     safety=SafetyConfig(workspace_low=[0.0, -0.6, 0.05], workspace_high=[0.9, 0.6, 1.0], gripper_max=0.08))
+                    limits = SafetyConfig(workspace_low=[0.0, -0.6, 0.05], workspace_high=[0.9, 0.6, 1.0],
+                                          gripper_max=0.08)
+                    cfg = LoopConfig(max_duration_s=args.duration, async_inference=True, safety=limits)
                     w0 = time.perf_counter()
                     with tempfile.TemporaryDirectory() as tmp:
                         s = run_episode(policy, b, cfg, log_path=f"{tmp}/log.npz")
@@ -61,7 +62,8 @@ def main() -> None:
                 finally:
                     b.close()
     print(f"FrankyBackend on franky-sim (FR3, loopback), {args.duration:.1f} s episodes")
-    print(f"{'profile':<8}{'K (N/m)':>9}{'frames':>8}{'wall (s)':>10}{'frame ms mean/max':>19}{'max gap (mm)':>14}{'final error (mm)':>18}")
+    print(f"{'profile':<8}{'K (N/m)':>9}{'frames':>8}{'wall (s)':>10}{'frame ms mean/max':>19}"
+          f"{'max gap (mm)':>14}{'final error (mm)':>18}")
     for name, k, n, wall, pm, px, gap, err in rows:
         print(f"{name:<8}{k:>9.0f}{n:>8d}{wall:>10.2f}{pm:>11.1f} / {px:<5.1f}{gap:>14.2f}{err:>18.2f}")
 

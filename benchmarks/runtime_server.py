@@ -137,10 +137,12 @@ def main() -> None:
             remote.close()
 
     print(f"server round trip on loopback, scripted policy, n={args.n} (ms: median / p95)")
-    print(f"{'payload':<22}{'direct step':>16}{'server logic':>16}{'PolicyClient':>16}{'openpi-client':>16}{'overhead ours':>15}{'overhead openpi':>17}")
+    print(f"{'payload':<22}{'direct step':>16}{'server logic':>16}{'PolicyClient':>16}{'openpi-client':>16}"
+          f"{'overhead ours':>15}{'overhead openpi':>17}")
     for label, d, s, o, p in rows:
         fmt = lambda x: f"{x[0]:.3f} / {x[1]:.3f}"  # noqa: E731
-        print(f"{label:<22}{fmt(d):>16}{fmt(s):>16}{fmt(o):>16}{fmt(p):>16}{o[0] - d[0]:>12.3f} ms{p[0] - d[0]:>14.3f} ms")
+        print(f"{label:<22}{fmt(d):>16}{fmt(s):>16}{fmt(o):>16}{fmt(p):>16}"
+              f"{o[0] - d[0]:>12.3f} ms{p[0] - d[0]:>14.3f} ms")
     print("overhead = median round trip - median direct step (encode + websocket + decode + thread hand-off)")
 
 

@@ -62,7 +62,8 @@ def test_tiny_bench_resume_redoes_nothing(tiny_bench, capsys):
     after = Ledger(out).entries
     assert {k: v["finished"] for k, v in after.items() if k in before} == {k: v["finished"] for k, v in before.items()}
     err = capsys.readouterr().err
-    assert "done earlier, skipped (battery/train/router)" in err and "done earlier, skipped (battery/eval/bridge)" in err
+    assert "done earlier, skipped (battery/train/router)" in err
+    assert "done earlier, skipped (battery/eval/bridge)" in err
     assert "done earlier, skipped (battery/eval/bridge_adapted_robotB)" in err
 
 
@@ -80,7 +81,8 @@ def test_data_scaling_study_trains_on_more_demos(tiny_bench):
     """More handheld demos for a new base; more support demos for a new support expert on the old base."""
     out, results = tiny_bench
     ds = results["battery"]["studies"]["data_scaling"]
-    assert set(k for k in ds if not k.startswith("_")) == {"base_handheld", "base_handheld_more", "bridge", "bridge_more_support"}
+    methods = {k for k in ds if not k.startswith("_")}
+    assert methods == {"base_handheld", "base_handheld_more", "bridge", "bridge_more_support"}
     led = Ledger(out).entries
     assert led["battery/data/base_extra"]["n"] == 3 and led["battery/data/base_extra"]["kind"] == "handheld"
     assert led["battery/data/support_more"]["n"] == 7  # 3 support demos x 200/81
@@ -104,9 +106,11 @@ def test_support_coverage_study_retrains_on_wider_support_starts(tiny_bench):
     assert {"base_handheld", "bridge", "bridge_wide_support", "base_teleop"} <= set(sc)
     led = Ledger(out).entries
     wide, default = led["battery/data/support_wide"], led["battery/data/support"]
-    assert wide["start_options"] == {"start_lateral": studies.SUPPORT_COVERAGE_LATERAL} and "start_options" not in default
+    assert wide["start_options"] == {"start_lateral": studies.SUPPORT_COVERAGE_LATERAL}
+    assert "start_options" not in default
     assert wide["seed"] == default["seed"] and wide["n"] == default["n"]
-    assert led["battery/train/support_wide"]["stage"] == "support" and led["battery/train/router_wide"]["stage"] == "router"
+    assert led["battery/train/support_wide"]["stage"] == "support"
+    assert led["battery/train/router_wide"]["stage"] == "router"
     assert sc["bridge_wide_support"]["trials"] + sc["bridge_wide_support"]["faults"] >= 3
     # every evaluated method carries the contact-phase record of the spring terminal
     assert sc["bridge_wide_support"]["contact"]["trials"] == sc["bridge_wide_support"]["trials"]
@@ -122,8 +126,11 @@ def test_cross_robot_study_evaluates_on_robot_b_and_adapts(tiny_bench):
     led = Ledger(out).entries
     assert led["battery/data/support_robotB"]["robot"] == "B"
     assert led["battery/train/support_robotB"]["stage"] == "support"
-    # the same fixed trial seeds on both robots: only the robot differs
-    seeds = lambda m: sorted(t["seed"] for t in json.loads((out / "battery" / "eval" / f"{m}.json").read_text()) if t["attempt"] == 0)  # noqa: E731
+
+    def seeds(m):  # the same fixed trial seeds on both robots: only the robot differs
+        trials = json.loads((out / "battery" / "eval" / f"{m}.json").read_text())
+        return sorted(t["seed"] for t in trials if t["attempt"] == 0)
+
     assert seeds("bridge_robotB") == seeds("bridge") == seeds("bridge_adapted_robotB")
     assert "BRIDGE on robot B" in (out / "report.md").read_text()
 
@@ -186,7 +193,8 @@ def test_the_second_process_stops_when_the_bench_is_killed(tmp_path):
     import sys
     import time
 
-    code = f"from bridge.eval import bench; bench.run(task='battery', preset='tiny', out={str(tmp_path)!r}, progress=False, jobs=2)"
+    code = (f"from bridge.eval import bench; "
+            f"bench.run(task='battery', preset='tiny', out={str(tmp_path)!r}, progress=False, jobs=2)")
     parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
     def children():

@@ -41,8 +41,8 @@ def _build():
     for k, t in enumerate(trials):  # contact records: the seated ones pushed 3 times, 2.5 s
         seated = t.label == "full"
         t.extra["contact"] = {"touched": seated or k % 2 == 0, "pushes": 3 if seated else k % 2, "seated": seated,
-                              "contact_to_seat_s": 2.5 if seated else None, "max_compression_mm": 4.0 if seated else 1.25,
-                              "travel_mm": 5.0}
+                              "contact_to_seat_s": 2.5 if seated else None,
+                              "max_compression_mm": 4.0 if seated else 1.25, "travel_mm": 5.0}
     task["base_handheld"] = aggregate(trials, ["L", "C", "R"], BATTERY_RUBRIC)
     for m in ("naive_mix", "bridge", "base_teleop"):
         task[m] = aggregate(_trials({"full": (3, 4, 3), "missed_pick": (7, 6, 7)}, m), ["L", "C", "R"], BATTERY_RUBRIC)
@@ -54,7 +54,8 @@ def _build():
     observed = desired.copy()
     observed[60:, 2] = desired[60, 2]
     task["analysis"] = {
-        "dataset": {"base": 290, "support": 59, "full_teleop": 100, "support_temporal": 0.611, "support_distance": 0.149},
+        "dataset": {"base": 290, "support": 59, "full_teleop": 100, "support_temporal": 0.611,
+                    "support_distance": 0.149},
         "collection_time": {"base": {"mean": 11.1, "std": 1.7}, "support": {"mean": 15.5, "std": 3.6},
                             "full_teleop": {"mean": 27.6, "std": 4.0}},
         "router": router_analysis.router_metrics(gate, truth, latents=latents, tsne_points=120),
@@ -63,7 +64,8 @@ def _build():
                            "recall": None},
                           {"epsilon": 0.75, "bank_size": 896, "features": "latent", "accuracy": 0.882,
                            "precision": 0.957, "recall": 0.779}],
-        "tracking": {"t": t, "desired": desired, "observed": observed, "phase": (t > 2).astype(int), "stiffness": 1000.0},
+        "tracking": {"t": t, "desired": desired, "observed": observed, "phase": (t > 2).astype(int),
+                     "stiffness": 1000.0},
         "coverage": {"pos": np.cumsum(rng.normal(size=(50, 3)), 0) * 0.01, "support": np.arange(50) > 40,
                      "distance_fraction": 0.149},
     }

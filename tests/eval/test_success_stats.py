@@ -35,7 +35,8 @@ RUBRIC = {"full": 1.0, "partial": 0.75, "aligned": 0.5, "failed": 0.0}
 
 def _t(pos, label, faulted=False, i=0):
     return TrialResult(task="pipe", method="bridge", position=pos, trial=i, seed=i, label="" if faulted else label,
-                       score=0.0 if faulted else RUBRIC[label], success=(label == "full") and not faulted, faulted=faulted)
+                       score=0.0 if faulted else RUBRIC[label], success=(label == "full") and not faulted,
+                       faulted=faulted)
 
 
 def test_aggregate_counts_score_and_faults():

@@ -54,7 +54,8 @@ def test_remote_policy_through_the_server_matches_the_local_loop(tmp_path):
                         log_path=tmp_path / "local.npz")
     with PolicyServer(ScriptedPolicy(goal=GOAL), ServerConfig(port=0)) as srv:
         remote = RemotePolicy.connect(srv.url)
-        s = run_episode(remote, KinematicBackend(START), LoopConfig(max_duration_s=2.0), log_path=tmp_path / "remote.npz")
+        s = run_episode(remote, KinematicBackend(START), LoopConfig(max_duration_s=2.0),
+                        log_path=tmp_path / "remote.npz")
         remote.close()
     a, b = load_log(tmp_path / "local.npz"), load_log(tmp_path / "remote.npz")
     assert s.policy_calls == local.policy_calls
@@ -76,7 +77,8 @@ class FailingPolicy:
         self.calls += 1
         out = self.inner.step(window, t)
         if self.calls > self.good:
-            out = PolicyOutput(np.full_like(out.actions, np.nan), out.timestamps, out.expert, out.gate, out.mask, out.gains)
+            out = PolicyOutput(np.full_like(out.actions, np.nan), out.timestamps, out.expert, out.gate, out.mask,
+                               out.gains)
         return out
 
 
@@ -208,7 +210,8 @@ def test_every_backend_and_policy_presents_the_whole_protocol():
     from bridge.runtime.backends import Backend, FrankyBackend, RealtimeKinematicBackend
 
     sim = pytest.importorskip("bridge.sim")
-    backends = [KinematicBackend(START), RealtimeKinematicBackend(START), SimBackend(sim.make_env("battery", seed=0), reset_seed=0)]
+    backends = [KinematicBackend(START), RealtimeKinematicBackend(START),
+                SimBackend(sim.make_env("battery", seed=0), reset_seed=0)]
     for b in backends:
         assert isinstance(b, Backend), type(b).__name__
         assert b.now() == pytest.approx(b.get_state().t, abs=0.05)

@@ -47,7 +47,8 @@ def test_clutch_engage_and_disengage_without_jumps():
     m.reset(ROBOT, 0.05)
     trace = []
     # engaged: move +3 cm; released: device goes back -5 cm (robot must not follow); re-engaged: +2 cm
-    script = [(0.0, 0.0, True), (0.5, 0.03, True), (0.6, 0.03, False), (1.0, -0.02, False), (1.1, -0.02, True), (1.5, 0.0, True)]
+    script = [(0.0, 0.0, True), (0.5, 0.03, True), (0.6, 0.03, False), (1.0, -0.02, False), (1.1, -0.02, True),
+              (1.5, 0.0, True)]
     dev_script = ScriptedDevice([s[0] for s in script], [dev(0, dx=s[1]).pose for s in script],
                                 [0.08] * len(script), [s[2] for s in script])
     for t in np.arange(0.0, 1.5 + 1e-9, 1 / 30):

@@ -56,7 +56,8 @@ def dataset_stats(paths: dict, task: str) -> dict:
     return {"base": int(roles.get("base", 0)), "support": int(roles.get("support", 0)),
             "full_teleop": int(roles.get("full_teleop", 0)), "support_temporal": frac("support_temporal_pct_median"),
             "support_distance": frac("support_distance_pct_median"), "duration_s": t.get("duration_s"),
-            "path_length_m": t.get("path_length_m"), "support_phase_time_pct_median": t.get("support_phase_time_pct_median"),
+            "path_length_m": t.get("path_length_m"),
+            "support_phase_time_pct_median": t.get("support_phase_time_pct_median"),
             "support_phase_path_pct_median": t.get("support_phase_path_pct_median")}
 
 
@@ -157,7 +158,8 @@ def policy_frames(policy, path, batch_size: int):
     from bridge.data.sampler import SamplerConfig, SequenceDataset
 
     scfg = SamplerConfig.from_policy(policy.cfg, jitter=None, validate=False)
-    ds = SequenceDataset([str(path)], scfg, target="observed", normalizer=policy.experts["base"].normalizer, train=False)
+    ds = SequenceDataset([str(path)], scfg, target="observed", normalizer=policy.experts["base"].normalizer,
+                         train=False)
     return torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=False)
 
 

@@ -175,7 +175,8 @@ class Bench:
         paths["full_teleop"] = self.dataset(task, "full_teleop", n_tele)
         if f"{task}/time_match" not in self.ledger.entries:
             self.ledger.record(f"{task}/time_match", None, 0.0, budget_s=budget, n_teleop=n_tele,
-                               mean_full_teleop_s=self._mean_full, max_teleop=self.opts.overrides.get("max_teleop", p.max_teleop))
+                               mean_full_teleop_s=self._mean_full,
+                               max_teleop=self.opts.overrides.get("max_teleop", p.max_teleop))
         return paths
 
     def time_matched_teleop(self, paths) -> tuple[int, float]:
@@ -221,7 +222,8 @@ class Bench:
         from bridge.training import stages
 
         base, sup, tele = [str(data["base"])], [str(data["support"])], [str(data["full_teleop"])]
-        return {"teleop": self.train(task, "teleop", lambda cfg, d: stages.train_teleop(cfg, tele, str(d), resume=True)),
+        return {"teleop": self.train(task, "teleop",
+                                     lambda cfg, d: stages.train_teleop(cfg, tele, str(d), resume=True)),
                 "mix": self.train(task, "mix", lambda cfg, d: stages.train_mix(cfg, base, sup, str(d), resume=True))}
 
     def baselines(self, task: str, data: dict[str, Path]) -> None:
@@ -270,7 +272,8 @@ class Bench:
             partial.unlink(missing_ok=True)
             return final, {"trials": len(trials)}
 
-        entry = self._step(f"{task}/eval/{method}", run, f"{task}: evaluate {method}" + ("" if robot == "A" else f" on robot {robot}"))
+        where = "" if robot == "A" else f" on robot {robot}"
+        entry = self._step(f"{task}/eval/{method}", run, f"{task}: evaluate {method}{where}")
         return _load_trials(self.out / entry["output"])
 
     # -- 4. analysis

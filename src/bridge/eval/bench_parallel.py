@@ -35,7 +35,8 @@ def beside(bench: Bench, task: str, method: str, *args, keys: tuple[str, ...]) -
     proc = mp.get_context("spawn").Process(target=run_beside, args=(bench.opts, method, task, args, os.getpid()),
                                            name=f"bench-{task}-{method}")
     proc.start()
-    print(f"[bench] {task}: {method.replace('_', ' ')} in a second process (pid {proc.pid})", file=sys.stderr, flush=True)
+    print(f"[bench] {task}: {method.replace('_', ' ')} in a second process (pid {proc.pid})", file=sys.stderr,
+          flush=True)
     try:
         yield
     except BaseException:

@@ -41,10 +41,12 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, help="bench directory (an existing one is resumed)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--study", action="append", default=[], choices=STUDIES,
-                   help="optional studies (repeatable): " + ", ".join(f"{s.name} ({s.help})" for s in STUDY_REGISTRY.values()))
+                   help="optional studies (repeatable): "
+                        + ", ".join(f"{s.name} ({s.help})" for s in STUDY_REGISTRY.values()))
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--threads", type=int, default=1,
-                   help="torch threads for data and training (default 1: on a loaded 2-core machine a second thread was 6-9x slower; 0 = torch default); rollouts always use 1")
+                   help="torch threads for data and training (default 1: on a loaded 2-core machine a second "
+                        "thread was 6-9x slower; 0 = torch default); rollouts always use 1")
     p.add_argument("--jobs", type=int, default=1, choices=(1, 2),
                    help="2: train and evaluate the two baselines in a second process beside BRIDGE's stages "
                         "(one core each; about halves the wall time on 2 cores)")

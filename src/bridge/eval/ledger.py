@@ -33,7 +33,8 @@ class Ledger:
             try:
                 self.entries = json.loads(self.path.read_text())["entries"]
             except (json.JSONDecodeError, KeyError, TypeError) as e:
-                raise BridgeError(f"{self.path}: unreadable ledger ({e}); remove it to start the bench afresh") from None
+                raise BridgeError(f"{self.path}: unreadable ledger ({e}); "
+                                  "remove it to start the bench afresh") from None
 
     def done(self, key: str) -> bool:
         """True when ``key`` finished and its output still exists."""

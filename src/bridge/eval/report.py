@@ -11,8 +11,9 @@ Everything a figure needs is stored in ``results.json`` (small, subsampled array
                              "epsilon_sweep": [...], "eta_sweep": [...], "tracking": {...},
                              "coverage": {...}}}}
 
-The figures are drawn by :mod:`bridge.eval.report_figures`.  Tables follow the paper's format: per-position sub-task counts ``4--5--2``, score ``11.25/30``,
-success rate ``44.0%`` plus a Wilson 95 % interval.
+The figures are drawn by :mod:`bridge.eval.report_figures`.  Tables follow the paper's format:
+per-position sub-task counts ``4--5--2``, score ``11.25/30``, success rate ``44.0%`` plus a Wilson
+95 % interval.
 """
 
 from __future__ import annotations
@@ -143,7 +144,8 @@ def eval_table_rows(task_res: dict, methods=METHODS) -> tuple[list[str], list[li
 def contact_rows(task_res: dict, methods=METHODS) -> tuple[list[str], list[list[str]]]:
     """The contact phase per method (tasks with a spring terminal): who pushed it home, and how."""
     header = ["Method", "Reached terminal", "Seated", "Seated on first push", "Pushes to seat (median)",
-              "Contact to seat, s (median)", "Seated within 1 / 2 / 5 s of contact", "Unseated: deepest push (median, mm)"]
+              "Contact to seat, s (median)", "Seated within 1 / 2 / 5 s of contact",
+              "Unseated: deepest push (median, mm)"]
     rows = []
     for m in methods:
         c = (task_res.get(m) or {}).get("contact")
@@ -187,7 +189,8 @@ def eval_csv_rows(task_res: dict):
         rows.append(
             [m]
             + [r["counts"].get(lv, {}).get(p, 0) for lv in levels for p in positions]
-            + [r["trials"], r["successes"], r["score"], r["max_score"], r["success_rate"], r["ci95"][0], r["ci95"][1], r["faults"]]
+            + [r["trials"], r["successes"], r["score"], r["max_score"], r["success_rate"], r["ci95"][0], r["ci95"][1],
+               r["faults"]]
         )
     return header, rows
 
@@ -222,7 +225,8 @@ def _mean_std(v: dict | None) -> str:
 
 
 def epsilon_rows(results: dict):
-    header = ["Task", "Bank features", "epsilon", "Non-support bank size", "Accuracy", "Support precision", "Support recall"]
+    header = ["Task", "Bank features", "epsilon", "Non-support bank size", "Accuracy", "Support precision",
+              "Support recall"]
     rows = []
     for task in tasks_of(results):
         for r in results[task].get("analysis", {}).get("epsilon_sweep", []):
@@ -236,8 +240,9 @@ def eta_rows(results: dict):
     rows = []
     for task in tasks_of(results):
         for r in results[task].get("analysis", {}).get("eta_sweep", []):
-            rows.append([TASK_NAMES.get(task, task), f"{r['eta']:.1f}", fmt_pct(r.get("accuracy")), fmt_pct(r.get("precision")),
-                         fmt_pct(r.get("recall")), f"{r['tp']} / {r['fp']} / {r['tn']} / {r['fn']}"])
+            rows.append([TASK_NAMES.get(task, task), f"{r['eta']:.1f}", fmt_pct(r.get("accuracy")),
+                         fmt_pct(r.get("precision")), fmt_pct(r.get("recall")),
+                         f"{r['tp']} / {r['fp']} / {r['tn']} / {r['fn']}"])
     return header, rows
 
 

@@ -79,7 +79,8 @@ def fig_tsne(task: str, router: dict, path: Path) -> None:
             sel = phase == v
             ax.scatter(xy[sel, 0], xy[sel, 1], s=5, c=c, label=name, alpha=0.6)
         if fp.any():
-            ax.scatter(xy[fp, 0], xy[fp, 1], s=18, facecolors="none", edgecolors="k", linewidths=0.7, label="false positive")
+            ax.scatter(xy[fp, 0], xy[fp, 1], s=18, facecolors="none", edgecolors="k", linewidths=0.7,
+                       label="false positive")
         ax.legend(fontsize=7, markerscale=2)
     ax.set_xticks([])
     ax.set_yticks([])
@@ -114,7 +115,8 @@ def fig_tracking(task: str, tr: dict, path: Path) -> None:
     r = a2.twinx()
     r.plot(t, gap * k, color="C2", alpha=0)
     r.set_ylabel(rf"$K|\Delta|$ (N), K={k:.0f} N/m")
-    a1.set_title(f"Desired vs observed EE position, {TASK_NAMES.get(task, task)} ({tr.get('source', 'teleop')})", fontsize=9)
+    a1.set_title(f"Desired vs observed EE position, {TASK_NAMES.get(task, task)} ({tr.get('source', 'teleop')})",
+                 fontsize=9)
     _save(fig, path)
 
 
@@ -137,7 +139,8 @@ def fig_coverage(task: str, cov: dict, path: Path) -> None:
     ax.set_ylabel("y")
     ax.set_zlabel("z")
     ax.legend(fontsize=6)
-    ax.set_title(f"Support coverage, {TASK_NAMES.get(task, task)}\nsupport = {100 * cov.get('distance_fraction', 0):.1f}% of path", fontsize=9)
+    ax.set_title(f"Support coverage, {TASK_NAMES.get(task, task)}\n"
+                 f"support = {100 * cov.get('distance_fraction', 0):.1f}% of path", fontsize=9)
     _save(fig, path)
 
 

@@ -63,7 +63,8 @@ def plot_run_log(log_path: str | os.PathLike, out_dir: str | os.PathLike | None 
         if sup.any():
             a.fill_between(t, 0, 1, where=sup, color="C3", alpha=0.08, transform=a.get_xaxis_transform())
     outcome = log.get("meta", {}).get("summary", {}).get("outcome", {})
-    axes[0].set_title(f"{log_path.name}: outcome {outcome.get('outcome', '?')} (score {outcome.get('score', '?')})", fontsize=9)
+    axes[0].set_title(f"{log_path.name}: outcome {outcome.get('outcome', '?')} (score {outcome.get('score', '?')})",
+                      fontsize=9)
     out_dir = Path(out_dir) if out_dir is not None else log_path.parent
     out_dir.mkdir(parents=True, exist_ok=True)
     out = save_figure_atomic(fig, out_dir / f"{log_path.stem}.png", dpi=110, bbox_inches="tight")

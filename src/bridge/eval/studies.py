@@ -149,7 +149,8 @@ REGISTRY: dict[str, Study] = {s.name: s for s in (
     Study("cross_robot", "evaluate on sim robot B, then adapt with support demos collected on it", _cross_robot,
           evaluates=("base_teleop_robotB", "bridge_robotB", "bridge_adapted_robotB"),
           trains=("support_robotB", "router_robotB"), datasets={"support_robotB": 7},
-          tasks=("pipe", "battery")),  # the scripted pulley operator does not plan through robot B's calibration error (docs/sim.md)
+          # the scripted pulley operator does not plan through robot B's calibration error (docs/sim.md)
+          tasks=("pipe", "battery")),
     Study("tokens", "CLS vs spatial visual tokens, image observations", _tokens,
           evaluates=("base_teleop_spatial", "base_teleop_cls"), trains=("teleop_rgb_spatial", "teleop_rgb_cls"),
           datasets={"full_teleop_rgb": 4}),  # the full-teleop episodes (same seed) re-recorded with the camera

@@ -129,7 +129,8 @@ def contact_summary(trials: Iterable[TrialResult]) -> dict:
         "seated": len(seated),
         "first_push": sum(1 for r in seated if int(r.get("pushes", 0)) <= 1),
         "pushes_median": med([int(r.get("pushes", 0)) for r in seated]),
-        "contact_to_seat_s_median": med([float(r["contact_to_seat_s"]) for r in seated if r.get("contact_to_seat_s") is not None]),
+        "contact_to_seat_s_median": med([float(r["contact_to_seat_s"]) for r in seated
+                                         if r.get("contact_to_seat_s") is not None]),
         "max_compression_mm_median": med([float(r.get("max_compression_mm", 0.0)) for r in short]),
         "travel_mm": float(recs[0].get("travel_mm", float("nan"))),
         # seated within a budget of time from first touching the terminal: persistence against the

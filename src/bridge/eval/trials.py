@@ -141,8 +141,8 @@ def _evaluate(policy: Policy, task: str, opts: EvalOptions, done: Iterable[Trial
     return results
 
 
-def _one_trial(policy: Policy, backend: Backend, cfg: LoopConfig, task: str, opts: EvalOptions, pos: str, pi: int, i: int,
-               attempt: int) -> TrialResult:
+def _one_trial(policy: Policy, backend: Backend, cfg: LoopConfig, task: str, opts: EvalOptions, pos: str, pi: int,
+               i: int, attempt: int) -> TrialResult:
     from bridge.runtime.loop import run_episode
 
     s = trial_seed(opts.seed, pi, i, attempt)
@@ -157,7 +157,8 @@ def _one_trial(policy: Policy, backend: Backend, cfg: LoopConfig, task: str, opt
     label = "" if faulted else str(out.get("outcome", ""))
     return TrialResult(
         task=task, method=opts.method, position=pos, trial=i, seed=s, label=label,
-        score=0.0 if faulted else float(out.get("score", 0.0)), success=(not faulted) and bool(out.get("success", False)),
+        score=0.0 if faulted else float(out.get("score", 0.0)),
+        success=(not faulted) and bool(out.get("success", False)),
         faulted=faulted, fault_reason=str(out.get("fault_reason", "")), attempt=attempt, steps=summary.policy_calls,
         sim_time_s=summary.duration_s, wall_time_s=time.perf_counter() - w0, support_fraction=summary.support_fraction,
         extra={"switches": summary.switches, "safety": summary.safety_counts, "mean_step_ms": summary.mean_step_ms,

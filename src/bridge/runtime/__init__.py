@@ -1,8 +1,9 @@
 """Run time: connect a policy to a robot or the sim.
 
 ``ObsHistory`` (frames -> windows), ``run_episode`` (the closed loop), the ``Backend`` protocol and
-its implementations (``SimBackend``, ``KinematicBackend``, ``FrankyBackend``), the openpi-protocol ``PolicyServer`` / ``PolicyClient`` /
-``RemotePolicy``, and teleop recording.  Names are imported lazily so ``bridge --help`` stays fast.
+its implementations (``SimBackend``, ``KinematicBackend``, ``FrankyBackend``), the openpi-protocol
+``PolicyServer`` / ``PolicyClient`` / ``RemotePolicy``, and teleop recording.  Names are imported
+lazily so ``bridge --help`` stays fast.
 """
 
 from importlib import import_module

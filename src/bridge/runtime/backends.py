@@ -94,8 +94,8 @@ def _state_from_obs(obs: dict, info: dict) -> RobotState:
                            np.asarray(obs["robot0_eef_rot_axis_angle"], dtype=np.float64).reshape(3)])
     force = np.asarray(obs.get("robot0_eef_force", np.zeros(3)), dtype=np.float64).reshape(3)
     phase = info.get("phase")
-    return RobotState(float(obs["timestamp"]), pose, float(np.asarray(obs["robot0_gripper_width"]).reshape(-1)[0]), force, obs,
-                      None if phase is None else int(phase))
+    gripper = float(np.asarray(obs["robot0_gripper_width"]).reshape(-1)[0])
+    return RobotState(float(obs["timestamp"]), pose, gripper, force, obs, None if phase is None else int(phase))
 
 
 class SimBackend:
@@ -122,7 +122,8 @@ class SimBackend:
             self.reset(seed=reset_seed, options=reset_options)
 
     @classmethod
-    def make(cls, task: str, seed: int = 0, obs_mode: str = "lowdim", image_size: int = 96, **reset_options) -> SimBackend:
+    def make(cls, task: str, seed: int = 0, obs_mode: str = "lowdim", image_size: int = 96,
+             **reset_options) -> SimBackend:
         from bridge.sim import make_env
 
         env = make_env(task, obs_mode=obs_mode, image_size=image_size, seed=seed)
@@ -205,12 +206,14 @@ class KinematicBackend:
     done = False  # an ideal arm never ends an episode by itself
 
     def __init__(self, start_pose: np.ndarray | None = None, gripper: float = 0.08, fps: float = 30.0,
-                 tau: float = 0.03, rate_hz: float = 1000.0, command_delay_s: float = 0.0, obs_extra: dict | None = None):
+                 tau: float = 0.03, rate_hz: float = 1000.0, command_delay_s: float = 0.0,
+                 obs_extra: dict | None = None):
         self.frame_dt = 1.0 / fps
         self.tau = float(tau)
         self.command_delay_s = float(command_delay_s)  # a target sent for time t takes effect at t + delay
         self._dt = 1.0 / rate_hz
-        self._start = np.asarray(start_pose if start_pose is not None else [0.4, 0.0, 0.3, np.pi, 0.0, 0.0], dtype=np.float64)
+        start = start_pose if start_pose is not None else [0.4, 0.0, 0.3, np.pi, 0.0, 0.0]
+        self._start = np.asarray(start, dtype=np.float64)
         self._grip0 = float(gripper)
         self._extra = dict(obs_extra or {})
         self.K = np.array([1000.0] * 3 + [30.0] * 3)
@@ -305,9 +308,11 @@ def _import_franky():
     try:
         import franky
     except ImportError as e:  # pragma: no cover - only on a robot PC
-        raise BridgeError("the Franka back-end needs the 'franky' package (pip install 'franky-control>=2') and a reachable FCI") from e
+        raise BridgeError("the Franka back-end needs the 'franky' package (pip install 'franky-control>=2') "
+                          "and a reachable FCI") from e
     if not hasattr(franky, "CartesianImpedanceTracker"):  # pragma: no cover
-        raise BridgeError(f"the Franka back-end needs franky-control >= 2.0 (CartesianImpedanceTracker); found {getattr(franky, '__version__', 'an older version')}")
+        found = getattr(franky, "__version__", "an older version")
+        raise BridgeError(f"the Franka back-end needs franky-control >= 2.0 (CartesianImpedanceTracker); found {found}")
     return franky
 
 
@@ -387,7 +392,8 @@ class FrankyBackend:  # pragma: no cover - needs a Franka (or franky-sim); docum
     def _send(self, pose: np.ndarray, gripper: float) -> None:
         f = self._franky
         self.tracker.set_target(f.Affine(pose[:3], Rotation.from_rotvec(pose[3:6]).as_quat()))
-        if self.gripper is not None and (self._last_grip_cmd is None or abs(gripper - self._last_grip_cmd) > self._deadband):
+        last = self._last_grip_cmd
+        if self.gripper is not None and (last is None or abs(gripper - last) > self._deadband):
             self.gripper.move_async(float(gripper), self._gripper_speed)
             self._last_grip_cmd = float(gripper)
 
@@ -398,7 +404,8 @@ class FrankyBackend:  # pragma: no cover - needs a Franka (or franky-sim); docum
     def advance(self) -> RobotState:
         """Stream the queued targets at their times, then wait out the frame."""
         if not self.tracker.is_running:
-            raise BridgeError("Franka controller stopped (reflex or error): check the robot, then recover_from_errors()")
+            raise BridgeError("Franka controller stopped (reflex or error): check the robot, "
+                              "then recover_from_errors()")
         self._next_frame += self.frame_dt
         for t, pose, grip in sorted(self._queue, key=lambda x: x[0]):
             delay = (self._t0 + t) - time.monotonic()

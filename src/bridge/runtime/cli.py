@@ -53,10 +53,12 @@ def make_backend(name: str, seed: int, fixture: str | None = None, rgb: bool = F
 def _serve(args) -> int:
     from bridge.runtime.server import PolicyServer, ServerConfig
 
-    cfg = ServerConfig(host=args.host, port=args.port, token=args.token, max_message_bytes=int(args.max_message_mb * 1024 * 1024))
+    cfg = ServerConfig(host=args.host, port=args.port, token=args.token,
+                       max_message_bytes=int(args.max_message_mb * 1024 * 1024))
     policy = load_policy(args.checkpoint)
     server = PolicyServer(policy, cfg, metadata={"checkpoint": str(args.checkpoint)})
-    print(f"bridge serve: {args.checkpoint} on ws://{args.host}:{args.port} (GET /healthz; token {'required' if args.token else 'off'})", flush=True)
+    token = "required" if args.token else "off"
+    print(f"bridge serve: {args.checkpoint} on ws://{args.host}:{args.port} (GET /healthz; token {token})", flush=True)
     server.serve_forever()
     return 0
 
@@ -98,7 +100,8 @@ def _run(args) -> int:
                 backend.close()
             results.append(s.to_dict())
             print(f"trial {i}: frames={s.frames} calls={s.policy_calls} support={s.support_fraction:.2f} "
-                  f"switches={s.switches} safety={s.safety_counts} step={s.mean_step_ms:.1f} ms outcome={s.outcome}", flush=True)
+                  f"switches={s.switches} safety={s.safety_counts} step={s.mean_step_ms:.1f} ms outcome={s.outcome}",
+                  flush=True)
     finally:
         remote.close()
         if server is not None:
@@ -175,7 +178,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     c.add_argument("--out", required=True, help="replay buffer (.zarr dir or .zarr.zip); appended if it exists")
     c.add_argument("--device", default="scripted")
     c.add_argument("--episodes", type=int, default=1)
-    c.add_argument("--duration", type=float, default=30.0, help="max seconds per episode (the sim operator may finish earlier)")
+    c.add_argument("--duration", type=float, default=30.0,
+                   help="max seconds per episode (the sim operator may finish earlier)")
     c.add_argument("--role", default="support", choices=["support", "full_teleop"])
     c.add_argument("--stiffness", default="teleop", help="gain profile: low | teleop | high")
     c.add_argument("--fixture", default=None)

@@ -106,7 +106,8 @@ def run_episode(policy: Policy, backend: Backend, config: LoopConfig | None = No
     """
     cfg = config or LoopConfig()
     if cfg.replan_period_s <= 0 or cfg.max_duration_s <= 0:
-        raise BridgeError(f"loop replan_period_s ({cfg.replan_period_s}) and max_duration_s ({cfg.max_duration_s}) must be positive")
+        raise BridgeError(f"loop replan_period_s ({cfg.replan_period_s}) and max_duration_s "
+                          f"({cfg.max_duration_s}) must be positive")
     if reset_policy:
         policy.reset(seed=seed)
     episode = _Episode(policy, backend, cfg)
@@ -219,8 +220,10 @@ class _Episode:
             ts = action_timestamps(t_obs, len(safe), self.cfg.timing.action_dt)
         sched = schedule(safe, ts, now, self.cfg.timing)
         self.dropped += sched.n_dropped
-        if not sched.empty and self.interp.set_chunk(sched.send_times, sched.actions[:, :6], sched.actions[:, 6], now) > 0:
-            self.safety.feed(now)
+        if not sched.empty:
+            accepted = self.interp.set_chunk(sched.send_times, sched.actions[:, :6], sched.actions[:, 6], now)
+            if accepted > 0:
+                self.safety.feed(now)
         if out.expert != self.expert and self.calls > 1:
             self.switches += 1
         self.expert = str(out.expert)
@@ -263,10 +266,12 @@ class _Episode:
     def write_log(self, log_path: str | os.PathLike, summary: EpisodeSummary, seed: int | None,
                   extra_meta: dict | None) -> None:
         meta = {"version": LOG_VERSION, "config": {**self.cfg.to_dict(), "safety": asdict(self.safety_cfg)},
-                "summary": summary.to_dict(), "seed": seed, "history": asdict(self.history.config), **(extra_meta or {})}
+                "summary": summary.to_dict(), "seed": seed, "history": asdict(self.history.config),
+                **(extra_meta or {})}
         arr = self.log.arrays()
         arr["meta_json"] = np.asarray(json.dumps(meta, default=json_default))
-        arr["safety_events_json"] = np.asarray(json.dumps([e.to_dict() for e in self.safety.events], default=json_default))
+        events = [e.to_dict() for e in self.safety.events]
+        arr["safety_events_json"] = np.asarray(json.dumps(events, default=json_default))
         arr["backend_events_json"] = np.asarray(json.dumps(self.backend_events, default=json_default))
         write_npz_atomic(log_path, arr)
 

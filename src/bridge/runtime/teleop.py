@@ -54,8 +54,10 @@ class ScriptedDevice:
         self.grippers = np.asarray(grippers, dtype=np.float64).reshape(-1)
         self.engaged = np.asarray(engaged, dtype=bool).reshape(-1)
         n = len(self.times)
-        if not (n == len(self.poses) == len(self.grippers) == len(self.engaged)) or n < 2 or np.any(np.diff(self.times) <= 0):
-            raise BridgeError("ScriptedDevice: times/poses/grippers/engaged must have the same length >= 2, times increasing")
+        same = n == len(self.poses) == len(self.grippers) == len(self.engaged)
+        if not same or n < 2 or np.any(np.diff(self.times) <= 0):
+            raise BridgeError("ScriptedDevice: times/poses/grippers/engaged must have the same length >= 2, "
+                              "times increasing")
         self._slerp = Slerp(self.times, Rotation.from_rotvec(self.poses[:, 3:]))
 
     @property
@@ -67,7 +69,8 @@ class ScriptedDevice:
         pos = np.array([np.interp(tq, self.times, self.poses[:, i]) for i in range(3)])
         rot = self._slerp([tq]).as_rotvec()[0]
         i = max(int(np.searchsorted(self.times, tq, side="right")) - 1, 0)
-        return DeviceSample(float(t), np.concatenate([pos, rot]), float(np.interp(tq, self.times, self.grippers)), bool(self.engaged[i]))
+        grip = float(np.interp(tq, self.times, self.grippers))
+        return DeviceSample(float(t), np.concatenate([pos, rot]), grip, bool(self.engaged[i]))
 
     @classmethod
     def demo_pattern(cls, duration: float = 6.0, origin=(0.1, -0.2, 1.0, 0.0, 0.0, 0.0), down: float = 0.04,

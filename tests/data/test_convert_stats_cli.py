@@ -9,7 +9,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from bridge.cli import main
-from bridge.data import convert, stats
+from bridge.data import convert, dataset_stats
 from bridge.data.replay_buffer import ReplayBuffer
 from bridge.data.schema import EpisodeMeta
 from bridge.data.synthetic import make_buffer, make_episode
@@ -44,7 +44,8 @@ def test_lerobot_v3_layout(teleop_buffer, tmp_path):
     assert info["total_episodes"] == 3 and info["total_frames"] == 60
     f = info["features"]
     assert f["observation.state"]["shape"] == [7] and f["action"]["shape"] == [7]
-    assert f["observation.images.camera0"]["dtype"] == "video" and f["observation.images.camera0"]["shape"] == [32, 32, 3]
+    cam = f["observation.images.camera0"]
+    assert cam["dtype"] == "video" and cam["shape"] == [32, 32, 3]
     data = pq.read_table(out / "data" / "chunk-000" / "file-000.parquet").to_pandas()
     assert len(data) == 60 and {"timestamp", "frame_index", "episode_index", "index", "task_index"} <= set(data.columns)
     np.testing.assert_allclose(data["timestamp"].values[20:23], [0, 1 / 30, 2 / 30], atol=1e-6)
@@ -54,7 +55,8 @@ def test_lerobot_v3_layout(teleop_buffer, tmp_path):
     tasks = pq.read_table(out / "meta" / "tasks.parquet").to_pandas()
     assert tasks.index.tolist() == ["synthetic"] and tasks["task_index"].tolist() == [0]
     st = json.loads((out / "meta" / "stats.json").read_text())
-    assert len(st["observation.state"]["min"]) == 7 and np.array(st["observation.images.camera0"]["mean"]).shape == (3, 1, 1)
+    assert len(st["observation.state"]["min"]) == 7
+    assert np.array(st["observation.images.camera0"]["mean"]).shape == (3, 1, 1)
     assert (out / "videos" / "observation.images.camera0" / "chunk-000" / "file-000.mp4").stat().st_size > 0
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # temp folder renamed away
 
@@ -91,6 +93,24 @@ def test_convert_refuses_and_keeps_existing(teleop_buffer, tmp_path):
     assert ReplayBuffer.open(tmp_path / "u.zarr.zip").n_episodes == 3
 
 
+@pytest.mark.parametrize("name", ["old.zarr", "old.zarr.zip"])
+def test_failed_overwrite_keeps_the_existing_buffer(teleop_buffer, tmp_path, monkeypatch, name):
+    lr = convert.umi_to_lerobot(teleop_buffer, tmp_path / "lr")
+    old = make_buffer(tmp_path / name, n_episodes=1, lengths=[9])
+
+    def fail(self, data, meta):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(ReplayBuffer, "add_episode", fail)
+    with pytest.raises(RuntimeError, match="disk full"):
+        convert.lerobot_to_umi(lr, old, overwrite=True)
+    monkeypatch.undo()
+    assert ReplayBuffer.open(old).n_episodes == 1
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp left behind
+    convert.lerobot_to_umi(lr, old, overwrite=True)
+    assert ReplayBuffer.open(old).n_episodes == 3
+
+
 def _line_episode(T, x0, x1, fps=10.0, role="base", source="handheld", task="t", label=None):
     pos = np.zeros((T, 3), np.float32)
     pos[:, 0] = np.linspace(x0, x1, T)
@@ -115,20 +135,22 @@ def test_table1_support_fractions_by_hand(tmp_path):
         rb.add_episode(*_line_episode(61, 0.8, 0.9, role="support", source="teleop"))
         lab = (np.arange(50) >= 30).astype(np.uint8)
         rb.add_episode(*_line_episode(50, 0.0, 1.0, role="full_teleop", source="teleop", label=lab))
-    s = stats.compute_stats([base, sup])["tasks"]["t"]
+    s = dataset_stats.compute_stats([base, sup])["tasks"]["t"]
     assert s["demos_per_role"] == {"base": 2, "full_teleop": 1, "support": 1}
     assert s["support_temporal_pct_median"] == pytest.approx(100 * 6.1 / 14.1, rel=1e-6)
     assert s["support_distance_pct_median"] == pytest.approx(100 * 0.1 / 0.9, rel=1e-4)
-    assert s["duration_s"]["base"]["mean"] == pytest.approx(10.1) and s["duration_s"]["base"]["std"] == 0.0
+    assert s["duration_s"]["base"]["mean"] == pytest.approx(10.1)
+    assert s["duration_s"]["base"]["std"] == pytest.approx(0.0, abs=1e-9)
     assert s["path_length_m"]["support"]["mean"] == pytest.approx(0.1, rel=1e-4)
     assert s["support_phase_time_pct_median"]["full_teleop"] == pytest.approx(40.0)
     assert s["support_phase_path_pct_median"]["full_teleop"] == pytest.approx(100 * 20 / 49, rel=1e-4)
-    text = stats.format_stats(stats.compute_stats([base, sup]))
+    text = dataset_stats.format_stats(dataset_stats.compute_stats([base, sup]))
     assert "43.3%" in text and "11.1%" in text and "10.1 +- 0.0" in text
 
 
 def test_cli_info_and_stats(tmp_path, capsys):
-    path = make_buffer(tmp_path / "d.zarr.zip", n_episodes=2, lengths=[30, 40], image_size=16, source="teleop", role="support")
+    path = make_buffer(tmp_path / "d.zarr.zip", n_episodes=2, lengths=[30, 40], image_size=16, source="teleop",
+                       role="support")
     assert main(["data", "info", str(path), "--episodes"]) == 0
     out = capsys.readouterr().out
     assert "2 episodes, 70 frames" in out and "camera0_rgb" in out and "(70, 16, 16, 3)" in out

@@ -24,16 +24,14 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
-from contextlib import contextmanager
 from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 
+from bridge.atomic_io import atomic_dir, atomic_path, json_default
 from bridge.data import schema
-from bridge.data.replay_buffer import ReplayBuffer
+from bridge.data.replay_buffer import ReplayBuffer, is_zip
 from bridge.data.schema import EpisodeMeta
 from bridge.errors import DataError
 
@@ -67,41 +65,15 @@ def camera_key(feature: str) -> str:
     return name if name.endswith("_rgb") else name + "_rgb"
 
 
-def _atomic_dir(dst: Path, overwrite: bool):
-    dst = Path(dst)
+def _refuse_existing(dst: Path, overwrite: bool) -> None:
     if dst.exists() and not overwrite:
         raise DataError(f"{dst}: already exists (use --overwrite)")
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{dst.name}.", suffix=".tmp", dir=dst.parent))
 
 
-def _commit_dir(tmp: Path, dst: Path) -> None:
-    if dst.exists():
-        old = dst.with_name(f".{dst.name}.old")
-        if old.exists():
-            shutil.rmtree(old) if old.is_dir() else old.unlink()
-        os.replace(dst, old)
-        os.replace(tmp, dst)
-        shutil.rmtree(old) if old.is_dir() else old.unlink()
-    else:
-        os.replace(tmp, dst)
-
-
-@contextmanager
 def _replacing_buffer(dst: Path):
-    """Yield a temp path beside ``dst`` for a replay buffer; on success it replaces ``dst``, on error it goes."""
-    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp" + (".zip" if str(dst).endswith(".zip") else ""))
-    if tmp.exists():
-        shutil.rmtree(tmp) if tmp.is_dir() else tmp.unlink()
-    try:
-        yield tmp
-        if dst.exists():
-            shutil.rmtree(dst) if dst.is_dir() else dst.unlink()
-        os.replace(tmp, dst)
-    except BaseException:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True) if tmp.is_dir() else tmp.unlink()
-        raise
+    """A temp path beside ``dst`` for ``ReplayBuffer.create`` (a folder, or a zip by its suffix); it
+    replaces ``dst`` only once the buffer is complete, so a failed conversion leaves ``dst`` as it was."""
+    return atomic_path(dst, suffix=".zip") if is_zip(dst) else atomic_dir(dst)
 
 
 # ---------------------------------------------------------------------------------------------- video
@@ -163,8 +135,8 @@ def umi_to_lerobot(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bo
         raise DataError(f"{src}: episodes have different fps {sorted(fps_set)}; LeRobot needs one fps per dataset")
     fps = fps_set.pop()
     n = rb.n_frames
-    tmp = _atomic_dir(dst, overwrite)
-    try:
+    _refuse_existing(dst, overwrite)
+    with atomic_dir(dst) as tmp:
         lengths = rb.episode_lengths
         starts = rb.episode_starts
         ep_index = np.repeat(np.arange(rb.n_episodes), lengths)
@@ -172,7 +144,8 @@ def umi_to_lerobot(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bo
         tasks = sorted({m.task or "default" for m in metas})
         task_of = {t: i for i, t in enumerate(tasks)}
         arrays = {k: np.asarray(rb.array(k)[:n]) for k in rb.keys if k not in schema.camera_keys(rb.keys)}
-        state = np.concatenate([arrays[schema.POS], arrays[schema.ROT], arrays[schema.GRIPPER]], axis=-1).astype(np.float32)
+        state = np.concatenate([arrays[schema.POS], arrays[schema.ROT], arrays[schema.GRIPPER]], axis=-1)
+        state = state.astype(np.float32)
         desired = np.zeros(n, dtype=bool)
         action = state.copy()
         if schema.ACTION in arrays:
@@ -242,7 +215,8 @@ def umi_to_lerobot(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bo
         ep_file = tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
         ep_file.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(pa.Table.from_pylist(rows), ep_file)
-        pd.DataFrame({"task_index": np.arange(len(tasks))}, index=pd.Index(tasks, name="task")).to_parquet(tmp / "meta" / "tasks.parquet")
+        task_table = pd.DataFrame({"task_index": np.arange(len(tasks))}, index=pd.Index(tasks, name="task"))
+        task_table.to_parquet(tmp / "meta" / "tasks.parquet")
 
         stats = {}
         for name, v in columns.items():
@@ -253,7 +227,7 @@ def umi_to_lerobot(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bo
                            "std": np.nanstd(x, 0), "count": np.array([n])}
         for feat, s in video_stats.items():
             stats[feat] = {k: (v.reshape(3, 1, 1) if k != "count" else v) for k, v in s.items()}
-        (tmp / "meta" / "stats.json").write_text(json.dumps({f: {k: v.tolist() for k, v in s.items()} for f, s in stats.items()}, indent=1))
+        (tmp / "meta" / "stats.json").write_text(json.dumps(stats, indent=1, default=json_default))
         info = {
             "codebase_version": CODEBASE_VERSION,
             "robot_type": "umi",
@@ -271,10 +245,6 @@ def umi_to_lerobot(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bo
             "bridge": {"source": str(src), "repo_id": repo_id or dst.name, "schema_version": schema.SCHEMA_VERSION},
         }
         (tmp / "meta" / "info.json").write_text(json.dumps(info, indent=2))
-        _commit_dir(tmp, dst)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return dst
 
 
@@ -288,12 +258,12 @@ def to_umi(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bool = Fal
     return recompress(src, dst, overwrite=overwrite, image_codec=image_codec)
 
 
-def recompress(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bool = False, image_codec: str = "blosc") -> Path:
+def recompress(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bool = False,
+               image_codec: str = "blosc") -> Path:
     """Copy a replay buffer episode by episode into a new one with our chunking and ``image_codec``."""
     rb = ReplayBuffer.open(src)
     dst = Path(dst)
-    if dst.exists() and not overwrite:
-        raise DataError(f"{dst}: already exists (use --overwrite)")
+    _refuse_existing(dst, overwrite)
     if dst.resolve() == Path(src).resolve():
         raise DataError(f"{dst}: destination is the source")
     with _replacing_buffer(dst) as tmp:
@@ -327,7 +297,8 @@ def lerobot_to_umi(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bo
     ep_files = sorted((src / "meta" / "episodes").rglob("*.parquet"))
     if not ep_files:
         raise DataError(f"{src}: no meta/episodes/*.parquet")
-    episodes = pd.concat([pq.read_table(f).to_pandas() for f in ep_files]).sort_values("episode_index").reset_index(drop=True)
+    episodes = pd.concat([pq.read_table(f).to_pandas() for f in ep_files])
+    episodes = episodes.sort_values("episode_index").reset_index(drop=True)
     data_files = sorted((src / "data").rglob("*.parquet"))
     if not data_files:
         raise DataError(f"{src}: no data/*.parquet")
@@ -340,11 +311,9 @@ def lerobot_to_umi(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bo
             return np.stack([np.asarray(v) for v in values])
         return np.asarray(values)
 
-    if dst.exists() and not overwrite:
-        raise DataError(f"{dst}: already exists (use --overwrite)")
-    dst.parent.mkdir(parents=True, exist_ok=True)
+    _refuse_existing(dst, overwrite)
     with _replacing_buffer(dst) as tmp:
-        with ReplayBuffer.create(tmp, image_codec=image_codec) as rb:
+        with ReplayBuffer.create(tmp, overwrite=True, image_codec=image_codec) as rb:  # tmp: an empty placeholder
             for _, ep in episodes.iterrows():
                 e = int(ep["episode_index"])
                 lo, hi = int(ep["dataset_from_index"]), int(ep["dataset_to_index"])
@@ -368,7 +337,8 @@ def lerobot_to_umi(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bo
                     elif name.startswith("umi."):
                         data[name[4:]] = column(name, rows)
                 for feat in video_feats:
-                    path = src / info["video_path"].format(video_key=feat, chunk_index=int(ep[f"videos/{feat}/chunk_index"]),
+                    path = src / info["video_path"].format(video_key=feat,
+                                                           chunk_index=int(ep[f"videos/{feat}/chunk_index"]),
                                                            file_index=int(ep[f"videos/{feat}/file_index"]))
                     data[camera_key(feat)] = _decode_range(path, float(ep[f"videos/{feat}/from_timestamp"]),
                                                            float(ep[f"videos/{feat}/to_timestamp"]), fps, hi - lo)
@@ -378,6 +348,7 @@ def lerobot_to_umi(src: str | os.PathLike, dst: str | os.PathLike, overwrite: bo
                     tasks = ep.get("tasks")
                     task = str(tasks[0]) if tasks is not None and len(tasks) else ""
                     src_kind = "teleop" if schema.ACTION in data else "handheld"
-                    meta = EpisodeMeta(source=src_kind, role="full_teleop" if src_kind == "teleop" else "base", task=task, fps=fps)
+                    meta = EpisodeMeta(source=src_kind, role="full_teleop" if src_kind == "teleop" else "base",
+                                       task=task, fps=fps)
                 rb.add_episode(data, meta)
     return dst

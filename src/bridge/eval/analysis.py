@@ -42,7 +42,7 @@ def collection_time(paths: dict) -> dict:
 
 
 def dataset_stats(paths: dict, task: str) -> dict:
-    """Table 1 (counts per role, median support temporal / distance fractions) via ``bridge.data.stats``."""
+    """Table 1 (counts per role, median support temporal / distance fractions) via ``bridge.data.dataset_stats``."""
     from bridge.data.dataset_stats import compute_stats
 
     st = compute_stats([str(paths[r]) for r in ("base", "support", "full_teleop") if r in paths])

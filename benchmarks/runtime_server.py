@@ -62,7 +62,7 @@ def main() -> None:
 
     from bridge.runtime.client import PolicyClient
     from bridge.runtime.history import ObsHistory
-    from bridge.runtime.scripted import ScriptedPolicy
+    from bridge.runtime.scripted_policy import ScriptedPolicy
     from bridge.runtime.server import PolicyServer, ServerConfig, Session
 
     policy = ScriptedPolicy()
@@ -74,12 +74,12 @@ def main() -> None:
             session = Session(policy, ObsHistory().config)  # the server's own per-request work, in process
             hist = ObsHistory()
 
-            def direct(k, image=image):
+            def direct(k, image=image, hist=hist):
                 f = frame(k, image)
                 t = hist.push(f)
                 policy.step(hist.window(), t)
 
-            def in_process_session(k, image=image):
+            def in_process_session(k, image=image, session=session):
                 session.handle(frame(k, image))
 
             def via_ours(k, image=image):
@@ -133,14 +133,16 @@ def main() -> None:
                 remote.step(hr.window(), t)
 
             d, o = timeit([lambda k: local.step(*win(k)), remote_step], n)
-            rows.append((f"BridgePolicy window", d, (float("nan"), float("nan")), o, (float("nan"), float("nan"))))
+            rows.append(("BridgePolicy window", d, (float("nan"), float("nan")), o, (float("nan"), float("nan"))))
             remote.close()
 
     print(f"server round trip on loopback, scripted policy, n={args.n} (ms: median / p95)")
-    print(f"{'payload':<22}{'direct step':>16}{'server logic':>16}{'PolicyClient':>16}{'openpi-client':>16}{'overhead ours':>15}{'overhead openpi':>17}")
+    print(f"{'payload':<22}{'direct step':>16}{'server logic':>16}{'PolicyClient':>16}{'openpi-client':>16}"
+          f"{'overhead ours':>15}{'overhead openpi':>17}")
     for label, d, s, o, p in rows:
         fmt = lambda x: f"{x[0]:.3f} / {x[1]:.3f}"  # noqa: E731
-        print(f"{label:<22}{fmt(d):>16}{fmt(s):>16}{fmt(o):>16}{fmt(p):>16}{o[0] - d[0]:>12.3f} ms{p[0] - d[0]:>14.3f} ms")
+        print(f"{label:<22}{fmt(d):>16}{fmt(s):>16}{fmt(o):>16}{fmt(p):>16}"
+              f"{o[0] - d[0]:>12.3f} ms{p[0] - d[0]:>14.3f} ms")
     print("overhead = median round trip - median direct step (encode + websocket + decode + thread hand-off)")
 
 

@@ -5,11 +5,11 @@ import pytest
 
 from bridge.control.gains import profile
 from bridge.control.safety import SafetyConfig
+from bridge.policy.interface import PolicyOutput
 from bridge.runtime.backends import KinematicBackend, SimBackend
 from bridge.runtime.client import RemotePolicy
 from bridge.runtime.loop import LoopConfig, load_log, run_episode
-from bridge.policy.interface import PolicyOutput
-from bridge.runtime.scripted import ScriptedPolicy
+from bridge.runtime.scripted_policy import ScriptedPolicy
 from bridge.runtime.server import PolicyServer, ServerConfig
 from bridge.runtime.timing import TimingConfig
 
@@ -54,7 +54,8 @@ def test_remote_policy_through_the_server_matches_the_local_loop(tmp_path):
                         log_path=tmp_path / "local.npz")
     with PolicyServer(ScriptedPolicy(goal=GOAL), ServerConfig(port=0)) as srv:
         remote = RemotePolicy.connect(srv.url)
-        s = run_episode(remote, KinematicBackend(START), LoopConfig(max_duration_s=2.0), log_path=tmp_path / "remote.npz")
+        s = run_episode(remote, KinematicBackend(START), LoopConfig(max_duration_s=2.0),
+                        log_path=tmp_path / "remote.npz")
         remote.close()
     a, b = load_log(tmp_path / "local.npz"), load_log(tmp_path / "remote.npz")
     assert s.policy_calls == local.policy_calls
@@ -69,14 +70,15 @@ class FailingPolicy:
         self.good, self.calls = good, 0
         self.inner = ScriptedPolicy(goal=GOAL, speed=0.05)
 
-    def reset(self):
+    def reset(self, seed=None):
         self.calls = 0
 
     def step(self, window, t):
         self.calls += 1
         out = self.inner.step(window, t)
         if self.calls > self.good:
-            out = PolicyOutput(np.full_like(out.actions, np.nan), out.timestamps, out.expert, out.gate, out.mask, out.gains)
+            out = PolicyOutput(np.full_like(out.actions, np.nan), out.timestamps, out.expert, out.gate, out.mask,
+                               out.gains)
         return out
 
 
@@ -200,3 +202,28 @@ def test_sim_backend_ends_a_trial_at_success_only_when_asked(stop_on_success):
     backend.info["success"] = True  # as the env reports once the task's rubric says "done"
     assert backend.done is stop_on_success
     backend.close()
+
+
+def test_every_backend_and_policy_presents_the_whole_protocol():
+    """The loop calls the protocols' members without probing: every implementation must have all of them."""
+    from bridge.policy.interface import Policy
+    from bridge.runtime.backends import Backend, FrankyBackend, RealtimeKinematicBackend
+
+    sim = pytest.importorskip("bridge.sim")
+    backends = [KinematicBackend(START), RealtimeKinematicBackend(START),
+                SimBackend(sim.make_env("battery", seed=0), reset_seed=0)]
+    for b in backends:
+        assert isinstance(b, Backend), type(b).__name__
+        assert b.now() == pytest.approx(b.get_state().t, abs=0.05)
+        assert b.frame_events() == [] and b.done is False
+    assert [b.realtime for b in backends] == [False, True, False]
+    members = [m for m in dir(Backend) if not m.startswith("_")]
+    assert {"now", "set_impedance", "frame_events", "outcome", "default_safety", "reset", "done"} <= set(members)
+    assert [m for m in members if m not in ("frame_dt",) and not hasattr(FrankyBackend, m)] == []
+    backends[2].close()
+    with PolicyServer(ScriptedPolicy(goal=GOAL), ServerConfig(port=0)) as srv:
+        remote = RemotePolicy.connect(srv.url)
+        try:
+            assert isinstance(ScriptedPolicy(), Policy) and isinstance(remote, Policy)
+        finally:
+            remote.close()

@@ -14,12 +14,12 @@ phase).  Three analyses, all returning small JSON-able dicts that ``report`` ren
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
 from bridge.errors import BridgeError
-from bridge.eval.stats import binary_metrics
+from bridge.eval.success_stats import binary_metrics
 
 ETAS = (0.1, 0.3, 0.5, 0.7, 0.9)
 EPSILONS = (-1.0, -0.5, 0.0, 0.5, 0.75, 1.0)

@@ -1,8 +1,9 @@
 """Run time: connect a policy to a robot or the sim.
 
-``ObsHistory`` (frames -> windows), ``run_episode`` (the closed loop), back-ends (``SimBackend``,
-``KinematicBackend``, ``FrankyBackend``), the openpi-protocol ``PolicyServer`` / ``PolicyClient`` /
-``RemotePolicy``, and teleop recording.  Names are imported lazily so ``bridge --help`` stays fast.
+``ObsHistory`` (frames -> windows), ``run_episode`` (the closed loop), the ``Backend`` protocol and
+its implementations (``SimBackend``, ``KinematicBackend``, ``FrankyBackend``), the openpi-protocol
+``PolicyServer`` / ``PolicyClient`` / ``RemotePolicy``, and teleop recording.  Names are imported
+lazily so ``bridge --help`` stays fast.
 """
 
 from importlib import import_module
@@ -15,6 +16,7 @@ _EXPORTS = {
     "LoopConfig": "bridge.runtime.loop",
     "EpisodeSummary": "bridge.runtime.loop",
     "load_log": "bridge.runtime.loop",
+    "Backend": "bridge.runtime.backends",
     "RobotState": "bridge.runtime.backends",
     "SimBackend": "bridge.runtime.backends",
     "KinematicBackend": "bridge.runtime.backends",
@@ -24,7 +26,7 @@ _EXPORTS = {
     "ServerConfig": "bridge.runtime.server",
     "PolicyClient": "bridge.runtime.client",
     "RemotePolicy": "bridge.runtime.client",
-    "ScriptedPolicy": "bridge.runtime.scripted",
+    "ScriptedPolicy": "bridge.runtime.scripted_policy",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -5,16 +5,21 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from bridge.errors import BridgeError
+
+if TYPE_CHECKING:
+    from bridge.policy.interface import Policy
+    from bridge.runtime.backends import Backend
 
 SCRIPTED = "scripted"
 
 
-def load_policy(spec: str):
+def load_policy(spec: str) -> Policy:
     """A checkpoint folder -> BridgePolicy; ``scripted`` -> the built-in scripted policy."""
     if spec in (SCRIPTED, SCRIPTED + ":"):
-        from bridge.runtime.scripted import ScriptedPolicy
+        from bridge.runtime.scripted_policy import ScriptedPolicy
 
         return ScriptedPolicy()
     path = Path(spec)
@@ -27,7 +32,8 @@ def load_policy(spec: str):
     return BridgePolicy.from_pretrained(path)
 
 
-def make_backend(name: str, seed: int, fixture: str | None = None, rgb: bool = False):
+def make_backend(name: str, seed: int, fixture: str | None = None, rgb: bool = False) -> Backend:
+    """``kinematic`` -> the ideal arm; a sim task name -> that task's env, reset with ``seed`` (and ``fixture``)."""
     from bridge.runtime.backends import KinematicBackend, SimBackend
 
     if name == "kinematic":
@@ -47,10 +53,12 @@ def make_backend(name: str, seed: int, fixture: str | None = None, rgb: bool = F
 def _serve(args) -> int:
     from bridge.runtime.server import PolicyServer, ServerConfig
 
-    cfg = ServerConfig(host=args.host, port=args.port, token=args.token, max_message_bytes=int(args.max_message_mb * 1024 * 1024))
+    cfg = ServerConfig(host=args.host, port=args.port, token=args.token,
+                       max_message_bytes=int(args.max_message_mb * 1024 * 1024))
     policy = load_policy(args.checkpoint)
     server = PolicyServer(policy, cfg, metadata={"checkpoint": str(args.checkpoint)})
-    print(f"bridge serve: {args.checkpoint} on ws://{args.host}:{args.port} (GET /healthz; token {'required' if args.token else 'off'})", flush=True)
+    token = "required" if args.token else "off"
+    print(f"bridge serve: {args.checkpoint} on ws://{args.host}:{args.port} (GET /healthz; token {token})", flush=True)
     server.serve_forever()
     return 0
 
@@ -68,8 +76,8 @@ def _run(args) -> int:
     from bridge.control.interpolation import InterpolatorConfig
     from bridge.runtime.client import RemotePolicy
     from bridge.runtime.loop import LoopConfig, run_episode
-    from bridge.runtime.timing import TimingConfig
     from bridge.runtime.server import PolicyServer, ServerConfig
+    from bridge.runtime.timing import TimingConfig
 
     server = None
     if args.server:
@@ -92,7 +100,8 @@ def _run(args) -> int:
                 backend.close()
             results.append(s.to_dict())
             print(f"trial {i}: frames={s.frames} calls={s.policy_calls} support={s.support_fraction:.2f} "
-                  f"switches={s.switches} safety={s.safety_counts} step={s.mean_step_ms:.1f} ms outcome={s.outcome}", flush=True)
+                  f"switches={s.switches} safety={s.safety_counts} step={s.mean_step_ms:.1f} ms outcome={s.outcome}",
+                  flush=True)
     finally:
         remote.close()
         if server is not None:
@@ -120,12 +129,10 @@ def _record(args) -> int:
         try:
             if isinstance(backend, SimBackend):  # the sim's scripted teleoperator holds the device
                 device = SimOperator(backend.env, seed=args.seed + i)
-                safety = backend.default_safety()
             else:
                 device = ScriptedDevice.demo_pattern(duration=args.duration)
-                safety = None
-            ep = record_episode(backend, device, args.duration, gains=gains, safety=safety)
-            outcome = backend.outcome() if hasattr(backend, "outcome") else {}
+            ep = record_episode(backend, device, args.duration, gains=gains, safety=backend.default_safety())
+            outcome = backend.outcome()
         finally:
             backend.close()
         print(f"episode {i}: {len(ep['timestamp'])} frames, outcome={outcome}", flush=True)
@@ -171,7 +178,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     c.add_argument("--out", required=True, help="replay buffer (.zarr dir or .zarr.zip); appended if it exists")
     c.add_argument("--device", default="scripted")
     c.add_argument("--episodes", type=int, default=1)
-    c.add_argument("--duration", type=float, default=30.0, help="max seconds per episode (the sim operator may finish earlier)")
+    c.add_argument("--duration", type=float, default=30.0,
+                   help="max seconds per episode (the sim operator may finish earlier)")
     c.add_argument("--role", default="support", choices=["support", "full_teleop"])
     c.add_argument("--stiffness", default="teleop", help="gain profile: low | teleop | high")
     c.add_argument("--fixture", default=None)

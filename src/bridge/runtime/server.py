@@ -41,7 +41,6 @@ from bridge.errors import BridgeError, ConfigError, DataError
 from bridge.policy.interface import Policy
 from bridge.runtime import protocol
 from bridge.runtime.history import HistoryConfig, ObsHistory, check_frame, history_config_for
-from bridge.runtime.loop import reset_with_seed
 
 log = logging.getLogger("bridge.runtime.server")
 
@@ -110,7 +109,7 @@ class Session:
         self.requests = 0
 
     def reset(self, seed: int | None = None) -> None:
-        reset_with_seed(self.policy, seed)
+        self.policy.reset(seed=seed)
         self.history.reset()
 
     def handle(self, msg: dict) -> dict:

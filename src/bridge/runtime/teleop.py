@@ -22,6 +22,7 @@ from bridge.control.gains import Gains
 from bridge.control.interpolation import InterpolatorConfig, TrajectoryInterpolator
 from bridge.control.safety import SafetyConfig, SafetyLayer
 from bridge.errors import BridgeError
+from bridge.runtime.backends import Backend
 
 
 @dataclass
@@ -33,6 +34,8 @@ class DeviceSample:
 
 
 class PoseDevice(Protocol):
+    done: bool  # the device has nothing more to send (a script that finished); a hand-held device: always False
+
     def read(self, t: float) -> DeviceSample: ...
 
 
@@ -43,14 +46,18 @@ class ScriptedDevice:
     latest point at or before ``t``.  Used by tests and by `bridge record` without hardware.
     """
 
+    done = False  # after the script's end it holds the last point
+
     def __init__(self, times, poses, grippers, engaged):
         self.times = np.asarray(times, dtype=np.float64).reshape(-1)
         self.poses = np.asarray(poses, dtype=np.float64).reshape(-1, 6)
         self.grippers = np.asarray(grippers, dtype=np.float64).reshape(-1)
         self.engaged = np.asarray(engaged, dtype=bool).reshape(-1)
         n = len(self.times)
-        if not (n == len(self.poses) == len(self.grippers) == len(self.engaged)) or n < 2 or np.any(np.diff(self.times) <= 0):
-            raise BridgeError("ScriptedDevice: times/poses/grippers/engaged must have the same length >= 2, times increasing")
+        same = n == len(self.poses) == len(self.grippers) == len(self.engaged)
+        if not same or n < 2 or np.any(np.diff(self.times) <= 0):
+            raise BridgeError("ScriptedDevice: times/poses/grippers/engaged must have the same length >= 2, "
+                              "times increasing")
         self._slerp = Slerp(self.times, Rotation.from_rotvec(self.poses[:, 3:]))
 
     @property
@@ -62,11 +69,12 @@ class ScriptedDevice:
         pos = np.array([np.interp(tq, self.times, self.poses[:, i]) for i in range(3)])
         rot = self._slerp([tq]).as_rotvec()[0]
         i = max(int(np.searchsorted(self.times, tq, side="right")) - 1, 0)
-        return DeviceSample(float(t), np.concatenate([pos, rot]), float(np.interp(tq, self.times, self.grippers)), bool(self.engaged[i]))
+        grip = float(np.interp(tq, self.times, self.grippers))
+        return DeviceSample(float(t), np.concatenate([pos, rot]), grip, bool(self.engaged[i]))
 
     @classmethod
     def demo_pattern(cls, duration: float = 6.0, origin=(0.1, -0.2, 1.0, 0.0, 0.0, 0.0), down: float = 0.04,
-                     lateral: float = 0.03, gripper: float = 0.08, close_to: float = 0.06) -> "ScriptedDevice":
+                     lateral: float = 0.03, gripper: float = 0.08, close_to: float = 0.06) -> ScriptedDevice:
         """A generic operator motion: lateral move, clutch release/re-grip (device moves back while
         released), then down while closing the gripper.  Relative motion only matters."""
         o = np.asarray(origin, dtype=np.float64)
@@ -165,7 +173,7 @@ class TeleopMapper:
         return self.target.copy(), self.gripper
 
 
-def record_episode(backend, device: PoseDevice, duration_s: float, gains: Gains | None = None,
+def record_episode(backend: Backend, device: PoseDevice, duration_s: float, gains: Gains | None = None,
                    mapper: TeleopMapper | None = None, interpolator: InterpolatorConfig | None = None,
                    safety: SafetyConfig | None = None) -> dict[str, np.ndarray]:
     """Teleoperate ``backend`` from ``device`` for ``duration_s``; return the episode's arrays.
@@ -178,7 +186,7 @@ def record_episode(backend, device: PoseDevice, duration_s: float, gains: Gains 
     mapper = mapper or TeleopMapper(safety=SafetyLayer(safety))
     interp = TrajectoryInterpolator(interpolator)
     if gains is not None:
-        backend.set_impedance(gains.K, gains.D)
+        backend.set_impedance(gains)
     state = backend.get_state()
     t0 = state.t
     mapper.reset(state.pose, state.gripper)
@@ -189,7 +197,7 @@ def record_episode(backend, device: PoseDevice, duration_s: float, gains: Gains 
     n_frames = int(round(duration_s / backend.frame_dt))
     for _ in range(n_frames):
         sample = device.read(state.t - t0)
-        if getattr(device, "done", False) or getattr(backend, "done", False):
+        if device.done or backend.done:
             break
         target, grip = mapper.update(sample)
         cols["robot0_eef_pos"].append(state.pose[:3])
@@ -201,9 +209,8 @@ def record_episode(backend, device: PoseDevice, duration_s: float, gains: Gains 
         for k in ("camera0_rgb", "scene_state"):
             if k in state.obs:
                 extra.setdefault(k, []).append(np.asarray(state.obs[k]))
-        phase = getattr(backend, "info", {}).get("phase")
-        if phase is not None:
-            extra.setdefault("support_label", []).append(int(phase))
+        if state.phase is not None:
+            extra.setdefault("support_label", []).append(state.phase)
         t_next = state.t + backend.frame_dt
         interp.set_chunk([t_next], target[None], [grip], state.t)
         for tk in interp.ticks(state.t, t_next):

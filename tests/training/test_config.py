@@ -64,3 +64,11 @@ def test_overrides_merge_with_the_preset():
     c = load_config("cpu/base", {"train": {"max_steps": 7}, "policy": {"base": {"head": {"down_dims": [16, 32]}}}})
     assert c.train.max_steps == 7 and c.policy.base.head.down_dims == [16, 32]
     assert c.policy.base.head.kernel_size == 5 and c.train.optim.warmup_steps == 100
+
+
+def test_gains_in_a_file_replace_the_default_whole():
+    c = load_config("cpu/base", {"policy": {"base": {"gains": {"stiffness": [2000.0] * 3 + [60.0] * 3}}}})
+    k = c.policy.base.gains.stiffness
+    assert k == [2000.0] * 3 + [60.0] * 3
+    # damping derived from the new stiffness (critical), not the teleop profile's
+    assert c.policy.base.gains.damping[0] == pytest.approx(2.0 * (2000.0 * 1.0) ** 0.5)

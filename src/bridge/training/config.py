@@ -204,12 +204,17 @@ def _policy_from_partial(d: dict, where: str) -> PolicyConfig:
     return PolicyConfig.from_dict(merged)
 
 
+# Mappings that are one value: gains given as stiffness alone must not keep the default's damping.
+REPLACED_WHOLE = ("gains",)
+
+
 def merge_overrides(defaults: Any, override: Any) -> Any:
     """``override`` deep-merged onto ``defaults`` (dicts merge key by key; anything else replaces)."""
     if isinstance(defaults, dict) and isinstance(override, dict):
         out = dict(defaults)
         for k, v in override.items():
-            out[k] = merge_overrides(defaults.get(k), v) if k in defaults else v
+            merge = k in defaults and k not in REPLACED_WHOLE
+            out[k] = merge_overrides(defaults.get(k), v) if merge else v
         return out
     return override
 

@@ -36,8 +36,13 @@ def WebsocketClientPolicy(*args, **kwargs):  # noqa: N802 - openpi-client's clas
 class EchoPolicy:
     """Reports its own state: action row k = window position k; gate[0] = calls since reset."""
 
+    metadata: dict = {}
+
     def __init__(self):
         self.calls = 0
+
+    def fork(self):
+        return EchoPolicy()
 
     def reset(self, seed=None):
         self.calls = 0

@@ -66,9 +66,14 @@ def test_remote_policy_through_the_server_matches_the_local_loop(tmp_path):
 class FailingPolicy:
     """Valid chunks for the first ``good`` calls, then NaN (a diverged network)."""
 
+    metadata: dict = {}
+
     def __init__(self, good=2):
         self.good, self.calls = good, 0
         self.inner = ScriptedPolicy(goal=GOAL, speed=0.05)
+
+    def fork(self):
+        return FailingPolicy(self.good)
 
     def reset(self, seed=None):
         self.calls = 0

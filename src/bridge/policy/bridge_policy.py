@@ -189,6 +189,7 @@ class BridgePolicy(nn.Module):
         sw = cfg.switching
         return {"name": cfg.name, "mode": cfg.mode, "use_force": cfg.use_force, **cfg.window.to_dict(),
                 "action_dt": cfg.window.action_dt, "observation": cfg.observation_keys(),
+                "history": {"window": cfg.window.to_dict(), "use_images": cfg.mode != "lowdim"},
                 "experts": {name: ex.gains.to_dict() for name, ex in self.experts.items()},
                 "switching": {"eta": sw.eta, "debounce_s": sw.debounce_s, "exit_rule": sw.exit_rule}}
 

@@ -33,6 +33,16 @@ class PolicyOutput:
 class Policy(Protocol):
     """What the control loop, the server and the evaluation drive."""
 
+    @property
+    def metadata(self) -> dict:
+        """What a client must know: under ``"history"`` the observation window it was trained on
+        (``{"window": WindowSpec fields, "use_images": bool}``; absent: the contract defaults), and
+        whatever else the policy states (observation keys and shapes, the experts' gains)."""
+
+    def fork(self) -> Policy:
+        """An independent copy for one more episode stream (a server connection): shares the
+        weights, owns every per-episode state."""
+
     def reset(self, seed: int | None = None) -> None:
         """Start an episode (clear history, switching state); ``seed`` fixes the sampler's noise."""
 

@@ -110,6 +110,9 @@ class RemotePolicy:
     def metadata(self) -> dict:
         return self.client.get_server_metadata()
 
+    def fork(self) -> RemotePolicy:
+        raise BridgeError("a RemotePolicy is one session on its server: connect another client for another stream")
+
     def reset(self, seed: int | None = None) -> None:
         msg = {"reset": True}
         if seed is not None:

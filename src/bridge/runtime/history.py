@@ -40,16 +40,10 @@ class HistoryConfig:
 
 
 def history_config_for(policy) -> HistoryConfig:
-    """The window a policy was trained on: from its config (BridgePolicy), from a remote server's
-    metadata (``metadata["history"]``), or the contract defaults."""
-    cfg = getattr(policy, "cfg", None)
-    if isinstance(getattr(cfg, "window", None), WindowSpec):
-        return HistoryConfig(cfg.window, use_images=cfg.mode != "lowdim")
-    meta = getattr(policy, "metadata", None)
-    meta = meta() if callable(meta) else meta
-    if isinstance(meta, dict) and isinstance(meta.get("history"), dict):
-        return HistoryConfig.from_dict(meta["history"])
-    return HistoryConfig()
+    """The window a policy was trained on, as its metadata states it (a BridgePolicy from its
+    config, a remote policy from the server's), else the contract defaults."""
+    history = policy.metadata.get("history")
+    return HistoryConfig.from_dict(history) if isinstance(history, dict) else HistoryConfig()
 
 
 def check_frame(obs: dict, where: str = "observation") -> None:

@@ -8,6 +8,8 @@ scripted:` serves it so a robot integration can be checked before any checkpoint
 
 from __future__ import annotations
 
+import copy
+
 from collections.abc import Mapping
 
 import numpy as np
@@ -44,6 +46,9 @@ class ScriptedPolicy:
     def metadata(self) -> dict:
         return {"policy": "scripted", "action_horizon": self.horizon, "action_dt": self.action_dt, "fps": 30.0,
                 "experts": {k: g.to_dict() for k, g in self.gains.items()}}
+
+    def fork(self) -> ScriptedPolicy:
+        return copy.copy(self)  # reset() reassigns every per-episode attribute
 
     def reset(self, seed: int | None = None) -> None:
         self.resets += 1

@@ -22,7 +22,6 @@ error and the connection keeps going; frames far above it (4x) are cut by the we
 from __future__ import annotations
 
 import asyncio
-import copy
 import hmac
 import http
 import ipaddress
@@ -78,10 +77,8 @@ def token_ok(header: str | None, token: str | None) -> bool:
 
 
 def fork_policy(policy: Policy) -> Policy:
-    """An independent per-connection copy of a policy that shares its weights: ``policy.fork()``
-    where it has one (BridgePolicy: own switching state), else a shallow copy; then ``reset()``."""
-    fork = getattr(policy, "fork", None)
-    p = fork() if callable(fork) else copy.copy(policy)
+    """An independent per-connection copy of a policy that shares its weights, freshly reset."""
+    p = policy.fork()
     p.reset()
     return p
 
@@ -144,11 +141,9 @@ class Session:
 
 
 def policy_metadata(policy: Policy) -> dict:
-    """What the policy states about itself (``policy.metadata``: a BridgePolicy gives its window,
-    every observation key with its shape, the experts' gains and the switching rule)."""
-    meta = getattr(policy, "metadata", None)
-    meta = meta() if callable(meta) else meta
-    return dict(meta or {})
+    """What the policy states about itself (a BridgePolicy: its window, every observation key with
+    its shape, the experts' gains and the switching rule)."""
+    return dict(policy.metadata)
 
 
 def _plain(obj):

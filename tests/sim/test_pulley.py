@@ -46,7 +46,7 @@ def test_rubric_on_constructed_states(env, parked_pose):
     # held in the hand near B (a support start): not routed, loaded-routing phase
     env.reset(seed=3, options={"fixture": "C", "start": "pre_insert"})
     assert t.ring_touches_gripper() and env.evaluate().label == "failed"
-    assert env._info()["phase"] == 1
+    assert env.info()["phase"] == 1
 
 
 def _hold_beyond_b(env, K, beyond=0.03):

@@ -10,7 +10,7 @@ from bridge.errors import ConfigError
 from bridge.sim import make_env
 from bridge.sim.config import ROBOTS, SimConfig, robot_config
 from bridge.sim.demos import generate, run_episode, stiffness_for
-from bridge.sim.env import pose6_to_mat
+from bridge.sim.fastrot import pose6_to_mat
 from bridge.sim.rollout import replay
 
 DOWN = np.array([np.pi, 0.0, 0.0])
@@ -75,7 +75,7 @@ def test_calibration_error_splits_believed_and_true_tcp():
         want = pose6_to_mat(cmd) @ (E if robot == "B" else np.eye(4))
         np.testing.assert_allclose(true[:3, 3], want[:3, 3], atol=2e-4)  # static gap: gravcomp, ~0
         assert _rot_angle(true[:3, :3], want[:3, :3]) < 1e-3
-        obs = env._obs()
+        obs = env.observation()
         rep = pose6_to_mat(np.r_[obs["robot0_eef_pos"], obs["robot0_eef_rot_axis_angle"]])
         np.testing.assert_allclose(rep[:3, 3], cmd[:3], atol=2e-4)  # the report matches the command
         assert _rot_angle(rep[:3, :3], pose6_to_mat(cmd)[:3, :3]) < 1e-3

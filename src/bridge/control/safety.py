@@ -74,6 +74,17 @@ class SafetyEvent:
         return json.dumps(self.to_dict(), sort_keys=True)
 
 
+def clamp_to_box(positions: np.ndarray, low, high) -> tuple[np.ndarray, float]:
+    """Positions (N, 3) clamped into the box [low, high], and the largest correction made (m).
+
+    The one workspace clamp: the safety layer applies it to policy chunks, the simulated
+    controller to every chunk it is sent.
+    """
+    p = np.asarray(positions, dtype=np.float64)
+    clamped = np.clip(p, np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64))
+    return clamped, float(np.max(np.abs(clamped - p))) if p.size else 0.0
+
+
 def _limit_rotation(rot_prev: Rotation, rot: Rotation, max_angle: float) -> tuple[Rotation, bool]:
     rel = (rot * rot_prev.inv()).as_rotvec()
     ang = float(np.linalg.norm(rel))
@@ -132,11 +143,9 @@ class SafetyLayer:
                        rows=rows[:16].tolist())
             return None
         cfg = self.config
-        lo, hi = np.asarray(cfg.workspace_low), np.asarray(cfg.workspace_high)
-        clamped = np.clip(a[:, :3], lo, hi)
+        clamped, worst = clamp_to_box(a[:, :3], cfg.workspace_low, cfg.workspace_high)
         n_box = int(np.any(clamped != a[:, :3], axis=1).sum())
         if n_box:
-            worst = float(np.max(np.abs(clamped - a[:, :3])))
             self._emit(t, "workspace_clamp", f"{n_box} waypoints clamped into the workspace box (max {worst * 1000:.1f} mm)",
                        n=n_box, max_correction_m=worst)
         a[:, :3] = clamped

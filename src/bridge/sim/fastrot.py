@@ -1,12 +1,63 @@
-"""Small vectorised quaternion helpers (w, x, y, z) for the control loop.
+"""The sim's rotation library: quaternions (w, x, y, z), rotation vectors and 4x4 poses.
 
 scipy's Rotation costs tens of microseconds per call, which at 100 Hz dominated a rollout; these
-do the same sums in plain numpy.  Results agree with ``bridge.data.poses`` (tested).
+do the same sums in plain numpy (vectorised over a chunk) or through MuJoCo's C helpers (one pose
+at a time).  Results agree with ``bridge.data.poses`` (tested).
 """
 
 from __future__ import annotations
 
+import math
+
+import mujoco
 import numpy as np
+
+
+def single_rotvec_to_quat(rv: np.ndarray) -> np.ndarray:
+    """One rotation vector -> quaternion, exact at zero (the per-pose path of the 1 kHz loop)."""
+    rv = np.asarray(rv, dtype=np.float64)
+    a = float(np.linalg.norm(rv))
+    if a < 1e-12:
+        return np.array([1.0, 0.0, 0.0, 0.0])
+    return np.r_[math.cos(a / 2), rv / a * math.sin(a / 2)]
+
+
+def mat_to_rotvec(R: np.ndarray) -> np.ndarray:
+    """One 3x3 rotation matrix -> rotation vector (scipy costs ~0.3 ms per call)."""
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=np.float64).reshape(9))
+    if q[0] < 0:
+        q = -q
+    s = float(np.linalg.norm(q[1:]))
+    if s < 1e-12:
+        return np.zeros(3)
+    return q[1:] / s * (2.0 * math.atan2(s, q[0]))
+
+
+def quat_to_mat(q: np.ndarray) -> np.ndarray:
+    """One quaternion -> 3x3 rotation matrix."""
+    m = np.zeros(9)
+    mujoco.mju_quat2Mat(m, np.asarray(q, dtype=np.float64))
+    return m.reshape(3, 3)
+
+
+def pose6_to_mat(pose6: np.ndarray) -> np.ndarray:
+    """pos3 + rotvec3 -> 4x4 homogeneous pose."""
+    T = np.eye(4)
+    T[:3, :3] = quat_to_mat(single_rotvec_to_quat(pose6[3:6]))
+    T[:3, 3] = pose6[:3]
+    return T
+
+
+def mat_to_pose6(T: np.ndarray) -> np.ndarray:
+    return np.concatenate([T[:3, 3], mat_to_rotvec(T[:3, :3])])
+
+
+def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate the vector ``v`` by each quaternion of ``q`` (N, 4)."""
+    w, u = q[:, :1], q[:, 1:]
+    c = np.cross(u, v)
+    return v + 2.0 * w * c + 2.0 * np.cross(u, c)
 
 
 def rotvec_to_quat(rv: np.ndarray) -> np.ndarray:

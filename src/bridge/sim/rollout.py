@@ -44,7 +44,7 @@ def run_script(env, rng: np.random.Generator, kind: str, rgb: bool = False, max_
     if env.device == "handheld":
         env.set_grip_force(script.style.grip_force)
     buf: dict = {}
-    obs, info = env._obs(), env._info()
+    obs, info = env.observation(), env.info()
     record_frame(buf, env, obs, info, env.gripper_width(), rgb)
     max_time = max_time or env.task.spec.time_limit
     k = 0
@@ -65,7 +65,7 @@ def run_script(env, rng: np.random.Generator, kind: str, rgb: bool = False, max_
 def replay(env, times: np.ndarray, poses6: np.ndarray, widths: np.ndarray, rgb: bool = False):
     """Command a recorded trajectory (absolute poses) as the desired trajectory, frame by frame."""
     buf: dict = {}
-    obs, info = env._obs(), env._info()
+    obs, info = env.observation(), env.info()
     record_frame(buf, env, obs, info, float(widths[0]), rgb)
     horizon = 4
     for k in range(1, len(times)):

@@ -280,7 +280,7 @@ class BatteryTask(Task):
         bottom = np.array([hole[0] + lat[0], hole[1] + lat[1], hole[2] + height])
         tcp = bottom + np.array([0, 0, self.LENGTH - g])
         yaw = rng.uniform(-0.15, 0.15)
-        env._place_gripper(np.r_[tcp, down_rotvec(yaw)], 2 * self.RADIUS + 0.004)
+        env.teleport_gripper(np.r_[tcp, down_rotvec(yaw)], 2 * self.RADIUS + 0.004)
         pose = bottom + np.array([0, 0, self.LENGTH / 2])
         self.place_object(pose)
         mujoco.mj_forward(m, d)

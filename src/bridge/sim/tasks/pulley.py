@@ -317,7 +317,7 @@ class PulleyTask(Task):
         rig = np.r_[self.rig_xy(), self.rig_z()]
         tcp = np.r_[rig[:2] + B_POS + [rng.uniform(-0.035, -0.025), rng.uniform(-0.004, 0.004)],
                     rig[2] + BOLT_TOP + rng.uniform(0.012, 0.018)]
-        env._place_gripper(np.r_[tcp, down_rotvec(rng.uniform(-0.08, 0.08))], 0.004)
+        env.teleport_gripper(np.r_[tcp, down_rotvec(rng.uniform(-0.08, 0.08))], 0.004)
         mujoco.mj_kinematics(m, d)
         self.hold_ring_at(tcp)
         d.ctrl[env.finger_act] = 0.0

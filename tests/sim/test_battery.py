@@ -77,7 +77,7 @@ def _hold_battery_target(env, K, bottom_target_above_seat):
     bottom, _ = env.task.battery_ends()
     gap = bottom[2] - (seat + bottom_target_above_seat)
     tcp_gap = float(env.tcp_pose()[2] - env.desired_pose()[2])  # Delta = x - x_d at the TCP
-    force = float(np.linalg.norm(env.data.actuator_force[env.imp_act[:3]]))
+    force = float(np.linalg.norm(env.data.actuator_force[env.ids.imp_act[:3]]))
     env.set_impedance([1000.0] * 3 + [30.0] * 3)
     return gap, force, env.evaluate().label, tcp_gap
 

@@ -37,24 +37,24 @@ def test_impedance_is_a_true_cartesian_stiffness(env):
     m, d = env.model, env.data
     for K, want in ((1000.0, 10.0), (4000.0, 40.0)):
         env.set_impedance([K] * 3 + [30.0] * 3)
-        d.mocap_pos[env.mocap_id] = d.site_xpos[env.tcp_id] + [0.01, 0, 0]
+        d.mocap_pos[env.ids.mocap] = d.site_xpos[env.ids.tcp_site] + [0.01, 0, 0]
         d.qvel[:] = 0
-        d.ctrl[env.imp_act] = 0
+        d.ctrl[env.ids.imp_act] = 0
         mujoco.mj_forward(m, d)
-        f_world = d.site_xmat[env.tcp_id].reshape(3, 3) @ d.actuator_force[env.imp_act[:3]]
+        f_world = d.site_xmat[env.ids.tcp_site].reshape(3, 3) @ d.actuator_force[env.ids.imp_act[:3]]
         # actuator forces are in the reference frame; the reference has the TCP's orientation here
-        assert np.linalg.norm(d.actuator_force[env.imp_act[:3]]) == pytest.approx(want, rel=0.02)
+        assert np.linalg.norm(d.actuator_force[env.ids.imp_act[:3]]) == pytest.approx(want, rel=0.02)
         assert abs(np.linalg.norm(f_world)) == pytest.approx(want, rel=0.02)
     env.set_impedance([1000.0] * 3 + [30.0] * 3)
     env.reset(seed=0)
     q = np.zeros(4)
     mujoco.mju_axisAngle2Quat(q, np.array([0.0, 0.0, 1.0]), 0.1)
     qr = np.zeros(4)
-    mujoco.mju_mulQuat(qr, q, d.xquat[env.gripper_body])
-    d.mocap_quat[env.mocap_id] = qr
-    d.mocap_pos[env.mocap_id] = d.site_xpos[env.tcp_id]
+    mujoco.mju_mulQuat(qr, q, d.xquat[env.ids.gripper_body])
+    d.mocap_quat[env.ids.mocap] = qr
+    d.mocap_pos[env.ids.mocap] = d.site_xpos[env.ids.tcp_site]
     mujoco.mj_forward(m, d)
-    assert np.linalg.norm(d.actuator_force[env.imp_act[3:]]) == pytest.approx(3.0, rel=0.03)
+    assert np.linalg.norm(d.actuator_force[env.ids.imp_act[3:]]) == pytest.approx(3.0, rel=0.03)
 
 
 def test_seeded_reset_is_deterministic_and_seeds_differ():
@@ -141,9 +141,9 @@ def test_reflex_fault_on_excessive_contact_force(env):
 
 def test_handheld_device_looks_different(env):
     env.reset(seed=0, options={"device": "robot"})
-    robot = env.model.geom_rgba[env.geom_is_gripper].copy()
+    robot = env.model.geom_rgba[env.ids.geom_is_gripper].copy()
     env.reset(seed=0, options={"device": "handheld"})
-    hand = env.model.geom_rgba[env.geom_is_gripper].copy()
+    hand = env.model.geom_rgba[env.ids.geom_is_gripper].copy()
     assert np.abs(robot - hand).max() > 0.3
     env.reset(seed=0, options={"device": "robot"})
 

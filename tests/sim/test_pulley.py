@@ -60,7 +60,7 @@ def _hold_beyond_b(env, K, beyond=0.03):
     env.set_action_chunk([env.time + 1.5], tgt[None], [0.0])
     info = env.settle(2.5)
     lag = float(env.desired_pose()[0] - env.tcp_pose()[0])
-    force = float(np.linalg.norm(env.data.actuator_force[env.imp_act[:3]]))
+    force = float(np.linalg.norm(env.data.actuator_force[env.ids.imp_act[:3]]))
     ok = env.task.ring_touches_gripper() and info["error"] is None
     env.set_impedance(g.K, g.D)
     return lag, force, ok

@@ -71,7 +71,7 @@ def test_calibration_error_splits_believed_and_true_tcp():
         _go(env, cmd)
         d = env.data
         true = np.eye(4)
-        true[:3, :3], true[:3, 3] = d.site_xmat[env.tcp_id].reshape(3, 3), d.site_xpos[env.tcp_id]
+        true[:3, :3], true[:3, 3] = d.site_xmat[env.ids.tcp_site].reshape(3, 3), d.site_xpos[env.ids.tcp_site]
         want = pose6_to_mat(cmd) @ (E if robot == "B" else np.eye(4))
         np.testing.assert_allclose(true[:3, 3], want[:3, 3], atol=2e-4)  # static gap: gravcomp, ~0
         assert _rot_angle(true[:3, :3], want[:3, :3]) < 1e-3
@@ -102,7 +102,7 @@ def test_stiffness_and_damping_scales_act_on_the_physics():
         d = env.data
         # a gravity-free push: the true reference 8 mm below where the pads touch the table
         info = _go(env, env.true_to_believed(np.r_[FREE[:2], -0.001, DOWN]), seconds=1.0)
-        gap = float(d.site_xpos[env.tcp_id][2] - d.mocap_pos[env.mocap_id][2])
+        gap = float(d.site_xpos[env.ids.tcp_site][2] - d.mocap_pos[env.ids.mocap][2])
         forces[robot] = info["contact_force"]
         assert gap == pytest.approx(0.008, abs=4e-4)  # the TCP stopped on the table
         k_eff = 1000.0 * ROBOTS[robot]["stiffness_scale"]
@@ -110,13 +110,13 @@ def test_stiffness_and_damping_scales_act_on_the_physics():
         assert info["faulted"] is False
         # damping: the controller's force on a TCP moving at 0.1 m/s through its reference
         _go(env, env.true_to_believed(FREE), width=0.0)
-        d.qvel[env.g_vadr:env.g_vadr + 6] = [0.1, 0, 0, 0, 0, 0]
-        d.mocap_pos[env.mocap_id] = d.site_xpos[env.tcp_id]
-        d.ctrl[env.imp_act] = 0.0
+        d.qvel[env.ids.g_vadr:env.ids.g_vadr + 6] = [0.1, 0, 0, 0, 0, 0]
+        d.mocap_pos[env.ids.mocap] = d.site_xpos[env.ids.tcp_site]
+        d.ctrl[env.ids.imp_act] = 0.0
         import mujoco
 
         mujoco.mj_forward(env.model, d)
-        drag = np.linalg.norm(d.actuator_force[env.imp_act[:3]])
+        drag = np.linalg.norm(d.actuator_force[env.ids.imp_act[:3]])
         want = 0.1 * 2.0 * np.sqrt(1000.0) * ROBOTS[robot]["damping_scale"]
         assert drag == pytest.approx(want, rel=0.02)
         assert env.gains.stiffness[0] == 1000.0  # what was commanded is kept as commanded

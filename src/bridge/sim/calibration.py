@@ -41,6 +41,24 @@ class Calibration:
             return np.asarray(pose6, dtype=np.float64)
         return R.mat_to_pose6(R.pose6_to_mat(pose6) @ self.E_inv)
 
+    def view_to_command(self, T_true: np.ndarray, pose6: np.ndarray) -> np.ndarray:
+        """The command an operator gives for a TCP goal they see at world pose ``pose6``.
+
+        They see the goal relative to the real gripper (the wrist camera: T^-1 G) and command that
+        relative move from where the robot says it is (B): B T^-1 G.  This uses nothing the
+        operator could not observe; replanned as the gripper moves it converges on the goal (its
+        fixed point is T = G), one move errs by ~rotation error x move length.
+        """
+        if not self.active:
+            return np.asarray(pose6, dtype=np.float64)
+        return R.mat_to_pose6(self.believed_mat(T_true) @ P.invert(T_true) @ R.pose6_to_mat(pose6))
+
+    def command_to_view(self, T_true: np.ndarray, pose6: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`view_to_command` at the true pose ``T_true``."""
+        if not self.active:
+            return np.asarray(pose6, dtype=np.float64)
+        return R.mat_to_pose6(T_true @ P.invert(self.believed_mat(T_true)) @ R.pose6_to_mat(pose6))
+
     def stream_to_true(self, pos: np.ndarray, quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A believed-frame reference stream (N,3), (N,4) -> the stream for the true TCP."""
         if not self.active:

@@ -20,6 +20,7 @@ from bridge.control.safety import clamp_to_box
 from bridge.sim import fastrot as R
 from bridge.sim.calibration import Calibration
 from bridge.sim.config import SimConfig
+from bridge.sim.model import GripperIds
 
 
 class ImpedanceController:
@@ -29,10 +30,11 @@ class ImpedanceController:
     physics steps since reset; a control tick is ``steps_per_tick`` of them.
     """
 
-    def __init__(self, model, data, cfg: SimConfig, calibration: Calibration, imp_act: np.ndarray,
-                 finger_act: np.ndarray, mocap_id: int, steps_per_tick: int, event: Callable[..., None]):
+    def __init__(self, model, data, cfg: SimConfig, calibration: Calibration, ids: GripperIds, steps_per_tick: int,
+                 event: Callable[..., None]):
         self.model, self.data, self.cfg, self.calib = model, data, cfg, calibration
-        self.imp_act, self.finger_act, self.mocap_id = imp_act, finger_act, mocap_id
+        self.ids = ids
+        self.imp_act, self.finger_act, self.mocap_id = ids.imp_act, ids.finger_act, ids.mocap
         self.steps_per_tick = steps_per_tick
         self._event = event
         self.lag_steps = 0  # command latency in physics steps (the robot device only)
@@ -56,6 +58,33 @@ class ImpedanceController:
 
     def set_grip_force(self, force: float) -> None:
         self.model.actuator_forcerange[self.finger_act] = [-float(force), float(force)]
+
+    def use_device(self, robot: bool, robot_gains: Gains) -> None:
+        """The robot (its gains, calibration error, latency, gripper) or a rigid human hand (none of them)."""
+        cfg = self.cfg
+        self.calib.active = robot and not cfg.calibrated
+        self.lag_steps = int(round(cfg.command_latency / cfg.timestep)) if robot else 0
+        if robot:
+            self.apply_gains(robot_gains)
+            self.set_grip_force(cfg.finger_force_limit)
+        else:
+            K = np.asarray(cfg.hand_stiffness)
+            D = 2.0 * np.sqrt(K * np.asarray(Gains.NOMINAL_MASS))
+            self.apply_gains(Gains(stiffness=list(K), damping=list(D)), robot=False)
+
+    def teleport(self, pose6: np.ndarray, width: float) -> None:
+        """Put the real gripper (its true TCP) and the reference at ``pose6``, at rest, fingers at ``width``."""
+        d, ids = self.data, self.ids
+        q = R.single_rotvec_to_quat(pose6[3:6])
+        d.qpos[ids.g_qadr:ids.g_qadr + 3] = pose6[:3]
+        d.qpos[ids.g_qadr + 3:ids.g_qadr + 7] = q
+        d.qvel[ids.g_vadr:ids.g_vadr + 6] = 0
+        d.mocap_pos[ids.mocap] = pose6[:3]
+        d.mocap_quat[ids.mocap] = q
+        w = float(np.clip(width, 0.0, self.cfg.max_gripper_width))
+        d.qpos[ids.finger_qadr] = w / 2
+        d.ctrl[ids.finger_act] = w / 2
+        d.ctrl[ids.imp_act] = 0.0
 
     # --- the reference now -------------------------------------------------------------------
     def mocap_mat(self) -> np.ndarray:

@@ -1,19 +1,15 @@
 """The simulated robot as a gymnasium env: a floating gripper under Cartesian impedance control.
 
-The env is the shell that composes the parts and owns the episode clock:
-
-* :mod:`bridge.sim.controller` — chunk checks, the 100 Hz reference, speed limit, gains, feed-forward;
-* :mod:`bridge.sim.calibration` — the believed vs true TCP frame of an uncalibrated robot;
-* :mod:`bridge.sim.reflexes` — the contact wrench, the reflex (*faulted*) and physics errors;
-* :mod:`bridge.sim.rendering` — camera images and the two devices' looks.
-
-Between reference updates MuJoCo runs 10 physics steps at 1 kHz in one call; after each batch the
-reflexes and the task's bookkeeping run.  Robots (``robot=``, :data:`bridge.sim.config.ROBOTS`)
-differ in calibration and controller dynamics.  Commands, ``desired_pose`` and proprioception
-(``robot0_eef_pos``/``rot``, the force's frame) live in the believed frame; physics, ``tcp_pose()``
-and everything the wrist camera sees (``camera0_rgb``, ``scene_state``) come from the true pose,
-since the camera is bolted to the real flange.  The error, gain scaling and command latency apply
-to the ``robot`` device only: the handheld device is a person's hand, with no robot kinematics in it.
+The env is the shell: it owns the episode clock and composes the parts —
+:mod:`~bridge.sim.controller` (chunk checks, 100 Hz reference, speed limit, gains, feed-forward),
+:mod:`~bridge.sim.calibration` (believed vs true TCP frame), :mod:`~bridge.sim.reflexes` (contact
+wrench, reflex *fault*, physics *error*), :mod:`~bridge.sim.observations` and
+:mod:`~bridge.sim.rendering`.  Between reference updates MuJoCo runs 10 physics steps at 1 kHz in
+one call; after each batch the reflexes and the task's bookkeeping run.  Robots (``robot=``,
+:data:`bridge.sim.config.ROBOTS`) differ in calibration and controller dynamics: commands and
+proprioception live in the believed frame, physics and the wrist camera in the true one.  The
+error, gain scaling and command latency apply to the ``robot`` device only (the handheld device
+is a person's hand, with no robot kinematics in it).
 """
 
 from __future__ import annotations
@@ -26,11 +22,10 @@ import mujoco
 import numpy as np
 
 from bridge.control.gains import Gains, profile
-from bridge.data import poses as P
-from bridge.data.schema import FORCE, GRIPPER, POS, RGB, ROT, SCENE, TIMESTAMP
 from bridge.errors import ConfigError
 from bridge.sim import fastrot as R
 from bridge.sim import model as M
+from bridge.sim import observations as O
 from bridge.sim.calibration import Calibration
 from bridge.sim.config import ROBOTS, SimConfig, robot_config
 from bridge.sim.controller import ImpedanceController
@@ -39,10 +34,7 @@ from bridge.sim.rendering import CameraRenderer, device_colours
 from bridge.sim.tasks import TASKS
 from bridge.sim.tasks.base import Outcome
 
-GRIPPER_BODIES = ("gripper", "finger_l", "finger_r", "pad_l", "pad_r")
 DEVICES = ("robot", "handheld")
-# scene_state noise scale per component: positions (m) at obs_noise, rot6d entries at a tenth of it
-_SCENE_NOISE_SCALE = np.r_[[1] * 3, [0.1] * 6, [1] * 3, [0.1] * 6]
 
 
 class BridgeSimEnv(gym.Env):
@@ -76,46 +68,21 @@ class BridgeSimEnv(gym.Env):
         self.model = M.build_model(self.task.scene_xml(), self.task.extra_xml(), timestep=self.cfg.timestep,
                                    finger_kp=self.cfg.finger_kp, finger_force_limit=self.cfg.finger_force_limit)
         self.data = mujoco.MjData(self.model)
-        self._ids()
+        self.ids = M.gripper_ids(self.model)
         self.task.bind(self)
         self.steps_per_tick = int(round(1.0 / (self.cfg.control_hz * self.cfg.timestep)))
         self._events: list[dict] = []
-        self.controller = ImpedanceController(self.model, self.data, self.cfg, self.calib, self.imp_act,
-                                              self.finger_act, self.mocap_id, self.steps_per_tick, self._event)
-        self.reflexes = Reflexes(self.model, self.data, self.task, self.cfg, self.tcp_id, self.geom_is_gripper,
-                                 self.pad_geoms, self._event)
+        self.controller = ImpedanceController(self.model, self.data, self.cfg, self.calib, self.ids,
+                                              self.steps_per_tick, self._event)
+        self.reflexes = Reflexes(self.model, self.data, self.task, self.cfg, self.ids, self._event)
         self._camera = CameraRenderer(self.model)
-        self._rgba = device_colours(self.model, self.geom_is_gripper)
+        self._rgba = device_colours(self.model, self.ids.geom_is_gripper)
         self.gains = profile("teleop")  # the robot's commanded gains (kept while the handheld device is used)
         self.device = "robot"
-        sd = self.task.spec.scene_dim
-        box = lambda n, lo=-np.inf, hi=np.inf: gym.spaces.Box(lo, hi, (n,), np.float32)  # noqa: E731
-        spaces = {POS: box(3), ROT: box(3), GRIPPER: box(1, 0.0, 0.2), FORCE: box(3), SCENE: box(sd),
-                  TIMESTAMP: gym.spaces.Box(0.0, np.inf, (), np.float64)}
-        if obs_mode == "rgb":
-            spaces[RGB] = gym.spaces.Box(0, 255, (self.image_size, self.image_size, 3), np.uint8)
-        self.observation_space = gym.spaces.Dict(spaces)
-        lo = np.r_[self.cfg.workspace_low, [-math.pi] * 3, 0.0].astype(np.float32)
-        hi = np.r_[self.cfg.workspace_high, [math.pi] * 3, self.cfg.max_gripper_width].astype(np.float32)
-        self.action_space = gym.spaces.Box(lo, hi, (7,), np.float32)
-        self._seed = seed
+        self.observation_space = O.observation_space(self.task.spec.scene_dim, obs_mode, self.image_size)
+        self.action_space = O.action_space(self.cfg)
         self.np_random = np.random.default_rng(seed)
         self._ready = False
-
-    def _ids(self) -> None:
-        m = self.model
-        name = lambda kind, n: mujoco.mj_name2id(m, kind, n)  # noqa: E731
-        self.tcp_id = name(mujoco.mjtObj.mjOBJ_SITE, "tcp")
-        self.gripper_body = name(mujoco.mjtObj.mjOBJ_BODY, "gripper")
-        self.mocap_id = m.body_mocapid[name(mujoco.mjtObj.mjOBJ_BODY, "ref")]
-        self.imp_act = np.array([name(mujoco.mjtObj.mjOBJ_ACTUATOR, f"imp_{a}") for a in ("x", "y", "z", "rx", "ry", "rz")])
-        self.finger_act = np.array([name(mujoco.mjtObj.mjOBJ_ACTUATOR, f"finger_{s}") for s in "lr"])
-        gj = name(mujoco.mjtObj.mjOBJ_JOINT, "gripper")
-        self.g_qadr, self.g_vadr = m.jnt_qposadr[gj], m.jnt_dofadr[gj]
-        self.finger_qadr = np.array([m.jnt_qposadr[name(mujoco.mjtObj.mjOBJ_JOINT, f"finger_{s}")] for s in "lr"])
-        self.pad_geoms = np.array([name(mujoco.mjtObj.mjOBJ_GEOM, f"pad_{s}") for s in "lr"])
-        gbodies = {name(mujoco.mjtObj.mjOBJ_BODY, b) for b in GRIPPER_BODIES}
-        self.geom_is_gripper = np.isin(m.geom_bodyid, list(gbodies))
 
     # --- properties ----------------------------------------------------------------------------
     @property
@@ -171,34 +138,9 @@ class BridgeSimEnv(gym.Env):
             raise ConfigError(f"device={device!r}: use one of {DEVICES}")
         self.device = device
         self.model.geom_rgba[:] = self._rgba[device]
-        robot = device == "robot"
-        self.calib.active = robot and not self.cfg.calibrated
-        self.controller.lag_steps = int(round(self.cfg.command_latency / self.cfg.timestep)) if robot else 0
-        if robot:
-            self.controller.apply_gains(self.gains)
-            self.set_grip_force(self.cfg.finger_force_limit)
-        else:
-            K = np.asarray(self.cfg.hand_stiffness)
-            D = 2.0 * np.sqrt(K * np.asarray(Gains.NOMINAL_MASS))
-            self.controller.apply_gains(Gains(stiffness=list(K), damping=list(D)), robot=False)
+        self.controller.use_device(device == "robot", self.gains)
 
     # --- reset -------------------------------------------------------------------------------
-    def fixture_offset(self, options: dict, rng: np.random.Generator) -> tuple[str | None, np.ndarray]:
-        spec = self.task.spec
-        r = np.asarray(spec.train_offset_range)
-        drawn = rng.uniform(-r, r)  # always drawn, so a seed gives the same episode whatever the option
-        if "fixture_offset" in options and options["fixture_offset"] is not None:
-            off = np.asarray(options["fixture_offset"], dtype=float).reshape(-1)
-            if off.shape != (3,) or not np.all(np.isfinite(off)):
-                raise ConfigError(f"reset option fixture_offset must be 3 finite numbers, got {options['fixture_offset']!r}")
-            return options.get("fixture"), off
-        label = options.get("fixture")
-        if label is not None:
-            if label not in spec.position_offsets:
-                raise ConfigError(f"task {spec.name}: unknown fixture {label!r}; choose one of {spec.positions}")
-            return label, np.asarray(spec.position_offsets[label], dtype=float)
-        return None, drawn
-
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         options = dict(options or {})
         if seed is not None:
@@ -206,7 +148,7 @@ class BridgeSimEnv(gym.Env):
         rng = self.np_random
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
-        self.fixture_label, self.fixture_offset_xyz = self.fixture_offset(options, rng)
+        self.fixture_label, self.fixture_offset_xyz = self.task.draw_fixture(options, rng)
         self.set_device(options.get("device", "robot"))
         if "grip_force" in options:
             self.set_grip_force(options["grip_force"])
@@ -235,17 +177,7 @@ class BridgeSimEnv(gym.Env):
         For a task building its start state inside ``reset``/``intermediate_start`` (the
         reference stream is set after it); anything else uses :meth:`place_gripper`.
         """
-        d = self.data
-        q = R.single_rotvec_to_quat(pose6[3:6])
-        d.qpos[self.g_qadr:self.g_qadr + 3] = pose6[:3]
-        d.qpos[self.g_qadr + 3:self.g_qadr + 7] = q
-        d.qvel[self.g_vadr:self.g_vadr + 6] = 0
-        d.mocap_pos[self.mocap_id] = pose6[:3]
-        d.mocap_quat[self.mocap_id] = q
-        w = float(np.clip(width, 0.0, self.cfg.max_gripper_width))
-        d.qpos[self.finger_qadr] = w / 2
-        d.ctrl[self.finger_act] = w / 2
-        d.ctrl[self.imp_act] = 0.0
+        self.controller.teleport(pose6, width)
 
     def place_gripper(self, pose6, width: float = 0.08) -> None:
         """Teleport the gripper: its true TCP to world ``pose6`` (pos3 + rotvec3), fingers at ``width``,
@@ -341,13 +273,13 @@ class BridgeSimEnv(gym.Env):
         return self.reflexes.grasped
 
     def gripper_width(self) -> float:
-        return float(self.data.qpos[self.finger_qadr].sum())
+        return float(self.data.qpos[self.ids.finger_qadr].sum())
 
     def tcp_mat(self) -> np.ndarray:
         d = self.data
         T = np.eye(4)
-        T[:3, :3] = d.site_xmat[self.tcp_id].reshape(3, 3)
-        T[:3, 3] = d.site_xpos[self.tcp_id]
+        T[:3, :3] = d.site_xmat[self.ids.tcp_site].reshape(3, 3)
+        T[:3, 3] = d.site_xpos[self.ids.tcp_site]
         return T
 
     def tcp_pose(self) -> np.ndarray:
@@ -367,24 +299,13 @@ class BridgeSimEnv(gym.Env):
         return self.calib.true_to_believed(pose6)
 
     def view_to_command(self, pose6: np.ndarray) -> np.ndarray:
-        """The command an operator gives for a TCP goal they see at world pose ``pose6``.
-
-        They see the goal relative to the real gripper (the wrist camera: T^-1 G) and command that
-        relative move from where the robot says it is (B): B T^-1 G.  This uses nothing the
-        operator could not observe; replanned as the gripper moves it converges on the goal (its
-        fixed point is T = G), one move errs by ~rotation error x move length.
-        """
-        if not self.calib.active:
-            return np.asarray(pose6, dtype=np.float64)
-        T = self.tcp_mat()
-        return R.mat_to_pose6(self.eef_mat() @ P.invert(T) @ R.pose6_to_mat(pose6))
+        """The command an operator gives for a TCP goal they see at world pose ``pose6``
+        (:meth:`bridge.sim.calibration.Calibration.view_to_command`)."""
+        return self.calib.view_to_command(self.tcp_mat(), pose6)
 
     def command_to_view(self, pose6: np.ndarray) -> np.ndarray:
         """Inverse of :meth:`view_to_command` at the current pose (a command -> where it is seen to lead)."""
-        if not self.calib.active:
-            return np.asarray(pose6, dtype=np.float64)
-        T = self.tcp_mat()
-        return R.mat_to_pose6(T @ P.invert(self.eef_mat()) @ R.pose6_to_mat(pose6))
+        return self.calib.command_to_view(self.tcp_mat(), pose6)
 
     def desired_pose(self) -> np.ndarray:
         """The reference the controller tracks now, in the robot's believed frame."""
@@ -395,40 +316,16 @@ class BridgeSimEnv(gym.Env):
         return self.controller.desired_gripper(self._step_count)
 
     def scene_state(self) -> np.ndarray:
-        """Fixture and object poses in the EE frame (pos3 + rot6d each): what the wrist camera reveals.
-
-        Relative to the true TCP: the camera is rigidly mounted on the real gripper, so a
-        calibration error does not enter what it sees.
-        """
-        T_inv = P.invert(self.tcp_mat())
-        fx = P.mat_to_pose9(T_inv @ self.task.fixture_pose())
-        ob = P.mat_to_pose9(T_inv @ self.task.object_pose())
-        s = np.concatenate([fx, ob])
-        if self.obs_noise > 0:
-            s = s + self.np_random.normal(0.0, self.obs_noise, s.shape) * _SCENE_NOISE_SCALE
-        return s.astype(np.float32)
+        """Fixture and object poses in the EE frame (pos3 + rot6d each): what the wrist camera reveals."""
+        return O.scene_state(self)
 
     def observation(self) -> dict[str, Any]:
         """The observation now (what ``reset``/``step`` return), keyed by ``bridge.data.schema`` names."""
-        T = self.eef_mat()  # proprioception: the believed pose (and the force in that frame)
-        pose = R.mat_to_pose6(T)
-        force_ee = T[:3, :3].T @ self.reflexes.wrench[:3]
-        obs = {POS: pose[:3].astype(np.float32), ROT: pose[3:].astype(np.float32),
-               GRIPPER: np.array([self.gripper_width()], dtype=np.float32), FORCE: force_ee.astype(np.float32),
-               SCENE: self.scene_state(), TIMESTAMP: self.time}
-        if self.obs_mode == "rgb":
-            obs[RGB] = self.render_camera()
-        return obs
+        return O.observation(self)
 
     def info(self) -> dict[str, Any]:
         """The step info now: outcome, faults and errors, safety events, phase, reference, forces."""
-        out = self.task.evaluate()
-        rf = self.reflexes
-        return {"outcome": out.label, "score": out.score, "success": out.success, "faulted": rf.faulted,
-                "fault_reason": rf.fault_reason, "error": rf.error, "safety_events": list(self._events),
-                "phase": self.task.phase(), "desired_pose": self.desired_pose(),
-                "contact_force": float(np.linalg.norm(rf.wrench[:3])), "peak_force": rf.peak_force,
-                "fixture": self.fixture_label, "fixture_offset": self.fixture_offset_xyz.copy()}
+        return O.step_info(self, self._events)
 
     def evaluate(self) -> Outcome:
         return self.task.evaluate()

@@ -12,7 +12,10 @@ finite, so objects can slip and pivot in hand.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import mujoco
+import numpy as np
 
 # Gripper geometry (m).  TCP frame: z = approach (out of the fingertips), x = closing axis.
 PAD_HALF = (0.003, 0.009, 0.007)  # pad half-sizes: thickness, width, height
@@ -139,3 +142,38 @@ def build_model(scene_xml: str, extra_xml: str = "", *, timestep: float = 0.001,
         return mujoco.MjModel.from_xml_string(xml)
     except ValueError as e:  # pragma: no cover - a bug in a task's MJCF
         raise RuntimeError(f"MJCF failed to compile: {e}") from None
+
+
+GRIPPER_BODIES = ("gripper", "finger_l", "finger_r", "pad_l", "pad_r")
+
+
+@dataclass(frozen=True)
+class GripperIds:
+    """Indices of the gripper's parts in a built model (looked up once)."""
+
+    tcp_site: int
+    gripper_body: int
+    mocap: int  # the ``ref`` body's mocap index
+    imp_act: np.ndarray  # the six impedance actuators x, y, z, rx, ry, rz
+    finger_act: np.ndarray  # left, right
+    g_qadr: int  # the gripper's free joint in qpos / qvel
+    g_vadr: int
+    finger_qadr: np.ndarray
+    pad_geoms: np.ndarray  # left, right
+    geom_is_gripper: np.ndarray  # (ngeom,) bool
+
+
+def gripper_ids(m: mujoco.MjModel) -> GripperIds:
+    name = lambda kind, n: mujoco.mj_name2id(m, kind, n)  # noqa: E731
+    obj = mujoco.mjtObj
+    gj = name(obj.mjOBJ_JOINT, "gripper")
+    gbodies = {name(obj.mjOBJ_BODY, b) for b in GRIPPER_BODIES}
+    return GripperIds(
+        tcp_site=name(obj.mjOBJ_SITE, "tcp"), gripper_body=name(obj.mjOBJ_BODY, "gripper"),
+        mocap=int(m.body_mocapid[name(obj.mjOBJ_BODY, "ref")]),
+        imp_act=np.array([name(obj.mjOBJ_ACTUATOR, f"imp_{a}") for a in ("x", "y", "z", "rx", "ry", "rz")]),
+        finger_act=np.array([name(obj.mjOBJ_ACTUATOR, f"finger_{s}") for s in "lr"]),
+        g_qadr=int(m.jnt_qposadr[gj]), g_vadr=int(m.jnt_dofadr[gj]),
+        finger_qadr=np.array([m.jnt_qposadr[name(obj.mjOBJ_JOINT, f"finger_{s}")] for s in "lr"]),
+        pad_geoms=np.array([name(obj.mjOBJ_GEOM, f"pad_{s}") for s in "lr"]),
+        geom_is_gripper=np.isin(m.geom_bodyid, list(gbodies)))

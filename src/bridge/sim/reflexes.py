@@ -14,6 +14,9 @@ from typing import Callable
 import mujoco
 import numpy as np
 
+from bridge.sim.config import SimConfig
+from bridge.sim.model import GripperIds
+
 _BAD_WARNINGS = np.array([int(mujoco.mjtWarning.mjWARN_BADQACC), int(mujoco.mjtWarning.mjWARN_BADQPOS),
                           int(mujoco.mjtWarning.mjWARN_BADQVEL)])
 
@@ -24,10 +27,9 @@ class Reflexes:
     ``terminal`` is None while the episode runs, then ``"fault"`` or ``"error"``.
     """
 
-    def __init__(self, model, data, task, cfg, tcp_id: int, geom_is_gripper: np.ndarray, pad_geoms: np.ndarray,
-                 event: Callable[..., None]):
+    def __init__(self, model, data, task, cfg: SimConfig, ids: GripperIds, event: Callable[..., None]):
         self.model, self.data, self.task, self.cfg = model, data, task, cfg
-        self.tcp_id, self.geom_is_gripper, self.pad_geoms = tcp_id, geom_is_gripper, pad_geoms
+        self.tcp_id, self.geom_is_gripper, self.pad_geoms = ids.tcp_site, ids.geom_is_gripper, ids.pad_geoms
         self._event = event
         self.reset()
 

@@ -10,6 +10,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from bridge.errors import ConfigError
+
 
 @dataclass(frozen=True)
 class Outcome:
@@ -63,6 +65,27 @@ class Task:
         self.rig_pos0 = m.body_pos[self.rig_id].copy()
 
     # --- episode -----------------------------------------------------------------------------
+    def draw_fixture(self, options: dict, rng: np.random.Generator) -> tuple[str | None, np.ndarray]:
+        """The episode's fixture (label or None, rig offset in m) from the reset options.
+
+        ``fixture_offset`` (3 numbers) wins, then ``fixture`` (a label of ``spec.positions``), else a
+        continuous offset drawn within ``spec.train_offset_range``.
+        """
+        spec = self.spec
+        r = np.asarray(spec.train_offset_range)
+        drawn = rng.uniform(-r, r)  # always drawn, so a seed gives the same episode whatever the option
+        if "fixture_offset" in options and options["fixture_offset"] is not None:
+            off = np.asarray(options["fixture_offset"], dtype=float).reshape(-1)
+            if off.shape != (3,) or not np.all(np.isfinite(off)):
+                raise ConfigError(f"reset option fixture_offset must be 3 finite numbers, got {options['fixture_offset']!r}")
+            return options.get("fixture"), off
+        label = options.get("fixture")
+        if label is not None:
+            if label not in spec.position_offsets:
+                raise ConfigError(f"task {spec.name}: unknown fixture {label!r}; choose one of {spec.positions}")
+            return label, np.asarray(spec.position_offsets[label], dtype=float)
+        return None, drawn
+
     def reset(self, rng: np.random.Generator, offset: np.ndarray, options: dict) -> None:
         raise NotImplementedError
 

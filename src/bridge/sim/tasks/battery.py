@@ -245,7 +245,7 @@ class BatteryTask(Task):
         bottom, top = self.battery_ends()
         z = bottom[2] - self.env.data.xpos[self.rig_id][2]
         near_hole = self._lateral(bottom) < 0.025 and z < self.RIM_Z + 0.02
-        tcp = self.env.data.site_xpos[self.env.tcp_id]
+        tcp = self.env.data.site_xpos[self.env.ids.tcp_site]
         hand_on_battery = np.linalg.norm(tcp - top) < 0.035
         released = self.latched and self.env.gripper_width() > 2 * self.RADIUS + 0.004
         return int(near_hole and hand_on_battery and not released)
@@ -286,8 +286,8 @@ class BatteryTask(Task):
         mujoco.mj_forward(m, d)
         target = options.get("grip_width", 0.0) / 2
         for i in range(40):  # close at the jaw's speed (object held in place until gripped), then settle
-            cur = d.ctrl[env.finger_act]
-            d.ctrl[env.finger_act] = cur + np.clip(target - cur, -0.001, 0.001)
+            cur = d.ctrl[env.ids.finger_act]
+            d.ctrl[env.ids.finger_act] = cur + np.clip(target - cur, -0.001, 0.001)
             if i < 8:
                 self.place_object(pose)
             mujoco.mj_step(m, d, nstep=10)

@@ -150,7 +150,7 @@ class PulleyTask(Task):
         e0, ne = m.flex_edgeadr[self.flex_id], m.flex_edgenum[self.flex_id]
         m.flexedge_length0[e0:e0 + ne] = RING_REST / ne
         m.body_gravcomp[self.vert_body] = self.ring_gravcomp
-        self.pad_geoms = set(int(g) for g in env.pad_geoms)
+        self.pad_geoms = set(int(g) for g in env.ids.pad_geoms)
 
     # --- ring state ---------------------------------------------------------------------------
     def verts(self) -> np.ndarray:
@@ -320,6 +320,6 @@ class PulleyTask(Task):
         env.teleport_gripper(np.r_[tcp, down_rotvec(rng.uniform(-0.08, 0.08))], 0.004)
         mujoco.mj_kinematics(m, d)
         self.hold_ring_at(tcp)
-        d.ctrl[env.finger_act] = 0.0
+        d.ctrl[env.ids.finger_act] = 0.0
         mujoco.mj_forward(m, d)
         mujoco.mj_step(m, d, nstep=300)

@@ -54,7 +54,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from bridge.sim import make_env
-    from bridge.sim.demos import run_episode
+    from bridge.sim.demos import record_episode
 
     env = make_env(args.task, seed=0)
     rows = []
@@ -66,7 +66,7 @@ def main() -> None:
             seed = 50_000 + i
             env.set_action_chunk = NoisyCommands(env, np.random.default_rng(seed), sigma, sigma_rot, args.replan_s)
             try:
-                _, extra, info = run_episode(env, args.task, args.kind, seed, fixture=env.positions[i % len(env.positions)])
+                _, extra, info = record_episode(env, args.task, args.kind, seed, fixture=env.positions[i % len(env.positions)])
             finally:
                 del env.set_action_chunk  # back to the class method
             faults += bool(info["faulted"])

@@ -26,7 +26,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from bridge.sim import make_env
-    from bridge.sim.demos import run_episode
+    from bridge.sim.demos import record_episode
 
     env = make_env(args.task, seed=0)
     print(f"task {args.task}: physics dt {env.cfg.timestep * 1e3:.1f} ms, reference {env.cfg.control_hz:.0f} Hz, "
@@ -35,7 +35,7 @@ def main() -> None:
         sim_t = wall = cpu = 0.0
         for i in range(args.episodes):
             w0, c0 = time.perf_counter(), time.process_time()
-            _, meta, _ = run_episode(env, args.task, kind, 1000 + i)
+            _, meta, _ = record_episode(env, args.task, kind, 1000 + i)
             wall += time.perf_counter() - w0
             cpu += time.process_time() - c0
             sim_t += meta["extra"]["duration_s"]

@@ -6,7 +6,7 @@ import pytest
 
 from bridge.data.replay_buffer import ReplayBuffer
 from bridge.sim import make_env, validity
-from bridge.sim.demos import generate, run_episode
+from bridge.sim.demos import generate, record_episode
 from bridge.sim.tasks import battery as B
 
 
@@ -176,8 +176,8 @@ def test_scripted_demos_write_a_valid_buffer(tmp_path):
 
 
 def test_teleop_is_slower_than_handheld(env):
-    _, hh, info_h = run_episode(env, "battery", "handheld", 11)
-    _, tel, info_t = run_episode(env, "battery", "teleop", 11)
+    _, hh, info_h = record_episode(env, "battery", "handheld", 11)
+    _, tel, info_t = record_episode(env, "battery", "teleop", 11)
     assert info_h["success"] and info_t["success"]
     assert tel["extra"]["duration_s"] > 1.8 * hh["extra"]["duration_s"]
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from bridge.sim import make_env, validity
-from bridge.sim.demos import run_episode
+from bridge.sim.demos import record_episode
 from bridge.sim.tasks import pipe as PP
 
 
@@ -57,7 +57,7 @@ def test_pipe_rubric_on_constructed_states(env, parked_pose):
 
 @pytest.mark.parametrize("kind", ["handheld", "support"])
 def test_pipe_scripted_demos_succeed(env, kind):
-    ok = [run_episode(env, "pipe", kind, s)[2]["success"] for s in (0, 1)]
+    ok = [record_episode(env, "pipe", kind, s)[2]["success"] for s in (0, 1)]
     assert all(ok)
 
 

@@ -9,7 +9,7 @@ import pytest
 from bridge.control.gains import profile
 from bridge.data.replay_buffer import ReplayBuffer
 from bridge.sim import make_env, validity
-from bridge.sim.demos import generate, run_episode
+from bridge.sim.demos import generate, record_episode
 from bridge.sim.tasks import pulley as PM
 
 
@@ -80,7 +80,7 @@ def test_ring_tension_makes_the_impedance_gap(env):
 def test_handheld_demos_succeed_at_every_fixture_without_nan(env):
     durations = []
     for i, fixture in enumerate(env.positions):  # C L R T B, each a full episode
-        frames, meta, info = run_episode(env, "pulley", "handheld", 100 + i, fixture=fixture)
+        frames, meta, info = record_episode(env, "pulley", "handheld", 100 + i, fixture=fixture)
         assert info["error"] is None and all(np.isfinite(v).all() for v in frames.values() if v.dtype.kind == "f")
         assert info["success"], (fixture, info["outcome"])
         lab = frames["support_label"]
@@ -91,7 +91,7 @@ def test_handheld_demos_succeed_at_every_fixture_without_nan(env):
 
 
 def test_teleop_demo_commands_past_the_target(env):
-    frames, meta, info = run_episode(env, "pulley", "teleop", 7)
+    frames, meta, info = record_episode(env, "pulley", "teleop", 7)
     assert info["success"] and not info["faulted"]
     load = frames["support_label"] > 0
     gap = np.linalg.norm(frames["action"][load, :3] - frames["robot0_eef_pos"][load], axis=1)

@@ -9,9 +9,9 @@ from bridge.data.replay_buffer import ReplayBuffer
 from bridge.errors import ConfigError
 from bridge.sim import make_env
 from bridge.sim.config import ROBOTS, SimConfig, robot_config
-from bridge.sim.demos import generate, run_episode, stiffness_for
+from bridge.sim.demos import generate, record_episode, stiffness_for
 from bridge.sim.fastrot import pose6_to_mat
-from bridge.sim.rollout import replay
+from bridge.sim.recording import record_replay
 
 DOWN = np.array([np.pi, 0.0, 0.0])
 FREE = np.r_[-0.25, 0.20, 0.12, DOWN]  # free space, away from the rig and the pipe holder
@@ -149,16 +149,16 @@ def test_scripted_demos_succeed_on_b_and_a_commands_do_not(tmp_path):
     rb = ReplayBuffer.open(tmp_path / "b.zarr")
     assert rb.episode_meta(0).extra["robot"] == "B"
     env_a, env_b = make_env("pipe", seed=0), make_env("pipe", seed=0, robot="B")
-    _, _, info = run_episode(env_b, "pipe", "teleop", 21)
+    _, _, info = record_episode(env_b, "pipe", "teleop", 21)
     assert info["success"] and not info["faulted"]
-    frames, _, info = run_episode(env_a, "pipe", "support", 7)
+    frames, _, info = record_episode(env_a, "pipe", "support", 7)
     assert info["success"]
     g = stiffness_for(env_a.task.spec, "support")
     for env, want in ((env_a, True), (env_b, False)):
-        env.set_impedance(g.K, g.D)
+        env.set_gains(g)
         env.reset(seed=7, options={"device": "robot", "start": "pre_insert"})
         a = frames["action"]
-        _, out = replay(env, frames["timestamp"], a[:, :6], a[:, 6])
+        _, out = record_replay(env, frames["timestamp"], a[:, :6], a[:, 6])
         assert out["success"] is want, out["outcome"]
     assert out["outcome"] in ("aligned", "partial")
     env_a.close()
@@ -167,8 +167,8 @@ def test_scripted_demos_succeed_on_b_and_a_commands_do_not(tmp_path):
 
 def test_handheld_demos_do_not_depend_on_the_robot():
     """A person's hand has no robot kinematics or controller: same episode on A and B."""
-    fa, _, _ = run_episode(make_env("pipe", seed=0), "pipe", "handheld", 9)
-    fb, mb, _ = run_episode(make_env("pipe", seed=0, robot="B"), "pipe", "handheld", 9)
+    fa, _, _ = record_episode(make_env("pipe", seed=0), "pipe", "handheld", 9)
+    fb, mb, _ = record_episode(make_env("pipe", seed=0, robot="B"), "pipe", "handheld", 9)
     assert mb["extra"]["robot"] == "B"
     for k in fa:
         np.testing.assert_array_equal(fa[k], fb[k])
@@ -203,11 +203,11 @@ def test_pulley_demos_succeed_on_b_and_robot_a_is_unchanged(tmp_path):
     m = ReplayBuffer.open(tmp_path / "b.zarr").episode_meta(0)
     assert m.extra["robot"] == "B" and m.role == "support"
     env_b = make_env("pulley", seed=0, robot="B")
-    _, _, info = run_episode(env_b, "pulley", "teleop", 2)
+    _, _, info = record_episode(env_b, "pulley", "teleop", 2)
     assert info["success"] and not info["faulted"] and info["error"] is None
     env_b.close()
     env_a = make_env("pulley", seed=0)
-    frames, _, info = run_episode(env_a, "pulley", "support", 0)
+    frames, _, info = record_episode(env_a, "pulley", "support", 0)
     env_a.close()
     want = A_PULLEY_SUPPORT_SEED0
     assert info["outcome"] == "routed" and len(frames["timestamp"]) == want["frames"]
@@ -218,12 +218,12 @@ def test_pulley_demos_succeed_on_b_and_robot_a_is_unchanged(tmp_path):
 
 def _tcp_when_closing(robot: str, seed: int = 2) -> np.ndarray:
     """True TCP position when the scripted pulley teleoperator starts closing on the ring's span."""
-    from bridge.sim.rollout import CHUNK_EVERY
-    from bridge.sim.scripted import make_script
+    from bridge.sim.recording import CHUNK_EVERY
+    from bridge.sim.scripts import make_script
 
     env = make_env("pulley", seed=0, robot=robot)
     g = stiffness_for(env.task.spec, "teleop")
-    env.set_impedance(g.K, g.D)
+    env.set_gains(g)
     env.reset(seed=seed, options={"device": "robot"})
     script = make_script(env, np.random.default_rng(seed), "teleop")
     k = 0

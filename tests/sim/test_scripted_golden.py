@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from bridge.sim import make_env
-from bridge.sim.demos import run_episode
+from bridge.sim.demos import record_episode
 
 FIXTURE = Path(__file__).with_name("golden_scripted.json")
 RECORD = os.environ.get("BRIDGE_RECORD_GOLDEN") == "1"
@@ -59,7 +59,7 @@ def _summary(frames: dict, info: dict) -> dict:
 def _run_case(task: str, robot: str, kind: str, seed: int) -> dict:
     env = make_env(task, seed=0, robot=robot)
     try:
-        frames, _, info = run_episode(env, task, kind, 1000 + seed)
+        frames, _, info = record_episode(env, task, kind, 1000 + seed)
     finally:
         env.close()
     return _summary(frames, info)

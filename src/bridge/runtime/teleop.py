@@ -94,7 +94,7 @@ class SimOperator:
     """
 
     def __init__(self, env, seed: int = 0, kind: str = "teleop"):
-        from bridge.sim.scripted import make_script
+        from bridge.sim.scripts import make_script
 
         self.env = env
         try:

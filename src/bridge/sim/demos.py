@@ -19,9 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from bridge.control.gains import profile
+from bridge.data.schema import ACTION, GRIPPER, POS, ROT, TIMESTAMP
 from bridge.errors import ConfigError
-from bridge.sim.rollout import run_script
-from bridge.sim.scripted import KINDS
+from bridge.sim.recording import CONTACT_FORCE, record_scripted
+from bridge.sim.scripts import KINDS
 from bridge.sim.slam import SlamErrorModel
 
 ROLE = {"handheld": ("handheld", "base"), "teleop": ("teleop", "full_teleop"), "support": ("teleop", "support"),
@@ -58,7 +59,7 @@ def stiffness_for(task_spec, kind: str):
     return profile(name)
 
 
-def run_episode(env, task: str, kind: str, ep_seed: int, fixture: str | None = None, rgb: bool = False,
+def record_episode(env, task: str, kind: str, ep_seed: int, fixture: str | None = None, rgb: bool = False,
                 slam: SlamErrorModel | None = None, start_options: dict | None = None):
     """One scripted episode -> (frames dict in the replay-buffer schema, EpisodeMeta kwargs, final info).
 
@@ -76,23 +77,23 @@ def run_episode(env, task: str, kind: str, ep_seed: int, fixture: str | None = N
         options.update(start_options or {})
     gains = stiffness_for(env.task.spec, kind)
     if gains is not None:
-        env.set_impedance(gains.K, gains.D)
+        env.set_gains(gains)
     env.reset(seed=ep_seed, options=options)
-    frames, info, script = run_script(env, rng, kind, rgb=rgb)
+    frames, info, script = record_scripted(env, rng, kind, rgb=rgb)
     extra = {"seed": ep_seed, "outcome": info["outcome"], "score": info["score"], "faulted": info["faulted"],
-             "error": info["error"], "duration_s": float(frames["timestamp"][-1]), "kind": kind,
+             "error": info["error"], "duration_s": float(frames[TIMESTAMP][-1]), "kind": kind,
              "robot": getattr(env, "robot", "A")}
-    out = {k: v for k, v in frames.items() if k != "contact_force"}
+    out = {k: v for k, v in frames.items() if k != CONTACT_FORCE}
     if kind == "handheld":
         slam = slam or SlamErrorModel()
-        pose = np.concatenate([out["robot0_eef_pos"], out["robot0_eef_rot_axis_angle"]], axis=1)
-        rec, width, offset = slam.apply(rng, pose, out["robot0_gripper_width"][:, 0])
-        out["robot0_eef_pos"] = rec[:, :3].astype(np.float32)
-        out["robot0_eef_rot_axis_angle"] = rec[:, 3:].astype(np.float32)
-        out["robot0_gripper_width"] = width[:, None].astype(np.float32)
+        pose = np.concatenate([out[POS], out[ROT]], axis=1)
+        rec, width, offset = slam.apply(rng, pose, out[GRIPPER][:, 0])
+        out[POS] = rec[:, :3].astype(np.float32)
+        out[ROT] = rec[:, 3:].astype(np.float32)
+        out[GRIPPER] = width[:, None].astype(np.float32)
         extra["slam_offset"] = [float(v) for v in offset]
         extra["grip_force_n"] = float(script.style.grip_force)
-        del out["action"]
+        del out[ACTION]
     meta = dict(source=source, role=role, task=task, fixture=env.fixture_label,
                 fixture_offset=[float(v) for v in env.fixture_offset_xyz],
                 stiffness=None if gains is None else list(gains.stiffness), fps=env.fps, extra=extra)
@@ -104,7 +105,7 @@ def generate(task: str, kind: str, n: int, seed: int = 0, out: str | Path = "dem
              max_attempts: int | None = None, robot: str = "A", start_options: dict | None = None) -> GenerationReport:
     """Write ``n`` successful scripted episodes to a replay buffer at ``out``; returns the report.
 
-    ``start_options``: reset options of support demos' intermediate starts (see ``run_episode``)."""
+    ``start_options``: reset options of support demos' intermediate starts (see ``record_episode``)."""
     from bridge.data.replay_buffer import ReplayBuffer
     from bridge.data.schema import EpisodeMeta
     from bridge.sim import make_env
@@ -127,7 +128,7 @@ def generate(task: str, kind: str, n: int, seed: int = 0, out: str | Path = "dem
         i = 0
         while report.kept < n and report.attempts < max_attempts:
             fixture = env.positions[i % len(env.positions)] if kind == "eval" else None
-            frames, meta, info = run_episode(env, task, kind, episode_seed(seed, i), fixture=fixture, rgb=rgb,
+            frames, meta, info = record_episode(env, task, kind, episode_seed(seed, i), fixture=fixture, rgb=rgb,
                                              start_options=start_options)
             i += 1
             report.attempts += 1

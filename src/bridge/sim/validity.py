@@ -10,15 +10,16 @@ surface, succeeds; at high stiffness the observed replay presses much harder (or
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from bridge.atomic_io import save_figure_atomic, write_json_atomic
 from bridge.control.gains import profile
-from bridge.sim.demos import episode_seed, run_episode
-from bridge.sim.rollout import replay
+from bridge.data.schema import ACTION, GRIPPER, POS, ROT, SUPPORT_LABEL, TIMESTAMP
+from bridge.sim.demos import episode_seed, record_episode
+from bridge.sim.recording import record_replay
 from bridge.sim.slam import SlamErrorModel
 
 STIFFNESS = ("low", "teleop", "high")
@@ -43,18 +44,18 @@ def source_trajectories(env, task: str, trials: int, seed: int):
         i = 0
         while len(out[traj]) < trials and i < 4 * trials + 4:
             s = episode_seed(seed, i)
-            frames, meta, info = run_episode(env, task, kind, s)
+            frames, meta, info = record_episode(env, task, kind, s)
             i += 1
             if not info["success"]:
                 continue
-            t = frames["timestamp"]
+            t = frames[TIMESTAMP]
             if traj == "observed":
-                rec = np.concatenate([frames["robot0_eef_pos"], frames["robot0_eef_rot_axis_angle"]], axis=1)
+                rec = np.concatenate([frames[POS], frames[ROT]], axis=1)
                 poses = SlamErrorModel.remove_offset(rec, np.asarray(meta["extra"]["slam_offset"]))
-                widths = frames["robot0_gripper_width"][:, 0].astype(np.float64)
+                widths = frames[GRIPPER][:, 0].astype(np.float64)
             else:
-                poses = frames["action"][:, :6].astype(np.float64)
-                widths = frames["action"][:, 6].astype(np.float64)
+                poses = frames[ACTION][:, :6].astype(np.float64)
+                widths = frames[ACTION][:, 6].astype(np.float64)
             out[traj].append({"seed": s, "times": t, "poses": poses, "widths": widths,
                               "fixture_offset": meta["fixture_offset"]})
     return out
@@ -62,9 +63,9 @@ def source_trajectories(env, task: str, trials: int, seed: int):
 
 def replay_one(env, src: dict, stiffness: str):
     g = profile(stiffness)
-    env.set_impedance(g.K, g.D)
+    env.set_gains(g)
     env.reset(seed=src["seed"], options={"device": "robot", "fixture_offset": src["fixture_offset"]})
-    frames, info = replay(env, src["times"], src["poses"], src["widths"])
+    frames, info = record_replay(env, src["times"], src["poses"], src["widths"])
     return frames, info, g
 
 
@@ -84,8 +85,8 @@ def run(task: str = "battery", trials: int = 5, seed: int = 0, out_dir: str | Pa
                 scores.append(float(info["score"]))
                 peaks.append(float(info["peak_force"]))
                 faults += int(info["faulted"])
-                delta = frames["action"][:, :3] - frames["robot0_eef_pos"]
-                contact = frames["support_label"] > 0
+                delta = frames[ACTION][:, :3] - frames[POS]
+                contact = frames[SUPPORT_LABEL] > 0
                 if contact.any():
                     gaps.append(float(np.linalg.norm(delta[contact], axis=1).mean()))
                 if k == 0:
@@ -98,9 +99,7 @@ def run(task: str = "battery", trials: int = 5, seed: int = 0, out_dir: str | Pa
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        tmp = out / "validity.json.tmp"
-        tmp.write_text(json.dumps({"task": task, "seed": seed, "rows": [asdict(r) for r in rows]}, indent=2))
-        tmp.replace(out / "validity.json")
+        write_json_atomic(out / "validity.json", {"task": task, "seed": seed, "rows": [asdict(r) for r in rows]}, indent=2)
         if plot:
             plot_traces(traces, out / "validity.png", task)
     return rows
@@ -122,15 +121,15 @@ def plot_traces(traces: dict, path: Path, task: str) -> None:
             if (traj, stiff) not in traces:
                 continue
             fr, g = traces[(traj, stiff)]
-            t = fr["timestamp"]
-            xd, x = fr["action"][:, 2], fr["robot0_eef_pos"][:, 2]
+            t = fr[TIMESTAMP]
+            xd, x = fr[ACTION][:, 2], fr[POS][:, 2]
             c = colors[traj]
             top.plot(t, 1000 * xd, "--", color=c, lw=1.2, label=f"{traj} replay: x_d")
             top.plot(t, 1000 * x, "-", color=c, lw=1.5, label=f"{traj} replay: x")
-            gap = np.linalg.norm(fr["action"][:, :3] - fr["robot0_eef_pos"], axis=1)
+            gap = np.linalg.norm(fr[ACTION][:, :3] - fr[POS], axis=1)
             bot.plot(t, 1000 * gap, color=c, lw=1.2, label=f"|Delta| ({traj})")
             bot2.plot(t, g.K[0] * gap, ":", color=c, lw=1.0, label=f"K|Delta| ({traj})")
-            contact = fr["support_label"] > 0
+            contact = fr[SUPPORT_LABEL] > 0
             if contact.any():
                 top.fill_between(t, 1000 * min(xd.min(), x.min()), 1000 * max(xd.max(), x.max()), where=contact,
                                  color="0.85", alpha=0.4, lw=0)
@@ -143,10 +142,8 @@ def plot_traces(traces: dict, path: Path, task: str) -> None:
             top.legend(fontsize=7, loc="upper right")
             bot.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=110)
+    save_figure_atomic(fig, path, dpi=110)
     plt.close(fig)
-    tmp.replace(path)
 
 
 def format_table(rows: list[ValidityRow]) -> str:

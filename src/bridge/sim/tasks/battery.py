@@ -174,10 +174,6 @@ class BatteryTask(Task):
         d.qpos[self.obj_qadr + 3:self.obj_qadr + 7] = quat_wxyz
         d.qvel[self.obj_vadr:self.obj_vadr + 6] = 0
 
-    def grasp_offset(self) -> float:
-        """Where the battery centre sits below the TCP for a grasp of depth ``g`` from the top."""
-        return self.LENGTH / 2
-
     def _lateral(self, point: np.ndarray) -> float:
         return float(np.linalg.norm(point[:2] - self.hole_pos()[:2]))
 

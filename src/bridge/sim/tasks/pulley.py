@@ -110,7 +110,6 @@ class PulleyTask(Task):
     spec = SPEC
     object_body = "ring_0"
     fixture_body = "rig"
-    SEAT_TOL = 0.0025  # radial slack of a seated vertex beyond groove + ring radius
     PHASE_RADIUS = 0.05  # m: ring end this close to B's axis (horizontally) ...
     PHASE_STRETCH = 1.15  # ... with the ring stretched this much: loaded routing
     ring_gravcomp = 1.0
@@ -180,20 +179,6 @@ class PulleyTask(Task):
 
     def ring_length(self) -> float:
         return loop_length(self.verts()[:, :2])
-
-    def wrap_deg(self, center_xy: np.ndarray, groove: float) -> float:
-        """Degrees of the pulley's circumference covered by vertices seated in its groove."""
-        v = self.verts()
-        rel = v[:, :2] - (self.rig_xy() + center_xy)
-        r = np.linalg.norm(rel, axis=1)
-        z = v[:, 2] - self.rig_z()
-        seated = (r < groove + RING_R + self.SEAT_TOL) & (z > GROOVE_LO) & (z < GROOVE_HI)
-        if seated.sum() < 2:
-            return 0.0
-        ang = np.sort(np.arctan2(rel[seated, 1], rel[seated, 0]))
-        gaps = np.diff(np.r_[ang, ang[0] + 2 * np.pi])
-        # covered arc = circle minus the largest uncovered gap (vertices closer than 2 edge spans count as covered)
-        return float(np.degrees(2 * np.pi - gaps.max()))
 
     def ring_touches_gripper(self) -> bool:
         d = self.env.data

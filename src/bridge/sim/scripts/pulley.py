@@ -13,7 +13,7 @@ error) until the ring end is where it should be - so the commanded path runs pas
 about the tension over the stiffness.  The correction is a smooth function of the observed state.
 
 On a robot with a calibration error (robot B) the person plans in the world the wrist camera shows
-and commands each goal through ``env.view_to_command``, as in :mod:`bridge.sim.scripted`; the lag
+and commands each goal through ``env.view_to_command``, as in :mod:`bridge.sim.scripts.base`; the lag
 they correct is the seen one (the command's seen position minus the real gripper).  On a
 calibrated robot (A) both maps are the identity and the episodes are unchanged.
 """
@@ -22,7 +22,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from bridge.sim.scripted import Script, Segment, Style
+from bridge.sim.scripts.base import Script, Segment, Style
+from bridge.sim.tasks.battery import down_rotvec
 
 
 def sample_pulley_style(kind: str, rng: np.random.Generator) -> Style:
@@ -52,8 +53,6 @@ class PulleyScript(Script):
         super().__init__(env, rng, kind, style or sample_pulley_style(kind, rng))
 
     def plan(self) -> list:
-        from bridge.sim.tasks.battery import down_rotvec
-
         st, env = self.style, self.env
         wp = env.task.waypoints
         rot = down_rotvec(st.yaw_jitter)

@@ -1,45 +1,47 @@
-"""Run a scripted demonstrator (or a fixed trajectory) in an env and collect the frames."""
+"""Recording episodes in the sim: a scripted demonstrator, or a fixed trajectory replayed, frame by frame.
+
+Frames are collected under the replay buffer's key names (``bridge.data.schema``) with its dtypes,
+plus ``contact_force`` (the wrench magnitude, for analysis; not a dataset key).
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
-from bridge.sim.scripted import make_script
+from bridge.data.schema import ACTION, FORCE, GRIPPER, POS, RGB, ROT, SCENE, SUPPORT_LABEL, TIMESTAMP
+from bridge.sim.scripts import make_script
 
 CHUNK_EVERY = 3  # frames between scripted chunks
+CONTACT_FORCE = "contact_force"
+_OBS_KEYS = (POS, ROT, GRIPPER, FORCE, SCENE)
 
 
 def record_frame(buf: dict, env, obs: dict, info: dict, cmd_width: float, rgb: bool) -> None:
-    buf.setdefault("robot0_eef_pos", []).append(obs["robot0_eef_pos"])
-    buf.setdefault("robot0_eef_rot_axis_angle", []).append(obs["robot0_eef_rot_axis_angle"])
-    buf.setdefault("robot0_gripper_width", []).append(obs["robot0_gripper_width"])
-    buf.setdefault("robot0_eef_force", []).append(obs["robot0_eef_force"])
-    buf.setdefault("scene_state", []).append(obs["scene_state"])
-    buf.setdefault("support_label", []).append(info["phase"])
-    buf.setdefault("timestamp", []).append(obs["timestamp"])
-    buf.setdefault("action", []).append(np.r_[info["desired_pose"], cmd_width])
-    buf.setdefault("contact_force", []).append(info["contact_force"])
+    for k in _OBS_KEYS:
+        buf.setdefault(k, []).append(obs[k])
+    buf.setdefault(SUPPORT_LABEL, []).append(info["phase"])
+    buf.setdefault(TIMESTAMP, []).append(obs[TIMESTAMP])
+    buf.setdefault(ACTION, []).append(np.r_[info["desired_pose"], cmd_width])
+    buf.setdefault(CONTACT_FORCE, []).append(info["contact_force"])
     if rgb:
-        buf.setdefault("camera0_rgb", []).append(obs["camera0_rgb"] if "camera0_rgb" in obs else env.render_camera())
+        buf.setdefault(RGB, []).append(obs[RGB] if RGB in obs else env.render_camera())
 
 
 def finish(buf: dict) -> dict[str, np.ndarray]:
     out = {}
     for k, v in buf.items():
         a = np.asarray(v)
-        if k == "timestamp":
+        if k == TIMESTAMP:
             out[k] = a.astype(np.float64)
-        elif k == "support_label":
-            out[k] = a.astype(np.uint8)
-        elif k == "camera0_rgb":
+        elif k in (SUPPORT_LABEL, RGB):
             out[k] = a.astype(np.uint8)
         else:
             out[k] = a.astype(np.float32)
     return out
 
 
-def run_script(env, rng: np.random.Generator, kind: str, rgb: bool = False, max_time: float | None = None):
-    """One scripted episode from the env's current (just reset) state; returns (frames, final info)."""
+def record_scripted(env, rng: np.random.Generator, kind: str, rgb: bool = False, max_time: float | None = None):
+    """One scripted episode from the env's current (just reset) state; returns (frames, final info, script)."""
     script = make_script(env, rng, kind)
     if env.device == "handheld":
         env.set_grip_force(script.style.grip_force)
@@ -62,7 +64,7 @@ def run_script(env, rng: np.random.Generator, kind: str, rgb: bool = False, max_
     return finish(buf), info, script
 
 
-def replay(env, times: np.ndarray, poses6: np.ndarray, widths: np.ndarray, rgb: bool = False):
+def record_replay(env, times: np.ndarray, poses6: np.ndarray, widths: np.ndarray, rgb: bool = False):
     """Command a recorded trajectory (absolute poses) as the desired trajectory, frame by frame."""
     buf: dict = {}
     obs, info = env.observation(), env.info()

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from bridge.control.safety import JsonlEventSink, SafetyConfig, SafetyLayer
+from bridge.control.safety import JsonlEventSink, SafetyConfig, SafetyLayer, clamp_to_box
 from bridge.errors import ConfigError
 
 REF = np.array([0.4, 0.0, 0.3, np.pi, 0.0, 0.0])
@@ -24,6 +24,15 @@ def test_clean_chunk_passes_unchanged_without_events():
     out = s.filter_chunk(a, 0.0, REF)
     assert np.allclose(out, a)
     assert s.events == []
+
+
+def test_clamp_to_box_clips_per_axis_and_reports_the_largest_correction():
+    p = np.array([[0.0, 0.0, 0.0], [1.5, -0.2, 0.1], [0.2, 0.3, -0.5]])
+    out, worst = clamp_to_box(p, [-1.0, -1.0, -0.1], [1.0, 1.0, 1.0])
+    assert np.allclose(out, [[0.0, 0.0, 0.0], [1.0, -0.2, 0.1], [0.2, 0.3, -0.1]])
+    assert worst == pytest.approx(0.5)
+    inside, none = clamp_to_box(p[:1], [-1.0] * 3, [1.0] * 3)
+    assert none == 0.0 and np.array_equal(inside, p[:1])
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])

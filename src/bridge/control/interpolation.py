@@ -107,6 +107,21 @@ def _limit_norm(v: np.ndarray, limit: float) -> np.ndarray:
     return v if n <= limit else v * (limit / n)
 
 
+def _rate_limited_step(err: np.ndarray, v_prev: np.ndarray, v_max: float, a_max: float, dt: float):
+    """One tick towards ``err`` away: (step, new velocity) with |v| <= v_max, |dv| <= a_max dt, braking
+    ahead of the target and never passing it."""
+    dist = float(np.linalg.norm(err))
+    v_cap = min(v_max, _braking_speed(dist, a_max, dt))
+    v_des = _limit_norm(err / dt, v_cap)
+    v = v_prev + _limit_norm(v_des - v_prev, a_max * dt)
+    v = _limit_norm(v, v_max)
+    step = v * dt
+    if np.linalg.norm(step) > dist and np.dot(step, err) > 0:  # do not pass the target
+        step = err
+        v = err / dt
+    return step, v
+
+
 class TrajectoryInterpolator:
     """Stateful 100 Hz reference generator.
 
@@ -187,29 +202,13 @@ class TrajectoryInterpolator:
 
         # translation
         err = want_pose[:3] - self._pose[:3]
-        dist = float(np.linalg.norm(err))
-        v_cap = min(cfg.max_linear_velocity, _braking_speed(dist, cfg.max_linear_acceleration, dt))
-        v_des = _limit_norm(err / dt, v_cap)
-        v = self._v + _limit_norm(v_des - self._v, cfg.max_linear_acceleration * dt)
-        v = _limit_norm(v, cfg.max_linear_velocity)
-        step = v * dt
-        if np.linalg.norm(step) > dist and np.dot(step, err) > 0:  # do not pass the target
-            step = err
-            v = err / dt
+        step, v = _rate_limited_step(err, self._v, cfg.max_linear_velocity, cfg.max_linear_acceleration, dt)
         pos = self._pose[:3] + step
 
         # rotation: world-frame error rotvec, same limiter on angular velocity
         r_now = Rotation.from_rotvec(self._pose[3:6])
         r_err = (Rotation.from_rotvec(want_pose[3:6]) * r_now.inv()).as_rotvec()
-        ang = float(np.linalg.norm(r_err))
-        w_cap = min(cfg.max_angular_velocity, _braking_speed(ang, cfg.max_angular_acceleration, dt))
-        w_des = _limit_norm(r_err / dt, w_cap)
-        w = self._w + _limit_norm(w_des - self._w, cfg.max_angular_acceleration * dt)
-        w = _limit_norm(w, cfg.max_angular_velocity)
-        rstep = w * dt
-        if np.linalg.norm(rstep) > ang and np.dot(rstep, r_err) > 0:
-            rstep = r_err
-            w = r_err / dt
+        rstep, w = _rate_limited_step(r_err, self._w, cfg.max_angular_velocity, cfg.max_angular_acceleration, dt)
         rot = (Rotation.from_rotvec(rstep) * r_now).as_rotvec()
 
         # gripper: velocity limit only (the finger controller has its own dynamics)

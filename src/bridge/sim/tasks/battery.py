@@ -210,11 +210,14 @@ class BatteryTask(Task):
         self.latched = True
         self.latch_time = self.env.time
 
+    def bottom_offset(self) -> tuple[float, float]:
+        """The object's bottom: lateral distance from the hole's axis and height above the rig (m)."""
+        bottom, _ = self.battery_ends()
+        return self._lateral(bottom), float(bottom[2] - self.env.data.xpos[self.rig_id][2])
+
     def evaluate(self) -> Outcome:
         r = self.spec.rubric
-        bottom, _ = self.battery_ends()
-        z = bottom[2] - self.env.data.xpos[self.rig_id][2]
-        lat = self._lateral(bottom)
+        lat, z = self.bottom_offset()
         if self.latched:
             label = "full"
         elif lat < self.HOLE + 0.001 and z < self.RIM_Z - 0.003:

@@ -62,9 +62,7 @@ class PipeTask(BatteryTask):
 
     def evaluate(self) -> Outcome:
         r = self.spec.rubric
-        bottom, _ = self.battery_ends()
-        z = bottom[2] - self.env.data.xpos[self.rig_id][2]
-        lat = self._lateral(bottom)
+        lat, z = self.bottom_offset()
         if self.latched:
             label = "full"
         elif lat < self.HOLE + 0.001 and z < self.RIM_Z - 0.005:

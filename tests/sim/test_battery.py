@@ -198,7 +198,6 @@ def test_validity_physics_observed_vs_desired(tmp_path):
 
 @pytest.mark.parametrize("task", ["battery", "pipe"])
 def test_scene_state_ignores_the_parts_invisible_roll(task):
-    import mujoco
     from scipy.spatial.transform import Rotation
 
     env = make_env(task, seed=0)

@@ -11,7 +11,7 @@ mocap body, its velocity enters as a feed-forward through ``ctrl``.
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 

@@ -9,7 +9,7 @@ case is ever silently continued.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import mujoco
 import numpy as np

@@ -28,6 +28,7 @@ from scipy.spatial.transform import Rotation
 
 from bridge.sim import fastrot as R
 
+
 def min_jerk(tau: np.ndarray) -> np.ndarray:
     tau = np.clip(tau, 0.0, 1.0)
     return tau ** 3 * (10 - 15 * tau + 6 * tau ** 2)

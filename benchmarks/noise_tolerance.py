@@ -13,7 +13,6 @@ meet; compare it with the experts' measured open-loop errors (docs/experiments.m
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import numpy as np
@@ -53,6 +52,7 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="write the table as JSON here")
     args = ap.parse_args()
 
+    from bridge.atomic_io import write_json_atomic
     from bridge.sim import make_env
     from bridge.sim.demos import record_episode
 
@@ -79,8 +79,7 @@ def main() -> None:
               f"faults {faults}, mean score {r['mean_score']:.2f}", flush=True)
     print(f"{args.task} {args.kind}: {time.perf_counter() - t0:.0f} s")
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump({"task": args.task, "kind": args.kind, "replan_s": args.replan_s, "rows": rows}, f, indent=1)
+        write_json_atomic(args.out, {"task": args.task, "kind": args.kind, "replan_s": args.replan_s, "rows": rows})
 
 
 if __name__ == "__main__":

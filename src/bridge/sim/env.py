@@ -6,10 +6,8 @@ The env is the shell: it owns the episode clock and composes the parts —
 wrench, reflex *fault*, physics *error*), :mod:`~bridge.sim.observations` and
 :mod:`~bridge.sim.rendering`.  Between reference updates MuJoCo runs 10 physics steps at 1 kHz in
 one call; after each batch the reflexes and the task's bookkeeping run.  Robots (``robot=``,
-:data:`bridge.sim.config.ROBOTS`) differ in calibration and controller dynamics: commands and
-proprioception live in the believed frame, physics and the wrist camera in the true one.  The
-error, gain scaling and command latency apply to the ``robot`` device only (the handheld device
-is a person's hand, with no robot kinematics in it).
+:data:`bridge.sim.config.ROBOTS`) differ in calibration and controller dynamics, which apply to
+the ``robot`` device only (the handheld device is a person's hand, with no robot kinematics in it).
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ import pytest
 
 from bridge.data.replay_buffer import ReplayBuffer
 from bridge.sim import make_env, validity
-from bridge.sim.demos import generate, run_episode
+from bridge.sim.demos import generate, record_episode
 from bridge.sim.tasks import battery as B
 
 
@@ -77,7 +77,7 @@ def _hold_battery_target(env, K, bottom_target_above_seat):
     bottom, _ = env.task.battery_ends()
     gap = bottom[2] - (seat + bottom_target_above_seat)
     tcp_gap = float(env.tcp_pose()[2] - env.desired_pose()[2])  # Delta = x - x_d at the TCP
-    force = float(np.linalg.norm(env.data.actuator_force[env.imp_act[:3]]))
+    force = float(np.linalg.norm(env.data.actuator_force[env.ids.imp_act[:3]]))
     env.set_impedance([1000.0] * 3 + [30.0] * 3)
     return gap, force, env.evaluate().label, tcp_gap
 
@@ -176,8 +176,8 @@ def test_scripted_demos_write_a_valid_buffer(tmp_path):
 
 
 def test_teleop_is_slower_than_handheld(env):
-    _, hh, info_h = run_episode(env, "battery", "handheld", 11)
-    _, tel, info_t = run_episode(env, "battery", "teleop", 11)
+    _, hh, info_h = record_episode(env, "battery", "handheld", 11)
+    _, tel, info_t = record_episode(env, "battery", "teleop", 11)
     assert info_h["success"] and info_t["success"]
     assert tel["extra"]["duration_s"] > 1.8 * hh["extra"]["duration_s"]
 
@@ -198,7 +198,6 @@ def test_validity_physics_observed_vs_desired(tmp_path):
 
 @pytest.mark.parametrize("task", ["battery", "pipe"])
 def test_scene_state_ignores_the_parts_invisible_roll(task):
-    import mujoco
     from scipy.spatial.transform import Rotation
 
     env = make_env(task, seed=0)

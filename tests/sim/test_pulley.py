@@ -9,7 +9,7 @@ import pytest
 from bridge.control.gains import profile
 from bridge.data.replay_buffer import ReplayBuffer
 from bridge.sim import make_env, validity
-from bridge.sim.demos import generate, run_episode
+from bridge.sim.demos import generate, record_episode
 from bridge.sim.tasks import pulley as PM
 
 
@@ -46,7 +46,7 @@ def test_rubric_on_constructed_states(env, parked_pose):
     # held in the hand near B (a support start): not routed, loaded-routing phase
     env.reset(seed=3, options={"fixture": "C", "start": "pre_insert"})
     assert t.ring_touches_gripper() and env.evaluate().label == "failed"
-    assert env._info()["phase"] == 1
+    assert env.info()["phase"] == 1
 
 
 def _hold_beyond_b(env, K, beyond=0.03):
@@ -60,7 +60,7 @@ def _hold_beyond_b(env, K, beyond=0.03):
     env.set_action_chunk([env.time + 1.5], tgt[None], [0.0])
     info = env.settle(2.5)
     lag = float(env.desired_pose()[0] - env.tcp_pose()[0])
-    force = float(np.linalg.norm(env.data.actuator_force[env.imp_act[:3]]))
+    force = float(np.linalg.norm(env.data.actuator_force[env.ids.imp_act[:3]]))
     ok = env.task.ring_touches_gripper() and info["error"] is None
     env.set_impedance(g.K, g.D)
     return lag, force, ok
@@ -80,7 +80,7 @@ def test_ring_tension_makes_the_impedance_gap(env):
 def test_handheld_demos_succeed_at_every_fixture_without_nan(env):
     durations = []
     for i, fixture in enumerate(env.positions):  # C L R T B, each a full episode
-        frames, meta, info = run_episode(env, "pulley", "handheld", 100 + i, fixture=fixture)
+        frames, meta, info = record_episode(env, "pulley", "handheld", 100 + i, fixture=fixture)
         assert info["error"] is None and all(np.isfinite(v).all() for v in frames.values() if v.dtype.kind == "f")
         assert info["success"], (fixture, info["outcome"])
         lab = frames["support_label"]
@@ -91,7 +91,7 @@ def test_handheld_demos_succeed_at_every_fixture_without_nan(env):
 
 
 def test_teleop_demo_commands_past_the_target(env):
-    frames, meta, info = run_episode(env, "pulley", "teleop", 7)
+    frames, meta, info = record_episode(env, "pulley", "teleop", 7)
     assert info["success"] and not info["faulted"]
     load = frames["support_label"] > 0
     gap = np.linalg.norm(frames["action"][load, :3] - frames["robot0_eef_pos"][load], axis=1)

@@ -174,10 +174,6 @@ class BatteryTask(Task):
         d.qpos[self.obj_qadr + 3:self.obj_qadr + 7] = quat_wxyz
         d.qvel[self.obj_vadr:self.obj_vadr + 6] = 0
 
-    def grasp_offset(self) -> float:
-        """Where the battery centre sits below the TCP for a grasp of depth ``g`` from the top."""
-        return self.LENGTH / 2
-
     def _lateral(self, point: np.ndarray) -> float:
         return float(np.linalg.norm(point[:2] - self.hole_pos()[:2]))
 
@@ -214,11 +210,14 @@ class BatteryTask(Task):
         self.latched = True
         self.latch_time = self.env.time
 
+    def bottom_offset(self) -> tuple[float, float]:
+        """The object's bottom: lateral distance from the hole's axis and height above the rig (m)."""
+        bottom, _ = self.battery_ends()
+        return self._lateral(bottom), float(bottom[2] - self.env.data.xpos[self.rig_id][2])
+
     def evaluate(self) -> Outcome:
         r = self.spec.rubric
-        bottom, _ = self.battery_ends()
-        z = bottom[2] - self.env.data.xpos[self.rig_id][2]
-        lat = self._lateral(bottom)
+        lat, z = self.bottom_offset()
         if self.latched:
             label = "full"
         elif lat < self.HOLE + 0.001 and z < self.RIM_Z - 0.003:
@@ -245,7 +244,7 @@ class BatteryTask(Task):
         bottom, top = self.battery_ends()
         z = bottom[2] - self.env.data.xpos[self.rig_id][2]
         near_hole = self._lateral(bottom) < 0.025 and z < self.RIM_Z + 0.02
-        tcp = self.env.data.site_xpos[self.env.tcp_id]
+        tcp = self.env.data.site_xpos[self.env.ids.tcp_site]
         hand_on_battery = np.linalg.norm(tcp - top) < 0.035
         released = self.latched and self.env.gripper_width() > 2 * self.RADIUS + 0.004
         return int(near_hole and hand_on_battery and not released)
@@ -280,14 +279,14 @@ class BatteryTask(Task):
         bottom = np.array([hole[0] + lat[0], hole[1] + lat[1], hole[2] + height])
         tcp = bottom + np.array([0, 0, self.LENGTH - g])
         yaw = rng.uniform(-0.15, 0.15)
-        env._place_gripper(np.r_[tcp, down_rotvec(yaw)], 2 * self.RADIUS + 0.004)
+        env.teleport_gripper(np.r_[tcp, down_rotvec(yaw)], 2 * self.RADIUS + 0.004)
         pose = bottom + np.array([0, 0, self.LENGTH / 2])
         self.place_object(pose)
         mujoco.mj_forward(m, d)
         target = options.get("grip_width", 0.0) / 2
         for i in range(40):  # close at the jaw's speed (object held in place until gripped), then settle
-            cur = d.ctrl[env.finger_act]
-            d.ctrl[env.finger_act] = cur + np.clip(target - cur, -0.001, 0.001)
+            cur = d.ctrl[env.ids.finger_act]
+            d.ctrl[env.ids.finger_act] = cur + np.clip(target - cur, -0.001, 0.001)
             if i < 8:
                 self.place_object(pose)
             mujoco.mj_step(m, d, nstep=10)

@@ -10,7 +10,6 @@ control (Delta = k (T + p) / (K + k)).
 
 from __future__ import annotations
 
-import numpy as np
 
 from bridge.sim.tasks.base import Outcome, TaskSpec
 from bridge.sim.tasks.battery import BatteryTask
@@ -62,9 +61,7 @@ class PipeTask(BatteryTask):
 
     def evaluate(self) -> Outcome:
         r = self.spec.rubric
-        bottom, _ = self.battery_ends()
-        z = bottom[2] - self.env.data.xpos[self.rig_id][2]
-        lat = self._lateral(bottom)
+        lat, z = self.bottom_offset()
         if self.latched:
             label = "full"
         elif lat < self.HOLE + 0.001 and z < self.RIM_Z - 0.005:

@@ -110,7 +110,6 @@ class PulleyTask(Task):
     spec = SPEC
     object_body = "ring_0"
     fixture_body = "rig"
-    SEAT_TOL = 0.0025  # radial slack of a seated vertex beyond groove + ring radius
     PHASE_RADIUS = 0.05  # m: ring end this close to B's axis (horizontally) ...
     PHASE_STRETCH = 1.15  # ... with the ring stretched this much: loaded routing
     ring_gravcomp = 1.0
@@ -150,7 +149,7 @@ class PulleyTask(Task):
         e0, ne = m.flex_edgeadr[self.flex_id], m.flex_edgenum[self.flex_id]
         m.flexedge_length0[e0:e0 + ne] = RING_REST / ne
         m.body_gravcomp[self.vert_body] = self.ring_gravcomp
-        self.pad_geoms = set(int(g) for g in env.pad_geoms)
+        self.pad_geoms = set(int(g) for g in env.ids.pad_geoms)
 
     # --- ring state ---------------------------------------------------------------------------
     def verts(self) -> np.ndarray:
@@ -180,20 +179,6 @@ class PulleyTask(Task):
 
     def ring_length(self) -> float:
         return loop_length(self.verts()[:, :2])
-
-    def wrap_deg(self, center_xy: np.ndarray, groove: float) -> float:
-        """Degrees of the pulley's circumference covered by vertices seated in its groove."""
-        v = self.verts()
-        rel = v[:, :2] - (self.rig_xy() + center_xy)
-        r = np.linalg.norm(rel, axis=1)
-        z = v[:, 2] - self.rig_z()
-        seated = (r < groove + RING_R + self.SEAT_TOL) & (z > GROOVE_LO) & (z < GROOVE_HI)
-        if seated.sum() < 2:
-            return 0.0
-        ang = np.sort(np.arctan2(rel[seated, 1], rel[seated, 0]))
-        gaps = np.diff(np.r_[ang, ang[0] + 2 * np.pi])
-        # covered arc = circle minus the largest uncovered gap (vertices closer than 2 edge spans count as covered)
-        return float(np.degrees(2 * np.pi - gaps.max()))
 
     def ring_touches_gripper(self) -> bool:
         d = self.env.data
@@ -317,9 +302,9 @@ class PulleyTask(Task):
         rig = np.r_[self.rig_xy(), self.rig_z()]
         tcp = np.r_[rig[:2] + B_POS + [rng.uniform(-0.035, -0.025), rng.uniform(-0.004, 0.004)],
                     rig[2] + BOLT_TOP + rng.uniform(0.012, 0.018)]
-        env._place_gripper(np.r_[tcp, down_rotvec(rng.uniform(-0.08, 0.08))], 0.004)
+        env.teleport_gripper(np.r_[tcp, down_rotvec(rng.uniform(-0.08, 0.08))], 0.004)
         mujoco.mj_kinematics(m, d)
         self.hold_ring_at(tcp)
-        d.ctrl[env.finger_act] = 0.0
+        d.ctrl[env.ids.finger_act] = 0.0
         mujoco.mj_forward(m, d)
         mujoco.mj_step(m, d, nstep=300)

@@ -161,7 +161,7 @@ class SimBackend:
         self._pending.append((float(t), np.asarray(pose, dtype=np.float64).reshape(6), float(gripper)))
 
     def set_impedance(self, gains: Gains) -> None:
-        self.env.set_impedance(gains.K, gains.D)
+        self.env.set_gains(gains)
 
     def advance(self) -> RobotState:
         if self._pending:

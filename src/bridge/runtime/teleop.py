@@ -94,7 +94,7 @@ class ScriptedDevice:
 
 
 class SimOperator:
-    """The sim's scripted teleoperator (`bridge.sim.scripted`) held as a handheld device.
+    """The sim's scripted teleoperator (`bridge.sim.scripts`) held as a handheld device.
 
     It watches the scene (the script plans from the env's state) and moves the device along the
     targets a teleoperator would command; the device frame is the robot base frame and the clutch

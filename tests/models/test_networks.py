@@ -4,8 +4,15 @@ import pytest
 import torch
 
 from bridge.models import (
-    ConditionalUnet1D, DiffusionHead, DinoV2Encoder, LatentAdapter, LatentRefiner, PerceiverAdapter,
-    ResidualMLPAdapter, Router, SceneTokenizer,
+    ConditionalUnet1D,
+    DiffusionHead,
+    DinoV2Encoder,
+    LatentAdapter,
+    LatentRefiner,
+    PerceiverAdapter,
+    ResidualMLPAdapter,
+    Router,
+    SceneTokenizer,
 )
 from bridge.models.diffusion import HeadConfig
 from bridge.models.unet1d import MatmulConv1d, MatmulConvTranspose1d

@@ -16,7 +16,7 @@ episode); the window/pose6 variants convert and call them.
 
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 

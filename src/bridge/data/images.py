@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -147,7 +147,7 @@ class ImageMask:
         self._cache: dict[tuple[int, int], torch.Tensor] = {}
 
     @classmethod
-    def from_polygons(cls, polygons: Sequence[Sequence[Sequence[float]]], size: tuple[int, int] = (512, 512)) -> "ImageMask":
+    def from_polygons(cls, polygons: Sequence[Sequence[Sequence[float]]], size: tuple[int, int] = (512, 512)) -> ImageMask:
         """Polygons of (x, y) vertices in normalised image coordinates (0..1, origin top-left)."""
         h, w = size
         ys, xs = (np.mgrid[0:h, 0:w] + 0.5)
@@ -161,7 +161,7 @@ class ImageMask:
         return cls(mask)
 
     @classmethod
-    def from_file(cls, path: str | os.PathLike) -> "ImageMask":
+    def from_file(cls, path: str | os.PathLike) -> ImageMask:
         """``.json`` ``{"polygons": [[[x, y], ...], ...]}`` (normalised coords), ``.npy`` or ``.png`` image."""
         path = Path(path)
         if not path.exists():

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Iterable, Mapping
 
 import numpy as np
 
@@ -52,7 +52,7 @@ class Normalizer:
     # ----------------------------------------------------------------- fitting
     @classmethod
     def fit(cls, source, identity_dims: Mapping[str, Iterable[int]] | None = None,
-            min_range: Mapping[str, float] | None = None) -> "Normalizer":
+            min_range: Mapping[str, float] | None = None) -> Normalizer:
         """From a ``SequenceDataset`` (its raw features over every sample) or ``{key: (N, D) array}``
         (or an iterable of such dicts, reduced batch by batch)."""
         identity_dims = {**IDENTITY_DIMS, **(identity_dims or {})}
@@ -84,7 +84,7 @@ class Normalizer:
         return cls(params)
 
     @classmethod
-    def identity(cls, dims: Mapping[str, int]) -> "Normalizer":
+    def identity(cls, dims: Mapping[str, int]) -> Normalizer:
         return cls({k: {"scale": np.ones(d), "offset": np.zeros(d)} for k, d in dims.items()})
 
     # ----------------------------------------------------------------- applying
@@ -117,7 +117,7 @@ class Normalizer:
         return {"format": FORMAT, "keys": {k: {n: v.tolist() for n, v in p.items()} for k, p in self.params.items()}}
 
     @classmethod
-    def from_dict(cls, d: Mapping) -> "Normalizer":
+    def from_dict(cls, d: Mapping) -> Normalizer:
         if d.get("format") != FORMAT or "keys" not in d:
             raise DataError(f"not a normalizer file (format={d.get('format')!r}, expected {FORMAT!r})")
         for k, p in d["keys"].items():
@@ -130,7 +130,7 @@ class Normalizer:
         return write_json_atomic(path, self.to_dict(), indent=1)
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "Normalizer":
+    def load(cls, path: str | os.PathLike) -> Normalizer:
         path = Path(path)
         try:
             d = json.loads(path.read_text())

@@ -19,8 +19,8 @@ opens lazily for itself.
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Iterator, Sequence
 
 import numpy as np
 import torch
@@ -56,7 +56,7 @@ class SamplerConfig:
     action_rot6d: str = "identity"
 
     @classmethod
-    def from_policy(cls, policy_cfg, **rest) -> "SamplerConfig":
+    def from_policy(cls, policy_cfg, **rest) -> SamplerConfig:
         """The window and inputs of a policy config (``bridge.policy.PolicyConfig``): the windows a
         checkpoint was trained on; ``rest`` sets the others."""
         c = policy_cfg
@@ -371,7 +371,7 @@ class SequenceDataset(Dataset):
                 batch["scene"] = s.scene[sidx]
             yield batch
 
-    def subset(self, episodes: Sequence[int], train: bool | None = None) -> "SequenceDataset":
+    def subset(self, episodes: Sequence[int], train: bool | None = None) -> SequenceDataset:
         """The same data restricted to ``episodes`` (global indices), sharing buffers and normaliser."""
         ds = SequenceDataset.__new__(SequenceDataset)
         ds.__dict__.update(self.__getstate__())
@@ -380,7 +380,7 @@ class SequenceDataset(Dataset):
         ds._build_index()
         return ds
 
-    def split(self, val_fraction: float = 0.1, seed: int = 0) -> tuple["SequenceDataset", "SequenceDataset"]:
+    def split(self, val_fraction: float = 0.1, seed: int = 0) -> tuple[SequenceDataset, SequenceDataset]:
         """(train, val) by episode; val gets round(val_fraction * episodes) (>= 1 when possible)."""
         if not 0.0 <= val_fraction < 1.0:
             raise DataError(f"split: val_fraction must be in [0, 1), got {val_fraction}")

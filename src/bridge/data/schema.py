@@ -149,7 +149,7 @@ class EpisodeMeta:
         return to_jsonable(dataclasses.asdict(self))
 
     @classmethod
-    def from_dict(cls, d: dict) -> "EpisodeMeta":
+    def from_dict(cls, d: dict) -> EpisodeMeta:
         names = {f.name for f in dataclasses.fields(cls)}
         known = {k: v for k, v in d.items() if k in names}
         unknown = {k: v for k, v in d.items() if k not in names}

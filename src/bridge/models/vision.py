@@ -15,8 +15,8 @@ from __future__ import annotations
 import os
 
 import torch
-from torch import nn
 import torch.nn.functional as F
+from torch import nn
 
 from bridge.errors import ConfigError
 

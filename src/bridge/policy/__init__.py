@@ -2,7 +2,13 @@
 
 from bridge.policy.bridge_policy import BridgePolicy, DiffusionExpert
 from bridge.policy.config import (
-    AdapterConfig, EncoderConfig, ExpertConfig, HeadConfig, PolicyConfig, RouterConfig, SwitchingConfig,
+    AdapterConfig,
+    EncoderConfig,
+    ExpertConfig,
+    HeadConfig,
+    PolicyConfig,
+    RouterConfig,
+    SwitchingConfig,
     support_expert_config,
 )
 from bridge.policy.interface import Policy, PolicyOutput

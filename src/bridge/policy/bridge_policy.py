@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import copy
 import os
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
 import numpy as np
 import torch
@@ -24,7 +24,15 @@ from torch import nn
 
 from bridge.data.normalizer import Normalizer
 from bridge.errors import ConfigError, DataError
-from bridge.models import DiffusionHead, DinoV2Encoder, LatentAdapter, LatentRefiner, PerceiverAdapter, Router, SceneTokenizer
+from bridge.models import (
+    DiffusionHead,
+    DinoV2Encoder,
+    LatentAdapter,
+    LatentRefiner,
+    PerceiverAdapter,
+    Router,
+    SceneTokenizer,
+)
 from bridge.policy.config import ExpertConfig, PolicyConfig, RouterConfig, support_expert_config
 from bridge.policy.interface import PolicyOutput
 from bridge.policy.processor import ExpertProcessor, current_pose
@@ -224,7 +232,7 @@ class BridgePolicy(nn.Module):
         self._seed = seed
         self.generator = self._new_generator(next(self.parameters()).device)
 
-    def fork(self) -> "BridgePolicy":
+    def fork(self) -> BridgePolicy:
         """A copy for one more episode stream (a server connection): shares the networks and
         processors, owns its switching state, support start pose and sampler noise."""
         other = copy.copy(self)
@@ -300,7 +308,7 @@ class BridgePolicy(nn.Module):
         return checkpoint.save(self, path)
 
     @classmethod
-    def from_pretrained(cls, path: str | os.PathLike, map_location: str | torch.device = "cpu") -> "BridgePolicy":
+    def from_pretrained(cls, path: str | os.PathLike, map_location: str | torch.device = "cpu") -> BridgePolicy:
         from bridge.policy import checkpoint
 
         return checkpoint.load(cls, path, map_location)

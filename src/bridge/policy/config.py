@@ -126,7 +126,7 @@ class PolicyConfig:
         scene = self.encoder.scene_dim if self.mode == "lowdim" else 0
         return self.window.observation_keys(self.use_force, scene, images=self.mode == "rgb")
 
-    def validate(self) -> "PolicyConfig":
+    def validate(self) -> PolicyConfig:
         def bad(field_name: str, msg: str):
             raise ConfigError(f"policy config: {field_name}: {msg}")
 
@@ -168,7 +168,7 @@ class PolicyConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "PolicyConfig":
+    def from_dict(cls, d: dict) -> PolicyConfig:
         """From the JSON of :meth:`to_dict`; the flat window fields of format-1 files (``fps``,
         ``action_horizon`` ... at the top level) are read into ``window``."""
         if isinstance(d, dict) and any(k in d for k in WINDOW_FIELDS):
@@ -180,7 +180,7 @@ class PolicyConfig:
         return json.dumps(self.to_dict(), indent=2)
 
     @classmethod
-    def from_json(cls, text: str) -> "PolicyConfig":
+    def from_json(cls, text: str) -> PolicyConfig:
         try:
             d = json.loads(text)
         except json.JSONDecodeError as exc:
@@ -188,7 +188,7 @@ class PolicyConfig:
         return cls.from_dict(d)
 
     @classmethod
-    def lowdim(cls, scene_dim: int, **kw) -> "PolicyConfig":
+    def lowdim(cls, scene_dim: int, **kw) -> PolicyConfig:
         """The CPU benchmark's policy: no images, scene tokens stand in for Z_vision."""
         cfg = cls(mode="lowdim", encoder=EncoderConfig(weights=None, scene_dim=scene_dim), **kw)
         return cfg.validate()

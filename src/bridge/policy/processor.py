@@ -227,7 +227,7 @@ class ExpertProcessor:
 
     @classmethod
     def for_policy(cls, cfg, normalizer: Normalizer | None = None, image_size: int | None = None,
-                   mask_path: str | None = None) -> "ExpertProcessor":
+                   mask_path: str | None = None) -> ExpertProcessor:
         """The steps a :class:`~bridge.policy.config.PolicyConfig` implies (what format-1 checkpoints
         did); ``image_size`` and ``mask_path`` repeat the sampler's image settings at run time."""
         normalizer = normalizer or identity_normalizer(cfg)
@@ -270,7 +270,7 @@ class ExpertProcessor:
             "postprocess": [_step_config(s, self.cfg) for s in self.post]})
 
     @classmethod
-    def load(cls, folder: str | os.PathLike, expert: str, cfg) -> "ExpertProcessor":
+    def load(cls, folder: str | os.PathLike, expert: str, cfg) -> ExpertProcessor:
         """``processor_<expert>.json`` with its normalizer; a checkpoint without one (format 1) gets
         the steps its policy config implies."""
         folder = Path(folder)

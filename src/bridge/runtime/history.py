@@ -33,7 +33,7 @@ class HistoryConfig:
         return {"window": self.window.to_dict(), "use_images": self.use_images}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "HistoryConfig":
+    def from_dict(cls, d: dict) -> HistoryConfig:
         names = set(WindowSpec.__dataclass_fields__)
         window = d["window"] if isinstance(d.get("window"), dict) else d  # flat: servers before WindowSpec
         return cls(WindowSpec(**{k: v for k, v in window.items() if k in names}), bool(d.get("use_images", True)))

@@ -9,7 +9,6 @@ scripted:` serves it so a robot integration can be checked before any checkpoint
 from __future__ import annotations
 
 import copy
-
 from collections.abc import Mapping
 
 import numpy as np

@@ -224,7 +224,7 @@ class PolicyServer:
         asyncio.run(self.serve())
 
     # -- background use (tests, benchmarks, `bridge run` without --server) ---------------------
-    def start(self, timeout: float = 10.0) -> "PolicyServer":
+    def start(self, timeout: float = 10.0) -> PolicyServer:
         ready = threading.Event()
         self._thread = threading.Thread(target=lambda: asyncio.run(self.serve(ready)), name="bridge-serve", daemon=True)
         self._thread.start()
@@ -244,7 +244,7 @@ class PolicyServer:
     def url(self) -> str:
         return f"ws://{self.config.host}:{self.port}"
 
-    def __enter__(self) -> "PolicyServer":
+    def __enter__(self) -> PolicyServer:
         return self.start()
 
     def __exit__(self, *exc) -> None:

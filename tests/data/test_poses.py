@@ -11,7 +11,8 @@ from bridge.data import features, poses, schema
 
 finite = st.floats(-1.0, 1.0, allow_nan=False, width=64)
 # rotation vectors with |r| < pi (axis-angle is unique there)
-rotvecs = arrays(np.float64, (3,), elements=finite).map(lambda v: v / max(np.linalg.norm(v), 1e-9) * min(np.linalg.norm(v) * 3.0, np.pi - 1e-3))
+rotvecs = arrays(np.float64, (3,), elements=finite).map(
+    lambda v: v / max(np.linalg.norm(v), 1e-9) * min(np.linalg.norm(v) * 3.0, np.pi - 1e-3))
 positions = arrays(np.float64, (3,), elements=st.floats(-2.0, 2.0, allow_nan=False, width=64))
 poses6 = st.tuples(positions, rotvecs).map(lambda t: np.concatenate(t))
 

@@ -77,7 +77,8 @@ def test_features_match_the_live_window_function(tmp_path):
         np.testing.assert_allclose(raw["privileged"], features.privileged_features(window), atol=1e-5)
         fut = np.minimum(t + 3 * np.arange(24), len(ep["robot0_eef_pos"]) - 1)
         pose6 = np.concatenate([ep["robot0_eef_pos"], ep["robot0_eef_rot_axis_angle"]], -1)
-        np.testing.assert_allclose(raw["action"], features.actions_to_relative(pose6[t], pose6[fut], ep["robot0_gripper_width"][fut, 0]), atol=1e-5)
+        expected = features.actions_to_relative(pose6[t], pose6[fut], ep["robot0_gripper_width"][fut, 0])
+        np.testing.assert_allclose(raw["action"], expected, atol=1e-5)
 
 
 def test_short_episode_padding_masks_and_downsampling(ramps):
@@ -103,7 +104,8 @@ def test_short_episode_padding_masks_and_downsampling(ramps):
 
 
 def test_other_steps_and_latency(ramps):
-    cfg = SamplerConfig(window=WindowSpec(action_horizon=4, action_step=2, state_horizon=2, state_step=1, latency_steps=3))
+    window = WindowSpec(action_horizon=4, action_step=2, state_horizon=2, state_step=1, latency_steps=3)
+    cfg = SamplerConfig(window=window)
     ds = SequenceDataset(ramps, cfg, normalizer=RAW)
     assert len(ds) == (40 - 3) + (5 - 3) + (30 - 3)  # anchors need their first action in the episode
     s = ds[10]
@@ -140,7 +142,8 @@ def test_normalised_outputs_and_split(tmp_path):
     assert acts[..., [0, 1, 2, 9]].abs().max() <= 1.0 + 1e-5
     assert acts[..., [0, 1, 2]].abs().max() > 0.9  # the range is used
     raw = SequenceDataset(path, SamplerConfig(), normalizer=RAW)
-    np.testing.assert_allclose(acts[..., 3:9].numpy(), torch.stack([raw[i]["action"] for i in range(0, len(ds), 7)])[..., 3:9].numpy())
+    raw_acts = torch.stack([raw[i]["action"] for i in range(0, len(ds), 7)])
+    np.testing.assert_allclose(acts[..., 3:9].numpy(), raw_acts[..., 3:9].numpy())
     train, val = ds.split(0.2, seed=1)
     assert len(val.episodes) == 2 and len(train.episodes) == 8
     assert set(train.episodes) | set(val.episodes) == set(range(10)) and not set(train.episodes) & set(val.episodes)
@@ -192,7 +195,8 @@ def test_images_lazy_workers_jitter_and_mask(tmp_path):
     batch = next(iter(DataLoader(ds, batch_size=4, num_workers=1)))
     assert batch["image"].shape == (4, 2, 3, 24, 24)
     frames = ReplayBuffer.open(path).get_episode(0)["camera0_rgb"]
-    eval_ds = SequenceDataset(path, SamplerConfig(window=WindowSpec(image_horizon=1)), train=False, normalizer=ds.normalizer)
+    eval_ds = SequenceDataset(path, SamplerConfig(window=WindowSpec(image_horizon=1)), train=False,
+                              normalizer=ds.normalizer)
     np.testing.assert_allclose(eval_ds[4]["image"][0].permute(1, 2, 0).numpy(), frames[4] / 255.0, atol=1e-6)
 
 
@@ -268,7 +272,10 @@ def test_action_rot6d_range_normalisation_round_trips(tmp_path):
     plain = SequenceDataset(path, SamplerConfig())
     ranged = SequenceDataset(path, SamplerConfig(action_rot6d="range"))
     r6 = torch.stack([raw[i]["action"] for i in idx])[..., 3:9]
-    spread = lambda x: float((x.amax(dim=(0, 1)) - x.amin(dim=(0, 1))).min())
+
+    def spread(x):
+        return float((x.amax(dim=(0, 1)) - x.amin(dim=(0, 1))).min())
+
     assert spread(torch.stack([plain[i]["action"] for i in idx])[..., 3:9]) == pytest.approx(spread(r6))
     a = torch.stack([ranged[i]["action"] for i in idx])
     assert a[..., 3:9].abs().max() <= 1.0 + 1e-5 and spread(a[..., 3:9]) > 10 * spread(r6)

@@ -24,7 +24,8 @@ TINY_DINO = dict(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, int
 
 def test_unet_shapes_and_cached_conditioning():
     torch.manual_seed(0)
-    net = ConditionalUnet1D(action_dim=10, cond_dim=48, down_dims=(16, 32, 64), kernel_size=5, n_groups=8, step_embed_dim=32).eval()
+    net = ConditionalUnet1D(action_dim=10, cond_dim=48, down_dims=(16, 32, 64), kernel_size=5, n_groups=8,
+                            step_embed_dim=32).eval()
     x, cond, t = torch.randn(3, 24, 10), torch.randn(3, 48), torch.tensor([0, 10, 49])
     y = net(x, t, cond)
     assert y.shape == (3, 24, 10) and y.dtype == torch.float32

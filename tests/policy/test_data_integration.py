@@ -23,7 +23,8 @@ def window_from_episode(ep, t, cfg):
 
 
 def test_runtime_features_match_the_sampler_and_actions_invert(tmp_path, kit):
-    path = make_buffer(tmp_path / "demos.zarr", n_episodes=2, lengths=[50, 40], scene_dim=kit.SCENE_DIM, source="teleop")
+    path = make_buffer(tmp_path / "demos.zarr", n_episodes=2, lengths=[50, 40], scene_dim=kit.SCENE_DIM,
+                       source="teleop")
     cfg = kit.tiny_cfg(support=False, router=False)
     ds = SequenceDataset(path, SamplerConfig(window=cfg.window, jitter=None), target="observed")
     policy = BridgePolicy(cfg, {"base": ds.normalizer})
@@ -39,7 +40,8 @@ def test_runtime_features_match_the_sampler_and_actions_invert(tmp_path, kit):
         torch.testing.assert_close(batch["scene"][0], sample["scene"], atol=1e-5, rtol=0)
         # the sample's target chunk, mapped back to absolute poses, is the episode's future
         absolute, _ = processor.postprocess(sample["action"], window, t / 30)
-        frames = np.minimum(t + np.arange(cfg.window.action_horizon) * cfg.window.action_step, len(ep["robot0_eef_pos"]) - 1)
+        steps = t + np.arange(cfg.window.action_horizon) * cfg.window.action_step
+        frames = np.minimum(steps, len(ep["robot0_eef_pos"]) - 1)
         np.testing.assert_allclose(absolute[:, :3], ep["robot0_eef_pos"][frames], atol=1e-5)
         np.testing.assert_allclose(absolute[:, 6], ep["robot0_gripper_width"][frames, 0], atol=1e-5)
     # a default-collated batch trains the expert

@@ -265,7 +265,8 @@ def test_processor_is_saved_with_declared_steps_and_read_back(kit, tmp_path):
     assert policy.experts["base"].processor.preprocess(w)["image"].shape == (1, 1, 3, 48, 48)
     saved["preprocess"][2]["step"] = "colour_jitter"
     (ckpt / "processor_base.json").write_text(json.dumps(saved))
-    with pytest.raises(ConfigError, match=r"processor_base.json: preprocess\[2\]: unknown processor step 'colour_jitter'"):
+    unknown_step = r"processor_base.json: preprocess\[2\]: unknown processor step 'colour_jitter'"
+    with pytest.raises(ConfigError, match=unknown_step):
         BridgePolicy.from_pretrained(ckpt)
 
 

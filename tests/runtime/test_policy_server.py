@@ -151,9 +151,10 @@ def test_healthz(scripted_server):
 def test_malformed_requests_get_errors_and_the_connection_keeps_serving(scripted_server):
     with PolicyClient(scripted_server.url, port=None) as c:
         ws = c._ws
+        short_data = {b"__ndarray__": True, b"data": b"\0" * 5, b"dtype": "<f4", b"shape": [3]}
+        object_dtype = {b"__ndarray__": True, b"data": b"\0" * 8, b"dtype": "|O", b"shape": [1]}
         for bad in (b"\xc1\xc1 not msgpack", msgpack.packb([1, 2, 3]),
-                    msgpack.packb({"robot0_eef_pos": {b"__ndarray__": True, b"data": b"\0" * 5, b"dtype": "<f4", b"shape": [3]}}),
-                    msgpack.packb({"robot0_eef_pos": {b"__ndarray__": True, b"data": b"\0" * 8, b"dtype": "|O", b"shape": [1]}})):
+                    msgpack.packb({"robot0_eef_pos": short_data}), msgpack.packb({"robot0_eef_pos": object_dtype})):
             ws.send(bad)
             reply = ws.recv()
             assert isinstance(reply, str) and reply.startswith("error:")
@@ -213,7 +214,7 @@ def test_token_is_required_and_checked():
             PolicyClient(srv.url, port=None)
         with pytest.raises(BridgeError, match="401"):
             PolicyClient(srv.url, port=None, token="wrong-token!")
-        with pytest.raises(Exception):
+        with pytest.raises(websockets.exceptions.InvalidStatus, match="401"):
             WebsocketClientPolicy("127.0.0.1", srv.port)  # openpi-client without api_key
         ok = WebsocketClientPolicy("127.0.0.1", srv.port, api_key=TOKEN)
         assert ok.infer(frame(0))["actions"].shape == (24, 7)

@@ -116,6 +116,7 @@ def test_bridge_run_in_the_sim_switches_after_the_debounce_and_repeats(ckpt, tmp
 def test_run_episode_with_a_local_bridge_policy_in_the_sim(ckpt):
     sim = pytest.importorskip("bridge.sim")
     backend = SimBackend(sim.make_env("battery", seed=0), reset_seed=0)
-    s = run_episode(load_policy(str(ckpt)), backend, LoopConfig(max_duration_s=0.6, safety=backend.default_safety()), seed=0)
+    loop = LoopConfig(max_duration_s=0.6, safety=backend.default_safety())
+    s = run_episode(load_policy(str(ckpt)), backend, loop, seed=0)
     assert s.policy_calls == 3 and s.frames == 18
     assert s.chunks_rejected == 0

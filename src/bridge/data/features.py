@@ -74,7 +74,8 @@ def state_features(window: Mapping[str, np.ndarray], use_force: bool = False) ->
 def privileged_from_mats(current_mat: np.ndarray, start_mat: np.ndarray) -> np.ndarray:
     """(..., 4,4) current and start poses -> (..., 9) current relative to start (pos3 + rot6d)."""
     rel = _inv(np.asarray(start_mat, dtype=np.float64)) @ np.asarray(current_mat, dtype=np.float64)
-    return np.concatenate([rel[..., :3, 3], rel[..., :2, :3].reshape(rel.shape[:-2] + (6,))], axis=-1).astype(np.float32)
+    rot6d = rel[..., :2, :3].reshape(rel.shape[:-2] + (6,))
+    return np.concatenate([rel[..., :3, 3], rot6d], axis=-1).astype(np.float32)
 
 
 def privileged_features(window: Mapping[str, np.ndarray]) -> np.ndarray:
@@ -88,7 +89,8 @@ def actions_to_relative_from_mats(current_mat: np.ndarray, future_mats: np.ndarr
     rel = _inv(np.asarray(current_mat, dtype=np.float64))[..., None, :, :] @ np.asarray(future_mats, dtype=np.float64)
     lead = rel.shape[:-2]
     return np.concatenate(
-        [rel[..., :3, 3], rel[..., :2, :3].reshape(lead + (6,)), np.asarray(gripper, dtype=np.float64).reshape(lead + (1,))],
+        [rel[..., :3, 3], rel[..., :2, :3].reshape(lead + (6,)),
+         np.asarray(gripper, dtype=np.float64).reshape(lead + (1,))],
         axis=-1,
     ).astype(np.float32)
 

@@ -147,7 +147,8 @@ class ImageMask:
         self._cache: dict[tuple[int, int], torch.Tensor] = {}
 
     @classmethod
-    def from_polygons(cls, polygons: Sequence[Sequence[Sequence[float]]], size: tuple[int, int] = (512, 512)) -> ImageMask:
+    def from_polygons(cls, polygons: Sequence[Sequence[Sequence[float]]],
+                      size: tuple[int, int] = (512, 512)) -> ImageMask:
         """Polygons of (x, y) vertices in normalised image coordinates (0..1, origin top-left)."""
         h, w = size
         ys, xs = (np.mgrid[0:h, 0:w] + 0.5)

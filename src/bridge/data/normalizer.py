@@ -2,7 +2,8 @@
 
 Fitted on training data (min/max per feature dimension), saved as plain JSON next to a checkpoint.
 ``y = x * scale + offset``; each range is floored (``MIN_RANGE``) so a nearly constant dimension
-cannot amplify small live deviations, identity dimensions have scale 1 and offset 0.  Works on numpy arrays and torch tensors.
+cannot amplify small live deviations, identity dimensions have scale 1 and offset 0.  Works on numpy
+arrays and torch tensors.
 """
 
 from __future__ import annotations
@@ -151,7 +152,8 @@ class Normalizer:
         return "Normalizer(" + ", ".join(f"{k}[{len(p['scale'])}]" for k, p in self.params.items()) + ")"
 
 
-def _range_params(lo: np.ndarray, hi: np.ndarray, identity: Iterable[int], min_range: float = 0.0) -> dict[str, np.ndarray]:
+def _range_params(lo: np.ndarray, hi: np.ndarray, identity: Iterable[int],
+                  min_range: float = 0.0) -> dict[str, np.ndarray]:
     rng = hi - lo
     if min_range > 0:  # the range is at least min_range, centred on the data
         scale = 2.0 / np.maximum(rng, min_range)

@@ -151,7 +151,8 @@ def _load(paths_or_buffers, cfg: SamplerConfig, target: str) -> _Source:
             sl = rb.episode_slice(i)
             has_desired = action is not None and np.isfinite(action[sl]).all()
             if target == "desired" and not has_desired:
-                raise DataError(f"{rb.path}: key=action, episode={i}: target='desired' but the episode has no desired actions")
+                raise DataError(f"{rb.path}: key=action, episode={i}: "
+                                "target='desired' but the episode has no desired actions")
             if target == "desired" or (target == "auto" and has_desired):
                 tpose[sl] = action[sl, :6]
                 tgrip[sl] = action[sl, 6]
@@ -210,7 +211,10 @@ class SequenceDataset(Dataset):
         self.train = train
         self.source = _source if _source is not None else _load(paths_or_buffers, cfg, target)
         n_eps = len(self.source.lengths)
-        self.episodes = np.arange(n_eps) if episodes is None else np.asarray(sorted(set(int(e) for e in episodes)), dtype=np.int64)
+        if episodes is None:
+            self.episodes = np.arange(n_eps)
+        else:
+            self.episodes = np.asarray(sorted(set(int(e) for e in episodes)), dtype=np.int64)
         if len(self.episodes) and (self.episodes.min() < 0 or self.episodes.max() >= n_eps):
             raise DataError(f"SequenceDataset: episodes must be in [0, {n_eps}), got {list(episodes)}")
         self._build_index()
@@ -365,7 +369,8 @@ class SequenceDataset(Dataset):
             batch = {
                 "state": features.state_features_from_mats(s.mats[sidx], start_mats, s.gripper[sidx],
                                                            s.force[sidx] if s.force is not None else None),
-                "action": features.actions_to_relative_from_mats(s.mats[cur], s.target_mats[aidx], s.target_gripper[aidx]),
+                "action": features.actions_to_relative_from_mats(s.mats[cur], s.target_mats[aidx],
+                                                                 s.target_gripper[aidx]),
             }
             if s.scene is not None:
                 batch["scene"] = s.scene[sidx]

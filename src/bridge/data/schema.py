@@ -45,7 +45,8 @@ class KeySpec:
         """Return a problem description, or None if ``arr`` (T, *frame_shape) matches."""
         shape = tuple(arr.shape)
         if len(shape) != 1 + len(self.frame_shape):
-            return f"expected {1 + len(self.frame_shape)}-D (T,{','.join(_dim(d) for d in self.frame_shape)}), got shape {shape}"
+            dims = ",".join(_dim(d) for d in self.frame_shape)
+            return f"expected {1 + len(self.frame_shape)}-D (T,{dims}), got shape {shape}"
         for want, got in zip(self.frame_shape, shape[1:]):
             if want is not None and want != got:
                 return f"expected shape (T,{','.join(_dim(d) for d in self.frame_shape)}), got {shape}"

@@ -65,7 +65,8 @@ class DiffusionHead(nn.Module):
         if cfg.prediction_type not in ("epsilon", "sample"):
             raise ValueError(f"prediction_type must be 'epsilon' or 'sample', got {cfg.prediction_type!r}")
         if not 0 < cfg.num_inference_steps <= cfg.num_train_timesteps:
-            raise ValueError(f"need 0 < num_inference_steps ({cfg.num_inference_steps}) <= num_train_timesteps ({cfg.num_train_timesteps})")
+            raise ValueError(f"need 0 < num_inference_steps ({cfg.num_inference_steps}) "
+                             f"<= num_train_timesteps ({cfg.num_train_timesteps})")
         if not 0.0 <= cfg.ddim_eta <= 1.0:
             raise ValueError(f"ddim_eta must be in [0, 1], got {cfg.ddim_eta}")
         self.cfg = cfg
@@ -73,7 +74,8 @@ class DiffusionHead(nn.Module):
         self.action_dim, self.horizon, self.cond_dim = action_dim, horizon, cond_dim
         self.num_inference_steps = cfg.num_inference_steps
         self.prediction_type = cfg.prediction_type
-        self.unet = ConditionalUnet1D(action_dim, cond_dim, tuple(cfg.down_dims), cfg.kernel_size, cfg.n_groups, cfg.step_embed_dim)
+        self.unet = ConditionalUnet1D(action_dim, cond_dim, tuple(cfg.down_dims), cfg.kernel_size, cfg.n_groups,
+                                      cfg.step_embed_dim)
         sched = dict(
             num_train_timesteps=cfg.num_train_timesteps, beta_schedule=cfg.beta_schedule, beta_start=cfg.beta_start,
             beta_end=cfg.beta_end, prediction_type=cfg.prediction_type, clip_sample=cfg.clip_sample,
@@ -126,7 +128,8 @@ class DiffusionHead(nn.Module):
         """Standard DDPM loss (MSE on the noise or the clean sample), ignoring padded steps."""
         B = action.shape[0]
         noise = torch.randn(action.shape, generator=generator, device=action.device, dtype=action.dtype)
-        t = torch.randint(0, self.train_scheduler.config.num_train_timesteps, (B,), generator=generator, device=action.device)
+        n_steps = self.train_scheduler.config.num_train_timesteps
+        t = torch.randint(0, n_steps, (B,), generator=generator, device=action.device)
         noisy = self.train_scheduler.add_noise(action, noise, t)
         pred = self.unet(noisy, t, cond)
         target = noise if self.prediction_type == "epsilon" else action
@@ -147,7 +150,8 @@ class DiffusionHead(nn.Module):
         unet, call = inference.unet, inference.call
         dtype = next(unet.parameters()).dtype
         B = cond.shape[0]
-        x = torch.randn((B, self.horizon, self.action_dim), generator=generator, device=cond.device, dtype=torch.float32)
+        x = torch.randn((B, self.horizon, self.action_dim), generator=generator, device=cond.device,
+                        dtype=torch.float32)
         # FiLM vectors for every (timestep, block), summed ahead of the loop: (T, B, 2C) per block
         films = [s[:, None] if c is None else s[:, None] + c[None]
                  for s, c in zip(self._films(inference, dtype, cond.device), unet.prepare_cond(cond.to(dtype)))]

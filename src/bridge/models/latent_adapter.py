@@ -46,7 +46,8 @@ class LatentAdapter(nn.Module):
     def state_tokens(self, state: torch.Tensor) -> torch.Tensor:
         B, To, Ds = state.shape
         if (To, Ds) != (self.n_obs_steps, self.state_dim):
-            raise ValueError(f"state has shape (B, {To}, {Ds}); the adapter expects (B, {self.n_obs_steps}, {self.state_dim})")
+            raise ValueError(f"state has shape (B, {To}, {Ds}); "
+                             f"the adapter expects (B, {self.n_obs_steps}, {self.state_dim})")
         return self.state_proj(state.reshape(B, To * Ds)).reshape(B, self.n_tokens, self.dim) + self.token_embed
 
     def forward(self, state: torch.Tensor, z_vision: torch.Tensor | None = None) -> torch.Tensor:
@@ -59,7 +60,8 @@ class LatentAdapter(nn.Module):
 class LatentRefiner(nn.Module):
     """phi_s(Z_latent): residual attention blocks over the base latent tokens, ``(B, n, D) -> (B, n, D)``."""
 
-    def __init__(self, dim: int = 384, n_tokens: int = 4, n_blocks: int = 1, n_heads: int = 6, mlp_ratio: float = 4.0, dropout: float = 0.0):
+    def __init__(self, dim: int = 384, n_tokens: int = 4, n_blocks: int = 1, n_heads: int = 6,
+                 mlp_ratio: float = 4.0, dropout: float = 0.0):
         super().__init__()
         self.dim, self.n_tokens = dim, n_tokens
         self.token_embed = nn.Parameter(torch.zeros(n_tokens, dim))

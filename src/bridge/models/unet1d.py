@@ -228,7 +228,8 @@ class ConditionalUnet1D(nn.Module):
         """
         B, H, _ = sample.shape
         if H % (2 ** (self.n_levels - 1)):
-            raise ValueError(f"horizon {H} must be divisible by {2 ** (self.n_levels - 1)} for {self.n_levels} U-Net levels")
+            raise ValueError(f"horizon {H} must be divisible by {2 ** (self.n_levels - 1)} "
+                             f"for {self.n_levels} U-Net levels")
         if film is None:
             if not torch.is_tensor(timestep):
                 timestep = torch.tensor([timestep], device=sample.device)

@@ -50,7 +50,9 @@ class DinoV2Encoder(nn.Module):
                 self.backbone = Dinov2Model.from_pretrained(weights, local_files_only=local)
             except Exception as exc:  # network, missing files, wrong format: one clear line
                 where = "local folder" if local else "hub id"
-                raise ConfigError(f"cannot load DINOv2 weights from {where} {weights!r}: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from exc
+                first_line = str(exc).splitlines()[0] if str(exc) else ""
+                raise ConfigError(f"cannot load DINOv2 weights from {where} {weights!r}: "
+                                  f"{type(exc).__name__}: {first_line}") from exc
         else:
             cfg = Dinov2Config(**(config_overrides or {}))
             cfg.image_size = image_size
@@ -83,7 +85,8 @@ class DinoV2Encoder(nn.Module):
         B, Ti = images.shape[:2]
         x = images.reshape(B * Ti, *images.shape[2:]).to(self.mean.dtype)
         if x.shape[-2:] != (self.image_size, self.image_size):
-            x = F.interpolate(x, size=(self.image_size, self.image_size), mode="bilinear", align_corners=False, antialias=True)
+            x = F.interpolate(x, size=(self.image_size, self.image_size), mode="bilinear", align_corners=False,
+                              antialias=True)
         x = (x - self.mean) / self.std
         hidden = self.backbone(pixel_values=x.to(next(self.backbone.parameters()).dtype)).last_hidden_state
         tokens = hidden[:, :1] if self.cls_only else hidden[:, 1:]
@@ -106,5 +109,6 @@ class SceneTokenizer(nn.Module):
     def forward(self, scene: torch.Tensor) -> torch.Tensor:
         B, To, Ds = scene.shape
         if (To, Ds) != (self.n_frames, self.scene_dim):
-            raise ValueError(f"scene has shape (B, {To}, {Ds}); the tokeniser expects (B, {self.n_frames}, {self.scene_dim})")
+            raise ValueError(f"scene has shape (B, {To}, {Ds}); "
+                             f"the tokeniser expects (B, {self.n_frames}, {self.scene_dim})")
         return self.proj(scene).reshape(B, To * self.tokens_per_frame, self.dim) + self.pos_embed

@@ -16,6 +16,7 @@ from bridge.policy.processor import ExpertProcessor
 from bridge.policy.switching import Switcher
 
 __all__ = [
-    "AdapterConfig", "BridgePolicy", "DiffusionExpert", "EncoderConfig", "ExpertConfig", "ExpertProcessor", "HeadConfig",
-    "PolicyConfig", "Policy", "PolicyOutput", "RouterConfig", "Switcher", "SwitchingConfig", "support_expert_config",
+    "AdapterConfig", "BridgePolicy", "DiffusionExpert", "EncoderConfig", "ExpertConfig", "ExpertProcessor",
+    "HeadConfig", "PolicyConfig", "Policy", "PolicyOutput", "RouterConfig", "Switcher", "SwitchingConfig",
+    "support_expert_config",
 ]

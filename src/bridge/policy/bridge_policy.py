@@ -56,7 +56,8 @@ class ObservationEncoder(nn.Module):
         self.scene: SceneTokenizer | None = None
         if cfg.mode == "rgb":
             self.vision = DinoV2Encoder(enc.weights, enc.image_size, enc.cls_only, enc.freeze, enc.dino_overrides)
-            self.perceiver = PerceiverAdapter(self.vision.out_dim, enc.dim, enc.n_queries, enc.perceiver_blocks, enc.n_heads, enc.mlp_ratio)
+            self.perceiver = PerceiverAdapter(self.vision.out_dim, enc.dim, enc.n_queries, enc.perceiver_blocks,
+                                              enc.n_heads, enc.mlp_ratio)
         elif enc.scene_dim > 0:
             self.scene = SceneTokenizer(enc.scene_dim, cfg.window.state_horizon, enc.dim, enc.scene_tokens_per_frame)
 
@@ -68,7 +69,8 @@ class ObservationEncoder(nn.Module):
             return self.perceiver(self.vision(batch["image"]))
         if self.scene is not None:
             if "scene" not in batch:
-                raise DataError("lowdim policy with scene tokens: the batch has no 'scene' key (the data needs scene_state)")
+                raise DataError("lowdim policy with scene tokens: the batch has no 'scene' key "
+                                "(the data needs scene_state)")
             return self.scene(batch["scene"])
         return None
 
@@ -91,11 +93,14 @@ class DiffusionExpert(nn.Module):
         if reads_latent:  # phi_s(Z_latent): the base adapter's tokens in, same token count out
             base_tokens = policy_cfg.base.adapter.n_tokens
             if a.n_tokens != base_tokens:
-                raise ConfigError(f"support.adapter.n_tokens ({a.n_tokens}) must equal base.adapter.n_tokens ({base_tokens}) when support reads Z_latent")
+                raise ConfigError(f"support.adapter.n_tokens ({a.n_tokens}) must equal base.adapter.n_tokens "
+                                  f"({base_tokens}) when support reads Z_latent")
             self.adapter = LatentRefiner(D, a.n_tokens, a.n_blocks, a.n_heads, a.mlp_ratio)
         else:
-            self.adapter = LatentAdapter(policy_cfg.state_dim, policy_cfg.window.state_horizon, D, a.n_tokens, a.n_blocks, a.n_heads, a.mlp_ratio)
-        self.head = DiffusionHead(policy_cfg.action_dim, policy_cfg.window.action_horizon, self.adapter.out_dim, cfg.head)
+            self.adapter = LatentAdapter(policy_cfg.state_dim, policy_cfg.window.state_horizon, D, a.n_tokens,
+                                         a.n_blocks, a.n_heads, a.mlp_ratio)
+        self.head = DiffusionHead(policy_cfg.action_dim, policy_cfg.window.action_horizon, self.adapter.out_dim,
+                                  cfg.head)
         self.gains = cfg.gains
         self.processor = processor or ExpertProcessor.for_policy(policy_cfg)
         self._refs: dict = {"encoder": None, "base_adapter": None}  # references, not submodules: set by BridgePolicy
@@ -163,7 +168,8 @@ class BridgePolicy(nn.Module):
         self.experts["support"] = expert
 
     def _build_router(self, rcfg: RouterConfig) -> None:
-        self.router = Router(self.experts["base"].adapter.out_dim, self.cfg.window.action_horizon, rcfg.dim, rcfg.hidden, rcfg.per_step)
+        self.router = Router(self.experts["base"].adapter.out_dim, self.cfg.window.action_horizon, rcfg.dim,
+                             rcfg.hidden, rcfg.per_step)
 
     def add_support(self, scfg: ExpertConfig | None = None, normalizer: Normalizer | None = None) -> DiffusionExpert:
         """Stage 2: add a (fresh) support expert to a base policy; returns it."""
@@ -249,7 +255,8 @@ class BridgePolicy(nn.Module):
         return gen
 
     @torch.inference_mode()
-    def step(self, window: Mapping[str, np.ndarray], t: float, generator: torch.Generator | None = None) -> PolicyOutput:
+    def step(self, window: Mapping[str, np.ndarray], t: float,
+             generator: torch.Generator | None = None) -> PolicyOutput:
         """One control step on an observation window (keys: ``cfg.observation_keys()``) at time t.
 
         preprocess -> encode -> gate / switch -> the active expert denoises -> postprocess.
@@ -272,7 +279,9 @@ class BridgePolicy(nn.Module):
         if self.switching.switched:
             self._support_start = current_pose(window) if active == "support" else None
         # the active expert (and, for analysis, the other one) denoises; postprocess to absolute actions
-        names = [active] + (["support" if active == "base" else "base"] if cfg.compute_both and "support" in self.experts else [])
+        names = [active]
+        if cfg.compute_both and "support" in self.experts:
+            names.append("support" if active == "base" else "base")
         chunks: dict[str, np.ndarray] = {}
         for name in names:
             expert = self.experts[name]
@@ -281,13 +290,15 @@ class BridgePolicy(nn.Module):
         actions = chunks[active]
         sw = cfg.switching
         if sw.blend_s > 0 and self._last_chunk is not None and self.switching.switch_time is not None:
-            actions = blend_chunks(self._last_chunk[0], self._last_chunk[1], ts, actions, self.switching.switch_time, sw.blend_s)
+            actions = blend_chunks(self._last_chunk[0], self._last_chunk[1], ts, actions, self.switching.switch_time,
+                                   sw.blend_s)
         self._last_chunk = (ts, actions)
         mask = self.switching.mask(gate)
         extra = {}
         if len(chunks) == 2:
             extra = {f"actions_{k}": v for k, v in chunks.items()}
-            extra["actions_mixed"] = np.where(mask[:, None], chunks["support"], chunks["base"])  # the paper's per-step mix
+            # the paper's per-step mix
+            extra["actions_mixed"] = np.where(mask[:, None], chunks["support"], chunks["base"])
         gains = self.switching.gains(t, {k: ex.gains for k, ex in self.experts.items()})
         return PolicyOutput(actions=actions, timestamps=ts, expert=active, gate=gate, mask=mask, gains=gains,
                             switched=self.switching.switched, extra=extra)

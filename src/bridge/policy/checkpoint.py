@@ -46,7 +46,7 @@ def save(policy, path: str | os.PathLike) -> Path:
             cfg["encoder"]["dino_overrides"] = _dino_config_dict(vision.backbone.config)
         write_json_atomic(tmp / "config.json", meta)
         for fname, module in _modules(policy).items():
-            tensors = {k: v.detach().float().contiguous().cpu() if v.is_floating_point() else v.detach().contiguous().cpu()
+            tensors = {k: (v.detach().float() if v.is_floating_point() else v.detach()).contiguous().cpu()
                        for k, v in module.state_dict().items()}
             save_file(tensors, str(tmp / f"{fname}.safetensors"), metadata={"format": FORMAT})
         for name, ex in policy.experts.items():
@@ -89,6 +89,7 @@ def load(cls, path: str | os.PathLike, map_location: str | torch.device = "cpu")
 
 def _dino_config_dict(config) -> dict:
     d = config.to_dict()
-    for k in ("architectures", "transformers_version", "_name_or_path", "model_type", "torch_dtype", "dtype", "_attn_implementation_autoset"):
+    for k in ("architectures", "transformers_version", "_name_or_path", "model_type", "torch_dtype", "dtype",
+              "_attn_implementation_autoset"):
         d.pop(k, None)
     return d

@@ -60,7 +60,8 @@ class ExpertConfig:
 
     adapter: AdapterConfig = field(default_factory=AdapterConfig)
     head: HeadConfig = field(default_factory=HeadConfig)
-    gains: Gains = field(default_factory=lambda: profile("teleop"))  # files: {"profile": name} or {"stiffness", "damping"}
+    # files: {"profile": name} or {"stiffness", "damping"}
+    gains: Gains = field(default_factory=lambda: profile("teleop"))
     target: str = "observed"                     # action target it was trained on: observed | desired
     # support only: what phi_s reads. "latent": the frozen base Z_latent (Stage 2, pi_s(phi_s(Z_latent)));
     # "raw": (Z_vision, Z_state) like phi_b (the inference equation's reading).
@@ -82,7 +83,8 @@ class RouterConfig:
 class SwitchingConfig:
     eta: float = 0.5                             # hard-switch threshold on the gate
     debounce_s: float = 0.25                     # gate > eta continuously this long -> support
-    exit_rule: str = "debounce"                  # "debounce": gate <= eta_exit for exit_debounce_s; "hysteresis": leave at once when gate < eta_exit
+    exit_rule: str = "debounce"                  # "debounce": gate <= eta_exit for exit_debounce_s;
+    #                                              "hysteresis": leave at once when gate < eta_exit
     eta_exit: float | None = None                # None: eta (debounce) or 0.3 (hysteresis)
     exit_debounce_s: float | None = None         # None: debounce_s
     gate_index: int = 0                          # which step of g_{t:t+H} drives the switch (0 = now)
@@ -141,7 +143,8 @@ class PolicyConfig:
                 continue
             levels = len(ex.head.down_dims)
             if self.window.action_horizon % (2 ** (levels - 1)):
-                bad(f"{name}.head.down_dims", f"action_horizon {self.window.action_horizon} must be divisible by 2^{levels - 1}")
+                bad(f"{name}.head.down_dims",
+                    f"action_horizon {self.window.action_horizon} must be divisible by 2^{levels - 1}")
             if any(d % ex.head.n_groups for d in ex.head.down_dims):
                 bad(f"{name}.head.down_dims", f"{ex.head.down_dims} not divisible by n_groups={ex.head.n_groups}")
             if ex.reads not in ("latent", "raw"):

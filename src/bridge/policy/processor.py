@@ -81,7 +81,8 @@ class SceneInput:
     def __call__(self, data: dict) -> dict:
         scene = np.asarray(data["window"][SCENE], dtype=np.float32)
         if scene.shape[-1] != self.scene_dim:
-            raise DataError(f"observation window: key={SCENE}: dimension {scene.shape[-1]}, the policy needs {self.scene_dim}")
+            raise DataError(f"observation window: key={SCENE}: dimension {scene.shape[-1]}, "
+                            f"the policy needs {self.scene_dim}")
         data["inputs"]["scene"] = scene
         return data
 
@@ -253,7 +254,8 @@ class ExpertProcessor:
                 data = step(data)
         return data["batch"]
 
-    def postprocess(self, rel_norm: torch.Tensor, window: Mapping[str, np.ndarray], t: float) -> tuple[np.ndarray, np.ndarray]:
+    def postprocess(self, rel_norm: torch.Tensor, window: Mapping[str, np.ndarray],
+                    t: float) -> tuple[np.ndarray, np.ndarray]:
         """Normalised relative chunk (H, 10) -> absolute actions (H, 7) float64 and their timestamps (H,)."""
         data = {"window": window, "t": float(t), "action": rel_norm}
         for step in self.post:
@@ -288,7 +290,8 @@ class ExpertProcessor:
             raise ConfigError(f"{f}: format {d.get('format')!r}, expected {FORMAT!r}")
         normalizer = Normalizer.load(folder / d.get("normalizer", f"normalizer_{expert}.json"))
         pre = [_build_step(s, normalizer, cfg, f"{f}: preprocess[{i}]") for i, s in enumerate(d.get("preprocess", []))]
-        post = [_build_step(s, normalizer, cfg, f"{f}: postprocess[{i}]") for i, s in enumerate(d.get("postprocess", []))]
+        post = [_build_step(s, normalizer, cfg, f"{f}: postprocess[{i}]")
+                for i, s in enumerate(d.get("postprocess", []))]
         return cls(normalizer, cfg, pre, post)
 
 

@@ -101,8 +101,10 @@ class ObsHistory:
             t = float(obs["timestamp"]) if "timestamp" in obs else self._n / self.config.window.fps
         t = float(t)
         if self._frames and t < self._frames[-1][0] - 1e-9:
-            raise DataError(f"observation timestamp {t:.4f} is earlier than the previous one {self._frames[-1][0]:.4f}")
-        frame = {k: np.asarray(obs[k], dtype=np.float32).reshape(-1) for k in WINDOW_STATE_KEYS + OPTIONAL_KEYS if k in obs}
+            raise DataError(f"observation timestamp {t:.4f} is earlier than the previous one "
+                            f"{self._frames[-1][0]:.4f}")
+        frame = {k: np.asarray(obs[k], dtype=np.float32).reshape(-1)
+                 for k in WINDOW_STATE_KEYS + OPTIONAL_KEYS if k in obs}
         if self.config.use_images and RGB in obs:
             frame[RGB] = np.asarray(obs[RGB], dtype=np.uint8)
         self._frames.append((t, frame))
@@ -128,8 +130,8 @@ class ObsHistory:
         keys = [k for k in frames[-1] if k != RGB]
         for k in keys:
             if any(k not in f for f in frames):
-                raise DataError(f"observation history: key {k!r} is in the latest frame but missing from an earlier one "
-                                "(send the same keys in every frame, or reset)")
+                raise DataError(f"observation history: key {k!r} is in the latest frame but missing from an "
+                                "earlier one (send the same keys in every frame, or reset)")
         out = {k: np.stack([f[k] for f in frames]).astype(np.float32) for k in keys}
         out[START_POSE] = self._start_pose.copy()
         if c.use_images and RGB in self._frames[-1][1]:

@@ -29,7 +29,8 @@ def _encode(obj):
     if isinstance(obj, np.ndarray):
         if obj.dtype.kind in _REFUSED_KINDS:
             raise TypeError(f"cannot send arrays of dtype {obj.dtype}")
-        return {_ND: True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str, b"shape": list(obj.shape)}
+        return {_ND: True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str,
+                b"shape": list(obj.shape)}
     if isinstance(obj, np.generic):
         if obj.dtype.kind in _REFUSED_KINDS:
             raise TypeError(f"cannot send scalars of dtype {obj.dtype}")
@@ -53,7 +54,8 @@ def _decode(obj: dict):
         if not isinstance(data, (bytes, bytearray)):
             raise DataError("array data must be bytes")
         if int(np.prod(shape, dtype=np.int64)) * dtype.itemsize != len(data):
-            raise DataError(f"array of shape {shape} dtype {dtype} needs {int(np.prod(shape)) * dtype.itemsize} bytes, got {len(data)}")
+            raise DataError(f"array of shape {shape} dtype {dtype} needs {int(np.prod(shape)) * dtype.itemsize} "
+                            f"bytes, got {len(data)}")
         return np.frombuffer(data, dtype=dtype).reshape(shape)
     if _get(obj, _NG) is not None:
         dtype = np.dtype(_get(obj, b"dtype"))

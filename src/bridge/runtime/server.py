@@ -60,7 +60,8 @@ def is_loopback(host: str) -> bool:
 def check_bind(host: str, token: str | None) -> None:
     """The bind rule: off loopback a token is mandatory."""
     if not is_loopback(host) and not token:
-        raise ConfigError(f"refusing to serve on {host!r} without a token: pass --token (clients send 'Authorization: Api-Key <token>') or bind 127.0.0.1")
+        raise ConfigError(f"refusing to serve on {host!r} without a token: pass --token "
+                          "(clients send 'Authorization: Api-Key <token>') or bind 127.0.0.1")
     if token is not None and len(token) < 8:
         raise ConfigError("token must be at least 8 characters")
 
@@ -226,10 +227,12 @@ class PolicyServer:
     # -- background use (tests, benchmarks, `bridge run` without --server) ---------------------
     def start(self, timeout: float = 10.0) -> PolicyServer:
         ready = threading.Event()
-        self._thread = threading.Thread(target=lambda: asyncio.run(self.serve(ready)), name="bridge-serve", daemon=True)
+        self._thread = threading.Thread(target=lambda: asyncio.run(self.serve(ready)), name="bridge-serve",
+                                        daemon=True)
         self._thread.start()
         if not ready.wait(timeout):
-            raise BridgeError(f"policy server did not start on {self.config.host}:{self.config.port} within {timeout} s")
+            raise BridgeError(f"policy server did not start on {self.config.host}:{self.config.port} "
+                              f"within {timeout} s")
         return self
 
     def stop(self) -> None:

@@ -19,8 +19,8 @@ opens lazily for itself.
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Iterator, Sequence
 
 import numpy as np
 import torch
@@ -56,7 +56,7 @@ class SamplerConfig:
     action_rot6d: str = "identity"
 
     @classmethod
-    def from_policy(cls, policy_cfg, **rest) -> "SamplerConfig":
+    def from_policy(cls, policy_cfg, **rest) -> SamplerConfig:
         """The window and inputs of a policy config (``bridge.policy.PolicyConfig``): the windows a
         checkpoint was trained on; ``rest`` sets the others."""
         c = policy_cfg
@@ -151,7 +151,8 @@ def _load(paths_or_buffers, cfg: SamplerConfig, target: str) -> _Source:
             sl = rb.episode_slice(i)
             has_desired = action is not None and np.isfinite(action[sl]).all()
             if target == "desired" and not has_desired:
-                raise DataError(f"{rb.path}: key=action, episode={i}: target='desired' but the episode has no desired actions")
+                raise DataError(f"{rb.path}: key=action, episode={i}: "
+                                "target='desired' but the episode has no desired actions")
             if target == "desired" or (target == "auto" and has_desired):
                 tpose[sl] = action[sl, :6]
                 tgrip[sl] = action[sl, 6]
@@ -210,7 +211,10 @@ class SequenceDataset(Dataset):
         self.train = train
         self.source = _source if _source is not None else _load(paths_or_buffers, cfg, target)
         n_eps = len(self.source.lengths)
-        self.episodes = np.arange(n_eps) if episodes is None else np.asarray(sorted(set(int(e) for e in episodes)), dtype=np.int64)
+        if episodes is None:
+            self.episodes = np.arange(n_eps)
+        else:
+            self.episodes = np.asarray(sorted(set(int(e) for e in episodes)), dtype=np.int64)
         if len(self.episodes) and (self.episodes.min() < 0 or self.episodes.max() >= n_eps):
             raise DataError(f"SequenceDataset: episodes must be in [0, {n_eps}), got {list(episodes)}")
         self._build_index()
@@ -365,13 +369,14 @@ class SequenceDataset(Dataset):
             batch = {
                 "state": features.state_features_from_mats(s.mats[sidx], start_mats, s.gripper[sidx],
                                                            s.force[sidx] if s.force is not None else None),
-                "action": features.actions_to_relative_from_mats(s.mats[cur], s.target_mats[aidx], s.target_gripper[aidx]),
+                "action": features.actions_to_relative_from_mats(s.mats[cur], s.target_mats[aidx],
+                                                                 s.target_gripper[aidx]),
             }
             if s.scene is not None:
                 batch["scene"] = s.scene[sidx]
             yield batch
 
-    def subset(self, episodes: Sequence[int], train: bool | None = None) -> "SequenceDataset":
+    def subset(self, episodes: Sequence[int], train: bool | None = None) -> SequenceDataset:
         """The same data restricted to ``episodes`` (global indices), sharing buffers and normaliser."""
         ds = SequenceDataset.__new__(SequenceDataset)
         ds.__dict__.update(self.__getstate__())
@@ -380,7 +385,7 @@ class SequenceDataset(Dataset):
         ds._build_index()
         return ds
 
-    def split(self, val_fraction: float = 0.1, seed: int = 0) -> tuple["SequenceDataset", "SequenceDataset"]:
+    def split(self, val_fraction: float = 0.1, seed: int = 0) -> tuple[SequenceDataset, SequenceDataset]:
         """(train, val) by episode; val gets round(val_fraction * episodes) (>= 1 when possible)."""
         if not 0.0 <= val_fraction < 1.0:
             raise DataError(f"split: val_fraction must be in [0, 1), got {val_fraction}")

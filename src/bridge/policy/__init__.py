@@ -2,7 +2,13 @@
 
 from bridge.policy.bridge_policy import BridgePolicy, DiffusionExpert
 from bridge.policy.config import (
-    AdapterConfig, EncoderConfig, ExpertConfig, HeadConfig, PolicyConfig, RouterConfig, SwitchingConfig,
+    AdapterConfig,
+    EncoderConfig,
+    ExpertConfig,
+    HeadConfig,
+    PolicyConfig,
+    RouterConfig,
+    SwitchingConfig,
     support_expert_config,
 )
 from bridge.policy.interface import Policy, PolicyOutput
@@ -10,6 +16,7 @@ from bridge.policy.processor import ExpertProcessor
 from bridge.policy.switching import Switcher
 
 __all__ = [
-    "AdapterConfig", "BridgePolicy", "DiffusionExpert", "EncoderConfig", "ExpertConfig", "ExpertProcessor", "HeadConfig",
-    "PolicyConfig", "Policy", "PolicyOutput", "RouterConfig", "Switcher", "SwitchingConfig", "support_expert_config",
+    "AdapterConfig", "BridgePolicy", "DiffusionExpert", "EncoderConfig", "ExpertConfig", "ExpertProcessor",
+    "HeadConfig", "PolicyConfig", "Policy", "PolicyOutput", "RouterConfig", "Switcher", "SwitchingConfig",
+    "support_expert_config",
 ]

@@ -60,7 +60,8 @@ class ExpertConfig:
 
     adapter: AdapterConfig = field(default_factory=AdapterConfig)
     head: HeadConfig = field(default_factory=HeadConfig)
-    gains: Gains = field(default_factory=lambda: profile("teleop"))  # files: {"profile": name} or {"stiffness", "damping"}
+    # files: {"profile": name} or {"stiffness", "damping"}
+    gains: Gains = field(default_factory=lambda: profile("teleop"))
     target: str = "observed"                     # action target it was trained on: observed | desired
     # support only: what phi_s reads. "latent": the frozen base Z_latent (Stage 2, pi_s(phi_s(Z_latent)));
     # "raw": (Z_vision, Z_state) like phi_b (the inference equation's reading).
@@ -82,7 +83,8 @@ class RouterConfig:
 class SwitchingConfig:
     eta: float = 0.5                             # hard-switch threshold on the gate
     debounce_s: float = 0.25                     # gate > eta continuously this long -> support
-    exit_rule: str = "debounce"                  # "debounce": gate <= eta_exit for exit_debounce_s; "hysteresis": leave at once when gate < eta_exit
+    exit_rule: str = "debounce"                  # "debounce": gate <= eta_exit for exit_debounce_s;
+    #                                              "hysteresis": leave at once when gate < eta_exit
     eta_exit: float | None = None                # None: eta (debounce) or 0.3 (hysteresis)
     exit_debounce_s: float | None = None         # None: debounce_s
     gate_index: int = 0                          # which step of g_{t:t+H} drives the switch (0 = now)
@@ -126,7 +128,7 @@ class PolicyConfig:
         scene = self.encoder.scene_dim if self.mode == "lowdim" else 0
         return self.window.observation_keys(self.use_force, scene, images=self.mode == "rgb")
 
-    def validate(self) -> "PolicyConfig":
+    def validate(self) -> PolicyConfig:
         def bad(field_name: str, msg: str):
             raise ConfigError(f"policy config: {field_name}: {msg}")
 
@@ -141,7 +143,8 @@ class PolicyConfig:
                 continue
             levels = len(ex.head.down_dims)
             if self.window.action_horizon % (2 ** (levels - 1)):
-                bad(f"{name}.head.down_dims", f"action_horizon {self.window.action_horizon} must be divisible by 2^{levels - 1}")
+                bad(f"{name}.head.down_dims",
+                    f"action_horizon {self.window.action_horizon} must be divisible by 2^{levels - 1}")
             if any(d % ex.head.n_groups for d in ex.head.down_dims):
                 bad(f"{name}.head.down_dims", f"{ex.head.down_dims} not divisible by n_groups={ex.head.n_groups}")
             if ex.reads not in ("latent", "raw"):
@@ -168,7 +171,7 @@ class PolicyConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "PolicyConfig":
+    def from_dict(cls, d: dict) -> PolicyConfig:
         """From the JSON of :meth:`to_dict`; the flat window fields of format-1 files (``fps``,
         ``action_horizon`` ... at the top level) are read into ``window``."""
         if isinstance(d, dict) and any(k in d for k in WINDOW_FIELDS):
@@ -180,7 +183,7 @@ class PolicyConfig:
         return json.dumps(self.to_dict(), indent=2)
 
     @classmethod
-    def from_json(cls, text: str) -> "PolicyConfig":
+    def from_json(cls, text: str) -> PolicyConfig:
         try:
             d = json.loads(text)
         except json.JSONDecodeError as exc:
@@ -188,7 +191,7 @@ class PolicyConfig:
         return cls.from_dict(d)
 
     @classmethod
-    def lowdim(cls, scene_dim: int, **kw) -> "PolicyConfig":
+    def lowdim(cls, scene_dim: int, **kw) -> PolicyConfig:
         """The CPU benchmark's policy: no images, scene tokens stand in for Z_vision."""
         cfg = cls(mode="lowdim", encoder=EncoderConfig(weights=None, scene_dim=scene_dim), **kw)
         return cfg.validate()

@@ -81,7 +81,8 @@ class SceneInput:
     def __call__(self, data: dict) -> dict:
         scene = np.asarray(data["window"][SCENE], dtype=np.float32)
         if scene.shape[-1] != self.scene_dim:
-            raise DataError(f"observation window: key={SCENE}: dimension {scene.shape[-1]}, the policy needs {self.scene_dim}")
+            raise DataError(f"observation window: key={SCENE}: dimension {scene.shape[-1]}, "
+                            f"the policy needs {self.scene_dim}")
         data["inputs"]["scene"] = scene
         return data
 
@@ -227,7 +228,7 @@ class ExpertProcessor:
 
     @classmethod
     def for_policy(cls, cfg, normalizer: Normalizer | None = None, image_size: int | None = None,
-                   mask_path: str | None = None) -> "ExpertProcessor":
+                   mask_path: str | None = None) -> ExpertProcessor:
         """The steps a :class:`~bridge.policy.config.PolicyConfig` implies (what format-1 checkpoints
         did); ``image_size`` and ``mask_path`` repeat the sampler's image settings at run time."""
         normalizer = normalizer or identity_normalizer(cfg)
@@ -253,7 +254,8 @@ class ExpertProcessor:
                 data = step(data)
         return data["batch"]
 
-    def postprocess(self, rel_norm: torch.Tensor, window: Mapping[str, np.ndarray], t: float) -> tuple[np.ndarray, np.ndarray]:
+    def postprocess(self, rel_norm: torch.Tensor, window: Mapping[str, np.ndarray],
+                    t: float) -> tuple[np.ndarray, np.ndarray]:
         """Normalised relative chunk (H, 10) -> absolute actions (H, 7) float64 and their timestamps (H,)."""
         data = {"window": window, "t": float(t), "action": rel_norm}
         for step in self.post:
@@ -270,7 +272,7 @@ class ExpertProcessor:
             "postprocess": [_step_config(s, self.cfg) for s in self.post]})
 
     @classmethod
-    def load(cls, folder: str | os.PathLike, expert: str, cfg) -> "ExpertProcessor":
+    def load(cls, folder: str | os.PathLike, expert: str, cfg) -> ExpertProcessor:
         """``processor_<expert>.json`` with its normalizer; a checkpoint without one (format 1) gets
         the steps its policy config implies."""
         folder = Path(folder)
@@ -288,7 +290,8 @@ class ExpertProcessor:
             raise ConfigError(f"{f}: format {d.get('format')!r}, expected {FORMAT!r}")
         normalizer = Normalizer.load(folder / d.get("normalizer", f"normalizer_{expert}.json"))
         pre = [_build_step(s, normalizer, cfg, f"{f}: preprocess[{i}]") for i, s in enumerate(d.get("preprocess", []))]
-        post = [_build_step(s, normalizer, cfg, f"{f}: postprocess[{i}]") for i, s in enumerate(d.get("postprocess", []))]
+        post = [_build_step(s, normalizer, cfg, f"{f}: postprocess[{i}]")
+                for i, s in enumerate(d.get("postprocess", []))]
         return cls(normalizer, cfg, pre, post)
 
 

@@ -283,17 +283,25 @@ class SequenceDataset(Dataset):
         """Unnormalised low-dim features of one sample (no images)."""
         return self._raw(idx)[0]
 
+    def _state_and_action(self, e, t, sidx, aidx) -> dict[str, np.ndarray]:
+        """State features and relative action targets of anchors (e, t) (scalars or arrays)."""
+        s = self.source
+        cur = s.starts[e] + t
+        start_mats = s.mats[s.starts[e]]
+        force = s.force[sidx] if s.force is not None else None
+        return {
+            "state": features.state_features_from_mats(s.mats[sidx], start_mats, s.gripper[sidx], force),
+            "action": features.actions_to_relative_from_mats(s.mats[cur], s.target_mats[aidx], s.target_gripper[aidx]),
+        }
+
     def _raw(self, idx: int) -> tuple[dict[str, np.ndarray], int, int]:
         e, t = int(self._anchor_episode[idx]), int(self._anchor_t[idx])
         s = self.source
         sidx, spad, _, aidx, apad = self._indices(e, t)
         cur = s.starts[e] + t
-        start_mat = s.mats[s.starts[e]]
         out = {
-            "state": features.state_features_from_mats(s.mats[sidx], start_mat, s.gripper[sidx],
-                                                       s.force[sidx] if s.force is not None else None),
-            "action": features.actions_to_relative_from_mats(s.mats[cur], s.target_mats[aidx], s.target_gripper[aidx]),
-            "privileged": features.privileged_from_mats(s.mats[cur], start_mat),
+            **self._state_and_action(e, t, sidx, aidx),
+            "privileged": features.privileged_from_mats(s.mats[cur], s.mats[s.starts[e]]),
             "state_is_pad": spad,
             "action_is_pad": apad,
             "support_label": s.label[aidx],
@@ -364,14 +372,7 @@ class SequenceDataset(Dataset):
             if not len(e):
                 continue
             sidx, _, _, aidx, _ = self._indices(e, t)
-            cur = s.starts[e] + t
-            start_mats = s.mats[s.starts[e]]
-            batch = {
-                "state": features.state_features_from_mats(s.mats[sidx], start_mats, s.gripper[sidx],
-                                                           s.force[sidx] if s.force is not None else None),
-                "action": features.actions_to_relative_from_mats(s.mats[cur], s.target_mats[aidx],
-                                                                 s.target_gripper[aidx]),
-            }
+            batch = self._state_and_action(e, t, sidx, aidx)
             if s.scene is not None:
                 batch["scene"] = s.scene[sidx]
             yield batch

@@ -122,6 +122,11 @@ def level_header(label: str, rubric: dict) -> str:
 # ------------------------------------------------------------------------------------- tables
 
 
+def _evaluated(task_res: dict, methods):
+    """(method, its result) for the methods this task's results hold, in ``methods``' order."""
+    return [(m, task_res[m]) for m in methods if task_res.get(m) is not None]
+
+
 def eval_table_rows(task_res: dict, methods=METHODS) -> tuple[list[str], list[list[str]]]:
     """Header and rows of one task's evaluation table (Tables 2-4)."""
     info = task_res["info"]
@@ -129,10 +134,7 @@ def eval_table_rows(task_res: dict, methods=METHODS) -> tuple[list[str], list[li
     levels = shown_levels(rubric)
     header = ["Method"] + [level_header(lv, rubric) for lv in levels] + ["Score", "Success", "Wilson 95% CI", "Faults"]
     rows = []
-    for m in methods:
-        r = task_res.get(m)
-        if r is None:
-            continue
+    for m, r in _evaluated(task_res, methods):
         rows.append(
             [METHOD_NAMES.get(m, m)]
             + [fmt_counts(r["counts"].get(lv, {}), positions) for lv in levels]
@@ -182,10 +184,7 @@ def eval_csv_rows(task_res: dict):
     header = ["method"] + [f"{lv}@{p}" for lv in levels for p in positions]
     header += ["trials", "successes", "score", "max_score", "success_rate", "ci95_lo", "ci95_hi", "faults"]
     rows = []
-    for m in METHODS:
-        r = task_res.get(m)
-        if r is None:
-            continue
+    for m, r in _evaluated(task_res, METHODS):
         rows.append(
             [m]
             + [r["counts"].get(lv, {}).get(p, 0) for lv in levels for p in positions]

@@ -195,7 +195,21 @@ class SimBackend:
         self.env.close()
 
 
-class KinematicBackend:
+class _NoTaskBackend:
+    """What a back-end without a task reports: the default safety limits, no per-frame events, no
+    rubric outcome (the kinematic stand-ins, a real arm)."""
+
+    def default_safety(self) -> SafetyConfig:
+        return SafetyConfig()
+
+    def frame_events(self) -> list[dict]:
+        return []
+
+    def outcome(self) -> dict:
+        return {}
+
+
+class KinematicBackend(_NoTaskBackend):
     """An ideal arm: the pose follows the latest target with a first-order lag ``tau``.
 
     The reported force is the virtual spring force K * (target - pose) in the EE frame, so a loop
@@ -244,14 +258,6 @@ class KinematicBackend:
     def set_impedance(self, gains: Gains) -> None:
         self.K, self.D = gains.K, gains.D
 
-    def default_safety(self) -> SafetyConfig:
-        return SafetyConfig()
-
-    def frame_events(self) -> list[dict]:
-        return []
-
-    def outcome(self) -> dict:
-        return {}
 
     def advance(self) -> RobotState:
         t_end = self.t + self.frame_dt
@@ -316,7 +322,7 @@ def _import_franky():
     return franky
 
 
-class FrankyBackend:  # pragma: no cover - needs a Franka (or franky-sim); documented in docs/runtime.md
+class FrankyBackend(_NoTaskBackend):  # pragma: no cover - needs a Franka (or franky-sim); documented in docs/runtime.md
     """A Franka (Panda / FR3) through `franky` >= 2: Cartesian impedance with streamed targets.
 
     One long-lived ``CartesianImpedanceTracker`` runs franky's 1 kHz Cartesian impedance controller;
@@ -365,14 +371,6 @@ class FrankyBackend:  # pragma: no cover - needs a Franka (or franky-sim); docum
         self._next_frame = self._t0
         return self.get_state()
 
-    def default_safety(self) -> SafetyConfig:
-        return SafetyConfig()
-
-    def frame_events(self) -> list[dict]:
-        return []
-
-    def outcome(self) -> dict:
-        return {}
 
     def now(self) -> float:
         return time.monotonic() - self._t0

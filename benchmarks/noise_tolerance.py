@@ -66,7 +66,8 @@ def main() -> None:
             seed = 50_000 + i
             env.set_action_chunk = NoisyCommands(env, np.random.default_rng(seed), sigma, sigma_rot, args.replan_s)
             try:
-                _, extra, info = record_episode(env, args.task, args.kind, seed, fixture=env.positions[i % len(env.positions)])
+                fixture = env.positions[i % len(env.positions)]
+                _, extra, info = record_episode(env, args.task, args.kind, seed, fixture=fixture)
             finally:
                 del env.set_action_chunk  # back to the class method
             faults += bool(info["faulted"])

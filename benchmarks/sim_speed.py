@@ -55,7 +55,8 @@ def main() -> None:
         c0, w0 = time.process_time(), time.perf_counter()
         for _ in range(n):
             env.render_camera(size=size)
-        print(f"  wrist camera {size:3d} px ({os.environ.get('MUJOCO_GL')}): {n / (time.perf_counter() - w0):6.0f} fps wall, "
+        print(f"  wrist camera {size:3d} px ({os.environ.get('MUJOCO_GL')}): "
+              f"{n / (time.perf_counter() - w0):6.0f} fps wall, "
               f"{n / max(time.process_time() - c0, 1e-9):6.0f} fps cpu")
     env.close()
     print(f"  load average at the end: {' '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} cores")

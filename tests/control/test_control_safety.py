@@ -53,7 +53,8 @@ def test_bad_shape_is_rejected():
 
 
 def test_workspace_box_clamp():
-    s = SafetyLayer(SafetyConfig(workspace_low=[0.0, -0.5, 0.29], workspace_high=[1.0, 0.5, 1.0], max_step_translation=1.0))
+    s = SafetyLayer(SafetyConfig(workspace_low=[0.0, -0.5, 0.29], workspace_high=[1.0, 0.5, 1.0],
+                                 max_step_translation=1.0))
     a = chunk()
     a[1, 2] = 0.25  # below the floor
     a[3, 1] = 0.7  # beyond y

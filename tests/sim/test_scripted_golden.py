@@ -120,4 +120,5 @@ def test_guarded_jump_matches_golden(golden):
     want, got = golden["jump"], _jump_case()
     assert got["events"] == want["events"] and len(want["events"]) == 3
     for k in ("final_tcp", "final_desired_pose", "sum_tcp", "width", "desired_gripper"):
-        assert _close(got[k], want[k], atol=ATOL * (20 if k == "sum_tcp" else 1)), f"jump: {k} {got[k]} != golden {want[k]}"
+        atol = ATOL * (20 if k == "sum_tcp" else 1)
+        assert _close(got[k], want[k], atol=atol), f"jump: {k} {got[k]} != golden {want[k]}"

@@ -47,7 +47,7 @@ class Gains:
         return {"stiffness": list(self.stiffness), "damping": list(self.damping)}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Gains":
+    def from_dict(cls, d: dict) -> Gains:
         return cls(stiffness=d["stiffness"], damping=d.get("damping"))
 
 

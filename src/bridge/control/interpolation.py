@@ -55,7 +55,8 @@ class PoseCurve:
         poses = np.asarray(poses, dtype=np.float64).reshape(-1, 6)
         gripper = np.asarray(gripper, dtype=np.float64).reshape(-1)
         if not (len(times) == len(poses) == len(gripper)) or len(times) == 0:
-            raise ValueError(f"curve needs matching non-empty times/poses/gripper, got {len(times)}/{len(poses)}/{len(gripper)}")
+            raise ValueError("curve needs matching non-empty times/poses/gripper, "
+                             f"got {len(times)}/{len(poses)}/{len(gripper)}")
         if np.any(np.diff(times) <= 0):
             raise ValueError("curve waypoint times must be strictly increasing")
         self.times, self.poses, self.gripper = times, poses, gripper

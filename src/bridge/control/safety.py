@@ -10,8 +10,8 @@ says exactly when and why the command was altered.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
 from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -47,9 +47,11 @@ class SafetyConfig:
         lo = np.asarray(self.workspace_low, dtype=np.float64)
         hi = np.asarray(self.workspace_high, dtype=np.float64)
         if lo.shape != (3,) or hi.shape != (3,) or not np.all(np.isfinite(lo)) or not np.all(np.isfinite(hi)):
-            raise ConfigError(f"safety workspace_low/high must be 3 finite numbers each, got {self.workspace_low} / {self.workspace_high}")
+            raise ConfigError("safety workspace_low/high must be 3 finite numbers each, "
+                              f"got {self.workspace_low} / {self.workspace_high}")
         if np.any(lo >= hi):
-            raise ConfigError(f"safety workspace_low {self.workspace_low} must be below workspace_high {self.workspace_high} on every axis")
+            raise ConfigError(f"safety workspace_low {self.workspace_low} must be below "
+                              f"workspace_high {self.workspace_high} on every axis")
         for name in ("max_step_translation", "max_step_rotation", "watchdog_timeout_s"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
@@ -139,14 +141,16 @@ class SafetyLayer:
         bad = ~np.isfinite(a)
         if bad.any():
             rows = np.unique(np.nonzero(bad)[0])
-            self._emit(t, "nonfinite_action", f"action chunk has NaN/Inf in {len(rows)} of {len(a)} waypoints: rejected",
+            self._emit(t, "nonfinite_action",
+                       f"action chunk has NaN/Inf in {len(rows)} of {len(a)} waypoints: rejected",
                        rows=rows[:16].tolist())
             return None
         cfg = self.config
         clamped, worst = clamp_to_box(a[:, :3], cfg.workspace_low, cfg.workspace_high)
         n_box = int(np.any(clamped != a[:, :3], axis=1).sum())
         if n_box:
-            self._emit(t, "workspace_clamp", f"{n_box} waypoints clamped into the workspace box (max {worst * 1000:.1f} mm)",
+            self._emit(t, "workspace_clamp",
+                       f"{n_box} waypoints clamped into the workspace box (max {worst * 1000:.1f} mm)",
                        n=n_box, max_correction_m=worst)
         a[:, :3] = clamped
 
@@ -165,20 +169,25 @@ class SafetyLayer:
                 n_rot += 1
             prev_p, prev_r = a[i, :3], r
         if n_tr:
-            self._emit(t, "step_translation_limit", f"{n_tr} waypoints shortened to {cfg.max_step_translation * 1000:.0f} mm per step", n=n_tr)
+            self._emit(t, "step_translation_limit",
+                       f"{n_tr} waypoints shortened to {cfg.max_step_translation * 1000:.0f} mm per step", n=n_tr)
         if n_rot:
-            self._emit(t, "step_rotation_limit", f"{n_rot} waypoints limited to {cfg.max_step_rotation:.2f} rad per step", n=n_rot)
+            self._emit(t, "step_rotation_limit",
+                       f"{n_rot} waypoints limited to {cfg.max_step_rotation:.2f} rad per step", n=n_rot)
 
         g = np.clip(a[:, 6], cfg.gripper_min, cfg.gripper_max)
         n_g = int((g != a[:, 6]).sum())
         if n_g:
-            self._emit(t, "gripper_clamp", f"{n_g} gripper widths clamped to [{cfg.gripper_min}, {cfg.gripper_max}] m", n=n_g)
+            self._emit(t, "gripper_clamp",
+                       f"{n_g} gripper widths clamped to [{cfg.gripper_min}, {cfg.gripper_max}] m", n=n_g)
         a[:, 6] = g
         return a
 
-    def filter_target(self, pose: np.ndarray, gripper: float, t: float, reference_pose: np.ndarray) -> tuple[np.ndarray, float] | None:
+    def filter_target(self, pose: np.ndarray, gripper: float, t: float,
+                      reference_pose: np.ndarray) -> tuple[np.ndarray, float] | None:
         """The same guards for one target (teleoperation)."""
-        out = self.filter_chunk(np.concatenate([np.asarray(pose, dtype=np.float64).reshape(6), [gripper]])[None], t, reference_pose)
+        chunk = np.concatenate([np.asarray(pose, dtype=np.float64).reshape(6), [gripper]])[None]
+        out = self.filter_chunk(chunk, t, reference_pose)
         if out is None:
             return None
         return out[0, :6], float(out[0, 6])
@@ -201,7 +210,9 @@ class SafetyLayer:
             return False
         if not self._holding and t - self._last_fresh > self.config.watchdog_timeout_s:
             self._holding = True
-            self._emit(t, "watchdog_hold", f"no fresh chunk for {t - self._last_fresh:.3f} s (> {self.config.watchdog_timeout_s} s): holding the last safe pose",
+            self._emit(t, "watchdog_hold",
+                       f"no fresh chunk for {t - self._last_fresh:.3f} s "
+                       f"(> {self.config.watchdog_timeout_s} s): holding the last safe pose",
                        age_s=t - self._last_fresh)
             return True
         return False

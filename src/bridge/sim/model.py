@@ -78,7 +78,8 @@ def gripper_xml(start_z: float = 0.25) -> str:
     </body>
     <body name="gripper" pos="0 0 {start_z}" quat="0 1 0 0" gravcomp="1">
       <freejoint name="gripper"/>
-      <inertial pos="0 0 -0.05" mass="{GRIPPER_MASS}" diaginertia="{GRIPPER_INERTIA} {GRIPPER_INERTIA} {GRIPPER_INERTIA}"/>
+      <inertial pos="0 0 -0.05" mass="{GRIPPER_MASS}"
+                diaginertia="{GRIPPER_INERTIA} {GRIPPER_INERTIA} {GRIPPER_INERTIA}"/>
       <site name="tcp" size="0.003" rgba="0 1 0 0" group="4"/>
       <geom name="palm" type="box" size="0.050 0.014 0.008" pos="0 0 {PALM_Z - 0.004}" rgba="{ROBOT_RGBA['body']}"
             mass="0"/>
@@ -113,7 +114,8 @@ def build_model(scene_xml: str, extra_xml: str = "", *, timestep: float = 0.001,
   <compiler angle="radian" autolimits="true"/>
   {OPTION_XML.format(timestep=timestep)}
   <asset>
-    <texture name="grid" type="2d" builtin="checker" rgb1="0.55 0.50 0.45" rgb2="0.50 0.46 0.41" width="256" height="256"/>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.55 0.50 0.45" rgb2="0.50 0.46 0.41"
+             width="256" height="256"/>
     <material name="table" texture="grid" texrepeat="8 8"/>
   </asset>
   <worldbody>

@@ -97,8 +97,9 @@ class Reflexes:
         idx = np.nonzero(ext)[0]
         adr = d.contact.efc_address[idx]
         tangential = (d.contact.dim[idx] >= 3)  # frictionless (condim 1) contacts have one row
-        f_local = np.stack([d.efc_force[adr], np.where(tangential, d.efc_force[np.where(tangential, adr + 1, adr)], 0.0),
-                            np.where(tangential, d.efc_force[np.where(tangential, adr + 2, adr)], 0.0)], axis=1)
+        f_t1 = np.where(tangential, d.efc_force[np.where(tangential, adr + 1, adr)], 0.0)
+        f_t2 = np.where(tangential, d.efc_force[np.where(tangential, adr + 2, adr)], 0.0)
+        f_local = np.stack([d.efc_force[adr], f_t1, f_t2], axis=1)
         frames = d.contact.frame[idx].reshape(-1, 3, 3)
         f_world = np.einsum("nij,ni->nj", frames, f_local)  # force of side 0 on side 1
         sign = np.where(side[idx, 1], 1.0, -1.0)[:, None]

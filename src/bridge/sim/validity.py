@@ -99,7 +99,8 @@ def run(task: str = "battery", trials: int = 5, seed: int = 0, out_dir: str | Pa
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(out / "validity.json", {"task": task, "seed": seed, "rows": [asdict(r) for r in rows]}, indent=2)
+        report = {"task": task, "seed": seed, "rows": [asdict(r) for r in rows]}
+        write_json_atomic(out / "validity.json", report, indent=2)
         if plot:
             plot_traces(traces, out / "validity.png", task)
     return rows
@@ -133,7 +134,8 @@ def plot_traces(traces: dict, path: Path, task: str) -> None:
             if contact.any():
                 top.fill_between(t, 1000 * min(xd.min(), x.min()), 1000 * max(xd.max(), x.max()), where=contact,
                                  color="0.85", alpha=0.4, lw=0)
-        top.set_title(f"{task}: stiffness {stiff} (K={traces.get(('observed', stiff), (None, profile(stiff)))[1].K[0]:.0f} N/m)")
+        k_z = traces.get(("observed", stiff), (None, profile(stiff)))[1].K[0]
+        top.set_title(f"{task}: stiffness {stiff} (K={k_z:.0f} N/m)")
         top.set_ylabel("TCP z (mm)")
         bot.set_ylabel("|Delta| = |x_d - x| (mm)")
         bot2.set_ylabel("K |Delta| (N)")
@@ -147,7 +149,8 @@ def plot_traces(traces: dict, path: Path, task: str) -> None:
 
 
 def format_table(rows: list[ValidityRow]) -> str:
-    head = f"{'trajectory':<10} {'stiffness':<8} {'trials':>6} {'success':>8} {'score':>6} {'peak F (N)':>10} {'faults':>6} {'gap (mm)':>8}"
+    head = (f"{'trajectory':<10} {'stiffness':<8} {'trials':>6} {'success':>8} {'score':>6} "
+            f"{'peak F (N)':>10} {'faults':>6} {'gap (mm)':>8}")
     lines = [head, "-" * len(head)]
     for r in rows:
         lines.append(f"{r.trajectory:<10} {r.stiffness:<8} {r.trials:>6} {r.success_rate:>8.2f} {r.score:>6.2f} "

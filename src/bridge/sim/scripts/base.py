@@ -1,9 +1,10 @@
 """What every scripted demonstrator shares: minimum-jerk segments, a person's style, the runner.
 
-The demonstrators, a "human" with the handheld device and a teleoperator, follow the same plan: a sequence of minimum-jerk segments whose goals are computed, when a
-segment starts, from what the person sees (object and fixture poses), so the motion is a smooth
-function of the observable state with per-episode variation in speed, approach height and grasp
-point.  They differ where the paper's two data sources differ:
+The demonstrators, a "human" with the handheld device and a teleoperator, follow the same plan: a
+sequence of minimum-jerk segments whose goals are computed, when a segment starts, from what the
+person sees (object and fixture poses), so the motion is a smooth function of the observable state
+with per-episode variation in speed, approach height and grasp point.  They differ where the
+paper's two data sources differ:
 
 * ``handheld``: the device is in a human hand — rigid (``SimConfig.hand_stiffness``) — so in contact
   the hand applies whatever force the task needs and the *achieved* pose lands on the contact
@@ -61,7 +62,8 @@ class Segment:
         pos = self.start[:3] + s[:, None] * (self.goal[:3] - self.start[:3])
         if self.push_rate > 0:
             extra = np.clip((t - self.t0) * self.push_rate, 0.0, self.push_limit)
-            pos = self.start[:3] + (self.goal[:3] - self.start[:3]) * np.clip((t - self.t0) / max(self.duration, 1e-6), 0, 1)[:, None]
+            frac = np.clip((t - self.t0) / max(self.duration, 1e-6), 0, 1)
+            pos = self.start[:3] + (self.goal[:3] - self.start[:3]) * frac[:, None]
             pos[:, 2] -= extra
         rot = R.quat_to_rotvec(R.slerp(self._q[0], self._q[1], np.clip(s, 0.0, 1.0)))
         w = self.w0 + s * (self.w1 - self.w0)

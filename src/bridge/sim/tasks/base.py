@@ -77,7 +77,8 @@ class Task:
         if "fixture_offset" in options and options["fixture_offset"] is not None:
             off = np.asarray(options["fixture_offset"], dtype=float).reshape(-1)
             if off.shape != (3,) or not np.all(np.isfinite(off)):
-                raise ConfigError(f"reset option fixture_offset must be 3 finite numbers, got {options['fixture_offset']!r}")
+                raise ConfigError("reset option fixture_offset must be 3 finite numbers, "
+                                  f"got {options['fixture_offset']!r}")
             return options.get("fixture"), off
         label = options.get("fixture")
         if label is not None:

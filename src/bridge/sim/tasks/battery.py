@@ -71,7 +71,8 @@ class BatteryTask(Task):
     WALL = 0.012
 
     def scene_xml(self) -> str:
-        walls = ring_walls("comp", self.N_SIDES, self.HOLE, self.WALL, 0.0, self.RIM_Z, chamfer=self.CHAMFER, rgba=self.WALL_RGBA)
+        walls = ring_walls("comp", self.N_SIDES, self.HOLE, self.WALL, 0.0, self.RIM_Z,
+                           chamfer=self.CHAMFER, rgba=self.WALL_RGBA)
         tray = ring_walls("tray", 4, self.RADIUS + 0.0025, 0.004, 0.0, 0.010, rgba="0.55 0.35 0.25 1")
         return f"""
     <body name="rig" pos="{self.RIG_NOMINAL[0]} {self.RIG_NOMINAL[1]} 0">
@@ -89,12 +90,12 @@ class BatteryTask(Task):
     </body>
     <body name="{self.object_body}" pos="{self.RIG_NOMINAL[0] + self.TRAY[0]} 0 {self.LENGTH / 2 + 0.0005}">
       <freejoint name="{self.object_body}"/>
-      <geom name="{self.object_body}" type="capsule" size="{self.RADIUS} {self.LENGTH / 2 - self.RADIUS}" mass="{self.MASS}" rgba="{self.OBJECT_RGBA}"
-            friction="0.6 0.005 0.0001"/>
+      <geom name="{self.object_body}" type="capsule" size="{self.RADIUS} {self.LENGTH / 2 - self.RADIUS}"
+            mass="{self.MASS}" rgba="{self.OBJECT_RGBA}" friction="0.6 0.005 0.0001"/>
       <geom name="{self.object_body}_foot" type="box" size="{self.FOOT} {self.FOOT} 0.0008"
             pos="0 0 {-self.LENGTH / 2 + 0.0007}" mass="0.001" rgba="{self.OBJECT_RGBA}"/>
-      <geom name="{self.object_body}_cap" class="visual" type="cylinder" size="0.0035 0.0012" pos="0 0 {self.LENGTH / 2}"
-            rgba="0.85 0.85 0.85 1"/>
+      <geom name="{self.object_body}_cap" class="visual" type="cylinder" size="0.0035 0.0012"
+            pos="0 0 {self.LENGTH / 2}" rgba="0.85 0.85 0.85 1"/>
     </body>
 """
 
@@ -316,7 +317,8 @@ class PushCounter:
 
     def stats(self, t_seated: float | None, travel: float) -> dict:
         return {"touched": self.t_first is not None, "pushes": self.count, "seated": t_seated is not None,
-                "contact_to_seat_s": None if t_seated is None or self.t_first is None else float(t_seated - self.t_first),
+                "contact_to_seat_s": (None if t_seated is None or self.t_first is None
+                                      else float(t_seated - self.t_first)),
                 "max_compression_mm": 1e3 * self.max_compression, "travel_mm": 1e3 * travel}
 
 

@@ -10,7 +10,6 @@ control (Delta = k (T + p) / (K + k)).
 
 from __future__ import annotations
 
-
 from bridge.sim.tasks.base import Outcome, TaskSpec
 from bridge.sim.tasks.battery import BatteryTask
 

@@ -52,6 +52,7 @@ class TrialResult:
     faulted: bool = False
     fault_reason: str = ""
     attempt: int = 0  # 0 = first try; re-runs after faults count up
+    gave_up: bool = False  # a faulted attempt that was the trial's last allowed one: the trial is a failure
     steps: int = 0  # policy steps taken
     sim_time_s: float = 0.0
     wall_time_s: float = 0.0

@@ -10,7 +10,7 @@ episode end do not train the head.
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -140,26 +140,49 @@ class DiffusionHead(nn.Module):
         return (err * keep).sum() / (keep.sum() * err.shape[-1]).clamp(min=1.0)
 
     @torch.no_grad()
-    def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    def sample(self, cond: torch.Tensor,
+               generator: torch.Generator | Sequence[torch.Generator] | None = None) -> torch.Tensor:
         """DDIM from Gaussian noise (``ddim_eta`` 0: deterministic, 1: DDPM-like); seeded by ``generator``.
 
-        The U-Net runs as an inference copy configured by :meth:`set_inference` (fp32 by
-        default); the scheduler arithmetic stays in float32.
+        ``generator`` may be one per row (a sequence of ``B``): row i's noise then comes from its
+        own generator in the shapes and order a batch-1 call would draw it (the initial sample,
+        then each step's DDIM noise when eta > 0), so a batch of several episode streams samples
+        what each stream would alone, up to float rounding.  The U-Net runs as an inference copy
+        configured by :meth:`set_inference` (fp32 by default); the scheduler arithmetic stays in
+        float32.
         """
         inference = self._inference_copy()
         unet, call = inference.unet, inference.call
         dtype = next(unet.parameters()).dtype
         B = cond.shape[0]
-        x = torch.randn((B, self.horizon, self.action_dim), generator=generator, device=cond.device,
-                        dtype=torch.float32)
+        shape = (B, self.horizon, self.action_dim)
+        per_row = generator is not None and not isinstance(generator, torch.Generator)
+        if per_row:
+            gens = list(generator)
+            if len(gens) != B:
+                raise ValueError(f"sample: {len(gens)} generators for a batch of {B}")
+        x = self._noise(shape, gens if per_row else generator, cond.device)
         # FiLM vectors for every (timestep, block), summed ahead of the loop: (T, B, 2C) per block
         films = [s[:, None] if c is None else s[:, None] + c[None]
                  for s, c in zip(self._films(inference, dtype, cond.device), unet.prepare_cond(cond.to(dtype)))]
         sched = self.sample_scheduler
         for k, t in enumerate(sched.timesteps):
             out = call(x.to(dtype), t, film=[f[k] for f in films]).float()
-            x = sched.step(out, t, x, eta=self.ddim_eta, generator=generator).prev_sample
+            if per_row and self.ddim_eta > 0:
+                x = sched.step(out, t, x, eta=self.ddim_eta, variance_noise=self._noise(shape, gens, cond.device)
+                               ).prev_sample
+            else:
+                x = sched.step(out, t, x, eta=self.ddim_eta, generator=generator if not per_row else None
+                               ).prev_sample
         return x
+
+    @staticmethod
+    def _noise(shape: tuple[int, ...], generator, device) -> torch.Tensor:
+        """Standard normal float32 noise: from one generator, or row by row from one generator per row."""
+        if generator is None or isinstance(generator, torch.Generator):
+            return torch.randn(shape, generator=generator, device=device, dtype=torch.float32)
+        return torch.cat([torch.randn((1, *shape[1:]), generator=g, device=device, dtype=torch.float32)
+                          for g in generator])
 
     def _films(self, inference: InferenceCopy, dtype: torch.dtype, device) -> list[torch.Tensor]:
         """Step FiLM terms of the fixed DDIM timesteps, computed once per inference copy."""

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import copy
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -261,34 +261,81 @@ class BridgePolicy(nn.Module):
 
         preprocess -> encode -> gate / switch -> the active expert denoises -> postprocess.
         """
-        cfg = self.cfg
-        if self.training:
-            self.eval()
-        dev = self.device
-        if generator is None and self.generator.device.type != dev.type:  # moved with .to() since reset()
-            self.generator = self._new_generator(dev)
-        gen = generator if generator is not None else self.generator
-        base = self.experts["base"]
-        # preprocess (checks the window) and encode once for every expert
-        obs = base.processor.preprocess(window, device=dev)
-        z_vision = self.encoder(obs)
+        return BridgePolicy._step_rows([self], [window], [float(t)], [generator])[0]
+
+    @classmethod
+    @torch.inference_mode()
+    def step_batch(cls, policies: Sequence[BridgePolicy], windows: Sequence[Mapping[str, np.ndarray]],
+                   ts: Sequence[float]) -> list[PolicyOutput]:
+        """One step of several forks of one policy (one episode stream each) in one pass.
+
+        Each fork's processor preprocesses its window; the encoder, the base adapter and the
+        router run once for the batch; each fork's own :class:`Switcher` decides its expert (its
+        debounce, support start pose, last chunk and gains stay its own); the rows of each expert
+        are denoised in one U-Net batch, each row's noise from its fork's generator in the order a
+        sequential ``step`` draws it.  Results equal the forks' sequential steps up to float rounding.
+        """
+        policies = list(policies)
+        if len(policies) != len(windows) or len(policies) != len(ts):
+            raise ValueError(f"step_batch: {len(policies)} policies, {len(windows)} windows and {len(ts)} times")
+        if not policies:
+            return []
+        lead = policies[0]
+        if any(p.encoder is not lead.encoder or p.experts is not lead.experts for p in policies):
+            return [p.step(w, t) for p, w, t in zip(policies, windows, ts)]  # not forks of one policy
+        return cls._step_rows(policies, list(windows), [float(t) for t in ts], [None] * len(policies))
+
+    @staticmethod
+    def _step_rows(policies: list[BridgePolicy], windows: list[Mapping[str, np.ndarray]], ts: list[float],
+                   generators: list[torch.Generator | None]) -> list[PolicyOutput]:
+        """The step of rows that share the networks of ``policies[0]`` (a batch of one for ``step``)."""
+        lead = policies[0]
+        cfg = lead.cfg
+        if lead.training:
+            lead.eval()
+        dev = lead.device
+        gens = []
+        for p, g in zip(policies, generators):
+            if g is None and p.generator.device.type != dev.type:  # moved with .to() since reset()
+                p.generator = p._new_generator(dev)
+            gens.append(g if g is not None else p.generator)
+        base = lead.experts["base"]
+        # preprocess (checks each window) and encode once for every expert and row
+        obs = _stack([base.processor.preprocess(w, device=dev) for w in windows])
+        z_vision = lead.encoder(obs)
         z_base = base.adapter(obs["state"], z_vision).flatten(1)
-        # gate and switch; a support segment's state is relative to the pose at its switch
-        gate = self.gate(z_base)[0].float().cpu().numpy()
-        active = self.switching.update(gate[cfg.switching.gate_index], t) if self.router is not None else "base"
-        if self.switching.switched:
-            self._support_start = current_pose(window) if active == "support" else None
-        # the active expert (and, for analysis, the other one) denoises; postprocess to absolute actions
-        names = [active]
-        if cfg.compute_both and "support" in self.experts:
-            names.append("support" if active == "base" else "base")
-        chunks: dict[str, np.ndarray] = {}
-        for name in names:
-            expert = self.experts[name]
-            cond = z_base if name == "base" else self._support_condition(window, z_vision)
-            chunks[name], ts = expert.processor.postprocess(expert.sample(cond, gen)[0], window, t)
+        # gate and switch per row; a support segment's state is relative to the pose at its switch
+        gates = lead.gate(z_base).float().cpu().numpy()
+        active = []
+        for p, w, t, gate in zip(policies, windows, ts, gates):
+            a = p.switching.update(gate[cfg.switching.gate_index], t) if lead.router is not None else "base"
+            if p.switching.switched:
+                p._support_start = current_pose(w) if a == "support" else None
+            active.append(a)
+        # the active expert (and, for analysis, the other one) denoises: the rows of one expert in one
+        # batch, every row's active expert before any row's second one (each generator's draw order)
+        passes = [active]
+        if cfg.compute_both and "support" in lead.experts:
+            passes.append(["support" if a == "base" else "base" for a in active])
+        chunks: list[dict[str, np.ndarray]] = [{} for _ in policies]
+        stamps: list[np.ndarray | None] = [None] * len(policies)
+        for names in passes:
+            for name in dict.fromkeys(names):
+                rows = [i for i, n in enumerate(names) if n == name]
+                expert = lead.experts[name]
+                cond = z_base[rows] if name == "base" else lead._support_condition_rows(
+                    [policies[i] for i in rows], [windows[i] for i in rows], None if z_vision is None else
+                    z_vision[rows])
+                rel = expert.sample(cond, [gens[i] for i in rows])
+                for j, i in enumerate(rows):
+                    chunks[i][name], stamps[i] = expert.processor.postprocess(rel[j], windows[i], ts[i])
+        return [p._finish(chunks[i], active[i], gates[i], stamps[i], ts[i]) for i, p in enumerate(policies)]
+
+    def _finish(self, chunks: dict[str, np.ndarray], active: str, gate: np.ndarray, ts: np.ndarray,
+                t: float) -> PolicyOutput:
+        """This stream's output from its chunks: blend after a switch, mask, the per-step mix, gains."""
         actions = chunks[active]
-        sw = cfg.switching
+        sw = self.cfg.switching
         if sw.blend_s > 0 and self._last_chunk is not None and self.switching.switch_time is not None:
             actions = blend_chunks(self._last_chunk[0], self._last_chunk[1], ts, actions, self.switching.switch_time,
                                    sw.blend_s)
@@ -304,12 +351,19 @@ class BridgePolicy(nn.Module):
                             switched=self.switching.switched, extra=extra)
 
     def _support_condition(self, window: Mapping[str, np.ndarray], z_vision: torch.Tensor | None) -> torch.Tensor:
+        return self._support_condition_rows([self], [window], z_vision)
+
+    def _support_condition_rows(self, policies: list[BridgePolicy], windows: list[Mapping[str, np.ndarray]],
+                                z_vision: torch.Tensor | None) -> torch.Tensor:
+        """The support expert's conditioning of rows (each with its own fork's support start pose)."""
         support = self.experts["support"]
-        start = None
-        if self.cfg.support_start_pose == "switch":
-            start = self._support_start if self._support_start is not None else current_pose(window)
-        sbatch = support.processor.preprocess(window, start_pose=start, device=self.device, check=False)
-        return support.condition(z_vision, sbatch["state"])
+        batches = []
+        for p, w in zip(policies, windows):
+            start = None
+            if self.cfg.support_start_pose == "switch":
+                start = p._support_start if p._support_start is not None else current_pose(w)
+            batches.append(support.processor.preprocess(w, start_pose=start, device=self.device, check=False))
+        return support.condition(z_vision, _stack(batches)["state"])
 
     # ------------------------------------------------------------------ persistence
     def save_pretrained(self, path: str | os.PathLike) -> Path:
@@ -323,3 +377,10 @@ class BridgePolicy(nn.Module):
         from bridge.policy import checkpoint
 
         return checkpoint.load(cls, path, map_location)
+
+
+def _stack(batches: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """Batches of one (the processor's) -> one batch, row i from ``batches[i]``."""
+    if len(batches) == 1:
+        return batches[0]
+    return {k: torch.cat([b[k] for b in batches]) for k in batches[0]}

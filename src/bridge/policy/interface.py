@@ -2,11 +2,16 @@
 
 A :class:`BridgePolicy`, the scripted policy, and a websocket client of a remote server all return
 the same :class:`PolicyOutput`, so the control loop, the server and the evaluation take any of them.
+
+:func:`step_batch` steps several episode streams of one policy (its forks) in one call: the batched
+evaluation advances many sim environments together and asks once per frame for every stream that
+needs a chunk.  A policy whose networks gain from batching (``BridgePolicy``) implements the
+classmethod ``step_batch`` truly batched; the others loop over ``step`` (:func:`step_each`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -48,3 +53,36 @@ class Policy(Protocol):
 
     def step(self, window: Mapping[str, np.ndarray], t: float) -> PolicyOutput:
         """One control step on an observation window (keys from ``bridge.data.schema``) at time ``t``."""
+
+    @classmethod
+    def step_batch(cls, policies: Sequence[Policy], windows: Sequence[Mapping[str, np.ndarray]],
+                   ts: Sequence[float]) -> list[PolicyOutput]:
+        """``policies[i].step(windows[i], ts[i])`` for every i, in one call: the policies are forks
+        of one policy (one episode stream each).  Each stream's result, and the state it leaves,
+        equal its own sequential ``step`` up to float rounding."""
+
+
+def step_each(policies: Sequence[Policy], windows: Sequence[Mapping[str, np.ndarray]],
+              ts: Sequence[float]) -> list[PolicyOutput]:
+    """The plain ``step_batch``: each stream's own ``step``, in order."""
+    _check_lengths(policies, windows, ts)
+    return [p.step(w, t) for p, w, t in zip(policies, windows, ts)]
+
+
+def step_batch(policies: Sequence[Policy], windows: Sequence[Mapping[str, np.ndarray]],
+               ts: Sequence[float]) -> list[PolicyOutput]:
+    """Step several streams at once through their class's ``step_batch`` (forks of one policy);
+    streams of different classes, or a class without it, are stepped one by one."""
+    _check_lengths(policies, windows, ts)
+    if not policies:
+        return []
+    cls = type(policies[0])
+    batched = getattr(cls, "step_batch", None)
+    if batched is None or any(type(p) is not cls for p in policies):
+        return step_each(policies, windows, ts)
+    return list(batched(policies, windows, ts))
+
+
+def _check_lengths(policies, windows, ts) -> None:
+    if not len(policies) == len(windows) == len(ts):
+        raise ValueError(f"step_batch: {len(policies)} policies, {len(windows)} windows and {len(ts)} times")

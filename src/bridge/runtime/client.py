@@ -10,13 +10,13 @@ drives a remote policy exactly as it drives a local one.
 from __future__ import annotations
 
 import inspect
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Protocol
 
 import numpy as np
 
 from bridge.errors import BridgeError
-from bridge.policy.interface import PolicyOutput
+from bridge.policy.interface import PolicyOutput, step_each
 from bridge.runtime import protocol
 
 
@@ -121,6 +121,12 @@ class RemotePolicy:
             self.client._request(msg)
         else:  # openpi-client's reset() is local only: send ours through infer
             self.client.infer(msg)
+
+    @classmethod
+    def step_batch(cls, policies: Sequence[RemotePolicy], windows: Sequence[Mapping[str, np.ndarray]],
+                   ts: Sequence[float]) -> list[PolicyOutput]:
+        """One request per session (each stream is its own connection)."""
+        return step_each(policies, windows, ts)
 
     def step(self, window: Mapping[str, np.ndarray], t: float) -> PolicyOutput:
         win = {k: np.asarray(v) for k, v in window.items()}

@@ -130,9 +130,12 @@ class _Pending:
 class _Episode:
     """One episode's state; :meth:`run` steps it frame by frame until the time is up or the back-end is done.
 
-    A frame: push the observation, maybe ask the policy for a chunk (:meth:`_replan`) and apply the
-    answer (:meth:`_apply`: safety filter -> schedule -> interpolator, gains on change), log the
-    frame, then stream the interpolated 100 Hz targets of the frame to the back-end and advance it.
+    A frame has two halves so that a driver of many episodes (:mod:`bridge.eval.trials`) can step
+    the policies of all of them in one batched call between the halves: :meth:`begin_frame` pushes
+    the observation and says whether a chunk is due (with the window), :meth:`end_frame` applies
+    the answer (:meth:`_apply`: safety filter -> schedule -> interpolator, gains on change), logs
+    the frame, then streams the interpolated 100 Hz targets of the frame to the back-end and
+    advances it.  :meth:`run` does both halves with a plain ``policy.step`` in between.
     """
 
     def __init__(self, policy: Policy, backend: Backend, cfg: LoopConfig):
@@ -156,26 +159,71 @@ class _Episode:
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="bridge-step") \
             if cfg.async_inference and backend.realtime else None
         self.pending: _Pending | None = None
+        self._replanned = False
+        self._request_t: float | None = None  # obs time of the step begin_frame asked for
 
     def run(self) -> None:
         try:
-            while self.state.t - self.t_start < self.cfg.max_duration_s - 1e-9:
+            while not self.time_up():
                 self._frame()
-                if self.cfg.stop_when_done and self.backend.done:
+                if self.over():
                     break
         finally:
-            if self.executor is not None:
-                if self.pending is not None:
-                    self.pending.future.result()  # let the step in flight finish before the episode ends
-                self.executor.shutdown(wait=True)
+            self.close()
+
+    def close(self) -> None:
+        if self.executor is not None:
+            if self.pending is not None:
+                self.pending.future.result()  # let the step in flight finish before the episode ends
+            self.executor.shutdown(wait=True)
+            self.executor = None
+
+    def time_up(self) -> bool:
+        return not self.state.t - self.t_start < self.cfg.max_duration_s - 1e-9
+
+    def over(self) -> bool:
+        """Checked after each frame: the time is up, or the back-end ended the episode."""
+        return self.time_up() or (self.cfg.stop_when_done and self.backend.done)
 
     def _frame(self) -> None:
+        request = self.begin_frame()
+        answer = None
+        if request is not None:
+            w0 = time.perf_counter()
+            answer = self._step_policy(*request)
+            self.step_ms.append((time.perf_counter() - w0) * 1000.0)
+        self.end_frame(answer)
+
+    def begin_frame(self) -> tuple[dict, float] | None:
+        """The first half of a frame: push the observation; when a chunk is due, return the window
+        and its time for the caller to step the policy on (None: no step this frame, or the step
+        went to the inference thread).  :meth:`end_frame` finishes the frame with the answer."""
         state = self.state
         t_obs = capture_time(state.t, self.cfg.timing)
         self.history.push(state.frame(), t=t_obs)
-        replanned = state.t >= self.next_replan - 1e-9 and self.pending is None
-        if replanned:
-            self._replan(t_obs)
+        self._replanned = state.t >= self.next_replan - 1e-9 and self.pending is None
+        self._request_t = None
+        if not self._replanned:
+            return None
+        while self.next_replan <= self.state.t + 1e-9:
+            self.next_replan += self.cfg.replan_period_s
+        self.calls += 1
+        if self.executor is not None:
+            self.pending = _Pending(self.executor.submit(self._step_policy, self.history.window(), t_obs), t_obs,
+                                    time.perf_counter())
+            return None
+        self._request_t = t_obs
+        return self.history.window(), t_obs
+
+    def end_frame(self, answer: tuple[PolicyOutput | None, BridgeError | None] | None = None) -> None:
+        """The second half: apply the answer to :meth:`begin_frame`'s request (safety filter ->
+        schedule -> interpolator, gains on change), log the frame, stream its targets, advance."""
+        state = self.state
+        if self._request_t is not None:
+            if answer is None:
+                raise BridgeError("loop: begin_frame asked for a policy step; end_frame got no answer")
+            self._apply(*answer, self._request_t, state.t)
+            self._request_t = None
         if self.pending is not None and self.pending.future.done():
             out, err = self.pending.future.result()
             self.step_ms.append((time.perf_counter() - self.pending.launched) * 1000.0)
@@ -183,21 +231,8 @@ class _Episode:
             self.pending = None
         if self.safety.watchdog_expired(self.backend.now()):
             self.interp.hold(state.t)
-        self._log_frame(replanned)
+        self._log_frame(self._replanned)
         self._stream()
-
-    def _replan(self, t_obs: float) -> None:
-        while self.next_replan <= self.state.t + 1e-9:
-            self.next_replan += self.cfg.replan_period_s
-        self.calls += 1
-        if self.executor is None:
-            w0 = time.perf_counter()
-            out, err = self._step_policy(self.history.window(), t_obs)
-            self.step_ms.append((time.perf_counter() - w0) * 1000.0)
-            self._apply(out, err, t_obs, self.state.t)
-        else:
-            self.pending = _Pending(self.executor.submit(self._step_policy, self.history.window(), t_obs), t_obs,
-                                    time.perf_counter())
 
     def _step_policy(self, window: dict, t_obs: float) -> tuple[PolicyOutput | None, BridgeError | None]:
         try:

@@ -9,7 +9,7 @@ scripted:` serves it so a robot integration can be checked before any checkpoint
 from __future__ import annotations
 
 import copy
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
@@ -17,7 +17,7 @@ from scipy.special import expit
 
 from bridge.control.gains import Gains, profile
 from bridge.data.schema import START_POSE
-from bridge.policy.interface import PolicyOutput
+from bridge.policy.interface import PolicyOutput, step_each
 
 
 class ScriptedPolicy:
@@ -52,6 +52,11 @@ class ScriptedPolicy:
     def reset(self, seed: int | None = None) -> None:
         self.resets += 1
         self.last_window = None
+
+    @classmethod
+    def step_batch(cls, policies: Sequence[ScriptedPolicy], windows: Sequence[Mapping[str, np.ndarray]],
+                   ts: Sequence[float]) -> list[PolicyOutput]:
+        return step_each(policies, windows, ts)
 
     def step(self, window: Mapping[str, np.ndarray], t: float) -> PolicyOutput:
         self.calls += 1

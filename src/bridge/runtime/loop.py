@@ -104,18 +104,22 @@ def run_episode(policy: Policy, backend: Backend, config: LoopConfig | None = No
 
     ``seed`` seeds the policy's sampler (``policy.reset(seed=...)``) so a rollout repeats exactly.
     """
-    cfg = config or LoopConfig()
-    if cfg.replan_period_s <= 0 or cfg.max_duration_s <= 0:
-        raise BridgeError(f"loop replan_period_s ({cfg.replan_period_s}) and max_duration_s "
-                          f"({cfg.max_duration_s}) must be positive")
+    cfg = check_config(config or LoopConfig())
     if reset_policy:
         policy.reset(seed=seed)
-    episode = _Episode(policy, backend, cfg)
+    episode = Episode(policy, backend, cfg)
     episode.run()
     summary = episode.summary(log_path)
     if log_path is not None:
         episode.write_log(log_path, summary, seed, extra_meta)
     return summary
+
+
+def check_config(cfg: LoopConfig) -> LoopConfig:
+    if cfg.replan_period_s <= 0 or cfg.max_duration_s <= 0:
+        raise BridgeError(f"loop replan_period_s ({cfg.replan_period_s}) and max_duration_s "
+                          f"({cfg.max_duration_s}) must be positive")
+    return cfg
 
 
 @dataclass
@@ -127,7 +131,7 @@ class _Pending:
     launched: float  # perf_counter at launch
 
 
-class _Episode:
+class Episode:
     """One episode's state; :meth:`run` steps it frame by frame until the time is up or the back-end is done.
 
     A frame has two halves so that a driver of many episodes (:mod:`bridge.eval.trials`) can step

@@ -52,7 +52,11 @@ def _policy_spec(policy, folder: str):
         return str(policy)
     if hasattr(policy, "save_pretrained"):
         return str(policy.save_pretrained(os.path.join(folder, "policy")))
-    return pickle.dumps(policy)
+    try:
+        return pickle.dumps(policy)
+    except (pickle.PicklingError, AttributeError, TypeError) as e:
+        raise BridgeError(f"evaluate: workers > 1 need a checkpoint folder, a policy with save_pretrained or a "
+                          f"picklable one; {type(policy).__name__} is none ({e}); pass workers=1") from None
 
 
 def _collect(procs, results, arrived, resolved) -> None:

@@ -19,7 +19,14 @@ def register(subparsers) -> None:
     p.add_argument("--method", default="bridge", choices=("base_handheld", "naive_mix", "bridge", "base_teleop"),
                    help="key to file the results under in results.json")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-retries", type=int, default=3, help="re-runs of a faulted trial")
+    p.add_argument("--max-retries", type=int, default=10,
+                   help="re-runs of a faulted trial (default 10); a trial faulted every time counts as a failure "
+                        "(gave_up)")
+    p.add_argument("--envs", type=int, default=None,
+                   help="sim environments per worker stepped together, one batched policy call per frame "
+                        "(default: 4 per core, at most 16; 1 = one trial after the other)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes sharing the trials (default: one per core, at most 2)")
     p.add_argument("--out", default="runs/eval", help="directory for results.json and report.md")
     p.add_argument("--logs", action="store_true", help="also save a per-step rollout log (.npz) per trial")
     p.add_argument("--replan-period", type=float, default=None,
@@ -75,19 +82,22 @@ def _eval(args: argparse.Namespace) -> int:
     from bridge.policy import BridgePolicy
     from bridge.sim import make_env
 
-    for flag, value in (("--replan-period", args.replan_period), ("--max-seconds", args.max_seconds)):
+    for flag, value in (("--replan-period", args.replan_period), ("--max-seconds", args.max_seconds),
+                        ("--envs", args.envs), ("--workers", args.workers)):
         if value is not None and not value > 0:
             raise ConfigError(f"bridge eval: {flag} must be positive, got {value}")
-    policy = BridgePolicy.from_pretrained(args.ckpt)
+    if args.max_retries < 0:
+        raise ConfigError(f"bridge eval: --max-retries must be >= 0, got {args.max_retries}")
+    BridgePolicy.from_pretrained(args.ckpt)  # a bad checkpoint fails here, before any worker starts
     env = make_env(args.task)
     positions = args.positions.split(",") if args.positions else list(env.positions)
     rubric = dict(env.rubric)
     trials = args.trials or PAPER_TRIALS[args.task]
     out = Path(args.out)
-    res = evaluate(policy, args.task, trials_per_position=trials, seed=args.seed, positions=positions,
+    res = evaluate(args.ckpt, args.task, trials_per_position=trials, seed=args.seed, positions=positions,
                    method=args.method, max_retries=args.max_retries, progress=True,
                    log_dir=str(out / "logs") if args.logs else None, replan_period_s=args.replan_period,
-                   max_episode_s=args.max_seconds,
+                   max_episode_s=args.max_seconds, envs=args.envs, workers=args.workers,
                    reset_options=None if args.start == "initial" else {"start": args.start})
     results = report.load_results(out) if (out / report.RESULTS).exists() else {}
     task = results.setdefault(args.task, {})

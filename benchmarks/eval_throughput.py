@@ -79,6 +79,8 @@ def main() -> None:
     ap.add_argument("--envs", type=int, default=8, help="batched run: environments per worker")
     ap.add_argument("--workers", type=int, default=2, help="batched run: worker processes")
     ap.add_argument("--replan-period", type=float, default=0.4, help="s between policy calls (the cpu preset's)")
+    ap.add_argument("--one-worker-too", action="store_true",
+                    help="also the batched envs in this one process (batching without the second core)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     from bridge.sim import make_env
@@ -90,14 +92,17 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bridge-throughput-") as tmp:
         ckpt = build_policy(args.task, tmp)
         rows = []
-        for name, trials, envs, workers in (("sequential", args.trials, 1, 1),
-                                            ("batched", batch_trials, args.envs, args.workers)):
+        runs = [("sequential", args.trials, 1, 1), ("batched", batch_trials, args.envs, args.workers)]
+        if args.one_worker_too:
+            runs.append(("batched/1", math.ceil(args.envs / n_positions), args.envs, 1))
+        for name, trials, envs, workers in runs:
             sim, wall, n, steps = run(ckpt, args.task, trials, args.seconds, envs, workers, args.replan_period)
             rows.append((name, sim / wall))
             print(f"{name:>10}: envs {envs:2d} x workers {workers}: {n:3d} trials, {sim:7.1f} sim s, {steps:5d} "
                   f"policy calls in {wall:6.1f} s wall -> {sim / wall:6.2f} sim s / wall s")
     print(f"load average {os.getloadavg()[0]:.2f} (1 min) at the end")
-    print(f"batched / sequential: {rows[1][1] / rows[0][1]:.1f}x")
+    for name, rate in rows[1:]:
+        print(f"{name} / sequential: {rate / rows[0][1]:.1f}x")
 
 
 if __name__ == "__main__":

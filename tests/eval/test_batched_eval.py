@@ -110,3 +110,12 @@ def test_resume_reruns_nothing_done_and_continues_a_faulted_trial(faults_on):
     assert [t.attempt for t in c1] == [0, 1] and not c1[1].faulted
     assert outcomes([t for t in res if t.position != "L" and (t.position, t.trial) != ("C", 1)]) == \
         outcomes([t for t in full if t.position != "L" and (t.position, t.trial) != ("C", 1)])
+
+
+@pytest.mark.parametrize(("flag", "value"), [("--envs", "0"), ("--workers", "-1")])
+def test_bridge_eval_rejects_a_non_positive_engine_size_before_loading_anything(tmp_path, capsys, flag, value):
+    from bridge.cli import main
+
+    code = main(["eval", str(tmp_path / "no-ckpt"), "--task", "battery", flag, value])
+    assert code == 2
+    assert f"{flag} must be positive, got {value}" in capsys.readouterr().err

@@ -357,10 +357,21 @@ def _run_batched(policy: Policy, task: str, opts: EvalOptions, keys: list[Key], 
             slot.w0 = time.perf_counter()
             slot.episode = Episode(slot.policy, slot.backend, cfg)
 
-        for slot in slots:
-            start_next(slot)
-        active = [s for s in slots if s.episode is not None]
-        while active:
+        # attempts start only on frames where every running env replans too, so all of them share
+        # each batched call (a slot waits a few frames, which costs nothing: it computes nothing)
+        quantum = _replan_quantum(slots[0].backend.frame_dt, cfg.replan_period_s)
+        waiting, tick = list(slots), 0
+        while True:
+            if tick % quantum == 0:
+                for s in waiting:
+                    start_next(s)
+                waiting = []
+            active = [s for s in slots if s.episode is not None]
+            if not active:
+                if not waiting:
+                    break
+                tick += quantum - tick % quantum
+                continue
             requests = [(s, s.episode.begin_frame()) for s in active]
             due = [(s, r) for s, r in requests if r is not None]
             answers: dict[int, tuple] = {}
@@ -385,11 +396,22 @@ def _run_batched(policy: Policy, task: str, opts: EvalOptions, keys: list[Key], 
                     if log_path is not None:
                         ep.write_log(log_path, summary, None, None)
                     arrived(_result(task, opts, pos, i, s.attempt, s.seed, summary, time.perf_counter() - s.w0))
-                    start_next(s)
-            active = [s for s in slots if s.episode is not None]
+                    s.episode = None
+                    waiting.append(s)
+            tick += 1
     finally:
         for s in slots:
             s.backend.close()
+
+
+def _replan_quantum(frame_dt: float, period_s: float, max_frames: int = 600) -> int:
+    """The fewest frames after which an episode's replan pattern repeats (12 for 0.4 s at 30 fps);
+    1 when none up to ``max_frames`` does."""
+    for q in range(1, max_frames + 1):
+        r = q * frame_dt / period_s
+        if round(r) >= 1 and abs(r - round(r)) < 1e-6:
+            return q
+    return 1
 
 
 def _bar(total: int, desc: str, enabled: bool):

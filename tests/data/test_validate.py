@@ -50,9 +50,6 @@ def test_clean_file_has_no_problems(clean, capsys):
 FAULTS = [
     ("nan", lambda r: _set(r, "robot0_eef_pos", 20, 3, np.nan, 0), "robot0_eef_pos", "1", "3", "NaN or Inf"),
     ("inf", lambda r: _set(r, "robot0_gripper_width", 45, 29, np.inf), "robot0_gripper_width", "2", "29", "NaN or Inf"),
-    ("rotation", lambda r: _set(r, "robot0_eef_rot_axis_angle", 0, 5, [4.0, 0, 0]), "robot0_eef_rot_axis_angle",
-     "0", "5",
-     "implausible rotation"),
     ("gripper_negative", lambda r: _set(r, "robot0_gripper_width", 20, 0, -0.01), "robot0_gripper_width", "1", "0",
      "implausible gripper width"),
     ("gripper_wide", lambda r: _set(r, "robot0_gripper_width", 45, 7, 0.5), "robot0_gripper_width", "2", "7",
@@ -65,8 +62,8 @@ FAULTS = [
      "required key missing"),
     ("wrong_shape", lambda r: r["data"].array("robot0_gripper_width", np.zeros((75, 2), np.float32), overwrite=True),
      "robot0_gripper_width", "-", "-", "expected shape (T,1)"),
-    ("wrong_dtype", lambda r: r["data"].array("robot0_eef_pos", np.zeros((75, 3), np.float64), overwrite=True),
-     "robot0_eef_pos", "-", "-", "expected dtype float32"),
+    ("wrong_dtype", lambda r: r["data"].array("robot0_eef_pos", np.zeros((75, 3), np.int32), overwrite=True),
+     "robot0_eef_pos", "-", "-", "expected dtype float32 or float64, got int32"),
     ("short_array", lambda r: r["data"]["robot0_eef_pos"].resize(70, 3), "robot0_eef_pos", "-", "-",
      "has 70 frames but episode_ends[-1] = 75"),
     ("trailing_frames", lambda r: r["data"]["timestamp"].resize(80), "timestamp", "-", "-",
@@ -126,3 +123,11 @@ def test_console_command_exit_codes(clean, tmp_path):
                              capture_output=True, text=True)
     assert missing.returncode == 2
     assert missing.stdout.strip() == f"{tmp_path / 'nope.zarr'}: key=-, episode=-, frame=-: no such file or directory"
+
+
+def test_any_finite_rotation_vector_is_valid(clean):
+    """|r| > pi names the same rotation as its wrapped form (a float32 pi-rotation is just past pi)."""
+    root = zarr.open_group(str(clean), mode="a")
+    _set(root, "robot0_eef_rot_axis_angle", 0, 5, [4.0, 0, 0])
+    _set(root, "robot0_eef_rot_axis_angle", 0, 6, [np.float32(np.pi), 0, 0])
+    assert validate(clean) == []

@@ -11,7 +11,6 @@ from here.
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -34,12 +33,17 @@ SUPPORT_UNKNOWN = 255
 
 @dataclass(frozen=True)
 class KeySpec:
-    """Expected per-frame shape (after the time axis; None = any size) and dtype of one key."""
+    """Expected per-frame shape (after the time axis; None = any size) and dtype of one key.
+
+    ``dtype`` is what we write; ``also`` lists other dtypes a valid file may hold (UMI's pipeline
+    stores the demo start/end poses as float64, and other writers use float64 throughout).
+    """
 
     name: str
     frame_shape: tuple[int | None, ...]
     dtype: str
     doc: str
+    also: tuple[str, ...] = ()
 
     def check(self, arr: Any) -> str | None:
         """Return a problem description, or None if ``arr`` (T, *frame_shape) matches."""
@@ -50,8 +54,9 @@ class KeySpec:
         for want, got in zip(self.frame_shape, shape[1:]):
             if want is not None and want != got:
                 return f"expected shape (T,{','.join(_dim(d) for d in self.frame_shape)}), got {shape}"
-        if np.dtype(arr.dtype) != np.dtype(self.dtype):
-            return f"expected dtype {self.dtype}, got {np.dtype(arr.dtype)}"
+        if np.dtype(arr.dtype) not in [np.dtype(d) for d in (self.dtype, *self.also)]:
+            accepted = " or ".join((self.dtype, *self.also))
+            return f"expected dtype {accepted}, got {np.dtype(arr.dtype)}"
         return None
 
 
@@ -71,20 +76,22 @@ SCENE = "scene_state"
 SUPPORT_LABEL = "support_label"
 TIMESTAMP = "timestamp"
 
+F64 = ("float64",)  # float keys: we write float32, files may hold float64
+
 KEYS: dict[str, KeySpec] = {
     s.name: s
     for s in (
-        KeySpec(POS, (3,), "float32", "observed end-effector position (m)"),
-        KeySpec(ROT, (3,), "float32", "observed end-effector orientation, axis-angle (rad)"),
-        KeySpec(GRIPPER, (1,), "float32", "gripper width (m)"),
-        KeySpec(START_POSE, (6,), "float32", "episode's first pose, repeated on every frame (UMI)"),
-        KeySpec(END_POSE, (6,), "float32", "episode's last pose, repeated on every frame (UMI)"),
-        KeySpec(ACTION, (7,), "float32", "desired (commanded) pos3 + rotvec3 + gripper (teleop)"),
-        KeySpec(FORCE, (3,), "float32", "contact force in the EE frame (N)"),
+        KeySpec(POS, (3,), "float32", "observed end-effector position (m)", also=F64),
+        KeySpec(ROT, (3,), "float32", "observed end-effector orientation, axis-angle (rad)", also=F64),
+        KeySpec(GRIPPER, (1,), "float32", "gripper width (m)", also=F64),
+        KeySpec(START_POSE, (6,), "float32", "episode's first pose, repeated on every frame (UMI)", also=F64),
+        KeySpec(END_POSE, (6,), "float32", "episode's last pose, repeated on every frame (UMI)", also=F64),
+        KeySpec(ACTION, (7,), "float32", "desired (commanded) pos3 + rotvec3 + gripper (teleop)", also=F64),
+        KeySpec(FORCE, (3,), "float32", "contact force in the EE frame (N)", also=F64),
         KeySpec(RGB, (None, None, 3), "uint8", "wrist camera RGB, HWC"),
-        KeySpec(SCENE, (None,), "float32", "sim: low-dim scene state in the EE frame"),
+        KeySpec(SCENE, (None,), "float32", "sim: low-dim scene state in the EE frame", also=F64),
         KeySpec(SUPPORT_LABEL, (), "uint8", "ground-truth phase: 1 contact-sensitive, 0 free, 255 unknown"),
-        KeySpec(TIMESTAMP, (), "float64", "seconds since episode start"),
+        KeySpec(TIMESTAMP, (), "float64", "seconds since episode start", also=("float32",)),
     )
 }
 
@@ -95,9 +102,10 @@ REQUIRED_BY_SOURCE = {"handheld": (), "teleop": (ACTION,)}
 # Keys that may be absent from some episodes of a mixed buffer: filled with these values.
 FILL_VALUES = {ACTION: np.nan, SUPPORT_LABEL: SUPPORT_UNKNOWN}
 
-# Plausibility limits used by validation.
+# Plausibility limits used by validation.  (Rotation vectors have none: every finite one is a
+# rotation, and those past pi -- e.g. SciPy's pi-rotations cast to float32 -- name the same one
+# as their wrapped form; poses are read through rotation matrices.)
 MAX_GRIPPER_WIDTH = 0.2  # m
-ROTVEC_NORM_LIMIT = math.pi + 1e-3  # rad; axis-angle of a proper rotation has |r| <= pi
 
 
 def camera_keys(keys) -> list[str]:

@@ -90,9 +90,10 @@ def _check(root: zarr.Group, label: str, out: list[Problem], limit: int) -> None
             episode=int(e))
     if len(bad_ends):
         return  # episode boundaries are meaningless; per-episode checks would only add noise
-    n = int(ends[-1]) if len(ends) else 0
     if len(ends) == 0:
         add("buffer has no episodes", key="meta/episode_ends")
+        return  # nothing per episode or per frame to check
+    n = int(ends[-1])
 
     # metadata
     metas_raw = root.attrs.get(schema.EPISODES_ATTR, None)
@@ -162,14 +163,6 @@ def _check(root: zarr.Group, label: str, out: list[Problem], limit: int) -> None
                 per_episode(k, allnan & teleop, "desired actions missing (NaN) on a teleop episode")
                 nonfinite &= ~allnan[:, None]  # all-NaN rows are the fill for episodes without actions
             per_episode(k, nonfinite.any(axis=1), "NaN or Inf")
-    rot_sources = {schema.ROT: slice(0, 3), schema.START_POSE: slice(3, 6), schema.END_POSE: slice(3, 6),
-                   schema.ACTION: slice(3, 6)}
-    for k, sl in rot_sources.items():
-        if k in arrays:
-            r = arrays[k][:, sl].astype(np.float64)
-            norm = np.linalg.norm(r, axis=1)
-            per_episode(k, np.isfinite(norm) & (norm > schema.ROTVEC_NORM_LIMIT),
-                        f"implausible rotation: |axis-angle| > pi (max {np.nanmax(norm):.3f} rad)")
     grip_sources = {schema.GRIPPER: 0, schema.ACTION: 6}
     for k, col in grip_sources.items():
         if k in arrays:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from bridge.control import rotations as Q
 from bridge.data import poses as P
 from bridge.sim import fastrot as R
 
@@ -22,7 +23,7 @@ class Calibration:
         self.E = R.pose6_to_mat(np.r_[tcp_offset, tcp_rot_offset])
         self.E_inv = P.invert(self.E)
         self._E_t = np.asarray(tcp_offset, dtype=np.float64)
-        self._E_q = R.single_rotvec_to_quat(np.asarray(tcp_rot_offset, dtype=np.float64))[None]
+        self._E_q = Q.single_rotvec_to_quat(np.asarray(tcp_rot_offset, dtype=np.float64))[None]
         self.active = False  # the error in force now (the robot device of an uncalibrated robot)
 
     def believed_mat(self, T_true: np.ndarray) -> np.ndarray:
@@ -63,4 +64,4 @@ class Calibration:
         """A believed-frame reference stream (N,3), (N,4) -> the stream for the true TCP."""
         if not self.active:
             return pos, quat
-        return pos + R.quat_rotate(quat, self._E_t), R.quat_mul(quat, self._E_q)
+        return pos + Q.quat_rotate(quat, self._E_t), Q.quat_mul(quat, self._E_q)

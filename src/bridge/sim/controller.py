@@ -15,9 +15,10 @@ from collections.abc import Callable
 
 import numpy as np
 
+from bridge.control import rotations as R
 from bridge.control.gains import Gains
 from bridge.control.safety import clamp_to_box
-from bridge.sim import fastrot as R
+from bridge.sim.fastrot import mat_to_pose6, mat_to_rotvec, quat_to_mat
 from bridge.sim.calibration import Calibration
 from bridge.sim.config import SimConfig
 from bridge.sim.model import GripperIds
@@ -88,7 +89,7 @@ class ImpedanceController:
 
     # --- the reference now -------------------------------------------------------------------
     def mocap_mat(self) -> np.ndarray:
-        return R.quat_to_mat(self.data.mocap_quat[self.mocap_id])
+        return quat_to_mat(self.data.mocap_quat[self.mocap_id])
 
     def desired_pose(self) -> np.ndarray:
         """The reference the controller tracks now, in the robot's believed frame."""
@@ -97,8 +98,8 @@ class ImpedanceController:
             T = np.eye(4)
             T[:3, :3] = self.mocap_mat()
             T[:3, 3] = d.mocap_pos[self.mocap_id]
-            return R.mat_to_pose6(self.calib.believed_mat(T))
-        return np.concatenate([d.mocap_pos[self.mocap_id], R.mat_to_rotvec(self.mocap_mat())])
+            return mat_to_pose6(self.calib.believed_mat(T))
+        return np.concatenate([d.mocap_pos[self.mocap_id], mat_to_rotvec(self.mocap_mat())])
 
     def ref_index(self, step: int) -> int:
         return min(max(0, (step - self._ref_t0) // self.steps_per_tick), len(self._ref_pose) - 1)
@@ -124,7 +125,7 @@ class ImpedanceController:
             pose = self.desired_pose()
             self._ref_quat = R.single_rotvec_to_quat(pose[3:])[None]
         else:
-            pose = np.r_[d.mocap_pos[self.mocap_id], R.mat_to_rotvec(self.mocap_mat())]
+            pose = np.r_[d.mocap_pos[self.mocap_id], mat_to_rotvec(self.mocap_mat())]
             self._ref_quat = self._ref_mquat.copy()
         self._ref_pose = pose[None]
         self._ref_grip = np.array([2 * d.ctrl[self.finger_act[0]]])

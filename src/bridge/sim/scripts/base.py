@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from bridge.sim import fastrot as R
+from bridge.control import rotations as R
 
 
 def min_jerk(tau: np.ndarray) -> np.ndarray:

@@ -25,6 +25,7 @@ from bridge.control.rotations import (
     Quat,
     Vec3,
     interpolate,
+    quat_mul_conj_f,
     quat_mul_f,
     quat_normalize_f,
     quat_to_rotvec,
@@ -121,11 +122,14 @@ class _TickSamples:
     yields them), else samples the curve; past the end every tick holds the end sample.
     """
 
-    def __init__(self, curve: PoseCurve, dt: float):
+    def __init__(self, curve: PoseCurve, dt: float, rest: tuple[Vec3, Quat, float] | None = None):
         self.curve, self.dt = curve, dt
         if curve.constant:
+            # ``rest``: the interpolator's own state for a curve made of it, so that the error to the
+            # target is exactly zero (not a rotvec->quaternion round trip), as it is for positions
             self.k0 = None
-            self.const = (tuple(curve.poses[0, :3].tolist()), tuple(curve.quats[0].tolist()), float(curve.gripper[0]))
+            self.const = rest or (tuple(curve.poses[0, :3].tolist()), tuple(curve.quats[0].tolist()),
+                                  float(curve.gripper[0]))
             return
         self.k0 = math.ceil(curve.t_start / dt)
         k1 = math.ceil(curve.t_end / dt) + 1  # one tick past the end: clamped to the end sample
@@ -231,9 +235,10 @@ class TrajectoryInterpolator:
     def curve(self) -> PoseCurve | None:
         return self._curve
 
-    def _follow(self, curve: PoseCurve) -> None:
+    def _follow(self, curve: PoseCurve, at_rest: bool = False) -> None:
         self._curve = curve
-        self._samples = _TickSamples(curve, self.config.dt)
+        rest = (self._p, self._q, self._grip) if at_rest else None
+        self._samples = _TickSamples(curve, self.config.dt, rest)
 
     def reset(self, pose: np.ndarray, gripper: float, t: float) -> None:
         pose = np.asarray(pose, dtype=np.float64).reshape(6)
@@ -242,11 +247,11 @@ class TrajectoryInterpolator:
         self._grip = float(gripper)
         self._v = self._w = (0.0, 0.0, 0.0)
         self._t = float(t)
-        self._follow(PoseCurve([t], pose[None], [self._grip]))
+        self._follow(PoseCurve([t], pose[None], [self._grip]), at_rest=True)
 
     def hold(self, t: float) -> None:
         """Stop following the chunk: the path becomes the current reference (the watchdog's hold)."""
-        self._follow(PoseCurve([t], self.pose[None], [self._grip]))
+        self._follow(PoseCurve([t], self.pose[None], [self._grip]), at_rest=True)
 
     def set_chunk(self, timestamps: np.ndarray, poses: np.ndarray, gripper: np.ndarray, t_now: float) -> int:
         """Replace the path by the waypoints after ``t_now``; returns how many waypoints were kept."""
@@ -283,8 +288,7 @@ class TrajectoryInterpolator:
         self._v = (vx, vy, vz)
 
         # rotation: world-frame error rotvec (q_want q_now^-1), same limiter on angular velocity
-        qw, qx, qy, qz = self._q
-        ex, ey, ez = quat_to_rotvec_f(*quat_mul_f(q_want, (qw, -qx, -qy, -qz)))
+        ex, ey, ez = quat_to_rotvec_f(*quat_mul_conj_f(q_want, self._q))
         wx_, wy_, wz_ = self._w
         rx, ry, rz, wx_, wy_, wz_ = _rate_limited_step(ex, ey, ez, wx_, wy_, wz_, cfg.max_angular_velocity,
                                                        cfg.max_angular_acceleration, dt)

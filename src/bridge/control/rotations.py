@@ -132,6 +132,17 @@ def quat_mul_f(a: Quat, b: Quat) -> Quat:
             aw * bz + ax * by - ay * bx + az * bw)
 
 
+def quat_mul_conj_f(a: Quat, b: Quat) -> Quat:
+    """a * b^-1 for unit quaternions, grouped so that equal inputs give exactly the identity
+    (a zero error stays zero, not a rounding residue)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (aw * bw + (ax * bx + ay * by + az * bz),
+            (bw * ax - aw * bx) - (ay * bz - az * by),
+            (bw * ay - aw * by) - (az * bx - ax * bz),
+            (bw * az - aw * bz) - (ax * by - ay * bx))
+
+
 def quat_normalize_f(q: Quat) -> Quat:
     w, x, y, z = q
     n = math.sqrt(w * w + x * x + y * y + z * z)

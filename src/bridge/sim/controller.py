@@ -18,9 +18,9 @@ import numpy as np
 from bridge.control import rotations as R
 from bridge.control.gains import Gains
 from bridge.control.safety import clamp_to_box
-from bridge.sim.fastrot import mat_to_pose6, mat_to_rotvec, quat_to_mat
 from bridge.sim.calibration import Calibration
 from bridge.sim.config import SimConfig
+from bridge.sim.fastrot import mat_to_pose6, mat_to_rotvec, quat_to_mat
 from bridge.sim.model import GripperIds
 
 

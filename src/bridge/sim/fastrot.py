@@ -1,6 +1,6 @@
 """The sim's single-pose matrix helpers through MuJoCo's C routines (3x3 / 4x4, one pose at a time).
 
-scipy costs ~0.3 ms per matrix conversion; MuJoCo's helpers a microsecond.  Quaternions, rotation
+A scipy matrix -> rotvec conversion costs ~50 µs, these a few.  Quaternions, rotation
 vectors, slerp and chunk interpolation (no MuJoCo needed) live in ``bridge.control.rotations``,
 shared with the runtime interpolator.
 """

@@ -14,7 +14,7 @@ def test_every_preset_loads_and_paper_sizes():
     p = load_config("paper/base")
     assert p.policy.encoder.image_size == 518 and p.policy.encoder.weights == "facebook/dinov2-small"
     assert p.policy.base.head.down_dims == [128, 256, 512] and p.policy.support.head.down_dims == [96, 192, 384]
-    assert p.train.epochs == 300 and p.train.batch_size == 64 and p.train.precision == "bf16"
+    assert p.train.epochs == 300 and p.train.batch_size == 64 and p.train.precision == "auto"
     o = p.train.optim
     assert (o.lr, o.encoder_lr, o.betas, o.eps, o.weight_decay, o.warmup_steps, o.grad_clip) == (
         5e-4, 5e-5, (0.95, 0.999), 1e-8, 1e-6, 1000, 1.0)

@@ -75,7 +75,7 @@ class TrainConfig:
     checkpoint_every_steps: int = 1000
     keep_checkpoints: int = 2
     seed: int = 0
-    precision: str = "bf16"  # bf16 (mixed, where the hardware has it) | fp32
+    precision: str = "auto"  # auto (bf16 mixed where the hardware runs it natively, else fp32) | bf16 | fp32
     num_workers: int = 0
     num_threads: int | None = None  # torch CPU threads (None: torch's default); 1 on a busy shared CPU
     device: str = "auto"  # auto | cpu | cuda
@@ -147,7 +147,7 @@ class ExperimentConfig:
                          ("train.checkpoint_every_steps", t.checkpoint_every_steps >= 1),
                          ("train.keep_checkpoints", t.keep_checkpoints >= 1),
                          ("train.num_threads", t.num_threads is None or t.num_threads >= 1),
-                         ("train.precision", t.precision in ("bf16", "fp32")),
+                         ("train.precision", t.precision in ("auto", "bf16", "fp32")),
                          ("train.device", t.device in ("auto", "cpu", "cuda")),
                          ("train.optim.schedule", t.optim.schedule in ("cosine", "constant")),
                          ("train.optim.warmup_steps", t.optim.warmup_steps >= 0),

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from bridge.errors import ConfigError
+from bridge.precision import resolve as resolve_precision
 
 GROUP = 64  # columns per group in the grouped top-k
 _U_BF16 = 2.0**-9  # unit round-off of bfloat16 (round to nearest)
@@ -47,12 +48,6 @@ BF16_ERROR_BOUND = 3.0 * _U_BF16 + _U_BF16**2 + 4096 * 2.0**-24
 AUTO_BF16_MIN_BANK = 16384
 
 
-def _fast_bf16() -> bool:
-    """bf16 matmuls are fast here: AMX / AVX512-BF16 CPUs (oneDNN) or a CUDA device."""
-    try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):
-        return False
 
 
 @dataclass
@@ -242,8 +237,9 @@ def knn_topk(
     si = None if self_index is None else torch.as_tensor(np.asarray(self_index), dtype=torch.long)
     if b.shape[0] == 0 or q.shape[0] == 0:
         return _summarise(torch.full((q.shape[0], 1), -math.inf), 1)
-    if precision == "auto":  # bf16 pays off once the matmul outweighs the fp32 re-scoring gather
-        precision = "bf16" if b.shape[0] >= AUTO_BF16_MIN_BANK and _fast_bf16() else "fp32"
+    if precision == "auto" and b.shape[0] < AUTO_BF16_MIN_BANK:
+        precision = "fp32"  # bf16 pays off only once the matmul outweighs the fp32 re-scoring gather
+    precision = resolve_precision(precision, b.device, "kNN labelling")
     if precision == "fp32":
         v, _ = _scan(q, b, k, si, torch.float32, chunk_bytes)
         return _summarise(v, k)

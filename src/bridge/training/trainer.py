@@ -34,6 +34,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from bridge import precision
 from bridge.atomic_io import atomic_dir, atomic_open
 from bridge.errors import ConfigError
 from bridge.training.config import TrainConfig
@@ -95,15 +96,6 @@ def warmup_cosine(warmup: int, total: int, schedule: str = "cosine") -> Callable
     return f
 
 
-def bf16_available(device: torch.device) -> bool:
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
-    try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):
-        return False
-
-
 class _Objective(nn.Module):
     """Wraps ``module.compute_loss`` as ``forward`` so that DDP sees a forward pass."""
 
@@ -161,7 +153,7 @@ class Trainer:
         if cfg.device == "cuda" and not torch.cuda.is_available():
             raise ConfigError("train.device: 'cuda' requested but no CUDA device is available")
         probe = torch.device("cpu" if cpu else "cuda")
-        mixed = "bf16" if cfg.precision == "bf16" and bf16_available(probe) else "no"
+        mixed = "bf16" if precision.resolve(cfg.precision, probe, "training") == "bf16" else "no"
         if int(os.environ.get("WORLD_SIZE", "1")) == 1:
             AcceleratorState._reset_state()  # several trainers in one process (stages, tests)
         self.accelerator = Accelerator(cpu=cpu, mixed_precision=mixed)

@@ -11,7 +11,7 @@ policy:
 train:
   batch_size: 64
   epochs: 300
-  precision: bf16
+  precision: auto
   num_workers: 8
   checkpoint_every_steps: 2000
   optim: {lr: 5.0e-4, encoder_lr: 5.0e-5, betas: [0.95, 0.999], eps: 1.0e-8, weight_decay: 1.0e-6, warmup_steps: 1000, grad_clip: 1.0}

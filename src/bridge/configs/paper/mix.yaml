@@ -8,4 +8,4 @@ policy:
   support: null
   router: null
   name: mix
-train: {batch_size: 64, epochs: 300, precision: bf16, num_workers: 8, checkpoint_every_steps: 2000}
+train: {batch_size: 64, epochs: 300, precision: auto, num_workers: 8, checkpoint_every_steps: 2000}

@@ -11,5 +11,5 @@ router:
   lr: 1.0e-3
   targets: future
 train:
-  precision: bf16
+  precision: auto
   num_workers: 8

@@ -11,7 +11,7 @@ policy:
 train:
   batch_size: 64
   epochs: 300
-  precision: bf16
+  precision: auto
   num_workers: 8
   checkpoint_every_steps: 2000
 # used when the support episodes record no stiffness in their metadata

@@ -81,3 +81,39 @@ def test_binary_metrics():
     assert (m["tp"], m["fp"], m["tn"], m["fn"]) == (2, 1, 1, 1)
     assert m["precision"] == pytest.approx(2 / 3) and m["recall"] == pytest.approx(2 / 3)
     assert binary_metrics([0, 0], [0, 0])["precision"] is None
+
+
+def _a(pos, i, attempt, label="", faulted=False, gave_up=False, method="bridge"):
+    """One attempt of trial ``i`` at ``pos``."""
+    return TrialResult(task="pipe", method=method, position=pos, trial=i, seed=100 * i + attempt,
+                       label="" if faulted else label, score=0.0 if faulted else RUBRIC[label],
+                       success=(label == "full") and not faulted, faulted=faulted, attempt=attempt, gave_up=gave_up)
+
+
+def test_a_trial_whose_every_attempt_faulted_is_a_failure_in_the_denominator():
+    trials = [
+        _a("L", 0, 0, "full"),
+        _a("L", 1, 0, faulted=True), _a("L", 1, 1, "partial"),  # re-run after a fault: its valid outcome counts
+        _a("C", 0, 0, faulted=True), _a("C", 0, 1, faulted=True, gave_up=True),  # cap ran out: a failure
+        _a("R", 0, 0, faulted=True), _a("R", 0, 1, faulted=True),  # older results without the flag: the same
+        _a("R", 1, 0, "full"),
+    ]
+    agg = aggregate(trials, ["L", "C", "R"], RUBRIC)
+    assert agg["trials"] == 5 and agg["successes"] == 2 and agg["success_rate"] == pytest.approx(0.4)
+    assert agg["gave_up"] == 2 and agg["gave_up_by_position"] == {"L": 0, "C": 1, "R": 1}
+    assert agg["faults"] == 5 and agg["faults_by_position"] == {"L": 1, "C": 2, "R": 2}
+    assert agg["trials_by_position"] == {"L": 2, "C": 1, "R": 2}
+    assert agg["score"] == pytest.approx(1 + 0.75 + 1) and agg["max_score"] == 5.0
+    assert agg["ci95"] == pytest.approx(list(wilson(2, 5)))
+    # given-up trials are in no rubric level
+    assert sum(sum(v.values()) for v in agg["counts"].values()) == 3
+
+
+def test_trial_outcomes_take_the_first_valid_attempt_and_label_the_given_up():
+    from bridge.eval.success_stats import GAVE_UP, trial_outcomes
+
+    out = {(t.position, t.trial): t for t in trial_outcomes(
+        [_a("L", 0, 1, "partial"), _a("L", 0, 0, faulted=True), _a("C", 0, 0, faulted=True, gave_up=True)])}
+    assert out["L", 0].label == "partial" and out["L", 0].attempt == 1 and not out["L", 0].gave_up
+    g = out["C", 0]
+    assert g.label == GAVE_UP and g.gave_up and not g.success and g.score == 0.0

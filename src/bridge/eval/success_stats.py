@@ -1,16 +1,18 @@
 """Success statistics for the paper's evaluation tables.
 
-A trial ends in one rubric level (e.g. ``full`` 1.0, ``partial`` 0.75, ...).  Faulted trials are not
-policy outcomes (the paper excludes and re-runs them), so they are counted apart and never enter the
-success rate or the score.  Intervals are Wilson score intervals: they stay inside [0, 1] and behave
-at 0/n and n/n, where the normal approximation collapses — important at the paper's 25-30 trials.
+A trial ends in one rubric level (e.g. ``full`` 1.0, ``partial`` 0.75, ...).  Faulted attempts are not
+policy outcomes (the paper excludes and re-runs them), so they are counted apart; a trial whose every
+allowed attempt faulted counts as a failure (``gave_up``).  Intervals are Wilson score intervals:
+they stay inside [0, 1] and behave at 0/n and n/n, where the normal approximation collapses —
+important at the paper's 25-30 trials.  Over training seeds: pooled rates, a bootstrap interval
+over the seeds, and exact McNemar tests on the trials two methods share.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
@@ -67,42 +69,74 @@ class TrialResult:
         return cls(**d)
 
 
-def aggregate(trials: Iterable[TrialResult], positions: Sequence[str], rubric: dict[str, float]) -> dict:
-    """Summarise one method's trials on one task in the layout of ``results.json``.
+GAVE_UP = "gave_up"  # the label of a trial whose every allowed attempt faulted: a failure, score 0
 
-    Returns trials (valid, i.e. not faulted), successes, success_rate, ci95 (Wilson), score (sum of
-    rubric points), max_score, faults (faulted attempts, excluded), and ``counts[label][position]``
-    for every rubric level, including levels nobody reached.
+
+def trial_outcomes(trials: Iterable[TrialResult]) -> list[TrialResult]:
+    """The outcomes of a method's attempts: every valid attempt, plus one ``gave_up`` failure for each
+    trial (position, index) without a valid attempt.
+
+    Faulted attempts followed by a valid re-run are not outcomes (the paper re-runs them).  A trial
+    without a valid attempt is one whose cap ran out (``gave_up`` marks its last attempt; a finished
+    evaluation leaves no other kind), so it enters the denominator as a failure instead of being
+    dropped, which would flatter the methods that fault most.
     """
     trials = list(trials)
-    valid = [t for t in trials if not t.faulted]
-    faults = sum(1 for t in trials if t.faulted)
+    has_valid = {(t.position, t.trial) for t in trials if not t.faulted}
+    last: dict[tuple[str, int], TrialResult] = {}
+    for t in trials:
+        key = (t.position, t.trial)
+        if key not in has_valid and (key not in last or t.attempt >= last[key].attempt):
+            last[key] = t
+    out = [t for t in trials if not t.faulted]
+    out += [replace(t, label=GAVE_UP, score=0.0, success=False, gave_up=True) for t in last.values()]
+    return out
+
+
+def aggregate(trials: Iterable[TrialResult], positions: Sequence[str], rubric: dict[str, float]) -> dict:
+    """Summarise one method's trials on one task (one training seed) in the layout of ``results.json``.
+
+    Returns trials (one per trial: valid outcomes plus ``gave_up`` failures), successes,
+    success_rate, ci95 (Wilson), score (sum of rubric points; a given-up trial scores 0),
+    max_score, faults (every faulted attempt, re-run or not), gave_up (trials whose every attempt
+    faulted) with ``gave_up_by_position``, and ``counts[label][position]`` for every rubric level,
+    including levels nobody reached (given-up trials are in no rubric level).
+    """
+    trials = list(trials)
+    return _summary(trial_outcomes(trials), trials, positions, rubric)
+
+
+def _summary(outcomes: list[TrialResult], attempts: list[TrialResult], positions: Sequence[str],
+             rubric: dict[str, float]) -> dict:
+    valid = [t for t in outcomes if not t.gave_up]
     unknown = sorted({t.label for t in valid} - set(rubric))
     if unknown:
         raise ValueError(f"aggregate: trial labels {unknown} are not in the rubric {sorted(rubric)}")
-    bad_pos = sorted({t.position for t in trials} - set(positions))
+    bad_pos = sorted({t.position for t in attempts} - set(positions))
     if bad_pos:
         raise ValueError(f"aggregate: positions {bad_pos} are not among {list(positions)}")
     counts = {label: {p: 0 for p in positions} for label in rubric_order(rubric)}
     for t in valid:
         counts[t.label][t.position] += 1
-    faults_by_position = {p: sum(1 for t in trials if t.faulted and t.position == p) for p in positions}
-    n = len(valid)
-    k = sum(1 for t in valid if t.success)
+    per_pos = lambda ts: {p: sum(1 for t in ts if t.position == p) for p in positions}  # noqa: E731
+    n = len(outcomes)
+    k = sum(1 for t in outcomes if t.success)
     lo, hi = wilson(k, n)
-    score = sum(float(t.score) for t in valid)
+    gave_up = [t for t in outcomes if t.gave_up]
     return {
         "trials": n,
         "successes": k,
         "success_rate": (k / n) if n else 0.0,
         "ci95": [lo, hi],
-        "score": score,
+        "score": sum(float(t.score) for t in valid),
         "max_score": float(n) * max(rubric.values()),
-        "faults": faults,
-        "faults_by_position": faults_by_position,
+        "faults": sum(1 for t in attempts if t.faulted),
+        "faults_by_position": per_pos([t for t in attempts if t.faulted]),
+        "gave_up": len(gave_up),
+        "gave_up_by_position": per_pos(gave_up),
         "counts": counts,
-        "trials_by_position": {p: sum(1 for t in valid if t.position == p) for p in positions},
-        "support_fraction": (sum(t.support_fraction for t in valid) / n) if n else 0.0,
+        "trials_by_position": per_pos(outcomes),
+        "support_fraction": (sum(t.support_fraction for t in valid) / len(valid)) if valid else 0.0,
         **({"contact": contact} if (contact := contact_summary(valid)) else {}),
     }
 
@@ -173,3 +207,106 @@ def binary_metrics(pred: Sequence[bool], truth: Sequence[bool]) -> dict:
         "precision": tp / (tp + fp) if (tp + fp) else None,
         "recall": tp / (tp + fn) if (tp + fn) else None,
     }
+
+
+# ------------------------------------------------------------------ training seeds and paired tests
+
+SEED_RESAMPLES = 10_000  # bootstrap resamples of the training seeds
+SEED_RNG = 20_240_601  # the bootstrap's fixed generator seed: a report re-renders to the same interval
+
+
+def pooled(per_seed: Mapping[int, Sequence[TrialResult]], positions: Sequence[str], rubric: dict[str, float]) -> dict:
+    """One method's trials over several training seeds: :func:`aggregate` of every seed's outcomes
+    pooled (trials, successes, Wilson ``ci95`` over all of them), plus ``seeds`` (the per-seed
+    figures) and ``seed_interval`` (bootstrap over training seeds, :func:`seed_interval`)."""
+    outcomes, attempts, seeds = [], [], []
+    for seed in sorted(per_seed):
+        trials = list(per_seed[seed])
+        one = trial_outcomes(trials)
+        outcomes += one
+        attempts += trials
+        agg = _summary(one, trials, positions, rubric)
+        seeds.append({"seed": int(seed), **{k: agg[k] for k in ("trials", "successes", "success_rate", "score",
+                                                                "faults", "gave_up")}})
+    out = _summary(outcomes, attempts, positions, rubric)
+    out["seeds"] = seeds
+    out["seed_interval"] = seed_interval([s["successes"] for s in seeds], [s["trials"] for s in seeds])
+    return out
+
+
+def bootstrap_seed_rates(successes: Sequence[int], trials: Sequence[int], resamples: int = SEED_RESAMPLES,
+                         rng_seed: int = SEED_RNG) -> np.ndarray:
+    """Pooled success rates of ``resamples`` draws of the training seeds with replacement.
+
+    A draw picks as many seeds as there are and pools their trials (sum of successes over sum of
+    trials), so a seed weighs by its trials, as in the pooled rate itself.
+    """
+    k, n = np.asarray(successes, dtype=float), np.asarray(trials, dtype=float)
+    rng = np.random.default_rng(rng_seed)
+    idx = rng.integers(0, len(k), size=(int(resamples), len(k)))
+    tot = n[idx].sum(axis=1)
+    return np.divide(k[idx].sum(axis=1), tot, out=np.zeros_like(tot), where=tot > 0)
+
+
+def seed_interval(successes: Sequence[int], trials: Sequence[int], level: float = 0.95,
+                  resamples: int = SEED_RESAMPLES, rng_seed: int = SEED_RNG) -> dict:
+    """Percentile bootstrap interval over training seeds of the pooled success rate.
+
+    It says how much the rate moves between training runs, which the Wilson interval (trials of
+    one pooled sample) does not.  With one seed there is nothing to resample: ``ci95`` is None and
+    the note says so.
+    """
+    n_seeds = len(successes)
+    out = {"ci95": None, "n_seeds": n_seeds, "resamples": int(resamples), "rng_seed": int(rng_seed),
+           "method": "percentile bootstrap over training seeds of the pooled success rate"}
+    if n_seeds < 2:
+        out["note"] = "one training seed: no seed-level interval"
+        return out
+    rates = bootstrap_seed_rates(successes, trials, resamples, rng_seed)
+    a = (1.0 - level) / 2.0
+    out["ci95"] = [float(np.quantile(rates, a)), float(np.quantile(rates, 1.0 - a))]
+    return out
+
+
+def mcnemar_exact(b: int, c: int) -> float:
+    """Two-sided exact McNemar p-value: under no difference each of the b + c discordant pairs goes
+    either way with probability 1/2, so p = 2 P[X <= min(b, c)], X ~ Binomial(b + c, 1/2), at most 1."""
+    if b < 0 or c < 0:
+        raise ValueError(f"mcnemar_exact: need b, c >= 0, got b={b}, c={c}")
+    n = b + c
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(min(b, c) + 1))
+    return min(1.0, 2.0 * tail / 2.0**n)
+
+
+def paired_comparison(a: Mapping[int, Sequence[TrialResult]], b: Mapping[int, Sequence[TrialResult]]) -> dict:
+    """Method ``a`` against ``b`` on the same trials: exact McNemar over the discordant pairs.
+
+    Both map training seed -> attempts.  A pair is one trial (position, index) of one training seed
+    that both methods ran (the same trial seeds); given-up trials are failures.  ``b`` counts the
+    pairs where only ``a`` succeeded, ``c`` those where only the other did; pairs of every training
+    seed are pooled into one test (each discordant pair is a fair coin under no difference,
+    whatever its seed).  ``diff`` = (b - c) / n_pairs, ``a``'s success rate minus the other's on the
+    paired trials.
+    """
+    n_pairs = only_a = only_b = 0
+    for seed in sorted(set(a) & set(b)):
+        oa = {(t.position, t.trial): t.success for t in trial_outcomes(a[seed])}
+        ob = {(t.position, t.trial): t.success for t in trial_outcomes(b[seed])}
+        for key in oa.keys() & ob.keys():
+            n_pairs += 1
+            only_a += oa[key] and not ob[key]
+            only_b += ob[key] and not oa[key]
+    return {"diff": (only_a - only_b) / n_pairs if n_pairs else None,
+            "p_value": mcnemar_exact(only_a, only_b) if n_pairs else None,
+            "n_pairs": n_pairs, "b": only_a, "c": only_b, "test": "exact McNemar, two-sided"}
+
+
+def comparisons(per_method: Mapping[str, Mapping[int, Sequence[TrialResult]]], ours: str = "bridge",
+                baselines: Sequence[str] = ("base_handheld", "naive_mix", "base_teleop")) -> dict:
+    """``{"<ours>_vs_<baseline>": paired_comparison(...)}`` for each baseline evaluated beside ours."""
+    if ours not in per_method:
+        return {}
+    return {f"{ours}_vs_{m}": paired_comparison(per_method[ours], per_method[m]) for m in baselines
+            if m in per_method}

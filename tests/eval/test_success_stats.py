@@ -95,13 +95,14 @@ def test_a_trial_whose_every_attempt_faulted_is_a_failure_in_the_denominator():
         _a("L", 0, 0, "full"),
         _a("L", 1, 0, faulted=True), _a("L", 1, 1, "partial"),  # re-run after a fault: its valid outcome counts
         _a("C", 0, 0, faulted=True), _a("C", 0, 1, faulted=True, gave_up=True),  # cap ran out: a failure
-        _a("R", 0, 0, faulted=True), _a("R", 0, 1, faulted=True),  # older results without the flag: the same
+        _a("R", 0, 0, faulted=True), _a("R", 0, 1, faulted=True, gave_up=True),
         _a("R", 1, 0, "full"),
+        _a("R", 2, 0, faulted=True),  # unfinished (no valid attempt, not given up): left out
     ]
     agg = aggregate(trials, ["L", "C", "R"], RUBRIC)
     assert agg["trials"] == 5 and agg["successes"] == 2 and agg["success_rate"] == pytest.approx(0.4)
     assert agg["gave_up"] == 2 and agg["gave_up_by_position"] == {"L": 0, "C": 1, "R": 1}
-    assert agg["faults"] == 5 and agg["faults_by_position"] == {"L": 1, "C": 2, "R": 2}
+    assert agg["faults"] == 6 and agg["faults_by_position"] == {"L": 1, "C": 2, "R": 3}
     assert agg["trials_by_position"] == {"L": 2, "C": 1, "R": 2}
     assert agg["score"] == pytest.approx(1 + 0.75 + 1) and agg["max_score"] == 5.0
     assert agg["ci95"] == pytest.approx(list(wilson(2, 5)))
@@ -109,7 +110,7 @@ def test_a_trial_whose_every_attempt_faulted_is_a_failure_in_the_denominator():
     assert sum(sum(v.values()) for v in agg["counts"].values()) == 3
 
 
-def test_trial_outcomes_take_the_first_valid_attempt_and_label_the_given_up():
+def test_trial_outcomes_keep_the_valid_attempts_and_label_the_given_up():
     from bridge.eval.success_stats import GAVE_UP, trial_outcomes
 
     out = {(t.position, t.trial): t for t in trial_outcomes(

@@ -32,6 +32,7 @@ import numpy as np
 
 from bridge.atomic_io import write_json_atomic
 from bridge.errors import BridgeError, ConfigError
+from bridge.eval import bench_manifest
 from bridge.eval import report as report_mod
 from bridge.eval.bench_manifest import check_or_write_manifest
 from bridge.eval.bench_parallel import beside
@@ -39,7 +40,7 @@ from bridge.eval.ledger import Ledger, staged_output
 from bridge.eval.presets import TASKS, Preset, get_preset
 from bridge.eval.studies import REGISTRY as STUDY_REGISTRY
 from bridge.eval.studies import STUDIES, TaskRun
-from bridge.eval.success_stats import TrialResult, aggregate
+from bridge.eval.success_stats import TrialResult, aggregate, comparisons, pooled
 
 METHODS = report_mod.METHODS
 BESIDE_METHODS = ("naive_mix", "base_teleop")  # with jobs=2 trained and evaluated in the second process
@@ -67,6 +68,15 @@ class BenchOptions:
     # rollouts always use one (trials.evaluate)
     overrides: dict = field(default_factory=dict)  # e.g. {"max_teleop": 5} for tests
     jobs: int = 1  # 2: the baselines' trainings and evaluations run in a second process beside BRIDGE's
+    train_seeds: tuple[int, ...] = ()  # every method is trained once per training seed; () = (seed,)
+    allow_code_change: bool = False  # resume parts that another code version produced (bench_manifest)
+    envs: int | None = None  # evaluate's batched environments (None: evaluate's default; not passed)
+    workers: int | None = None  # evaluate's worker processes (None: evaluate's default; not passed)
+
+    @property
+    def seeds(self) -> tuple[int, ...]:
+        """The training seeds, in the order given (the first one is the studies' and the analysis')."""
+        return tuple(self.train_seeds) or (int(self.seed),)
 
 
 # ------------------------------------------------------------------------------- parts (lazy)
@@ -110,6 +120,7 @@ class Bench:
         self.ledger = Ledger(self.out)
         self.preset = opts.preset
         self.timings: dict[str, float] = {}
+        self.code = bench_manifest.code_version()  # recorded with every finished part (ledger)
 
     # -- helpers
     def _step(self, key: str, fn: Callable[[], tuple[Path | None, dict]], label: str):
@@ -121,13 +132,23 @@ class Bench:
         t0 = time.perf_counter()
         output, info = fn()
         dt = time.perf_counter() - t0
-        self.ledger.record(key, output, dt, **{"pid": os.getpid(), **(info or {})})
+        self.ledger.record(key, output, dt, **{"pid": os.getpid(), **(info or {}),
+                                               **{k: self.code.get(k) for k in ("commit", "code_tree", "dirty")}})
         self.timings[key] = dt
         _say(f"[bench] {label}: {dt:.1f} s")
         return self.ledger.get(key)
 
     def task_dir(self, task: str) -> Path:
         return self.out / task
+
+    def seed_part(self, tseed: int | None) -> str:
+        """Where training seed ``tseed``'s checkpoints and evaluations live under a task, as a path
+        and ledger-key prefix: "" for the bench's ``--seed`` (a single-seed bench's layout), else
+        ``seed<k>/``.  Datasets are shared by every training seed and stay at the task's top."""
+        return "" if tseed is None or int(tseed) == int(self.opts.seed) else f"seed{int(tseed)}/"
+
+    def _tseed(self, tseed: int | None) -> int:
+        return int(self.opts.seeds[0] if tseed is None else tseed)
 
     def seed_for(self, task: str, what: str) -> int:
         return self.opts.seed * 100_000 + TASKS.index(task) * 1000 + DATASET_SEEDS.get(what, 0) * 10
@@ -191,46 +212,53 @@ class Bench:
 
     # -- 2. training
     def train(self, task: str, name: str, fn: Callable[[object, Path], str], stage: str | None = None,
-              overrides: dict | None = None) -> Path:
-        """Train ``name`` (checkpoint folder and ledger key) with the ``stage`` config (default: name)."""
+              overrides: dict | None = None, tseed: int | None = None) -> Path:
+        """Train ``name`` (checkpoint folder and ledger key) with the ``stage`` config (default: name)
+        and training seed ``tseed`` (default: the first of the bench's)."""
         stage = stage or name
-        out_dir = self.task_dir(task) / "ckpt" / name
+        tseed = self._tseed(tseed)
+        part = self.seed_part(tseed)
+        out_dir = self.task_dir(task) / part / "ckpt" / name
+        where = f", training seed {tseed}" if len(self.opts.seeds) > 1 else ""
 
         def run():
-            cfg = training_config(self.preset, stage, self.opts.seed, self.opts.progress, overrides)
+            cfg = training_config(self.preset, stage, tseed, self.opts.progress, overrides)
             ckpt = Path(fn(cfg, out_dir))
-            return ckpt, {"steps": self.preset.steps.get(stage), "stage": stage}
+            return ckpt, {"steps": self.preset.steps.get(stage), "stage": stage, "train_seed": tseed}
 
-        entry = self._step(f"{task}/train/{name}", run, f"{task}: train {name} ({self.preset.steps.get(stage)} steps)")
+        entry = self._step(f"{task}/{part}train/{name}", run,
+                           f"{task}: train {name} ({self.preset.steps.get(stage)} steps{where})")
         return self.out / entry["output"]
 
-    def bridge_trainings(self, task: str, data: dict[str, Path]) -> dict[str, Path]:
+    def bridge_trainings(self, task: str, data: dict[str, Path], tseed: int | None = None) -> dict[str, Path]:
         """BRIDGE's three stages: base -> support (base frozen) -> router."""
         from bridge.training import stages
 
         base, sup = [str(data["base"])], [str(data["support"])]
         ck = {}
-        ck["base"] = self.train(task, "base", lambda cfg, d: stages.train_base(cfg, base, str(d), resume=True))
-        ck["support"] = self.train(task, "support",
-                                   lambda cfg, d: stages.train_support(cfg, str(ck["base"]), sup, str(d), resume=True))
+        ck["base"] = self.train(task, "base", lambda cfg, d: stages.train_base(cfg, base, str(d), resume=True),
+                                tseed=tseed)
+        ck["support"] = self.train(task, "support", lambda cfg, d: stages.train_support(
+            cfg, str(ck["base"]), sup, str(d), resume=True), tseed=tseed)
         ck["router"] = self.train(task, "router", lambda cfg, d: stages.train_router(
-            cfg, str(ck["base"]), str(ck["support"]), base, sup, str(d), resume=True))
+            cfg, str(ck["base"]), str(ck["support"]), base, sup, str(d), resume=True), tseed=tseed)
         return ck
 
-    def baseline_trainings(self, task: str, data: dict[str, Path]) -> dict[str, Path]:
+    def baseline_trainings(self, task: str, data: dict[str, Path], tseed: int | None = None) -> dict[str, Path]:
         """The two baselines, which need nothing from BRIDGE's stages."""
         from bridge.training import stages
 
         base, sup, tele = [str(data["base"])], [str(data["support"])], [str(data["full_teleop"])]
         return {"teleop": self.train(task, "teleop",
-                                     lambda cfg, d: stages.train_teleop(cfg, tele, str(d), resume=True)),
-                "mix": self.train(task, "mix", lambda cfg, d: stages.train_mix(cfg, base, sup, str(d), resume=True))}
+                                     lambda cfg, d: stages.train_teleop(cfg, tele, str(d), resume=True), tseed=tseed),
+                "mix": self.train(task, "mix", lambda cfg, d: stages.train_mix(cfg, base, sup, str(d), resume=True),
+                                  tseed=tseed)}
 
-    def baselines(self, task: str, data: dict[str, Path]) -> None:
+    def baselines(self, task: str, data: dict[str, Path], tseed: int | None = None) -> None:
         """The two baselines end to end (trainings, then evaluations): what ``jobs=2`` runs beside."""
-        ck = self.baseline_trainings(task, data)
+        ck = self.baseline_trainings(task, data, tseed)
         for m in BESIDE_METHODS:
-            self.evaluation(task, m, ck[CKPT_OF[m]])
+            self.evaluation(task, m, ck[CKPT_OF[m]], tseed=tseed)
 
     def bridge_on(self, task: str, tag: str, base_ckpt: Path, base_paths: list[str], support_paths: list[str]) -> Path:
         """Stages 2-3 on other support data (the base stays the given, frozen one): the BRIDGE checkpoint."""
@@ -243,14 +271,17 @@ class Bench:
 
     # -- 3. evaluation
     def evaluation(self, task: str, method: str, ckpt: Path, smooth_s: float | None = None, robot: str = "A",
-                   image_size: int | None = None) -> list[TrialResult]:
+                   image_size: int | None = None, tseed: int | None = None) -> list[TrialResult]:
         """The paper's protocol on ``ckpt`` (on sim ``robot``, with wrist images of ``image_size``
         pixels when given; ``smooth_s``: the runtime's smooth transitions, gain ramp and action blend
-        of that many seconds, instead of a hard switch)."""
+        of that many seconds, instead of a hard switch).  ``tseed`` (the training seed of ``ckpt``)
+        only files the trials: every training seed meets the same trial seeds (the bench's
+        ``--seed``), so methods pair up trial for trial within each training seed."""
         from bridge.eval.trials import evaluate
         from bridge.policy import BridgePolicy
 
-        final = self.task_dir(task) / "eval" / f"{method}.json"
+        part = self.seed_part(self._tseed(tseed))
+        final = self.task_dir(task) / part / "eval" / f"{method}.json"
         partial = final.with_name(f"{method}.trials.json")  # per-trial progress, for resume
 
         def run():
@@ -263,17 +294,24 @@ class Bench:
             def keep(trials):
                 write_json_atomic(partial, [t.to_dict() for t in trials])
 
+            batching: dict = {}  # passed only when asked for: evaluate's own defaults otherwise
+            if self.opts.envs is not None:
+                batching["envs"] = int(self.opts.envs)
+            if self.opts.workers is not None:
+                batching["workers"] = int(self.opts.workers)
             trials = evaluate(policy, task, trials_per_position=self.preset.trials(task), seed=self.opts.seed,
                               method=method, max_retries=self.preset.max_fault_retries, done=done, on_trial=keep,
                               max_episode_s=self.preset.max_episode_s, replan_period_s=self.preset.replan_period_s,
                               progress=self.opts.progress, threads=1,  # batch-1 steps: see evaluate
-                              env_kwargs=_env_kwargs(robot, image_size))
+                              env_kwargs=_env_kwargs(robot, image_size), **batching)
             write_json_atomic(final, [t.to_dict() for t in trials])
             partial.unlink(missing_ok=True)
             return final, {"trials": len(trials)}
 
         where = "" if robot == "A" else f" on robot {robot}"
-        entry = self._step(f"{task}/eval/{method}", run, f"{task}: evaluate {method}{where}")
+        if len(self.opts.seeds) > 1:
+            where += f", training seed {self._tseed(tseed)}"
+        entry = self._step(f"{task}/{part}eval/{method}", run, f"{task}: evaluate {method}{where}")
         return _load_trials(self.out / entry["output"])
 
     # -- 4. analysis
@@ -292,26 +330,43 @@ class Bench:
         return json.loads((self.out / entry["output"]).read_text())
 
     # -- the whole task
-    def run_task(self, task: str) -> dict:
-        data = self.datasets(task)
-        keys_beside = ("train/teleop", "train/mix", *(f"eval/{m}" for m in BESIDE_METHODS))
-        with beside(self, task, "baselines", data, keys=keys_beside):
-            ck = self.bridge_trainings(task, data)
+    def seed_run(self, task: str, data: dict[str, Path], tseed: int) -> tuple[dict[str, Path], dict[str, list]]:
+        """Every method trained with training seed ``tseed`` and evaluated: (checkpoints, trials per method)."""
+        part = self.seed_part(tseed)
+        keys_beside = tuple(f"{part}{k}" for k in ("train/teleop", "train/mix", *(f"eval/{m}" for m in BESIDE_METHODS)))
+        with beside(self, task, "baselines", data, tseed, keys=keys_beside):
+            ck = self.bridge_trainings(task, data, tseed)
             # BRIDGE and the base policy; the baselines come after (jobs=1) or run beside (jobs=2)
-            done = {m: self.evaluation(task, m, ck[CKPT_OF[m]]) for m in METHODS if m not in BESIDE_METHODS}
-        ck.update(self.baseline_trainings(task, data))  # with jobs=2 done beside: the ledger skips them
-        ckpts = {m: ck[CKPT_OF[m]] for m in METHODS}
+            done = {m: self.evaluation(task, m, ck[CKPT_OF[m]], tseed=tseed) for m in METHODS
+                    if m not in BESIDE_METHODS}
+        ck.update(self.baseline_trainings(task, data, tseed))  # with jobs=2 done beside: the ledger skips them
+        for m in METHODS:
+            if m not in done:  # jobs=2: read back
+                done[m] = self.evaluation(task, m, ck[CKPT_OF[m]], tseed=tseed)
+        return ck, done
+
+    def run_task(self, task: str) -> dict:
+        data = self.datasets(task)  # one dataset per task, shared by every training seed
+        seeds = self.opts.seeds
+        runs = {ts: self.seed_run(task, data, ts) for ts in seeds}
         from bridge.sim import make_env
 
         env = make_env(task)
         positions, rubric = list(env.positions), dict(env.rubric)
         env.close()
-        res = {"info": {"positions": positions, "rubric": rubric, "trials_per_position": self.preset.trials(task)}}
+        res = {"info": {"positions": positions, "rubric": rubric, "trials_per_position": self.preset.trials(task),
+                        "train_seeds": list(seeds), "datasets": "shared by every training seed",
+                        "trial_seeds": f"the same for every training seed (bench seed {self.opts.seed})"}}
+        per_method = {m: {ts: runs[ts][1][m] for ts in seeds} for m in METHODS}
         for m in METHODS:
-            trials = done[m] if m in done else self.evaluation(task, m, ckpts[m])  # jobs=2: read back
-            res[m] = aggregate(trials, positions, rubric)
-            res[m]["trials_detail"] = [t.to_dict() for t in trials]
-        run = TaskRun(task, data, ck, {m: res[m] for m in METHODS}, positions, rubric)
+            res[m] = pooled(per_method[m], positions, rubric)
+            res[m]["trials_detail"] = [{**t.to_dict(), "train_seed": ts} for ts in seeds for t in per_method[m][ts]]
+        res["comparisons"] = comparisons(per_method)
+        first = seeds[0]  # the studies and the analysis build on the first training seed's run
+        ck = runs[first][0]
+        ckpts = {m: ck[CKPT_OF[m]] for m in METHODS}
+        run = TaskRun(task, data, ck, {m: aggregate(per_method[m][first], positions, rubric) for m in METHODS},
+                      positions, rubric)
         studies = self.studies(run)
         if studies:
             res["studies"] = studies
@@ -343,7 +398,7 @@ class Bench:
                 cfg[stage] = training_config(self.preset, stage, self.opts.seed).to_dict()
             except Exception as e:  # recorded; the training step raises it properly
                 cfg[stage] = {"error": str(e)}
-        manifest = check_or_write_manifest(self.opts, cfg)
+        manifest = check_or_write_manifest(self.opts, cfg, self.code)
         mine: dict = {}
         for task in self.opts.tasks:
             mine[task] = self.run_task(task)
@@ -354,6 +409,7 @@ class Bench:
         results = {**_load_existing_results(self.out), **mine}
         results["_meta"] = self._meta(manifest, results)
         report_mod.write(results, self.out)
+        bench_manifest.note_parts(self.out)
         return results
 
     def _meta(self, manifest: dict, results: dict) -> dict:
@@ -363,7 +419,12 @@ class Bench:
         sizes = {t: {"base": p.counts(t)[0], "support": p.counts(t)[1], "eval": p.eval_demos,
                      "full_teleop": ledger.entries.get(f"{t}/time_match", {}).get("n_teleop"),
                      "trials_per_position": p.trials(t)} for t in tasks}
-        return {"preset": p.name, "seed": self.opts.seed, "command": self.opts.command,
+        return {"preset": p.name, "seed": self.opts.seed, "train_seeds": list(self.opts.seeds),
+                "datasets": "one dataset per task, shared by every training seed",
+                "trial_seeds": "the same for every training seed (from --seed); pairs for McNemar within a seed",
+                "code": {"commit": self.code.get("commit"), "dirty": self.code.get("dirty"),
+                         "parts_by_commit": bench_manifest.parts_by_commit(ledger.entries)},
+                "command": self.opts.command,
                 "version": manifest.get("versions", {}).get("bridge-policy"), "steps": dict(p.steps), "sizes": sizes,
                 "note": (f"Sizes: {json.dumps(sizes)}; training steps per stage: {json.dumps(p.steps)}. "
                          "Simulated benchmark (bridge.sim), low-dim observations.")}
@@ -401,8 +462,12 @@ def episode_durations(path) -> np.ndarray:
 
 def run(task: str = "all", preset: str = "cpu", out: str | os.PathLike = "runs/bench", seed: int = 0,
         studies=(), command: str = "", progress: bool = True, threads: int | None = 1, jobs: int = 1,
+        seeds=(), allow_code_change: bool = False, envs: int | None = None, workers: int | None = None,
         **overrides) -> dict:
-    """Run (or resume) a bench; returns the results dict also written to ``out/results.json``."""
+    """Run (or resume) a bench; returns the results dict also written to ``out/results.json``.
+
+    ``seed`` fixes the datasets and the trial seeds; ``seeds`` are the training seeds (default: ``seed``
+    alone), each of which trains and evaluates every method on those same datasets and trials."""
     tasks = TASKS if task == "all" else (task,)
     bad = [x for x in studies if x not in STUDIES]
     if bad:
@@ -412,7 +477,10 @@ def run(task: str = "all", preset: str = "cpu", out: str | os.PathLike = "runs/b
             raise ConfigError(f"unknown task {t!r}; choose one of {TASKS} or 'all'")
     opts = BenchOptions(out=Path(out), tasks=tuple(tasks), preset=get_preset(preset), seed=seed,
                         command=command, studies=tuple(studies), progress=progress, threads=threads,
-                        overrides=overrides, jobs=int(jobs))
+                        overrides=overrides, jobs=int(jobs), train_seeds=tuple(int(x) for x in seeds),
+                        allow_code_change=bool(allow_code_change), envs=envs, workers=workers)
+    if len(set(opts.seeds)) != len(opts.seeds):
+        raise ConfigError(f"--seeds lists a training seed twice: {list(opts.seeds)}")
     if opts.jobs < 1:
         raise ConfigError(f"--jobs must be >= 1, got {jobs}")
     if not os.access(opts.out.parent if opts.out.parent.exists() else Path.cwd(), os.W_OK):

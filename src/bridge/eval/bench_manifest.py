@@ -1,15 +1,22 @@
 """A bench directory's ``manifest.json``: what the bench was started with, checked on every resume.
 
-It records the preset, tasks, seed, command, the training config of every stage and the package
-versions.  A resume with another preset or seed, a preset whose fields changed, or training configs
-that changed is refused: the finished units on disk were made with the old ones.
+It records the preset, tasks, seed, training seeds, command, the training config of every stage, the
+package versions and the code: the git commit of the package's checkout and whether the package's
+tracked files had uncommitted changes.  A resume with another preset or seed, a preset whose fields
+changed, or training configs that changed is refused: the finished units on disk were made with the
+old ones.  So is a resume whose code differs from the code that produced the finished parts (every
+ledger entry carries the commit it was made with), unless ``allow_code_change``; ``commits`` then lists
+every commit that contributed.  Code is compared by the package directory's git tree, so committing
+results (or anything outside the package) between resumes is not a code change.
 """
 
 from __future__ import annotations
 
 import json
 import platform
+import subprocess
 import time
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 from bridge.atomic_io import write_json_atomic
@@ -34,23 +41,103 @@ def package_versions() -> dict:
     return out
 
 
-def manifest(opts: BenchOptions, training_config: dict | None) -> dict:
+def _git(cwd: Path, *args: str) -> str | None:
+    try:
+        r = subprocess.run(["git", "-C", str(cwd), *args], capture_output=True, text=True, timeout=20)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return r.stdout.strip() if r.returncode == 0 else None
+
+
+def code_version() -> dict:
+    """The code a bench part is made with: ``commit`` (``git rev-parse HEAD`` of the checkout holding
+    the package), ``code_tree`` (the git tree of the package directory at that commit: what resumes
+    compare), ``dirty`` (uncommitted changes to the package's tracked files).  All None, with a
+    ``note``, when the package is not in a git checkout (e.g. installed from a wheel)."""
+    import bridge
+
+    pkg = Path(bridge.__file__).resolve().parent
+    top = _git(pkg, "rev-parse", "--show-toplevel")
+    commit = _git(pkg, "rev-parse", "HEAD") if top else None
+    if not commit:
+        return {"commit": None, "code_tree": None, "dirty": None,
+                "note": f"{pkg} is not in a git checkout: the code version is unknown"}
+    rel = pkg.relative_to(Path(top).resolve()).as_posix()
+    status = _git(pkg, "status", "--porcelain", "--untracked-files=no", "--", ".")
+    return {"commit": commit, "code_tree": _git(pkg, "rev-parse", f"HEAD:{rel}"),
+            "dirty": None if status is None else bool(status)}
+
+
+def parts_by_commit(entries: dict) -> dict:
+    """Ledger keys per commit that produced them (``"unknown"``: parts recorded without one)."""
+    out: dict[str, list[str]] = {}
+    for key, e in sorted(entries.items()):
+        if e.get("output") is None and "commit" not in e:
+            continue  # bookkeeping entries (e.g. time matching), not work
+        out.setdefault(e.get("commit") or "unknown", []).append(key)
+    return out
+
+
+def note_parts(out: Path) -> None:
+    """Write into the manifest's ``commits`` which ledger parts each commit produced."""
+    from bridge.eval.ledger import Ledger
+
+    path = Path(out) / MANIFEST
+    if not path.exists():
+        return
+    m = json.loads(path.read_text())
+    parts = parts_by_commit(Ledger(out).entries)
+    listed = {c.get("commit") for c in m.get("commits", [])}
+    m["commits"] = [*m.get("commits", []), *({"commit": c, "dirty": None, "first_used": None}
+                                            for c in parts if c != "unknown" and c not in listed)]
+    for c in m["commits"]:
+        c["parts"] = parts.get(c.get("commit") or "unknown", [])
+    if "unknown" in parts:
+        m["parts_without_commit"] = parts["unknown"]
+    write_json_atomic(path, m)
+
+
+def check_code(path: Path, entries: dict, code: dict, allow_code_change: bool) -> None:
+    """Refuse to resume parts made by other code (by package tree, else by commit) unless allowed."""
+    if allow_code_change or not code.get("commit"):
+        return
+    key = "code_tree" if code.get("code_tree") else "commit"
+    others = sorted({e[key] for e in entries.values() if e.get(key) and e[key] != code[key]})
+    if others:
+        made = sorted({e.get("commit") for e in entries.values() if e.get(key) in others and e.get("commit")})
+        raise ConfigError(f"{path}: finished parts were made by other code (commit "
+                          f"{', '.join(c[:12] for c in made)}; now {code['commit'][:12]}); rerun with "
+                          "--allow-code-change to mix them, or use another --out")
+
+
+def manifest(opts: BenchOptions, training_config: dict | None, code: dict | None = None) -> dict:
+    code = code_version() if code is None else code
     return {
         "preset": opts.preset.to_dict(),
         "tasks": list(opts.tasks),
         "seed": opts.seed,
+        "train_seeds": list(opts.seeds),
         "command": opts.command,
         "studies": list(opts.studies),
         "training_config": training_config,
         "versions": package_versions(),
+        "code": code,
+        "commits": [_commit_record(code, time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))],
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
 
 
-def check_or_write_manifest(opts: BenchOptions, training_config: dict | None) -> dict:
+def _commit_record(code: dict, at: str) -> dict:
+    return {"commit": code.get("commit"), "dirty": code.get("dirty"), "first_used": at}
+
+
+def check_or_write_manifest(opts: BenchOptions, training_config: dict | None, code: dict | None = None) -> dict:
     """Write the manifest of a new bench, or check a resumed one against it (and note the resume)."""
+    from bridge.eval.ledger import Ledger
+
     path = opts.out / MANIFEST
-    new = manifest(opts, training_config)
+    new = manifest(opts, training_config, code)
+    code = new["code"]
     if not path.exists():
         write_json_atomic(path, new)
         return new
@@ -74,9 +161,16 @@ def check_or_write_manifest(opts: BenchOptions, training_config: dict | None) ->
         raise ConfigError(f"{path}: the training configs changed since this bench started "
                           f"({', '.join(drift[:3])}{more}); its finished trainings used the old ones, "
                           f"so use another --out")
+    check_code(path, Ledger(opts.out).entries, code, getattr(opts, "allow_code_change", False))
     old["preset"] = {**new_p, **old_p}
     old["tasks"] = sorted(set(old.get("tasks", [])) | set(opts.tasks), key=TASKS.index)
-    old.setdefault("resumed", []).append({"at": new["created"], "command": opts.command, "versions": new["versions"]})
+    seen = list(old.get("train_seeds", [old.get("seed")]))
+    old["train_seeds"] = seen + [s for s in opts.seeds if s not in seen]
+    commits = old.setdefault("commits", [])
+    if code.get("commit") and all(c.get("commit") != code["commit"] for c in commits):
+        commits.append(_commit_record(code, new["created"]))
+    old.setdefault("resumed", []).append({"at": new["created"], "command": opts.command, "versions": new["versions"],
+                                          "commit": code.get("commit"), "dirty": code.get("dirty")})
     write_json_atomic(path, old)
     return old
 

@@ -39,7 +39,15 @@ def register(subparsers) -> None:
     p.add_argument("--task", default="all", choices=("pipe", "battery", "pulley", "all"))
     p.add_argument("--preset", default="cpu", choices=tuple(PRESETS))
     p.add_argument("--out", required=True, help="bench directory (an existing one is resumed)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the datasets and the trial seeds (default 0)")
+    p.add_argument("--seeds", type=_seed_list, default=(),
+                   help="comma-separated training seeds, e.g. 0,1,2: every method is trained and evaluated once per "
+                        "seed on the same datasets and trial seeds (default: --seed)")
+    p.add_argument("--allow-code-change", action="store_true",
+                   help="resume parts made by another code commit (the manifest lists every commit that contributed)")
+    p.add_argument("--envs", type=int, default=None, help="sim environments run together per evaluation worker "
+                                                          "(default: the evaluator's)")
+    p.add_argument("--workers", type=int, default=None, help="evaluation worker processes (default: the evaluator's)")
     p.add_argument("--study", action="append", default=[], choices=STUDIES,
                    help="optional studies (repeatable): "
                         + ", ".join(f"{s.name} ({s.help})" for s in STUDY_REGISTRY.values()))
@@ -58,6 +66,16 @@ def register(subparsers) -> None:
     p.add_argument("--jobs", type=int, default=None, choices=(1, 2),
                    help="processes (default: 2 on a machine with 2+ cores, the baselines beside BRIDGE's stages)")
     p.set_defaults(func=_demo)
+
+
+def _seed_list(text: str) -> tuple[int, ...]:
+    try:
+        seeds = tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--seeds: expected comma-separated integers, got {text!r}") from None
+    if not seeds:
+        raise argparse.ArgumentTypeError("--seeds: no seed given")
+    return seeds
 
 
 def _command() -> str:
@@ -139,7 +157,8 @@ def _bench(args: argparse.Namespace) -> int:
 
     results = bench.run(task=args.task, preset=args.preset, out=args.out, seed=args.seed, studies=args.study,
                         command=_command(), progress=not args.no_progress, threads=args.threads or None,
-                        jobs=args.jobs)
+                        jobs=args.jobs, seeds=args.seeds, allow_code_change=args.allow_code_change,
+                        envs=args.envs, workers=args.workers)
     print(report.results_table_text(results))
     print(f"report: {args.out}/report.md")
     return 0

@@ -34,7 +34,7 @@ class Preset:
     batch_size: int | None = None  # None: the training config's
     trials_per_position: int | dict | None = None  # None: the paper's protocol; a dict: per task
     config: str = "cpu"  # training config name (configs/<name>/)
-    max_fault_retries: int = 3  # re-runs of a faulted trial before it is given up (and reported)
+    max_fault_retries: int = 10  # re-runs of a faulted trial before it is given up (a failure, reported)
     max_episode_s: float | None = None  # rollout time limit; None: the env's own
     replan_period_s: float | None = None  # policy call period in rollouts; None: the runtime's default (0.2 s)
     # the image-observation study (CLS vs spatial tokens): wrist-camera size and encoder settings
@@ -67,13 +67,12 @@ PRESETS: dict[str, Preset] = {
     "demo": Preset("demo", scale=0.1, min_demos=6, eval_demos=4, max_teleop=12,
                    steps={"base": 2000, "support": 1000, "router": 200, "teleop": 2000, "mix": 2000},
                    trials_per_position=1, max_fault_retries=2, replan_period_s=0.4),
-    # `bridge bench --task all --preset cpu --jobs 2`: all three tasks in about two hours on 2 cores
-    # (results/cpu): half of cpu_long's steps (~3.4 h with jobs 2, training ~80 % of it); at 2000
-    # steps the heads never picked (docs/experiments.md)
+    # `bridge bench --task all --preset cpu --jobs 2` (results/cpu): half of cpu_long's steps (at 2000
+    # steps the heads never picked, docs/experiments.md) and the paper's evaluation protocol: 10
+    # trials per position for pipe and battery, 5 for pulley, a faulted trial re-run up to 10 times
     "cpu": Preset("cpu", scale=0.2, min_demos=10, eval_demos=6, max_teleop=40,
                   steps={"base": 5000, "support": 2500, "router": 400, "teleop": 5000, "mix": 5000},
-                  trials_per_position={"pipe": 5, "battery": 5, "pulley": 2}, max_fault_retries=3,
-                  replan_period_s=0.4),
+                  trials_per_position=dict(PAPER_TRIALS), max_fault_retries=10, replan_period_s=0.4),
     # the cpu data and trials with 2x the training steps: what the experts need to be precise enough
     # to succeed on this machine (battery teleop head, 2 x L-C-R: 2000 steps no pick, 4000 steps
     # 3 picks, docs/experiments.md); ~1 h of training per task on one core, so run tasks side by side
@@ -85,7 +84,7 @@ PRESETS: dict[str, Preset] = {
     # the paper's sizes (GPU): Table 1 counts, 300 epochs-scale training
     "paper": Preset("paper", scale=1.0, min_demos=1, eval_demos=20, max_teleop=None,
                     steps={"base": 200_000, "support": 60_000, "router": 20_000, "teleop": 200_000, "mix": 200_000},
-                    trials_per_position=None, config="paper", max_fault_retries=5, image_size=224,
+                    trials_per_position=None, config="paper", max_fault_retries=10, image_size=224,
                     vision={"weights": "facebook/dinov2-small", "image_size": 518}),
 }
 

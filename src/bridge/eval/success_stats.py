@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
@@ -66,7 +66,9 @@ class TrialResult:
 
     @classmethod
     def from_dict(cls, d: dict) -> TrialResult:
-        return cls(**d)
+        """From :meth:`to_dict`; keys that are not fields (e.g. a report's ``train_seed``) are left out."""
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
 
 
 GAVE_UP = "gave_up"  # the label of a trial whose every allowed attempt faulted: a failure, score 0
@@ -74,19 +76,20 @@ GAVE_UP = "gave_up"  # the label of a trial whose every allowed attempt faulted:
 
 def trial_outcomes(trials: Iterable[TrialResult]) -> list[TrialResult]:
     """The outcomes of a method's attempts: every valid attempt, plus one ``gave_up`` failure for each
-    trial (position, index) without a valid attempt.
+    trial (position, index) whose attempts all faulted up to the cap.
 
     Faulted attempts followed by a valid re-run are not outcomes (the paper re-runs them).  A trial
-    without a valid attempt is one whose cap ran out (``gave_up`` marks its last attempt; a finished
-    evaluation leaves no other kind), so it enters the denominator as a failure instead of being
-    dropped, which would flatter the methods that fault most.
+    whose cap ran out (the evaluator flags its last attempt ``gave_up``) enters the denominator as a
+    failure instead of being dropped, which would flatter the methods that fault most.  A trial with
+    faulted attempts only and no flag is unfinished (an interrupted evaluation, or results recorded
+    before the flag existed) and is left out.
     """
     trials = list(trials)
     has_valid = {(t.position, t.trial) for t in trials if not t.faulted}
     last: dict[tuple[str, int], TrialResult] = {}
     for t in trials:
         key = (t.position, t.trial)
-        if key not in has_valid and (key not in last or t.attempt >= last[key].attempt):
+        if t.gave_up and key not in has_valid and (key not in last or t.attempt >= last[key].attempt):
             last[key] = t
     out = [t for t in trials if not t.faulted]
     out += [replace(t, label=GAVE_UP, score=0.0, success=False, gave_up=True) for t in last.values()]

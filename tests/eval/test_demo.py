@@ -11,6 +11,9 @@ def test_size_note_names_methods_whose_every_attempt_faulted():
     assert "BRIDGE" not in note.splitlines()[0] and "Teleoperated" not in note  # some valid trials / no attempts
     assert "results/cpu_long" in note
     assert size_note({"bridge": {"trials": 3, "faults": 0}}).startswith("At this size")
+    # given-up trials are in the denominator now: all three given up is still "every attempt faulted"
+    assert size_note({"bridge": {"trials": 3, "gave_up": 3, "faults": 6}}).startswith("Every attempt of BRIDGE")
+    assert size_note({"bridge": {"trials": 3, "gave_up": 2, "faults": 6}}).startswith("At this size")
 
 
 def test_the_demo_runs_end_to_end_with_two_jobs_and_states_its_size(tmp_path, monkeypatch, capsys):

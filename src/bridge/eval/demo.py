@@ -22,8 +22,9 @@ def size_note(task_res: dict) -> str:
     """What the demo's numbers mean at its size, naming the methods whose every attempt faulted."""
     from bridge.eval import report
 
-    faulted = [report.METHOD_NAMES.get(m, m) for m in report.METHODS
-               if m in task_res and task_res[m]["trials"] == 0 and task_res[m]["faults"] > 0]
+    faulted = [report.METHOD_NAMES.get(m, m) for m in report.METHODS  # no valid trial: none, or all given up
+               if m in task_res and task_res[m]["trials"] == task_res[m].get("gave_up", 0)
+               and task_res[m]["faults"] > 0]
     lines = []
     if faulted:
         lines.append(f"Every attempt of {', '.join(faulted)} faulted (the sim's contact-force reflex): policies "

@@ -5,15 +5,19 @@ Everything a figure needs is stored in ``results.json`` (small, subsampled array
 ``results.json``::
 
     {"_meta": {...},
-     "<task>": {"base_handheld"|"naive_mix"|"bridge"|"base_teleop": <stats.aggregate(...)> + "trials_detail",
-                "info": {"positions": [...], "rubric": {label: points}, "trials_per_position": n},
+     "<task>": {"base_handheld"|"naive_mix"|"bridge"|"base_teleop": <stats.aggregate(...)> + "trials_detail"
+                    (a bench pools training seeds: stats.pooled(...), with "seeds" and "seed_interval"),
+                "comparisons": {"bridge_vs_<baseline>": {"diff", "p_value", "n_pairs", "b", "c", "test"}},
+                "info": {"positions": [...], "rubric": {label: points}, "trials_per_position": n,
+                         ["train_seeds", "datasets", "trial_seeds"]},
                 "analysis": {"dataset": {...}, "collection_time": {...}, "router": {...},
                              "epsilon_sweep": [...], "eta_sweep": [...], "tracking": {...},
                              "coverage": {...}}}}
 
 The figures are drawn by :mod:`bridge.eval.report_figures`.  Tables follow the paper's format:
 per-position sub-task counts ``4--5--2``, score ``11.25/30``, success rate ``44.0%`` plus a Wilson
-95 % interval.
+95 % interval; over several training seeds also per-seed successes, a seed-level bootstrap interval
+and BRIDGE's paired comparison with each baseline (exact McNemar p-values).
 """
 
 from __future__ import annotations
@@ -127,19 +131,60 @@ def _evaluated(task_res: dict, methods):
     return [(m, task_res[m]) for m in methods if task_res.get(m) is not None]
 
 
+def n_seeds(task_res: dict, methods=METHODS) -> int:
+    """The most training seeds any evaluated method of the task was pooled over (1 without ``seeds``)."""
+    return max([len(r.get("seeds") or [None]) for _, r in _evaluated(task_res, methods)] or [1])
+
+
+def fmt_seeds(r: dict) -> str:
+    """Per-seed successes, e.g. ``3/10 · 5/10 · 2/10`` (seeds in the order of ``info.train_seeds``)."""
+    return " · ".join(f"{s['successes']}/{s['trials']}" for s in r.get("seeds") or []) or "--"
+
+
 def eval_table_rows(task_res: dict, methods=METHODS) -> tuple[list[str], list[list[str]]]:
-    """Header and rows of one task's evaluation table (Tables 2-4)."""
+    """Header and rows of one task's evaluation table (Tables 2-4), pooled over training seeds; with
+    several seeds also the per-seed successes and the seed-level (bootstrap) interval."""
     info = task_res["info"]
     positions, rubric = info["positions"], info["rubric"]
     levels = shown_levels(rubric)
-    header = ["Method"] + [level_header(lv, rubric) for lv in levels] + ["Score", "Success", "Wilson 95% CI", "Faults"]
+    several = n_seeds(task_res, methods) > 1
+    header = ["Method"] + [level_header(lv, rubric) for lv in levels] + ["Score", "Success", "Wilson 95% CI", "Faults",
+                                                                         "Gave up"]
+    if several:
+        header += ["Per seed", "Seed-level 95% CI"]
     rows = []
     for m, r in _evaluated(task_res, methods):
-        rows.append(
-            [METHOD_NAMES.get(m, m)]
-            + [fmt_counts(r["counts"].get(lv, {}), positions) for lv in levels]
-            + [fmt_score(r["score"], r["max_score"]), fmt_pct(r["success_rate"]), fmt_ci(r["ci95"]), str(r["faults"])]
-        )
+        row = ([METHOD_NAMES.get(m, m)]
+               + [fmt_counts(r["counts"].get(lv, {}), positions) for lv in levels]
+               + [fmt_score(r["score"], r["max_score"]), fmt_pct(r["success_rate"]), fmt_ci(r["ci95"]),
+                  str(r["faults"]), str(r.get("gave_up", "--"))])
+        if several:
+            ci = (r.get("seed_interval") or {}).get("ci95")
+            row += [fmt_seeds(r), fmt_ci(ci) if ci else "--"]
+        rows.append(row)
+    return header, rows
+
+
+COMPARED = (("base_handheld", "bridge_vs_base_handheld"), ("naive_mix", "bridge_vs_naive_mix"),
+            ("base_teleop", "bridge_vs_base_teleop"))
+
+
+def fmt_p(p) -> str:
+    return "--" if p is None else (f"{p:.3f}" if p >= 0.001 else f"{p:.1e}")
+
+
+def comparison_rows(task_res: dict) -> tuple[list[str], list[list[str]]]:
+    """BRIDGE against each baseline on the same trials (exact McNemar over the discordant pairs)."""
+    header = ["Comparison", "Paired trials", "Only BRIDGE succeeded (b)", "Only the baseline succeeded (c)",
+              "Difference (b - c) / n", "p-value (exact McNemar)"]
+    rows = []
+    for m, key in COMPARED:
+        c = (task_res.get("comparisons") or {}).get(key)
+        if not c:
+            continue
+        diff = c.get("diff")
+        rows.append([f"BRIDGE vs {METHOD_NAMES.get(m, m)}", c["n_pairs"], c["b"], c["c"],
+                     "--" if diff is None else f"{100.0 * diff:+.1f} pts", fmt_p(c.get("p_value"))])
     return header, rows
 
 
@@ -183,13 +228,18 @@ def eval_csv_rows(task_res: dict):
     levels = rubric_order(rubric)
     header = ["method"] + [f"{lv}@{p}" for lv in levels for p in positions]
     header += ["trials", "successes", "score", "max_score", "success_rate", "ci95_lo", "ci95_hi", "faults"]
+    header += ["gave_up", "seed_ci95_lo", "seed_ci95_hi", "successes_by_seed", "trials_by_seed", "train_seeds"]
     rows = []
     for m, r in _evaluated(task_res, METHODS):
+        seeds = r.get("seeds") or []
+        ci = (r.get("seed_interval") or {}).get("ci95") or ["", ""]
         rows.append(
             [m]
             + [r["counts"].get(lv, {}).get(p, 0) for lv in levels for p in positions]
             + [r["trials"], r["successes"], r["score"], r["max_score"], r["success_rate"], r["ci95"][0], r["ci95"][1],
                r["faults"]]
+            + [r.get("gave_up", ""), ci[0], ci[1], ";".join(str(s["successes"]) for s in seeds),
+               ";".join(str(s["trials"]) for s in seeds), ";".join(str(s["seed"]) for s in seeds)]
         )
     return header, rows
 
@@ -277,6 +327,9 @@ def write_csvs(results: dict, out: Path) -> None:
         tr = results[task]
         if eval_table_rows(tr)[1]:
             _csv(out / f"table_{task}.csv", *eval_csv_rows(tr))
+        h, rows = comparison_rows(tr)
+        if rows:
+            _csv(out / f"comparisons_{task}.csv", h, rows)
         h, rows = contact_rows(tr)
         if rows:
             _csv(out / f"contact_{task}.csv", h, rows)
@@ -292,8 +345,10 @@ def render_markdown(results: dict) -> str:
     meta = results.get("_meta", {})
     md = ["# BRIDGE benchmark report", ""]
     if meta:
+        ts = meta.get("train_seeds")
         md.append(
-            f"Preset `{meta.get('preset', '?')}`, seed {meta.get('seed', '?')}, "
+            f"Preset `{meta.get('preset', '?')}`, seed {meta.get('seed', '?')}"
+            + (f" (training seeds {', '.join(str(x) for x in ts)})" if ts else "") + ", "
             f"bridge-policy {meta.get('version', '?')}. Command: `{meta.get('command', '')}`"
         )
         if meta.get("note"):
@@ -320,14 +375,29 @@ def _task_markdown(task: str, tr: dict, figures: set[str]) -> list[str]:
     info = tr["info"]
     n = info.get("trials_per_position", "?")
     md = [f"## {TASK_NAMES.get(task, task)}", ""]
+    seeds = info.get("train_seeds")
     md.append(
         f"{n} trials in each of the {'-'.join(info['positions'])} positions; per-position sub-task counts "
-        f"({'--'.join(info['positions'])}); faulted trials excluded and re-run (Faults column)."
+        f"({'--'.join(info['positions'])}); a faulted attempt is re-run (Faults counts them) and a trial whose "
+        "every attempt faulted counts as a failure (Gave up)."
     )
+    if seeds:
+        md.append(
+            f"Training seeds {', '.join(str(s) for s in seeds)}, pooled: every method trained once per seed on the "
+            f"same datasets ({info.get('datasets', 'shared')}) and evaluated on the same trial seeds. "
+            + ("Seed-level interval: percentile bootstrap over the training seeds of the pooled success rate."
+               if len(seeds) > 1 else "One training seed: no seed-level interval (between-run spread unmeasured).")
+        )
     md.append("")
     h, rows = eval_table_rows(tr)
     if rows:
         md += [md_table(h, rows), ""]
+    h, rows = comparison_rows(tr)
+    if rows:
+        md += ["### BRIDGE against each baseline on the same trials", "",
+               "Pairs: the same trial (position, index) of the same training seed; b and c count the pairs where only "
+               "one of the two succeeded; two-sided exact McNemar (binomial on the b + c discordant pairs).", "",
+               md_table(h, rows), ""]
     if "success" in figures:
         md += [f"![success {task}](figures/success_{task}.png)", ""]
     h, rows = contact_rows(tr)
@@ -376,5 +446,7 @@ def results_table_text(results: dict) -> str:
         widths = [max(len(str(r[i])) for r in [h] + rows) for i in range(len(h))]
         lines = [h, ["-" * w for w in widths], *rows]
         parts.append(f"{TASK_NAMES.get(task, task)} ({'-'.join(results[task]['info']['positions'])})")
-        parts += ["  ".join(str(c).ljust(w) for c, w in zip(r, widths)) for r in lines] + [""]
+        parts += ["  ".join(str(c).ljust(w) for c, w in zip(r, widths)) for r in lines]
+        parts += [f"{r[0]}: {r[1]} pairs, b={r[2]} c={r[3]}, diff {r[4]}, p={r[5]} (exact McNemar)"
+                  for r in comparison_rows(results[task])[1]] + [""]
     return "\n".join(parts)

@@ -1,0 +1,159 @@
+"""Training seeds and code provenance of a bench, with the heavy parts (demos, training, rollouts) faked."""
+
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from bridge.errors import ConfigError
+from bridge.eval import bench_manifest, report
+from bridge.eval.bench import Bench, BenchOptions
+from bridge.eval.bench_manifest import check_or_write_manifest, code_version, note_parts
+from bridge.eval.ledger import Ledger
+from bridge.eval.presets import get_preset
+from bridge.eval.success_stats import TrialResult, mcnemar_exact
+
+A = {"commit": "a" * 40, "code_tree": "1" * 40, "dirty": False}
+B = {"commit": "b" * 40, "code_tree": "2" * 40, "dirty": True}
+
+
+def _opts(out, **kw):
+    return BenchOptions(out=Path(out), tasks=("battery",), preset=get_preset("tiny"), progress=False, **kw)
+
+
+def _unit(path):
+    def fn():
+        path.write_text("x")
+        return path, {}
+    return fn
+
+
+def test_code_version_of_this_checkout():
+    got = code_version()
+    here = Path(__file__).resolve().parent
+    head = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True)
+    if head.returncode != 0:
+        pytest.skip("tests are not in a git checkout")
+    assert got["commit"] == head.stdout.strip() and isinstance(got["dirty"], bool) and len(got["code_tree"]) == 40
+
+
+def test_code_version_outside_a_git_checkout(tmp_path, monkeypatch):
+    import bridge
+
+    (tmp_path / "bridge").mkdir()
+    monkeypatch.setattr(bridge, "__file__", str(tmp_path / "bridge" / "__init__.py"))
+    got = code_version()
+    assert got["commit"] is None and got["dirty"] is None and "not in a git checkout" in got["note"]
+
+
+def test_a_resumed_bench_with_other_code_refuses_unless_allowed(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench_manifest, "code_version", lambda: dict(A))
+    b = Bench(_opts(tmp_path))
+    check_or_write_manifest(b.opts, None, b.code)
+    b._step("battery/data/base", _unit(tmp_path / "a.txt"), "a")
+    assert Ledger(tmp_path).get("battery/data/base")["commit"] == A["commit"]
+    # the same code resumes
+    check_or_write_manifest(b.opts, None, bench_manifest.code_version())
+    # a commit that changed only files outside the package (same package tree) resumes too
+    check_or_write_manifest(b.opts, None, {**B, "code_tree": A["code_tree"]})
+
+    monkeypatch.setattr(bench_manifest, "code_version", lambda: dict(B))
+    b2 = Bench(_opts(tmp_path))
+    with pytest.raises(ConfigError, match=r"made by other code \(commit aaaaaaaaaaaa; now bbbbbbbbbbbb\).*"
+                                          r"--allow-code-change"):
+        check_or_write_manifest(b2.opts, None, b2.code)
+    b3 = Bench(_opts(tmp_path, allow_code_change=True))
+    m = check_or_write_manifest(b3.opts, None, b3.code)
+    b3._step("battery/data/support", _unit(tmp_path / "b.txt"), "b")
+    note_parts(tmp_path)
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    assert m["code"] == A and m["resumed"][-1]["commit"] == B["commit"]
+    assert [(c["commit"], c["parts"]) for c in m["commits"]] == [(A["commit"], ["battery/data/base"]),
+                                                                 (B["commit"], ["battery/data/support"])]
+
+
+def test_training_seeds_add_to_a_bench_and_keep_the_first_seeds_layout(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench_manifest, "code_version", lambda: dict(A))
+    check_or_write_manifest(_opts(tmp_path), None)
+    m = check_or_write_manifest(_opts(tmp_path, train_seeds=(0, 1, 2)), None)
+    assert m["train_seeds"] == [0, 1, 2] and m["seed"] == 0
+    b = Bench(_opts(tmp_path, train_seeds=(0, 1)))
+    assert b.seed_part(0) == "" and b.seed_part(1) == "seed1/"
+    seen = {}
+
+    def fake_train(cfg, out_dir):
+        seen[Path(out_dir).relative_to(tmp_path).as_posix()] = cfg.train.seed
+        Path(out_dir).mkdir(parents=True)
+        return str(out_dir)
+
+    b.train("battery", "base", fake_train)
+    b.train("battery", "base", fake_train, tseed=1)
+    assert seen == {"battery/ckpt/base": 0, "battery/seed1/ckpt/base": 1}
+    led = Ledger(tmp_path).entries
+    assert led["battery/train/base"]["train_seed"] == 0 and led["battery/seed1/train/base"]["train_seed"] == 1
+
+
+# ------------------------------------------------------------------ two training seeds, end to end, faked
+
+OUTCOMES = {  # (method, training seed) -> L0 L1 C0 C1 R0 R1 (1 success, 0 failure, g gave up)
+    ("bridge", 0): "111100", ("bridge", 1): "110110",
+    ("base_handheld", 0): "100000", ("base_handheld", 1): "0g0000",
+    ("naive_mix", 0): "111100", ("naive_mix", 1): "110110",
+    ("base_teleop", 0): "011100", ("base_teleop", 1): "110101",
+}
+RUBRIC_LABELS = ("full", "missed_pick")
+
+
+class FakeBench(Bench):
+    """The bench's orchestration with fixed checkpoints and outcomes instead of demos, training and rollouts."""
+
+    def datasets(self, task):
+        self.ledger.record(f"{task}/time_match", None, 0.0, n_teleop=3)
+        return {r: self.out / f"{r}.zarr" for r in ("eval", "base", "support", "full_teleop")}
+
+    def train(self, task, name, fn, stage=None, overrides=None, tseed=None):
+        return self.out / task / self.seed_part(self._tseed(tseed)) / "ckpt" / name
+
+    def evaluation(self, task, method, ckpt, smooth_s=None, robot="A", image_size=None, tseed=None):
+        assert Path(ckpt).parent.parent == self.out / task / self.seed_part(self._tseed(tseed)).rstrip("/")
+        out = []
+        for j, o in enumerate(OUTCOMES[method, self._tseed(tseed)]):
+            pos, i = "LCR"[j // 2], j % 2
+            if o == "g":
+                out += [TrialResult(task, method, pos, i, i + 7919 * a, "", 0.0, False, faulted=True, attempt=a,
+                                    gave_up=(a == 1)) for a in range(2)]
+            else:
+                out.append(TrialResult(task, method, pos, i, i, RUBRIC_LABELS[o == "0"], float(o == "1"), o == "1"))
+        return out
+
+    def analysis(self, task, data, bridge_ckpt):
+        return {}
+
+
+def test_two_training_seeds_pool_pair_and_report(tmp_path, monkeypatch):
+    monkeypatch.setattr(bench_manifest, "code_version", lambda: dict(A))
+    b = FakeBench(_opts(tmp_path, train_seeds=(0, 1)))
+    res = b.run_task("battery")
+    assert res["info"]["train_seeds"] == [0, 1] and "shared" in res["info"]["datasets"]
+    br, bh = res["bridge"], res["base_handheld"]
+    assert [(s["seed"], s["successes"], s["trials"]) for s in br["seeds"]] == [(0, 4, 6), (1, 4, 6)]
+    assert (br["successes"], br["trials"]) == (8, 12) and br["seed_interval"]["ci95"] == pytest.approx([4 / 6, 4 / 6])
+    assert (bh["successes"], bh["trials"], bh["gave_up"], bh["faults"]) == (1, 12, 1, 2)
+    assert bh["seeds"][1] == {"seed": 1, "trials": 6, "successes": 0, "success_rate": 0.0, "score": 0.0,
+                              "faults": 2, "gave_up": 1}
+    assert {t["train_seed"] for t in br["trials_detail"]} == {0, 1} and len(br["trials_detail"]) == 12
+    cmp = res["comparisons"]
+    # seed 0: only BRIDGE on L1 C0 C1 (3); seed 1: only BRIDGE on L0 L1 C1 R0 (4) -> b = 7, c = 0
+    assert {k: (v["b"], v["c"], v["n_pairs"]) for k, v in cmp.items()} == {
+        "bridge_vs_base_handheld": (7, 0, 12), "bridge_vs_naive_mix": (0, 0, 12), "bridge_vs_base_teleop": (2, 1, 12)}
+    assert cmp["bridge_vs_base_handheld"]["p_value"] == pytest.approx(mcnemar_exact(7, 0)) == pytest.approx(1 / 64)
+    assert cmp["bridge_vs_base_handheld"]["diff"] == pytest.approx(7 / 12)
+    # the report shows per-seed successes, pooled intervals and the p-values
+    path = report.write({"_meta": {"preset": "tiny", "seed": 0, "train_seeds": [0, 1]}, "battery": res}, tmp_path)
+    md = path.read_text()
+    row = next(line for line in md.splitlines() if line.startswith("| BRIDGE (Ours)"))
+    assert "| 66.7% |" in row and "| 4/6 · 4/6 |" in row and "| [66.7, 66.7] |" in row
+    assert "| BRIDGE vs Base Policy (Handheld) | 12 | 7 | 0 | +58.3 pts | 0.016 |" in md
+    assert (tmp_path / "comparisons_battery.csv").is_file()
+    assert "Training seeds 0, 1, pooled" in md

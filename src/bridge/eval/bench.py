@@ -9,12 +9,14 @@ Per task, in order (each step a ledger entry, so an interrupted bench resumes wh
    base architecture on handheld + support naively mixed;
 3. evaluation of ``base_handheld``, ``naive_mix``, ``bridge``, ``base_teleop`` on the same fixed
    trial seeds (per-trial results saved as they finish);
+   steps 2-3 run once per training seed (``train_seeds``) on the same datasets and trial seeds, and
+   the results pool the seeds (per-seed figures, a seed-level interval, paired McNemar tests);
 4. analysis: dataset statistics, collection time, router metrics on the held-out set, epsilon and
    eta sweeps, desired-vs-observed tracking, support coverage;
 5. ``results.json`` + ``report.md`` + CSVs + figures (re-written after every task).
 
-``DIR/manifest.json`` records the preset, seeds, command, training config and package versions
-(:mod:`bridge.eval.bench_manifest`); ``jobs=2`` runs the baselines in a second process
+``DIR/manifest.json`` records the preset, seeds, command, training config, package versions and
+the code's commit, and refuses resumes on other code (:mod:`bridge.eval.bench_manifest`); ``jobs=2`` runs the baselines in a second process
 (:mod:`bridge.eval.bench_parallel`); the optional studies are declared in :mod:`bridge.eval.studies`.
 """
 

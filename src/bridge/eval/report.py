@@ -376,10 +376,12 @@ def _task_markdown(task: str, tr: dict, figures: set[str]) -> list[str]:
     n = info.get("trials_per_position", "?")
     md = [f"## {TASK_NAMES.get(task, task)}", ""]
     seeds = info.get("train_seeds")
+    counted = any("gave_up" in r for _, r in _evaluated(tr, METHODS))  # older results dropped such trials
     md.append(
         f"{n} trials in each of the {'-'.join(info['positions'])} positions; per-position sub-task counts "
-        f"({'--'.join(info['positions'])}); a faulted attempt is re-run (Faults counts them) and a trial whose "
-        "every attempt faulted counts as a failure (Gave up)."
+        f"({'--'.join(info['positions'])}); "
+        + ("a faulted attempt is re-run (Faults counts them) and a trial whose every attempt faulted counts as a "
+           "failure (Gave up)." if counted else "faulted trials excluded and re-run (Faults column).")
     )
     if seeds:
         md.append(

@@ -16,8 +16,9 @@ Per task, in order (each step a ledger entry, so an interrupted bench resumes wh
 5. ``results.json`` + ``report.md`` + CSVs + figures (re-written after every task).
 
 ``DIR/manifest.json`` records the preset, seeds, command, training config, package versions and
-the code's commit, and refuses resumes on other code (:mod:`bridge.eval.bench_manifest`); ``jobs=2`` runs the baselines in a second process
-(:mod:`bridge.eval.bench_parallel`); the optional studies are declared in :mod:`bridge.eval.studies`.
+the code's commit, and refuses resumes on other code (:mod:`bridge.eval.bench_manifest`);
+``jobs=2`` runs the baselines in a second process (:mod:`bridge.eval.bench_parallel`); the
+optional studies are declared in :mod:`bridge.eval.studies`.
 """
 
 from __future__ import annotations

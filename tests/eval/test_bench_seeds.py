@@ -157,3 +157,14 @@ def test_two_training_seeds_pool_pair_and_report(tmp_path, monkeypatch):
     assert "| BRIDGE vs Base Policy (Handheld) | 12 | 7 | 0 | +58.3 pts | 0.016 |" in md
     assert (tmp_path / "comparisons_battery.csv").is_file()
     assert "Training seeds 0, 1, pooled" in md
+
+
+def test_bad_training_seeds_are_refused(tmp_path, capsys):
+    from bridge.cli import main
+    from bridge.eval import bench
+
+    with pytest.raises(SystemExit) as e:
+        main(["bench", "--out", str(tmp_path / "b"), "--seeds", "0,x"])
+    assert e.value.code == 2 and "--seeds: expected comma-separated integers" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match="twice"):
+        bench.run(task="battery", preset="tiny", out=tmp_path / "b", seeds=(0, 1, 0), progress=False)

@@ -253,3 +253,50 @@ def test_eval_cli_from_the_support_start(tiny_bench, tmp_path):
     assert all(t["sim_time_s"] <= 1.6 for t in trials)
     assert all("contact" in t["extra"] for t in trials if not t["faulted"])
     assert "pre_insert" in (dest / "report.md").read_text()
+
+
+def test_more_training_seeds_extend_a_finished_bench(tiny_bench, tmp_path):
+    """``--seeds 0,1`` on a finished single-seed bench: seed 0's parts are reused where they are, seed 1
+    trains and evaluates every method (its baselines in the second process) on the same datasets and
+    trial seeds, and the results pool both seeds with paired comparisons."""
+    import shutil
+
+    src, _ = tiny_bench
+    out = tmp_path / "bench"
+    shutil.copytree(src, out)
+    before = Ledger(out).entries
+    res = bench.run(task="battery", preset="tiny", out=out, seed=0, command="pytest", progress=False, seeds=(0, 1),
+                    jobs=2)
+    after = Ledger(out).entries
+    assert {k: after[k]["finished"] for k in before} == {k: v["finished"] for k, v in before.items()}
+    new = sorted(set(after) - set(before))
+    assert new == sorted(f"battery/seed1/{k}" for k in ("train/base", "train/support", "train/router", "train/teleop",
+                                                         "train/mix", *(f"eval/{m}" for m in bench.METHODS)))
+    assert after["battery/seed1/train/base"]["train_seed"] == 1
+    assert after["battery/seed1/eval/naive_mix"]["pid"] != after["battery/seed1/eval/bridge"]["pid"]
+    assert not any(k.startswith("battery/seed1/data") for k in after)  # datasets are shared
+    task = res["battery"]
+    assert task["info"]["train_seeds"] == [0, 1]
+    for m in bench.METHODS:
+        r = task[m]
+        assert [s["seed"] for s in r["seeds"]] == [0, 1]
+        assert r["trials"] == sum(s["trials"] for s in r["seeds"])
+        first = {}
+        for t in r["trials_detail"]:
+            if t["attempt"] == 0:
+                first.setdefault(t["train_seed"], {})[(t["position"], t["trial"])] = t["seed"]
+        assert first[0] == first[1] and len(first[0]) == 3  # the same trial seeds for both training seeds
+    from bridge.eval.success_stats import TrialResult, paired_comparison
+
+    def by_seed(m):  # the per-trial details read back (from_dict leaves the added train_seed out)
+        out = {}
+        for t in task[m]["trials_detail"]:
+            out.setdefault(t["train_seed"], []).append(TrialResult.from_dict(t))
+        return out
+
+    for m in ("base_handheld", "naive_mix", "base_teleop"):
+        assert task["comparisons"][f"bridge_vs_{m}"] == paired_comparison(by_seed("bridge"), by_seed(m)), m
+        assert 0 < task["comparisons"][f"bridge_vs_{m}"]["n_pairs"] <= 6
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["train_seeds"] == [0, 1] and manifest["commits"][0]["parts"]
+    assert "Training seeds 0, 1, pooled" in (out / "report.md").read_text()

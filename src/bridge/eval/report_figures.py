@@ -40,6 +40,11 @@ def fig_success(task: str, task_res: dict, path: Path) -> None:
     x = range(len(ms))
     ax.bar([i - 0.2 for i in x], rates, 0.4, yerr=[lo, hi], capsize=3, label="success rate (Wilson 95% CI)")
     ax.bar([i + 0.2 for i in x], score, 0.4, label="score / max score")
+    per_seed = [(i, 100 * s["success_rate"]) for i, m in enumerate(ms) for s in task_res[m].get("seeds") or []
+                if len(task_res[m]["seeds"]) > 1]
+    if per_seed:  # several training seeds: each seed's own rate beside the pooled bar
+        ax.plot([i - 0.2 for i, _ in per_seed], [r for _, r in per_seed], "o", ms=3, color="k",
+                label="per training seed")
     ax.set_xticks(list(x), [METHOD_NAMES[m].replace(" Policy", "") for m in ms], fontsize=8)
     ax.set_ylim(0, 100)
     ax.set_ylabel("%")

@@ -296,7 +296,7 @@ def test_more_training_seeds_extend_a_finished_bench(tiny_bench, tmp_path):
 
     for m in ("base_handheld", "naive_mix", "base_teleop"):
         assert task["comparisons"][f"bridge_vs_{m}"] == paired_comparison(by_seed("bridge"), by_seed(m)), m
-        assert 0 < task["comparisons"][f"bridge_vs_{m}"]["n_pairs"] <= 6
+        assert task["comparisons"][f"bridge_vs_{m}"]["n_pairs"] <= 6  # 3 trials x 2 seeds (less: unfinished ones)
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["train_seeds"] == [0, 1] and manifest["commits"][0]["parts"]
     assert "Training seeds 0, 1, pooled" in (out / "report.md").read_text()

@@ -41,7 +41,7 @@ class TaskRun:
     task: str
     data: dict[str, Path]  # dataset role -> replay buffer
     ckpts: dict[str, Path]  # training name (base, support, router, teleop, mix) -> checkpoint
-    results: dict[str, dict]  # main method -> aggregate
+    results: dict[str, dict]  # main method -> aggregate (of the first training seed: the one studied)
     positions: list[str]
     rubric: dict[str, float]
 

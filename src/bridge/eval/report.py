@@ -385,8 +385,9 @@ def _task_markdown(task: str, tr: dict, figures: set[str]) -> list[str]:
     )
     if seeds:
         md.append(
-            f"Training seeds {', '.join(str(s) for s in seeds)}, pooled: every method trained once per seed on the "
-            f"same datasets ({info.get('datasets', 'shared')}) and evaluated on the same trial seeds. "
+            f"Training seeds {', '.join(str(s) for s in seeds)}, pooled: every method trained once per seed "
+            f"(datasets: {info.get('datasets', 'shared by every training seed')}) and evaluated on the same trial "
+            "seeds. "
             + ("Seed-level interval: percentile bootstrap over the training seeds of the pooled success rate."
                if len(seeds) > 1 else "One training seed: no seed-level interval (between-run spread unmeasured).")
         )

@@ -24,7 +24,7 @@ def register(subparsers) -> None:
                         "(gave_up)")
     p.add_argument("--envs", type=int, default=None,
                    help="sim environments per worker stepped together, one batched policy call per frame "
-                        "(default: 4 per core, at most 16; 1 = one trial after the other)")
+                        "(default: 8 per core, at most 16; 1 = one trial after the other)")
     p.add_argument("--workers", type=int, default=None,
                    help="worker processes sharing the trials (default: one per core, at most 2)")
     p.add_argument("--out", default="runs/eval", help="directory for results.json and report.md")

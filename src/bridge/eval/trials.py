@@ -57,8 +57,9 @@ def default_workers() -> int:
 
 
 def default_envs() -> int:
-    """Environments per worker: enough rows per policy call to amortise its per-op overhead."""
-    return max(1, min(16, 4 * (os.cpu_count() or 1)))
+    """Environments per worker: enough rows per policy call to amortise its per-op overhead (cpu
+    preset heads on battery, 2 workers: 16 envs each 2.8x the sequential throughput, 8 envs 2.4x)."""
+    return max(1, min(16, 8 * (os.cpu_count() or 1)))
 
 
 @dataclass

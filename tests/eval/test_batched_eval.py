@@ -119,3 +119,31 @@ def test_bridge_eval_rejects_a_non_positive_engine_size_before_loading_anything(
     code = main(["eval", str(tmp_path / "no-ckpt"), "--task", "battery", flag, value])
     assert code == 2
     assert f"{flag} must be positive, got {value}" in capsys.readouterr().err
+
+
+class FailsOnSomeTrials(Reach):
+    """Raises a BridgeError (as a server's error reply) on the trials seeded in ``bad_seeds``."""
+
+    bad_seeds: frozenset = frozenset()
+
+    def reset(self, seed=None):
+        super().reset(seed)
+        self.seed = seed
+
+    def step(self, window, t):
+        from bridge.errors import BridgeError
+
+        if self.seed in self.bad_seeds:
+            raise BridgeError("no chunk for this window")
+        return super().step(window, t)
+
+
+def test_a_policy_error_in_a_batch_reaches_only_its_own_env():
+    bad = FailsOnSomeTrials(speed=0.08)
+    bad.bad_seeds = frozenset({trial_seed(0, 0, 1), trial_seed(0, 2, 0)})  # L1 and R0
+    seq = evaluate(bad, TASK, **SHORT, envs=1, workers=1)
+    bat = evaluate(bad, TASK, **SHORT, envs=3, workers=1)
+    assert outcomes(bat) == outcomes(seq)
+    errors = [{f"{t.position}{t.trial}": t.extra["safety"].get("policy_error", 0) for t in res} for res in (seq, bat)]
+    assert errors[1] == errors[0]
+    assert {k for k, n in errors[1].items() if n} == {"L1", "R0"} and min(errors[1]["L1"], errors[1]["R0"]) >= 5

@@ -381,8 +381,10 @@ def _run_batched(policy: Policy, task: str, opts: EvalOptions, keys: list[Key], 
                 try:
                     outs = step_batch([s.policy for s, _ in due], [r[0] for _, r in due], [r[1] for _, r in due])
                     answers = {id(s): (o, None) for (s, _), o in zip(due, outs)}
-                except BridgeError:  # one stream's bad window: step each alone, so only its env sees the error
-                    answers = {id(s): s.episode._step_policy(*r) for s, r in due}
+                except BridgeError:
+                    # one stream's bad window: step each alone, so only its env sees the error (a
+                    # BridgePolicy checks every window before it touches any stream's state)
+                    answers = {id(s): s.episode.step_policy(*r) for s, r in due}
                 ms = (time.perf_counter() - w0) * 1000.0
                 for s, _ in due:
                     s.episode.step_ms.append(ms)  # the batched call's latency, as each stream waited for it

@@ -194,7 +194,7 @@ class Episode:
         answer = None
         if request is not None:
             w0 = time.perf_counter()
-            answer = self._step_policy(*request)
+            answer = self.step_policy(*request)
             self.step_ms.append((time.perf_counter() - w0) * 1000.0)
         self.end_frame(answer)
 
@@ -213,7 +213,7 @@ class Episode:
             self.next_replan += self.cfg.replan_period_s
         self.calls += 1
         if self.executor is not None:
-            self.pending = _Pending(self.executor.submit(self._step_policy, self.history.window(), t_obs), t_obs,
+            self.pending = _Pending(self.executor.submit(self.step_policy, self.history.window(), t_obs), t_obs,
                                     time.perf_counter())
             return None
         self._request_t = t_obs
@@ -238,7 +238,8 @@ class Episode:
         self._log_frame(self._replanned)
         self._stream()
 
-    def _step_policy(self, window: dict, t_obs: float) -> tuple[PolicyOutput | None, BridgeError | None]:
+    def step_policy(self, window: dict, t_obs: float) -> tuple[PolicyOutput | None, BridgeError | None]:
+        """This episode's policy on one window: the answer :meth:`end_frame` takes (an error included)."""
         try:
             return self.policy.step(window, t_obs), None
         except BridgeError as e:  # e.g. the server answered with an error: keep the arm safe, go on

@@ -74,7 +74,7 @@ class BenchOptions:
     train_seeds: tuple[int, ...] = ()  # every method is trained once per training seed; () = (seed,)
     allow_code_change: bool = False  # resume parts that another code version produced (bench_manifest)
     envs: int | None = None  # evaluate's batched environments (None: evaluate's default; not passed)
-    workers: int | None = None  # evaluate's worker processes (None: evaluate's default; not passed)
+    workers: int | None = None  # evaluate's worker processes (None: its default, or 1 with jobs=2)
 
     @property
     def seeds(self) -> tuple[int, ...]:
@@ -300,8 +300,11 @@ class Bench:
             batching: dict = {}  # passed only when asked for: evaluate's own defaults otherwise
             if self.opts.envs is not None:
                 batching["envs"] = int(self.opts.envs)
-            if self.opts.workers is not None:
-                batching["workers"] = int(self.opts.workers)
+            workers = self.opts.workers
+            if workers is None and self.opts.jobs > 1:
+                workers = 1  # the other job's process evaluates on the other core
+            if workers is not None:
+                batching["workers"] = int(workers)
             trials = evaluate(policy, task, trials_per_position=self.preset.trials(task), seed=self.opts.seed,
                               method=method, max_retries=self.preset.max_fault_retries, done=done, on_trial=keep,
                               max_episode_s=self.preset.max_episode_s, replan_period_s=self.preset.replan_period_s,

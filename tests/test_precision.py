@@ -55,3 +55,14 @@ def test_trainer_follows_the_hardware_under_auto(emulated_bf16, tmp_path):
     data = [{"x": torch.ones(2)} for _ in range(8)]
     cfg = TrainConfig(batch_size=4, max_steps=1, precision="auto", val_fraction=0.0)
     assert Trainer(Tiny(), data, cfg, tmp_path / "t").precision == "no"
+
+
+def test_policy_inference_auto_follows_the_hardware(monkeypatch):
+    from bridge.policy import BridgePolicy, PolicyConfig
+
+    policy = BridgePolicy(PolicyConfig.lowdim(scene_dim=4, support=None, router=None))
+    for native, dtype in ((False, torch.float32), (True, torch.bfloat16)):
+        monkeypatch.setattr(precision, "native_bf16", lambda device="cpu", n=native: n)
+        policy.set_inference("auto")
+        assert policy.experts["base"].head.inference_dtype == dtype
+    assert policy.cfg.precision == "auto"  # saved as asked: another machine resolves it anew

@@ -37,6 +37,7 @@ from bridge.policy.config import ExpertConfig, PolicyConfig, RouterConfig, suppo
 from bridge.policy.interface import PolicyOutput
 from bridge.policy.processor import ExpertProcessor, current_pose
 from bridge.policy.switching import Switcher, blend_chunks
+from bridge.precision import resolve as resolve_precision
 
 
 class ObservationEncoder(nn.Module):
@@ -220,12 +221,12 @@ class BridgePolicy(nn.Module):
         return self.router.probs(z_base)
 
     def set_inference(self, precision: str | None = None, compile: bool = False) -> None:
-        """Inference options for the heads: ``precision`` fp32 | bf16, ``torch.compile``."""
+        """Inference options for the heads: ``precision`` auto | fp32 | bf16 (``bridge.precision``:
+        auto is bf16 only where the device runs it natively), ``torch.compile``."""
         precision = precision or self.cfg.precision
-        if precision not in ("fp32", "bf16"):
-            raise ConfigError(f"precision: {precision!r} is not fp32 or bf16")
         self.cfg.precision = precision
-        dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+        dtype = torch.bfloat16 if resolve_precision(precision, self.device, "policy inference") == "bf16" \
+            else torch.float32
         for ex in self.experts.values():
             ex.head.set_inference(dtype, compile)
 

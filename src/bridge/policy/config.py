@@ -111,7 +111,7 @@ class PolicyConfig:
     router: RouterConfig | None = field(default_factory=RouterConfig)
     switching: SwitchingConfig = field(default_factory=SwitchingConfig)
     compute_both: bool = False                   # analysis: denoise the inactive expert too
-    precision: str = "fp32"                      # inference precision of the heads: fp32 | bf16
+    precision: str = "fp32"                      # inference precision of the heads: auto | fp32 | bf16
     support_start_pose: str = "switch"           # "switch": support window starts at the switch pose; "episode"
     name: str = "bridge"
 
@@ -134,8 +134,8 @@ class PolicyConfig:
 
         if self.mode not in MODES:
             bad("mode", f"{self.mode!r} is not one of {MODES}")
-        if self.precision not in ("fp32", "bf16"):
-            bad("precision", f"{self.precision!r} is not fp32 or bf16")
+        if self.precision not in ("auto", "fp32", "bf16"):
+            bad("precision", f"{self.precision!r} is not auto, fp32 or bf16")
         if self.support_start_pose not in ("switch", "episode"):
             bad("support_start_pose", f"{self.support_start_pose!r} is not 'switch' or 'episode'")
         for name, ex in (("base", self.base), ("support", self.support)):

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import time
 
 import numpy as np
@@ -20,6 +19,7 @@ from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation, Slerp
 
 from bridge.control.interpolation import InterpolatorConfig, TrajectoryInterpolator, _braking_speed
+from bridge.precision import cpu_model
 
 
 def _limit_norm(v: np.ndarray, limit: float) -> np.ndarray:
@@ -128,17 +128,6 @@ def drive(interp, start, chunks, step_s: float = 0.2):
     return time.perf_counter() - t0, n, np.stack(poses)
 
 
-def cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def pose_difference(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     """Largest position difference (m) and rotation angle between (rad) of two pose sequences."""
     rot = (Rotation.from_rotvec(a[:, 3:]) * Rotation.from_rotvec(b[:, 3:]).inv()).magnitude()
@@ -153,7 +142,7 @@ def main() -> None:
     args = ap.parse_args()
     cfg = InterpolatorConfig(position_mode=args.mode)
     start, chunks = policy_like_chunks(args.seconds)
-    print(f"CPU: {cpu_name()}, {os.cpu_count()} cores; "
+    print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; "
           f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     best = {}
     for name, cls in (("bridge", TrajectoryInterpolator), ("scipy reference", ScipyReferenceInterpolator)):

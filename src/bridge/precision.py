@@ -40,6 +40,20 @@ def _cpu_native_bf16() -> bool:
     return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
+def cpu_model() -> str:
+    """The CPU's model name (benchmarks print it: a figure from another machine is no reference)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:  # pragma: no cover - not Linux
+        pass
+    import platform
+
+    return platform.processor() or platform.machine() or "unknown CPU"
+
+
 def native_bf16(device: torch.device | str = "cpu") -> bool:
     """True where bf16 arithmetic runs natively on ``device`` (CUDA with bf16; AMX / AVX512-BF16 CPUs)."""
     device = torch.device(device)

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from bridge.atomic_io import atomic_open
 from bridge.errors import ConfigError
 
 
@@ -179,6 +180,21 @@ class ImageMask:
         img = imagecodecs.imread(str(path))
         return cls(img > (img.max() / 2 if img.dtype != bool else 0))
 
+    def save(self, path: str | os.PathLike) -> Path:
+        """The mask at source resolution as a black/white ``.png`` (white = masked) that
+        :meth:`from_file` reads back exactly: a checkpoint carries the mask it was trained with."""
+        import imagecodecs
+
+        path = Path(path)
+        if path.suffix != ".png":
+            raise ConfigError(f"{path}: a saved image mask is a .png file")
+        with atomic_open(path, "wb") as f:
+            f.write(imagecodecs.png_encode(self.mask.astype(np.uint8) * 255))
+        return path
+
+    def equals(self, other: ImageMask | None) -> bool:
+        return other is not None and np.array_equal(self.mask, other.mask)
+
     def at(self, hw: tuple[int, int]) -> torch.Tensor:
         """The mask at ``hw`` as a float keep-map (1 = keep, 0 = masked), shape (1, H, W)."""
         hw = tuple(int(v) for v in hw)
@@ -205,7 +221,12 @@ def _inside(px: np.ndarray, py: np.ndarray, poly: np.ndarray) -> np.ndarray:
 
 
 class ImageTransform:
-    """uint8 frames (Ti, H, W, 3) -> float (Ti, 3, h, w): resize, [jitter if train], [mask]."""
+    """Frames (Ti, H, W, 3) -> float (Ti, 3, h, w) in [0, 1]: resize, [jitter if train], [mask].
+
+    The one image path of training (the sampler) and run time (the policy processor, ``train=False``).
+    uint8 frames are resized as uint8 (the fast antialiased path) and then scaled; float frames are
+    taken as already in [0, 1].
+    """
 
     def __init__(self, size: int | tuple[int, int] | None = None, jitter: JitterConfig | None = JitterConfig(),
                  mask: ImageMask | None = None):
@@ -216,9 +237,14 @@ class ImageTransform:
     def __call__(self, frames: np.ndarray | torch.Tensor, train: bool = False) -> torch.Tensor:
         x = torch.as_tensor(frames) if isinstance(frames, np.ndarray) else frames
         x = x.movedim(-1, -3)  # (..., 3, H, W), a channels-last view: no copy
-        if self.size is not None:
-            x = resize(x, self.size)  # on uint8: the fast antialiased path
-        x = x.to(torch.float32).div_(255.0)
+        if x.dtype == torch.uint8:
+            if self.size is not None:
+                x = resize(x, self.size)  # on uint8: the fast antialiased path
+            x = x.to(torch.float32).div_(255.0)
+        else:
+            x = x.to(torch.float32, copy=True)  # never scale the caller's array in place below
+            if self.size is not None:
+                x = resize(x, self.size)
         if train and self.jitter is not None:
             x = color_jitter(x, self.jitter)
         if self.mask is not None:

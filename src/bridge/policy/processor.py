@@ -89,31 +89,56 @@ class SceneInput:
 
 @dataclass
 class ImageInput:
-    """The last ``horizon`` wrist images -> (Ti, 3, h, w) float in [0, 1]: optional resize and
-    gripper-body mask as in training; colour jitter is a training augmentation and never runs here."""
+    """The last ``horizon`` wrist images -> (Ti, 3, h, w) float in [0, 1] through the training
+    sampler's :class:`~bridge.data.images.ImageTransform` with ``train=False``: the same resize and
+    gripper-body mask; colour jitter is a training augmentation and never runs here.
+
+    Saved as ``{"size": ..., "mask": "mask_<expert>.png"}``: the mask itself travels in the
+    checkpoint folder (at source resolution, as the sampler held it), never as a path on the
+    training machine.  ``mask_path`` is read from processor files written before masks were copied.
+    """
 
     horizon: int = 1
-    size: int | None = None
-    mask_path: str | None = None
+    size: int | list[int] | None = None
+    mask: images.ImageMask | None = field(default=None, repr=False)
     name = "image"
 
     def __post_init__(self):
-        self._mask = images.ImageMask.from_file(self.mask_path) if self.mask_path else None
+        if isinstance(self.size, (list, tuple)):
+            self.size = [int(v) for v in self.size]
+        self._transform = images.ImageTransform(self.size, jitter=None, mask=self.mask)
 
     def __call__(self, data: dict) -> dict:
         img = np.asarray(data["window"][RGB])
         if img.ndim == 3:
             img = img[None]
-        img = img[-self.horizon:]
-        x = torch.as_tensor(img).movedim(-1, -3).float()
-        if img.dtype == np.uint8:
-            x = x / 255.0
-        if self.size is not None:
-            x = images.resize(x, self.size)
-        if self._mask is not None:
-            x = self._mask.apply(x)
-        data["inputs"]["image"] = x
+        data["inputs"]["image"] = self._transform(img[-self.horizon:], train=False)
         return data
+
+    def same_settings(self, other: ImageInput | None) -> bool:
+        if other is None or self.size != other.size:
+            return False
+        return self.mask is None and other.mask is None or self.mask is not None and self.mask.equals(other.mask)
+
+    def saved_config(self, folder: Path, expert: str) -> dict:
+        """This step's entry in ``processor_<expert>.json``; writes the mask file beside it."""
+        mask = None
+        if self.mask is not None:
+            mask = f"mask_{expert}.png"
+            self.mask.save(folder / mask)
+        return {"step": self.name, "size": self.size, "mask": mask}
+
+    @classmethod
+    def from_saved(cls, kw: dict, folder: Path) -> ImageInput:
+        kw = dict(kw)
+        mask, legacy = kw.pop("mask", None), kw.pop("mask_path", None)
+        if mask is not None:
+            if not isinstance(mask, str) or Path(mask).name != mask:
+                raise DataError(f"mask {mask!r} must be a file name inside the checkpoint folder")
+            kw["mask"] = images.ImageMask.from_file(folder / mask)
+        elif legacy is not None:
+            kw["mask"] = images.ImageMask.from_file(legacy)
+        return cls(**kw)
 
 
 @dataclass
@@ -191,7 +216,10 @@ FROM_POLICY = {
 FROM_STATE = ("normalizer",)  # the fitted statistics: normalizer_<expert>.json
 
 
-def _step_config(step, policy_cfg) -> dict:
+def _step_config(step, policy_cfg, folder: Path, expert: str) -> dict:
+    """A step's saved settings: what neither the policy config nor the normaliser holds."""
+    if hasattr(step, "saved_config"):
+        return step.saved_config(folder, expert)
     bound = set(FROM_POLICY[step.name](policy_cfg)) if step.name in FROM_POLICY else set()
     cfg = {"step": step.name}
     for k, v in vars(step).items():
@@ -200,7 +228,7 @@ def _step_config(step, policy_cfg) -> dict:
     return cfg
 
 
-def _build_step(saved: Mapping[str, Any], normalizer: Normalizer, policy_cfg, where: str):
+def _build_step(saved: Mapping[str, Any], normalizer: Normalizer, policy_cfg, where: str, folder: Path):
     kw = dict(saved)
     name = kw.pop("step", None)
     if name not in STEPS:
@@ -210,9 +238,10 @@ def _build_step(saved: Mapping[str, Any], normalizer: Normalizer, policy_cfg, wh
     if name == "normalize" and "keys" in kw:
         kw["keys"] = tuple(kw["keys"])
     kw.update(FROM_POLICY[name](policy_cfg) if name in FROM_POLICY else {})
+    cls = STEPS[name]
     try:
-        return STEPS[name](**kw)
-    except (TypeError, DataError) as exc:
+        return cls.from_saved(kw, folder) if hasattr(cls, "from_saved") else cls(**kw)
+    except (TypeError, DataError, ConfigError) as exc:
         raise ConfigError(f"{where}: step {name!r}: {exc}") from None
 
 
@@ -228,15 +257,21 @@ class ExpertProcessor:
 
     @classmethod
     def for_policy(cls, cfg, normalizer: Normalizer | None = None, image_size: int | None = None,
-                   mask_path: str | None = None) -> ExpertProcessor:
+                   mask_path: str | os.PathLike | None = None, *,
+                   transform: images.ImageTransform | None = None) -> ExpertProcessor:
         """The steps a :class:`~bridge.policy.config.PolicyConfig` implies (what format-1 checkpoints
-        did); ``image_size`` and ``mask_path`` repeat the sampler's image settings at run time."""
+        did).  ``transform``, the training sampler's ``ImageTransform``, gives the image step its
+        resize and mask (not its jitter); ``image_size`` and ``mask_path`` give them one by one."""
         normalizer = normalizer or identity_normalizer(cfg)
         pre: list = [CheckWindow(cfg.observation_keys()), StateFeatures(cfg.use_force)]
         if cfg.mode == "lowdim" and cfg.encoder.scene_dim > 0:
             pre.append(SceneInput(cfg.encoder.scene_dim))
         if cfg.mode == "rgb":
-            pre.append(ImageInput(cfg.window.image_horizon, image_size, mask_path))
+            if transform is not None:
+                image_size, mask = transform.size, transform.mask
+            else:
+                mask = images.ImageMask.from_file(mask_path) if mask_path else None
+            pre.append(ImageInput(cfg.window.image_horizon, image_size, mask))
         pre += [Normalize(normalizer), ToBatch()]
         post = [Unnormalize(normalizer), RelativeToAbsolute(), Timestamps(cfg.window)]
         return cls(normalizer, cfg, pre, post)
@@ -244,6 +279,10 @@ class ExpertProcessor:
     @property
     def steps(self) -> list[str]:
         return [s.name for s in self.pre + self.post]
+
+    @property
+    def image_step(self) -> ImageInput | None:
+        return next((s for s in self.pre if isinstance(s, ImageInput)), None)
 
     def preprocess(self, window: Mapping[str, np.ndarray], start_pose: np.ndarray | None = None,
                    device: torch.device | str = "cpu", check: bool = True) -> dict[str, torch.Tensor]:
@@ -268,8 +307,8 @@ class ExpertProcessor:
         self.normalizer.save(folder / f"normalizer_{expert}.json")
         write_json_atomic(folder / f"processor_{expert}.json", {
             "format": FORMAT, "normalizer": f"normalizer_{expert}.json",
-            "preprocess": [_step_config(s, self.cfg) for s in self.pre],
-            "postprocess": [_step_config(s, self.cfg) for s in self.post]})
+            "preprocess": [_step_config(s, self.cfg, folder, expert) for s in self.pre],
+            "postprocess": [_step_config(s, self.cfg, folder, expert) for s in self.post]})
 
     @classmethod
     def load(cls, folder: str | os.PathLike, expert: str, cfg) -> ExpertProcessor:
@@ -289,8 +328,9 @@ class ExpertProcessor:
         if d.get("format") != FORMAT:
             raise ConfigError(f"{f}: format {d.get('format')!r}, expected {FORMAT!r}")
         normalizer = Normalizer.load(folder / d.get("normalizer", f"normalizer_{expert}.json"))
-        pre = [_build_step(s, normalizer, cfg, f"{f}: preprocess[{i}]") for i, s in enumerate(d.get("preprocess", []))]
-        post = [_build_step(s, normalizer, cfg, f"{f}: postprocess[{i}]")
+        pre = [_build_step(s, normalizer, cfg, f"{f}: preprocess[{i}]", folder)
+               for i, s in enumerate(d.get("preprocess", []))]
+        post = [_build_step(s, normalizer, cfg, f"{f}: postprocess[{i}]", folder)
                 for i, s in enumerate(d.get("postprocess", []))]
         return cls(normalizer, cfg, pre, post)
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import copy
 import os
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -83,6 +84,14 @@ def _dataset(cfg: ExperimentConfig, paths: Paths, target: str, normalizer=None, 
     if len(ds) == 0:
         raise DataError(f"{paths[0]}: no training samples")
     return ds
+
+
+def _processor(pcfg, normalizer, ds):
+    """The expert's run-time processor with the image preprocessing ``ds`` trains it on (resize,
+    gripper mask; no jitter): saved with the checkpoint and applied in ``policy.step``."""
+    from bridge.policy.processor import ExpertProcessor
+
+    return ExpertProcessor.for_policy(pcfg, normalizer, transform=ds.image_transform)
 
 
 def _fit_policy_to_data(pcfg, ds) -> None:
@@ -184,7 +193,7 @@ def _train_single_expert(cfg: ExperimentConfig, paths: Paths, out_dir, resume: b
         pcfg.base = replace(pcfg.base, gains=Gains(stiffness=k))
     out = _prepare_out(out_dir, cfg)
     torch.manual_seed(cfg.train.seed)
-    policy = BridgePolicy(pcfg, {"base": ds.normalizer})
+    policy = BridgePolicy(pcfg, processors={"base": _processor(pcfg, ds.normalizer, ds)})
     module = ExpertObjective(policy.experts["base"], policy.encoder)
     tcfg = _train_cfg(cfg, steps)
     from bridge.training.trainer import Trainer
@@ -256,6 +265,12 @@ def train_support(cfg: ExperimentConfig, base_ckpt, paths: Paths, out_dir, resum
     out = _prepare_out(out_dir, cfg)
     torch.manual_seed(cfg.train.seed)
     support = policy.add_support(scfg, normalizer)
+    support.processor = _processor(policy.cfg, normalizer, ds)
+    base_images = policy.experts["base"].processor.image_step
+    if base_images is not None and not base_images.same_settings(support.processor.image_step):
+        # at run time the shared encoder reads the images the base processor makes
+        warnings.warn(f"{base_ckpt}: the base expert was trained on images preprocessed otherwise "
+                      "(sampler.image_size / sampler.mask_path) than stage 2's support data", stacklevel=2)
     support.requires_grad_(True)
     module = ExpertObjective(support)
     tcfg = _train_cfg(cfg, steps)

@@ -4,15 +4,16 @@
 one the networks read; ``postprocess`` turns the expert's normalised relative chunk into absolute,
 timestamped actions.  Each step is a small object with a name and a JSON config, so a checkpoint
 states how its inputs were made (``processor_<expert>.json``; the fitted statistics stay in
-``normalizer_<expert>.json``) and the run time rebuilds exactly that pipeline.  What the policy
-config already defines (window geometry, observation keys, force, scene width) is not repeated in
-the processor file: it is bound from the config when the processor is loaded.
+``normalizer_<expert>.json``, a gripper mask in ``mask_<expert>.png``) and the run time rebuilds
+exactly that pipeline.  What the policy config already defines (window geometry, observation keys,
+force, scene width) is not repeated in the processor file: it is bound from the config when the
+processor is loaded.
 
 The feature arithmetic is :mod:`bridge.data.features`, the functions the training sampler calls,
 so training and run time cannot drift apart.
 
-preprocess:  check_window -> state_features (rot6d, relative to now / start) -> scene -> image
-             (resize, gripper mask; no colour jitter at inference) -> normalize -> to_batch
+preprocess:  check_window -> state_features (rot6d, relative to now / start) -> scene -> image (the
+             sampler's ImageTransform: resize, gripper mask; no colour jitter) -> normalize -> to_batch
 postprocess: unnormalize -> relative_to_absolute -> timestamps
 """
 

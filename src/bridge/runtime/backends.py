@@ -10,7 +10,8 @@ sim tests.
 - :class:`KinematicBackend` is a dependency-free ideal arm (first-order tracking, virtual spring
   force), for dry runs and for exercising the loop where MuJoCo is not wanted;
   :class:`RealtimeKinematicBackend` is the same arm on the wall clock.
-- :class:`FrankyBackend` drives a Franka through `franky` (import-guarded; not run in CI).
+- :class:`FrankyBackend` drives a Franka through `franky` (import-guarded; tested against a fake
+  `franky` module, tests/runtime/fake_franky).
 """
 
 from __future__ import annotations
@@ -311,28 +312,34 @@ class RealtimeKinematicBackend(KinematicBackend):
 
 
 def _import_franky():
+    """The `franky` module, or a one-line BridgeError naming the package to install."""
     try:
         import franky
-    except ImportError as e:  # pragma: no cover - only on a robot PC
-        raise BridgeError("the Franka back-end needs the 'franky' package (pip install 'franky-control>=2') "
-                          "and a reachable FCI") from e
-    if not hasattr(franky, "CartesianImpedanceTracker"):  # pragma: no cover
+    except ImportError as e:
+        raise BridgeError(f"the Franka back-end needs the franky-control package >= 2 "
+                          f"(pip install 'franky-control>=2'; {e})") from None
+    if not hasattr(franky, "CartesianImpedanceTracker"):
         found = getattr(franky, "__version__", "an older version")
         raise BridgeError(f"the Franka back-end needs franky-control >= 2.0 (CartesianImpedanceTracker); found {found}")
     return franky
 
 
-class FrankyBackend(_NoTaskBackend):  # pragma: no cover - needs a Franka (or franky-sim); documented in docs/runtime.md
+class FrankyBackend(_NoTaskBackend):
     """A Franka (Panda / FR3) through `franky` >= 2: Cartesian impedance with streamed targets.
 
     One long-lived ``CartesianImpedanceTracker`` runs franky's 1 kHz Cartesian impedance controller;
     ``advance()`` feeds it the queued 100 Hz targets at their times (``set_target``) and
     ``set_impedance`` sends the full diagonal stiffness *and* damping
-    (``CartesianImpedanceGains.diagonal``), which franky smooths with ``gains_time_constant``.
-    The gripper is commanded (``move_async``) only when the requested width changes by more than
-    ``gripper_deadband``.  Forces: ``O_F_ext_hat_K`` (base frame) rotated into the EE frame.
-    ``realtime=False`` relaxes libfranka's real-time requirement (franky-sim, a dev PC).
+    (``CartesianImpedanceGains.diagonal``) every time it is called, which franky smooths with
+    ``gains_time_constant``.  The gripper is commanded (``move_async``) only when the requested
+    width changes by more than ``gripper_deadband``.  Forces: ``O_F_ext_hat_K`` (base frame)
+    rotated into the EE frame.  ``realtime=False`` relaxes libfranka's real-time requirement
+    (franky-sim, a dev PC).  ``close()`` ends the controller with franky's ``TorqueStopMotion``
+    (``tracker.stop()``), which damps the arm to rest.
     """
+
+    realtime = True
+    done = False  # the operator ends an episode on the robot; a reflex stops ``advance`` with an error
 
     def __init__(self, host: str, use_gripper: bool = True, fps: float = 30.0, relative_dynamics_factor: float = 0.1,
                  gripper_speed: float = 0.05, gripper_deadband: float = 0.002, gains_time_constant: float = 0.05,
@@ -341,6 +348,7 @@ class FrankyBackend(_NoTaskBackend):  # pragma: no cover - needs a Franka (or fr
 
         franky = _import_franky()
         self._franky = franky
+        self.host = host
         rt = franky.RealtimeConfig.Enforce if realtime else franky.RealtimeConfig.Ignore
         self.robot = franky.Robot(host, realtime_config=rt)
         self.robot.recover_from_errors()
@@ -348,8 +356,8 @@ class FrankyBackend(_NoTaskBackend):  # pragma: no cover - needs a Franka (or fr
         self.gripper = franky.Gripper(host) if use_gripper else None
         self.frame_dt = 1.0 / fps
         self.gains = gains or profile("teleop")
-        self.tracker = franky.CartesianImpedanceTracker(self.robot, gains=self._franky_gains(self.gains),
-                                                        gains_time_constant=gains_time_constant)
+        self._gains_time_constant = gains_time_constant
+        self.tracker = self._start_tracker()
         self._gripper_speed = gripper_speed
         self._deadband = gripper_deadband
         self._last_grip_cmd: float | None = None
@@ -357,20 +365,25 @@ class FrankyBackend(_NoTaskBackend):  # pragma: no cover - needs a Franka (or fr
         self._t0 = time.monotonic()
         self._next_frame = self._t0
 
-    realtime = True
-    done = False  # the operator ends an episode on the robot; a reflex stops ``advance`` with an error
+    def _start_tracker(self):
+        """The impedance controller, seeded by franky at the current pose (the arm does not jump)."""
+        return self._franky.CartesianImpedanceTracker(self.robot, gains=self._franky_gains(self.gains),
+                                                      gains_time_constant=self._gains_time_constant)
 
     def _franky_gains(self, gains: Gains):
         return self._franky.CartesianImpedanceGains.diagonal(gains.K, gains.D)
 
     def reset(self, seed: int | None = None, options: dict | None = None) -> RobotState:
-        """Clear a reflex and the queued targets; the clock restarts (a real arm has no seed)."""
-        self.robot.recover_from_errors()
+        """Clear the queued targets and restart the clock (a real arm has no seed); after a reflex
+        stopped the controller, recover from the error and start a fresh one at the current pose."""
+        if not self.tracker.is_running:
+            self.robot.recover_from_errors()
+            self.tracker = self._start_tracker()
         self._queue.clear()
+        self._last_grip_cmd = None
         self._t0 = time.monotonic()
         self._next_frame = self._t0
         return self.get_state()
-
 
     def now(self) -> float:
         return time.monotonic() - self._t0
@@ -396,14 +409,15 @@ class FrankyBackend(_NoTaskBackend):  # pragma: no cover - needs a Franka (or fr
             self._last_grip_cmd = float(gripper)
 
     def set_impedance(self, gains: Gains) -> None:
+        """Send ``gains`` to the controller now (the loop calls this on every change of expert)."""
         self.gains = gains
         self.tracker.set_gains(gains=self._franky_gains(gains))
 
     def advance(self) -> RobotState:
         """Stream the queued targets at their times, then wait out the frame."""
         if not self.tracker.is_running:
-            raise BridgeError("Franka controller stopped (reflex or error): check the robot, "
-                              "then recover_from_errors()")
+            raise BridgeError(f"Franka at {self.host}: the controller stopped (reflex or error); check the robot, "
+                              "then start again (the next reset recovers)")
         self._next_frame += self.frame_dt
         for t, pose, grip in sorted(self._queue, key=lambda x: x[0]):
             delay = (self._t0 + t) - time.monotonic()
@@ -417,7 +431,8 @@ class FrankyBackend(_NoTaskBackend):  # pragma: no cover - needs a Franka (or fr
         return self.get_state()
 
     def close(self) -> None:
+        """Stop the controller (franky's TorqueStopMotion brings the arm to rest); best effort."""
         try:
             self.tracker.stop()
-        except Exception:
+        except Exception:  # a faulted controller re-raises its stored error here: nothing left to stop
             pass

@@ -32,6 +32,9 @@ def load_policy(spec: str) -> Policy:
     return BridgePolicy.from_pretrained(path)
 
 
+ROBOTS = ("franka",)
+
+
 def make_backend(name: str, seed: int, fixture: str | None = None, rgb: bool = False) -> Backend:
     """``kinematic`` -> the ideal arm; a sim task name -> that task's env, reset with ``seed`` (and ``fixture``)."""
     from bridge.runtime.backends import KinematicBackend, SimBackend
@@ -48,6 +51,38 @@ def make_backend(name: str, seed: int, fixture: str | None = None, rgb: bool = F
     except (KeyError, ValueError) as e:
         raise BridgeError(f"unknown sim task {name!r}: {e}") from None
     return SimBackend(env, reset_seed=seed, reset_options=options)
+
+
+def make_robot_backend(robot: str, host: str | None, gripper: bool = True, realtime_kernel: bool = True,
+                       dynamics_factor: float = 0.1) -> Backend:
+    """``franka`` -> :class:`~bridge.runtime.backends.FrankyBackend` on the arm at ``host`` (its FCI address)."""
+    if robot not in ROBOTS:
+        raise BridgeError(f"--robot {robot!r}: choose one of {', '.join(ROBOTS)}")
+    if not host:
+        raise BridgeError(f"--robot {robot} needs --robot-host (the arm's FCI address, e.g. 172.16.0.2)")
+    if not 0.0 < dynamics_factor <= 1.0:
+        raise BridgeError(f"--dynamics-factor must be in (0, 1], got {dynamics_factor}")
+    from bridge.runtime.backends import FrankyBackend
+
+    return FrankyBackend(host, use_gripper=gripper, realtime=realtime_kernel, relative_dynamics_factor=dynamics_factor)
+
+
+def _backend_for(args, seed: int, rgb: bool = False) -> Backend:
+    """The back-end a `bridge run` / `bridge record` invocation asks for (robot, sim task or kinematic)."""
+    if args.robot:
+        return make_robot_backend(args.robot, args.robot_host, gripper=not args.no_gripper,
+                                  realtime_kernel=not args.no_realtime_kernel, dynamics_factor=args.dynamics_factor)
+    name = args.sim if hasattr(args, "sim") else (args.task if args.backend in (None, "sim") else args.backend)
+    return make_backend(name, seed=seed, fixture=args.fixture, rgb=rgb)
+
+
+def _add_robot_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot-host", default=None, help="the arm's FCI address (with --robot franka)")
+    p.add_argument("--no-gripper", action="store_true", help="the arm has no Franka Hand (with --robot)")
+    p.add_argument("--no-realtime-kernel", action="store_true",
+                   help="do not require a real-time kernel (franky-sim, a development PC; with --robot)")
+    p.add_argument("--dynamics-factor", type=float, default=0.1,
+                   help="franky's relative_dynamics_factor in (0, 1] (with --robot)")
 
 
 def _serve(args) -> int:
@@ -72,6 +107,15 @@ def _trial_log(log: str | None, trial: int, trials: int) -> Path | None:
     return p / f"trial_{trial:03d}.npz"
 
 
+def _policy_url(args) -> str | None:
+    """The server to step: ``--server``, or a ``--policy`` given as a ws:// URL."""
+    if args.server:
+        return args.server
+    if args.policy.startswith(("ws://", "wss://")):
+        return args.policy
+    return None
+
+
 def _run(args) -> int:
     from bridge.control.interpolation import InterpolatorConfig
     from bridge.runtime.client import RemotePolicy
@@ -80,30 +124,44 @@ def _run(args) -> int:
     from bridge.runtime.timing import TimingConfig
 
     server = None
-    if args.server:
-        remote = RemotePolicy.connect(args.server, token=args.token)
-    else:  # same client/server path as a robot, on loopback
-        server = PolicyServer(load_policy(args.policy), ServerConfig(host="127.0.0.1", port=0)).start()
-        remote = RemotePolicy.connect(server.url)
+    url = _policy_url(args)
+    backend = _backend_for(args, seed=args.seed)  # first: a missing robot or task fails before a server starts
+    target = args.sim or f"{args.robot}@{args.robot_host}"
     results = []
     try:
-        for i in range(args.trials):
-            backend = make_backend(args.sim, seed=args.seed + i, fixture=args.fixture)
-            cfg = LoopConfig(max_duration_s=args.duration, replan_period_s=args.replan_period,
-                             timing=TimingConfig(obs_latency_s=args.obs_latency, action_latency_s=args.action_latency),
-                             interpolator=InterpolatorConfig(position_mode=args.interpolation))
-            try:
-                s = run_episode(remote, backend, cfg, log_path=_trial_log(args.log, i, args.trials), seed=args.seed + i,
-                                extra_meta={"task": args.sim, "seed": args.seed + i, "policy": args.policy,
-                                            "server": args.server})
-            finally:
-                backend.close()
-            results.append(s.to_dict())
-            print(f"trial {i}: frames={s.frames} calls={s.policy_calls} support={s.support_fraction:.2f} "
-                  f"switches={s.switches} safety={s.safety_counts} step={s.mean_step_ms:.1f} ms outcome={s.outcome}",
-                  flush=True)
+        if url:
+            remote = RemotePolicy.connect(url, token=args.token)
+        else:  # same client/server path as a robot, on loopback
+            server = PolicyServer(load_policy(args.policy), ServerConfig(host="127.0.0.1", port=0)).start()
+            remote = RemotePolicy.connect(server.url)
+        try:
+            for i in range(args.trials):
+                if backend is None:
+                    backend = _backend_for(args, seed=args.seed + i)
+                elif i > 0:  # the same arm for every trial (sim back-ends are made afresh per trial)
+                    backend.reset()
+                # a real-time back-end keeps streaming while the policy thinks
+                cfg = LoopConfig(max_duration_s=args.duration, replan_period_s=args.replan_period,
+                                 async_inference=backend.realtime,
+                                 timing=TimingConfig(obs_latency_s=args.obs_latency,
+                                                     action_latency_s=args.action_latency),
+                                 interpolator=InterpolatorConfig(position_mode=args.interpolation))
+                s = run_episode(remote, backend, cfg, log_path=_trial_log(args.log, i, args.trials),
+                                seed=args.seed + i,
+                                extra_meta={"task": args.sim, "robot": args.robot, "robot_host": args.robot_host,
+                                            "seed": args.seed + i, "policy": args.policy, "server": url})
+                if not args.robot:
+                    backend.close()
+                    backend = None
+                results.append(s.to_dict())
+                print(f"trial {i} ({target}): frames={s.frames} calls={s.policy_calls} "
+                      f"support={s.support_fraction:.2f} switches={s.switches} safety={s.safety_counts} "
+                      f"step={s.mean_step_ms:.1f} ms outcome={s.outcome}", flush=True)
+        finally:
+            remote.close()
     finally:
-        remote.close()
+        if backend is not None:
+            backend.close()  # the Franka: franky's TorqueStopMotion brings the arm to rest
         if server is not None:
             server.stop()
     if args.json:
@@ -120,27 +178,40 @@ def _record(args) -> int:
     if args.device != "scripted":
         raise BridgeError(f"device {args.device!r}: only 'scripted' is built in; a real device implements "
                           "bridge.runtime.teleop.PoseDevice.read(t)")
-    gains = profile(args.stiffness)
+    try:
+        gains = profile(args.stiffness)
+    except ValueError as e:
+        raise BridgeError(f"--stiffness: {e}") from None
     out = Path(args.out)
+    source = args.robot or args.backend or "sim"
     episodes, metas = [], []
-    for i in range(args.episodes):
-        backend = make_backend(args.backend if args.backend != "sim" else args.task, seed=args.seed + i,
-                               fixture=args.fixture, rgb=args.rgb)
-        try:
+    backend = None
+    try:
+        for i in range(args.episodes):
+            if backend is None:
+                backend = _backend_for(args, seed=args.seed + i, rgb=args.rgb)
+            else:  # the same arm for every episode
+                backend.reset()
             if isinstance(backend, SimBackend):  # the sim's scripted teleoperator holds the device
                 device = SimOperator(backend.env, seed=args.seed + i)
             else:
                 device = ScriptedDevice.demo_pattern(duration=args.duration)
             ep = record_episode(backend, device, args.duration, gains=gains, safety=backend.default_safety())
             outcome = backend.outcome()
-        finally:
-            backend.close()
-        print(f"episode {i}: {len(ep['timestamp'])} frames, outcome={outcome}", flush=True)
-        episodes.append(ep)
-        metas.append(EpisodeMeta(source="teleop", role=args.role, task=args.task, fixture=args.fixture,
-                                 stiffness=gains.stiffness, fps=round(1.0 / backend.frame_dt, 6),
-                                 extra={"device": args.device, "seed": args.seed + i, "backend": args.backend,
-                                        "outcome": outcome}))
+            fps = round(1.0 / backend.frame_dt, 6)
+            if not args.robot:
+                backend.close()
+                backend = None
+            print(f"episode {i}: {len(ep['timestamp'])} frames, outcome={outcome}", flush=True)
+            episodes.append(ep)
+            extra = {"device": args.device, "seed": args.seed + i, "backend": source, "outcome": outcome}
+            if args.robot:
+                extra["robot_host"] = args.robot_host
+            metas.append(EpisodeMeta(source="teleop", role=args.role, task=args.task, fixture=args.fixture,
+                                     stiffness=gains.stiffness, fps=fps, extra=extra))
+    finally:
+        if backend is not None:
+            backend.close()  # the Franka: franky's TorqueStopMotion brings the arm to rest
     n = record_to_buffer(out, episodes, metas)
     print(f"bridge record: wrote {len(episodes)} episode(s) to {out} ({n} in total)")
     return 0
@@ -155,11 +226,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-message-mb", type=float, default=8.0)
     p.set_defaults(func=_serve)
 
-    r = subparsers.add_parser("run", help="closed loop in the sim through the client/server path")
-    r.add_argument("--sim", required=True, help="sim task (battery, pipe, pulley) or 'kinematic' for a dry run")
-    r.add_argument("--policy", default=SCRIPTED, help="checkpoint folder (ignored with --server)")
-    r.add_argument("--server", default=None, help="ws://host:port of a running `bridge serve`")
+    r = subparsers.add_parser("run", help="closed loop in the sim or on a robot through the client/server path")
+    where = r.add_mutually_exclusive_group(required=True)
+    where.add_argument("--sim", help="sim task (battery, pipe, pulley) or 'kinematic' for a dry run")
+    where.add_argument("--robot", choices=ROBOTS, help="a real arm: franka (franky-control; needs --robot-host)")
+    r.add_argument("--policy", default=SCRIPTED,
+                   help="checkpoint folder, 'scripted', or ws://host:port of a running `bridge serve`")
+    r.add_argument("--server", default=None, help="ws://host:port of a running `bridge serve` (overrides --policy)")
     r.add_argument("--token", default=None)
+    _add_robot_args(r)
     r.add_argument("--trials", type=int, default=1)
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--fixture", default=None)
@@ -173,7 +248,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.set_defaults(func=_run)
 
     c = subparsers.add_parser("record", help="record teleoperated episodes (desired + observed) into a dataset")
-    c.add_argument("--backend", default="sim", choices=["sim", "kinematic"])
+    source = c.add_mutually_exclusive_group()
+    source.add_argument("--backend", default=None, choices=["sim", "kinematic"], help="default: sim")
+    source.add_argument("--robot", choices=ROBOTS, help="a real arm: franka (franky-control; needs --robot-host)")
+    _add_robot_args(c)
     c.add_argument("--task", required=True)
     c.add_argument("--out", required=True, help="replay buffer (.zarr dir or .zarr.zip); appended if it exists")
     c.add_argument("--device", default="scripted")

@@ -161,17 +161,26 @@ def test_run_franka_sends_each_experts_gains_on_every_switch(franky, tmp_path, c
 
 
 def test_run_franka_keeps_targets_inside_the_guards(franky, tmp_path, capsys):
-    # a policy that asks for 2 m/s toward a point 55 cm below the workspace floor
+    # a policy that asks for 2 m/s toward a point 60 cm below the floor of the --workspace box
+    box = SafetyConfig(workspace_low=[0.2, -0.3, 0.1], workspace_high=[0.6, 0.3, 0.5])
     with _serve(ScriptedPolicy(goal=[0.4, 0.0, -0.5, np.pi, 0.0, 0.0], speed=2.0)) as srv:
         assert main(["run", "--robot", "franka", "--robot-host", HOST, "--server", srv.url, "--duration", "1.5",
-                     "--json"]) == 0
+                     "--workspace", "0.2,-0.3,0.1,0.6,0.3,0.5", "--json"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])[0]
     assert summary["safety_counts"]["workspace_clamp"] > 0
     assert summary["safety_counts"]["step_translation_limit"] > 0
-    pos = _targets(franky)
-    _assert_within_guards(franky, SafetyConfig())
-    assert pos[:, 2].min() == pytest.approx(SafetyConfig().workspace_low[2], abs=2e-3)  # reached the floor, no further
+    _assert_within_guards(franky, box)
+    assert _targets(franky)[:, 2].min() == pytest.approx(0.1, abs=2e-3)  # reached the floor, no further
     _assert_stopped_last(franky)
+
+
+def test_a_bad_workspace_is_one_line(franky, capsys):
+    assert main(["run", "--robot", "franka", "--robot-host", HOST, "--workspace", "0,0,0,1,1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--workspace" in err[0]
+    assert main(["run", "--robot", "franka", "--robot-host", HOST, "--workspace", "0,0,1,1,1,0.5"]) == 2
+    assert "workspace_low" in capsys.readouterr().err
+    assert franky.calls("Robot") == []  # refused before connecting to the arm
 
 
 def test_run_franka_holds_the_arm_when_the_policy_fails(franky, tmp_path, capsys):

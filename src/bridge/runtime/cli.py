@@ -76,6 +76,32 @@ def _backend_for(args, seed: int, rgb: bool = False) -> Backend:
     return make_backend(name, seed=seed, fixture=args.fixture, rgb=rgb)
 
 
+def _workspace(args) -> tuple[list[float], list[float]] | None:
+    """``--workspace`` as (low, high), checked before anything connects; None when not given."""
+    if not args.workspace:
+        return None
+    from bridge.control.safety import SafetyConfig
+
+    try:
+        v = [float(x) for x in args.workspace.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 6:
+        raise BridgeError(f"--workspace {args.workspace!r}: expected 6 comma-separated numbers "
+                          "x_low,y_low,z_low,x_high,y_high,z_high (m, robot base frame)")
+    SafetyConfig(workspace_low=v[:3], workspace_high=v[3:])  # its own check: low below high on every axis
+    return v[:3], v[3:]
+
+
+def _safety(args, backend: Backend):
+    """The back-end's own safety limits, with the workspace box of ``--workspace`` where given."""
+    from dataclasses import replace
+
+    safety = backend.default_safety()
+    box = _workspace(args)
+    return safety if box is None else replace(safety, workspace_low=box[0], workspace_high=box[1])
+
+
 def _add_robot_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot-host", default=None, help="the arm's FCI address (with --robot franka)")
     p.add_argument("--no-gripper", action="store_true", help="the arm has no Franka Hand (with --robot)")
@@ -83,6 +109,8 @@ def _add_robot_args(p: argparse.ArgumentParser) -> None:
                    help="do not require a real-time kernel (franky-sim, a development PC; with --robot)")
     p.add_argument("--dynamics-factor", type=float, default=0.1,
                    help="franky's relative_dynamics_factor in (0, 1] (with --robot)")
+    p.add_argument("--workspace", default=None, metavar="XL,YL,ZL,XH,YH,ZH",
+                   help="safety box for every target (m, base frame); default: the back-end's own")
 
 
 def _serve(args) -> int:
@@ -125,6 +153,7 @@ def _run(args) -> int:
 
     server = None
     url = _policy_url(args)
+    _workspace(args)
     backend = _backend_for(args, seed=args.seed)  # first: a missing robot or task fails before a server starts
     target = args.sim or f"{args.robot}@{args.robot_host}"
     results = []
@@ -145,7 +174,8 @@ def _run(args) -> int:
                                  async_inference=backend.realtime,
                                  timing=TimingConfig(obs_latency_s=args.obs_latency,
                                                      action_latency_s=args.action_latency),
-                                 interpolator=InterpolatorConfig(position_mode=args.interpolation))
+                                 interpolator=InterpolatorConfig(position_mode=args.interpolation),
+                                 safety=_safety(args, backend))
                 s = run_episode(remote, backend, cfg, log_path=_trial_log(args.log, i, args.trials),
                                 seed=args.seed + i,
                                 extra_meta={"task": args.sim, "robot": args.robot, "robot_host": args.robot_host,
@@ -184,6 +214,7 @@ def _record(args) -> int:
         raise BridgeError(f"--stiffness: {e}") from None
     out = Path(args.out)
     source = args.robot or args.backend or "sim"
+    _workspace(args)
     episodes, metas = [], []
     backend = None
     try:
@@ -196,7 +227,7 @@ def _record(args) -> int:
                 device = SimOperator(backend.env, seed=args.seed + i)
             else:
                 device = ScriptedDevice.demo_pattern(duration=args.duration)
-            ep = record_episode(backend, device, args.duration, gains=gains, safety=backend.default_safety())
+            ep = record_episode(backend, device, args.duration, gains=gains, safety=_safety(args, backend))
             outcome = backend.outcome()
             fps = round(1.0 / backend.frame_dt, 6)
             if not args.robot:

@@ -167,3 +167,20 @@ def test_bad_saved_masks_name_the_processor_file(tmp_path, rgb_cfg):
     f.write_text(json.dumps(saved))
     with pytest.raises(ConfigError, match="must be a file name inside the checkpoint folder"):
         BridgePolicy.from_pretrained(ckpt)
+
+
+def test_a_step_preprocesses_the_images_once_whichever_expert_is_active(kit, monkeypatch):
+    """The support expert's conditioning reuses the shared encoder's output: its state only."""
+    from bridge.policy import BridgePolicy
+    from bridge.policy import processor as proc
+
+    torch.manual_seed(0)
+    policy = BridgePolicy(kit.tiny_cfg(mode="rgb"))
+    policy.cfg.switching.debounce_s = 0.0
+    calls = []
+    real = proc.ImageInput.__call__
+    monkeypatch.setattr(proc.ImageInput, "__call__", lambda self, data: calls.append(1) or real(self, data))
+    monkeypatch.setattr(policy, "gate", lambda z: torch.ones(z.shape[0], policy.cfg.window.action_horizon))
+    policy.reset(seed=0)
+    out = policy.step(kit.make_window(np.random.default_rng(0), mode="rgb"), 0.0)
+    assert out.expert == "support" and len(calls) == 1

@@ -363,7 +363,7 @@ class BridgePolicy(nn.Module):
             start = None
             if self.cfg.support_start_pose == "switch":
                 start = p._support_start if p._support_start is not None else current_pose(w)
-            batches.append(support.processor.preprocess(w, start_pose=start, device=self.device, check=False))
+            batches.append(support.processor.preprocess(w, start_pose=start, device=self.device, state_only=True))
         return support.condition(z_vision, _stack(batches)["state"])
 
     # ------------------------------------------------------------------ persistence

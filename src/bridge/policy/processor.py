@@ -169,6 +169,9 @@ class ToBatch:
         return data
 
 
+_STATE_STEPS = ("state_features", "normalize", "to_batch")
+
+
 # ---------------------------------------------------------------------- postprocessing steps
 @dataclass
 class Unnormalize:
@@ -286,11 +289,14 @@ class ExpertProcessor:
         return next((s for s in self.pre if isinstance(s, ImageInput)), None)
 
     def preprocess(self, window: Mapping[str, np.ndarray], start_pose: np.ndarray | None = None,
-                   device: torch.device | str = "cpu", check: bool = True) -> dict[str, torch.Tensor]:
-        """Window -> batch of one (``state``, ``scene``, ``image``: the sampler's keys)."""
+                   device: torch.device | str = "cpu", state_only: bool = False) -> dict[str, torch.Tensor]:
+        """Window -> batch of one (``state``, ``scene``, ``image``: the sampler's keys).
+
+        ``state_only``: only the state (a support expert's conditioning: the window is already
+        checked and the shared encoder already read its scene / images)."""
         data = {"window": window, "start_pose": start_pose, "device": device, "inputs": {}}
         for step in self.pre:
-            if check or step.name != "check_window":
+            if not state_only or step.name in _STATE_STEPS:
                 data = step(data)
         return data["batch"]
 

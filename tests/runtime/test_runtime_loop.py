@@ -232,3 +232,41 @@ def test_every_backend_and_policy_presents_the_whole_protocol():
             assert isinstance(ScriptedPolicy(), Policy) and isinstance(remote, Policy)
         finally:
             remote.close()
+
+
+class JitteryBackend(KinematicBackend):
+    """A kinematic arm whose frames start off the 30 Hz grid, as a real arm's do: each observation
+    arrives a few ms early or late (and once a whole frame late), and every target is recorded."""
+
+    realtime = True
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.rng = np.random.default_rng(0)
+        self.sent: list[float] = []
+        self.frames_seen = 0
+
+    def set_target(self, pose, gripper, t):
+        self.sent.append(float(t))
+        super().set_target(pose, gripper, t)
+
+    def advance(self):
+        state = super().advance()
+        self.frames_seen += 1
+        jitter = 1.6 * self.frame_dt if self.frames_seen == 20 else self.rng.uniform(-0.004, 0.006)
+        self.t += jitter
+        state.t = self.t
+        return state
+
+
+def test_a_late_or_early_frame_neither_skips_nor_repeats_a_100hz_tick():
+    b = JitteryBackend(START)
+    s = run_episode(ScriptedPolicy(goal=GOAL, speed=0.05), b, LoopConfig(max_duration_s=2.0))
+    sent = np.asarray(b.sent)
+    k = np.round(sent / 0.01).astype(int)
+    assert np.allclose(sent, k * 0.01, atol=1e-9)  # on the 100 Hz grid
+    assert np.all(np.diff(k) >= 1)  # never repeated, never backwards
+    gaps = np.diff(k)
+    # the one frame that came a whole frame late skips the ticks already past (stale), nothing else
+    assert s.stale_ticks == int((gaps - 1).sum()) and 1 <= s.stale_ticks <= 6
+    assert (gaps > 1).sum() == 1

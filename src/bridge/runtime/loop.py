@@ -65,6 +65,7 @@ class EpisodeSummary:
     max_step_ms: float
     outcome: dict
     log_path: str | None = None
+    stale_ticks: int = 0  # 100 Hz ticks a late frame found already past and did not send (real-time back-ends)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -155,6 +156,8 @@ class Episode:
         self.gains: Gains | None = None  # the gains last commanded (None: the back-end's own)
         self.expert, self.gate_now = "base", float("nan")
         self.next_replan = self.state.t
+        self._streamed_to = self.state.t  # time of the last 100 Hz tick streamed
+        self.stale_ticks = 0  # ticks a late frame found in the past and did not send
         self.calls = self.switches = self.rejected = self.dropped = self.frames = 0
         self.step_ms: list[float] = []
         self.backend_events: list[dict] = []  # the back-end's own interventions (the sim's clamps, rejections)
@@ -283,12 +286,24 @@ class Episode:
         self.frames += 1
 
     def _stream(self) -> None:
-        """The frame's 100 Hz targets to the back-end, then let the frame pass."""
+        """The frame's 100 Hz targets to the back-end, then let the frame pass.
+
+        The grid continues from the last tick sent, not from this frame's start: on a real-time
+        back-end a frame that starts late (or early) would otherwise skip (or repeat) ticks.  Ticks
+        already in the past when the frame starts are stale; only the latest of them is sent (the
+        reference steps there in one go), so a late loop does not flush a burst of old targets."""
         t = self.state.t
-        for tk in self.interp.ticks(t, t + self.backend.frame_dt):
+        ticks = self.interp.ticks(self._streamed_to, t + self.backend.frame_dt)
+        stale = int(np.searchsorted(ticks, t, side="right"))
+        if stale > 1:
+            self.stale_ticks += stale - 1
+            ticks = ticks[stale - 1:]
+        for tk in ticks:
             pose, grip = self.interp.step(tk)
             self.backend.set_target(pose, grip, tk)
             self.last_cmd = (pose, grip)
+        if len(ticks):
+            self._streamed_to = float(ticks[-1])
         self.state = self.backend.advance()
         self.backend_events.extend(self.backend.frame_events())
 
@@ -301,7 +316,8 @@ class Episode:
             chunks_rejected=self.rejected, actions_dropped=self.dropped, safety_counts=self.safety.counts(),
             backend_event_counts=_count_kinds(self.backend_events),
             mean_step_ms=float(np.mean(ms)) if ms else 0.0, max_step_ms=float(np.max(ms)) if ms else 0.0,
-            outcome=self.backend.outcome(), log_path=str(log_path) if log_path is not None else None)
+            outcome=self.backend.outcome(), log_path=str(log_path) if log_path is not None else None,
+            stale_ticks=self.stale_ticks)
 
     def write_log(self, log_path: str | os.PathLike, summary: EpisodeSummary, seed: int | None,
                   extra_meta: dict | None) -> None:

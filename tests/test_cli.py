@@ -11,8 +11,9 @@ def test_help_lists_every_command():
 
 
 def test_console_entry_point_runs():
-    out = subprocess.run([sys.executable, "-m", "bridge.cli", "--version"], capture_output=True, text=True)
-    assert out.returncode == 0 and "bridge-policy" in out.stdout
+    for module in ("bridge.cli", "bridge"):  # `python -m bridge` too, for a checkout on PYTHONPATH
+        out = subprocess.run([sys.executable, "-m", module, "--version"], capture_output=True, text=True)
+        assert out.returncode == 0 and "bridge-policy" in out.stdout, module
 
 
 def test_user_error_is_one_line_and_exit_2(tmp_path, capsys):

@@ -244,3 +244,21 @@ def test_bf16_inference_copy_follows_the_training_weights():
     torch.testing.assert_close(stale, loaded)
     head.refresh_inference()
     assert (head.sample(cond, torch.Generator().manual_seed(0)) - loaded).abs().max() > 0.1
+
+
+def test_set_sampler_samples_as_a_head_built_with_those_settings():
+    torch.manual_seed(0)
+    cfg16 = HeadConfig(down_dims=[16, 32], n_groups=8, num_inference_steps=16, ddim_eta=1.0)
+    head = DiffusionHead(4, 8, 16, cfg16).eval()
+    cond = torch.randn(3, 16)
+    before = head.sample(cond, generator=torch.Generator().manual_seed(1))  # caches step FiLMs for 16 steps
+    fresh = DiffusionHead(4, 8, 16, HeadConfig(down_dims=[16, 32], n_groups=8, num_inference_steps=4,
+                                              ddim_eta=0.0)).eval()
+    fresh.load_state_dict(head.state_dict())
+    head.set_sampler(num_inference_steps=4, eta=0.0)
+    assert head.num_inference_steps == 4 and len(head.sample_scheduler.timesteps) == 4
+    a = head.sample(cond, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(a, fresh.sample(cond, generator=torch.Generator().manual_seed(1)), rtol=1e-4, atol=1e-5)
+    assert (a - before).abs().max() > 1e-3  # the 16-step stochastic sample of the same noise differs
+    with pytest.raises(ValueError, match="num_inference_steps"):
+        head.set_sampler(num_inference_steps=0)

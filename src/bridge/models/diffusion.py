@@ -10,6 +10,7 @@ episode end do not train the head.
 from __future__ import annotations
 
 import copy
+import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -95,6 +96,24 @@ class DiffusionHead(nn.Module):
         in ``torch.compile``."""
         self.inference_dtype, self.inference_compile = dtype, compile
         self.refresh_inference()
+
+    def set_sampler(self, num_inference_steps: int | None = None, eta: float | None = None) -> None:
+        """Sample with another DDIM step count and/or eta (a trained head needs no retraining for
+        either: the noise model is the same; studies compare 16 / 8 / 4 steps, eta 0 / 1)."""
+        if num_inference_steps is not None:
+            n = int(num_inference_steps)
+            if not 0 < n <= self.cfg.num_train_timesteps:
+                raise ValueError(f"need 0 < num_inference_steps ({n}) <= num_train_timesteps "
+                                 f"({self.cfg.num_train_timesteps})")
+            self.num_inference_steps = n
+            self.cfg = dataclasses.replace(self.cfg, num_inference_steps=n)
+            self.sample_scheduler.set_timesteps(n)
+        if eta is not None:
+            if not 0.0 <= float(eta) <= 1.0:
+                raise ValueError(f"ddim_eta must be in [0, 1], got {eta}")
+            self.ddim_eta = float(eta)
+            self.cfg = dataclasses.replace(self.cfg, ddim_eta=float(eta))
+        self.refresh_inference()  # the cached step FiLMs belong to the old timesteps
 
     def refresh_inference(self) -> None:
         """Drop the inference copy; the next :meth:`sample` rebuilds it from the current weights."""

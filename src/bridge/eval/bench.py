@@ -105,9 +105,24 @@ def training_config(preset: Preset, stage: str, seed: int = 0, progress: bool = 
                 train["val_every_steps"] = int(max(1, min(base.val_every_steps, steps)))
             if base.optim.warmup_steps > steps // 5:  # tiny runs: keep a warm-up shorter than the run
                 train["optim"] = {"warmup_steps": int(steps // 5)}
+    if preset.config_overrides:
+        over = merge_overrides(over, preset.config_overrides)
     if extra:
         over = merge_overrides(over, extra)
     return load_config(f"{preset.config}/{stage}", overrides=over)
+
+
+def check_obs_mode(preset: Preset) -> None:
+    """The preset's observations are what its training configs read: an rgb config trained on
+    datasets without images fails only at train_base, after every dataset was collected."""
+    for stage in preset.steps or ("base",):
+        try:
+            mode = training_config(preset, stage, progress=False).policy.mode
+        except BridgeError:  # a broken config is reported by its training step
+            continue
+        if mode != preset.obs_mode:
+            raise ConfigError(f"bench preset {preset.name!r}: obs_mode={preset.obs_mode!r} but "
+                              f"configs/{preset.config}/{stage}.yaml has policy.mode={mode!r}")
 
 
 # ------------------------------------------------------------------------------------ stages
@@ -165,6 +180,8 @@ class Bench:
         from bridge.sim import demos
 
         kind = kind or DATASET_KIND[role]
+        if image_size is None and self.preset.obs_mode == "rgb":
+            image_size = self.preset.image_size
         final = self.task_dir(task) / "data" / f"{role}.zarr"
         gen_kw: dict = {} if robot == "A" else {"robot": robot}
         if image_size:
@@ -283,6 +300,8 @@ class Bench:
         from bridge.eval.trials import evaluate
         from bridge.policy import BridgePolicy
 
+        if image_size is None and self.preset.obs_mode == "rgb":
+            image_size = self.preset.image_size
         part = self.seed_part(self._tseed(tseed))
         final = self.task_dir(task) / part / "eval" / f"{method}.json"
         partial = final.with_name(f"{method}.trials.json")  # per-trial progress, for resume
@@ -398,6 +417,7 @@ class Bench:
 
         if self.opts.threads:
             torch.set_num_threads(int(self.opts.threads))
+        check_obs_mode(self.preset)
         cfg = {}
         for stage in ("base", "support", "router", "teleop", "mix"):
             try:
@@ -433,7 +453,9 @@ class Bench:
                 "command": self.opts.command,
                 "version": manifest.get("versions", {}).get("bridge-policy"), "steps": dict(p.steps), "sizes": sizes,
                 "note": (f"Sizes: {json.dumps(sizes)}; training steps per stage: {json.dumps(p.steps)}. "
-                         "Simulated benchmark (bridge.sim), low-dim observations.")}
+                         "Simulated benchmark (bridge.sim), "
+                         + (f"{p.image_size}-px wrist-camera images." if p.obs_mode == "rgb"
+                            else "low-dim observations."))}
 
 
 def _env_kwargs(robot: str, image_size: int | None) -> dict:
@@ -469,11 +491,13 @@ def episode_durations(path) -> np.ndarray:
 def run(task: str = "all", preset: str = "cpu", out: str | os.PathLike = "runs/bench", seed: int = 0,
         studies=(), command: str = "", progress: bool = True, threads: int | None = 1, jobs: int = 1,
         seeds=(), allow_code_change: bool = False, envs: int | None = None, workers: int | None = None,
-        **overrides) -> dict:
+        preset_overrides: dict | None = None, **overrides) -> dict:
     """Run (or resume) a bench; returns the results dict also written to ``out/results.json``.
 
     ``seed`` fixes the datasets and the trial seeds; ``seeds`` are the training seeds (default: ``seed``
-    alone), each of which trains and evaluates every method on those same datasets and trials."""
+    alone), each of which trains and evaluates every method on those same datasets and trials.
+    ``preset_overrides`` replace fields of the preset (:meth:`Preset.override`; recorded in the
+    manifest like the preset itself, so a resume with other ones is refused)."""
     tasks = TASKS if task == "all" else (task,)
     bad = [x for x in studies if x not in STUDIES]
     if bad:
@@ -481,8 +505,8 @@ def run(task: str = "all", preset: str = "cpu", out: str | os.PathLike = "runs/b
     for t in tasks:
         if t not in TASKS:
             raise ConfigError(f"unknown task {t!r}; choose one of {TASKS} or 'all'")
-    opts = BenchOptions(out=Path(out), tasks=tuple(tasks), preset=get_preset(preset), seed=seed,
-                        command=command, studies=tuple(studies), progress=progress, threads=threads,
+    opts = BenchOptions(out=Path(out), tasks=tuple(tasks), preset=get_preset(preset).override(preset_overrides),
+                        seed=seed, command=command, studies=tuple(studies), progress=progress, threads=threads,
                         overrides=overrides, jobs=int(jobs), train_seeds=tuple(int(x) for x in seeds),
                         allow_code_change=bool(allow_code_change), envs=envs, workers=workers)
     if len(set(opts.seeds)) != len(opts.seeds):

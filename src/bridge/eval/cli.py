@@ -55,6 +55,17 @@ def register(subparsers) -> None:
     p.add_argument("--envs", type=int, default=None, help="sim environments run together per evaluation worker "
                                                           "(default: the evaluator's)")
     p.add_argument("--workers", type=int, default=None, help="evaluation worker processes (default: the evaluator's)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="training steps of every stage (router included) instead of the preset's")
+    p.add_argument("--scale", type=float, default=None,
+                   help="fraction of the paper's Table 1 demo counts instead of the preset's")
+    p.add_argument("--trials", type=int, default=None, help="trials per position instead of the preset's")
+    p.add_argument("--preset-set", action="append", default=[], metavar="FIELD=VALUE", type=_assignment,
+                   help="any other preset field (repeatable; VALUE is YAML), e.g. min_demos=2, eval_demos=2, "
+                        "max_teleop=2, batch_size=8, max_episode_s=3, max_fault_retries=0, image_size=28")
+    p.add_argument("--set", dest="config_set", action="append", default=[], metavar="KEY=VALUE", type=_assignment,
+                   help="a training-config value for every stage (repeatable; dotted KEY, YAML VALUE), e.g. "
+                        "policy.encoder.weights=/path/to/dinov2 or train.num_workers=0")
     p.add_argument("--study", action="append", default=[], choices=STUDIES,
                    help="optional studies (repeatable): "
                         + ", ".join(f"{s.name} ({s.help})" for s in STUDY_REGISTRY.values()))
@@ -83,6 +94,43 @@ def _seed_list(text: str) -> tuple[int, ...]:
     if not seeds:
         raise argparse.ArgumentTypeError("--seeds: no seed given")
     return seeds
+
+
+def _assignment(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` with a YAML value (``3``, ``0.5``, ``null``, ``[1, 2]``, ``{a: 1}``, text)."""
+    import yaml
+
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    try:
+        return key.strip(), yaml.safe_load(value)
+    except yaml.YAMLError as exc:
+        raise argparse.ArgumentTypeError(f"{key}: VALUE is not YAML ({str(exc).splitlines()[0]})") from None
+
+
+def preset_changes(args: argparse.Namespace) -> dict:
+    """The preset fields `bridge bench` replaces: --steps, --scale, --trials, --preset-set and --set."""
+    changes: dict = {}
+    for key, value in args.preset_set:
+        changes[key] = value
+    for key, value in (("steps", args.steps), ("scale", args.scale), ("trials_per_position", args.trials)):
+        if value is not None:
+            changes[key] = value
+    if args.config_set:
+        nested: dict = {}
+        for key, value in args.config_set:
+            *parents, leaf = key.split(".")
+            node = nested
+            for part in parents:
+                node = node.setdefault(part, {})
+                if not isinstance(node, dict):
+                    from bridge.errors import ConfigError
+
+                    raise ConfigError(f"bridge bench: --set {key}: {part} is given both a value and keys")
+            node[leaf] = value
+        changes["config_overrides"] = nested
+    return changes
 
 
 def _command() -> str:
@@ -168,7 +216,7 @@ def _bench(args: argparse.Namespace) -> int:
     results = bench.run(task=args.task, preset=args.preset, out=args.out, seed=args.seed, studies=args.study,
                         command=_command(), progress=not args.no_progress, threads=args.threads or None,
                         jobs=args.jobs, seeds=args.seeds, allow_code_change=args.allow_code_change,
-                        envs=args.envs, workers=args.workers)
+                        envs=args.envs, workers=args.workers, preset_overrides=preset_changes(args))
     print(report.results_table_text(results))
     print(f"report: {args.out}/report.md")
     return 0

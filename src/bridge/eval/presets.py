@@ -8,11 +8,13 @@ battery 10 x L-C-R) unless a preset says fewer trials.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import asdict, dataclass, field
 
 from bridge.errors import ConfigError
 
 TASKS = ("pipe", "battery", "pulley")
+STAGES = ("base", "support", "router", "teleop", "mix")
 # Table 1: base #, support #, full-teleop # (time-matched).
 PAPER_COUNTS = {"pulley": (201, 50, 60), "pipe": (100, 81, 60), "battery": (290, 59, 100)}
 PAPER_TRIALS = {"pulley": 5, "pipe": 10, "battery": 10}
@@ -37,9 +39,16 @@ class Preset:
     max_fault_retries: int = 10  # re-runs of a faulted trial before it is given up (a failure, reported)
     max_episode_s: float | None = None  # rollout time limit; None: the env's own
     replan_period_s: float | None = None  # policy call period in rollouts; None: the runtime's default (0.2 s)
-    # the image-observation study (CLS vs spatial tokens): wrist-camera size and encoder settings
+    # "rgb": every dataset records the wrist camera at image_size px and every evaluation renders it
+    # (the training configs must be rgb ones); "lowdim": no images except the tokens study's
+    obs_mode: str = "lowdim"
+    # wrist-camera size of recorded and rendered images (rgb presets, the tokens study) and the
+    # tokens study's encoder settings
     image_size: int = 56
     vision: dict = field(default_factory=lambda: dict(SMALL_VIT))
+    # deep-merged onto every stage's training config (after the preset's steps and batch size):
+    # `bridge bench --set KEY=VALUE`
+    config_overrides: dict = field(default_factory=dict)
 
     def counts(self, task: str) -> tuple[int, int]:
         base, support, _ = PAPER_COUNTS[task]
@@ -53,6 +62,46 @@ class Preset:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def override(self, changes: dict | None) -> Preset:
+        """This preset with some fields replaced (``bridge bench --steps/--scale/--trials/--preset-set``).
+
+        ``steps`` may be one number for every stage or a dict merged onto the preset's;
+        ``config_overrides`` merges onto the preset's.  Unknown fields are a ConfigError."""
+        if not changes:
+            return self
+        names = {f.name for f in dataclasses.fields(self)} - {"name"}
+        bad = sorted(set(changes) - names)
+        if bad:
+            raise ConfigError(f"bench preset {self.name!r}: no field {bad[0]!r} to override; "
+                              f"fields: {', '.join(sorted(names))}")
+        new = dict(changes)
+        if "steps" in new:
+            steps = new["steps"]
+            if isinstance(steps, dict):
+                new["steps"] = {**self.steps, **{k: int(v) for k, v in steps.items()}}
+            else:
+                new["steps"] = {k: int(steps) for k in STAGES}
+        if "config_overrides" in new:
+            from bridge.training.config import merge_overrides
+
+            new["config_overrides"] = merge_overrides(dict(self.config_overrides), dict(new["config_overrides"]))
+        return dataclasses.replace(self, **new).validate()
+
+    def validate(self) -> Preset:
+        where = f"bench preset {self.name!r}"
+        if self.obs_mode not in ("lowdim", "rgb"):
+            raise ConfigError(f"{where}: obs_mode: {self.obs_mode!r} is not 'lowdim' or 'rgb'")
+        bad = sorted(set(self.steps) - set(STAGES))
+        if bad:
+            raise ConfigError(f"{where}: steps: unknown stage {bad[0]!r}; stages: {', '.join(STAGES)}")
+        for name, ok in (("scale", self.scale >= 0), ("min_demos", self.min_demos >= 1),
+                         ("eval_demos", self.eval_demos >= 1), ("image_size", self.image_size >= 1),
+                         ("max_fault_retries", self.max_fault_retries >= 0),
+                         ("steps", all(int(v) >= 1 for v in self.steps.values()))):
+            if not ok:
+                raise ConfigError(f"{where}: {name}: invalid value {getattr(self, name)!r}")
+        return self
 
 
 PRESETS: dict[str, Preset] = {
@@ -84,8 +133,20 @@ PRESETS: dict[str, Preset] = {
     # the paper's sizes (GPU): Table 1 counts, 300 epochs-scale training
     "paper": Preset("paper", scale=1.0, min_demos=1, eval_demos=20, max_teleop=None,
                     steps={"base": 200_000, "support": 60_000, "router": 20_000, "teleop": 200_000, "mix": 200_000},
-                    trials_per_position=None, config="paper", max_fault_retries=10, image_size=224,
+                    trials_per_position=None, config="paper", max_fault_retries=10, obs_mode="rgb", image_size=224,
                     vision={"weights": "facebook/dinov2-small", "image_size": 518}),
+    # `bridge bench --task battery --preset cpu_rgb --jobs 2` (results/cpu_rgb): the cpu preset's data,
+    # steps and protocol with 56-px wrist-camera images in every dataset and rollout, trained through the
+    # small random-init DINOv2 of configs/cpu_rgb.  Estimated 60-75 min for battery on 2 cores from
+    # short timings on the shared 2-core machine (load ~3.5): an rgb train step at batch 64 took
+    # 0.22 s (295 samples/s; the cpu preset's low-dim step 0.11 s), so teleop + mix (10k steps) take
+    # ~35 min on the second core and base + support + router ~28 min on the first; batched rgb
+    # rollouts ran at ~0.4 s wall per simulated second (~3x low-dim), ~8-11 min per method at the
+    # paper's 30 battery trials with fault re-runs; 103 image demos ~2-3 min
+    "cpu_rgb": Preset("cpu_rgb", scale=0.2, min_demos=10, eval_demos=6, max_teleop=40,
+                      steps={"base": 5000, "support": 2500, "router": 400, "teleop": 5000, "mix": 5000},
+                      trials_per_position=dict(PAPER_TRIALS), config="cpu_rgb", max_fault_retries=10,
+                      replan_period_s=0.4, obs_mode="rgb", image_size=56),
 }
 
 

@@ -32,7 +32,8 @@ PAPER_SHRUNK = ["--preset-set", "image_size=32", "--set", "policy.encoder.weight
                 "--set", "policy.encoder.n_queries=4", "--set", "policy.encoder.perceiver_blocks=1",
                 "--set", "policy.encoder.dino_overrides={hidden_size: 32, num_hidden_layers: 1, "
                          "num_attention_heads: 2, intermediate_size: 64, patch_size: 14}",
-                "--set", "policy.base.head.down_dims=[16, 32, 64]", "--set", "policy.support.head.down_dims=[16, 32, 64]",
+                "--set", "policy.base.head.down_dims=[16, 32, 64]",
+                "--set", "policy.support.head.down_dims=[16, 32, 64]",
                 "--set", "train.num_workers=0"]
 
 

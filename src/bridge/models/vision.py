@@ -24,6 +24,30 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
+def _looks_like_a_path(weights: str) -> bool:
+    """A hub id is ``name`` or ``owner/name``; anything else (absolute, ``./``, ``~``, deeper) is a folder."""
+    return (os.path.isabs(weights) or weights.startswith((".", "~")) or weights.count("/") > 1
+            or os.sep != "/" and os.sep in weights)
+
+
+def load_dinov2(weights: str):
+    """``Dinov2Model.from_pretrained`` from a local folder (a ``save_pretrained`` / downloaded
+    snapshot: ``config.json`` + weights) or a hub id; every failure is one ConfigError line naming it."""
+    from transformers import Dinov2Model
+
+    folder = os.path.expanduser(weights)
+    local = os.path.isdir(folder)
+    if not local and _looks_like_a_path(weights):
+        raise ConfigError(f"cannot load DINOv2 weights from local folder {weights!r}: no such folder")
+    try:
+        return Dinov2Model.from_pretrained(folder if local else weights, local_files_only=local)
+    except Exception as exc:  # network, missing files, wrong format: one clear line
+        where = "local folder" if local else "hub id"
+        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise ConfigError(f"cannot load DINOv2 weights from {where} {weights!r}: "
+                          f"{type(exc).__name__}: {first_line}") from exc
+
+
 class DinoV2Encoder(nn.Module):
     """``forward(images (B, [Ti,] 3, h, w) in [0, 1]) -> tokens (B, Ti * N, D)``.
 
@@ -45,14 +69,7 @@ class DinoV2Encoder(nn.Module):
         from transformers import Dinov2Config, Dinov2Model
 
         if weights:
-            local = os.path.isdir(weights)
-            try:
-                self.backbone = Dinov2Model.from_pretrained(weights, local_files_only=local)
-            except Exception as exc:  # network, missing files, wrong format: one clear line
-                where = "local folder" if local else "hub id"
-                first_line = str(exc).splitlines()[0] if str(exc) else ""
-                raise ConfigError(f"cannot load DINOv2 weights from {where} {weights!r}: "
-                                  f"{type(exc).__name__}: {first_line}") from exc
+            self.backbone = load_dinov2(weights)
         else:
             cfg = Dinov2Config(**(config_overrides or {}))
             cfg.image_size = image_size

@@ -135,14 +135,16 @@ PRESETS: dict[str, Preset] = {
                     steps={"base": 200_000, "support": 60_000, "router": 20_000, "teleop": 200_000, "mix": 200_000},
                     trials_per_position=None, config="paper", max_fault_retries=10, obs_mode="rgb", image_size=224,
                     vision={"weights": "facebook/dinov2-small", "image_size": 518}),
-    # `bridge bench --task battery --preset cpu_rgb --jobs 2` (results/cpu_rgb): the cpu preset's data,
-    # steps and protocol with 56-px wrist-camera images in every dataset and rollout, trained through the
-    # small random-init DINOv2 of configs/cpu_rgb.  Estimated 60-75 min for battery on 2 cores from
-    # short timings on the shared 2-core machine (load ~3.5): an rgb train step at batch 64 took
-    # 0.22 s (295 samples/s; the cpu preset's low-dim step 0.11 s), so teleop + mix (10k steps) take
-    # ~35 min on the second core and base + support + router ~28 min on the first; batched rgb
-    # rollouts ran at ~0.4 s wall per simulated second (~3x low-dim), ~8-11 min per method at the
-    # paper's 30 battery trials with fault re-runs; 103 image demos ~2-3 min
+    # `bridge bench --task battery --preset cpu_rgb --jobs 2` (results/cpu_rgb): the cpu preset's data
+    # seeds, steps and protocol (so its trials pair with the cpu preset's) with 56-px wrist-camera
+    # images in every dataset and rollout, trained through the small random-init DINOv2 of
+    # configs/cpu_rgb.  Estimated 50-75 min for battery at seed 0 on 2 cores, from short timings on the
+    # shared 2-core machine: an rgb train step at batch 64 took 0.22 s at load ~3.5 (0.34 s at load
+    # ~6.4; the low-dim cpu step 0.11 s), a support step ~0.75 of that, so teleop + mix (10k steps)
+    # take ~37 min on the second core and base + support + router ~27 min on the first; the camera
+    # adds ~0.04 s per simulated second to a rollout (the policy call costs about what a low-dim one
+    # does), so evaluation is ~4 min per method at the paper's 30 battery trials with fault re-runs;
+    # the 103 image demos take ~3.5 min
     "cpu_rgb": Preset("cpu_rgb", scale=0.2, min_demos=10, eval_demos=6, max_teleop=40,
                       steps={"base": 5000, "support": 2500, "router": 400, "teleop": 5000, "mix": 5000},
                       trials_per_position=dict(PAPER_TRIALS), config="cpu_rgb", max_fault_retries=10,

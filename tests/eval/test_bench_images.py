@@ -8,6 +8,7 @@ import json
 
 import numpy as np
 import pytest
+import yaml
 
 pytest.importorskip("bridge.sim.demos")
 pytest.importorskip("bridge.training.stages")
@@ -65,6 +66,9 @@ def test_paper_preset_runs_end_to_end_on_its_own_configs_shrunk(tmp_path):
         assert cfg["encoder"]["dino_overrides"]["num_hidden_layers"] == 1, name
         # the paper's head config, only its widths shrunk
         assert cfg["base"]["head"]["down_dims"] == [16, 32, 64] and cfg["base"]["head"]["kernel_size"] == 5, name
+        if name != "router":  # the baselines' training configs keep their single expert
+            train_cfg = yaml.safe_load((out / "battery" / "ckpt" / name / "config.yaml").read_text())
+            assert train_cfg["policy"]["support"] is None and train_cfg["policy"]["router"] is None, name
     bridge_cfg = json.loads((out / "battery" / "ckpt" / "router" / "policy" / "config.json").read_text())["config"]
     assert bridge_cfg["support"]["head"]["down_dims"] == [16, 32, 64]
     assert bridge_cfg["support"]["target"] == "desired"
@@ -96,6 +100,11 @@ def test_preset_overrides_are_checked():
     assert q.override({"config_overrides": {"train": {"seed": 1}}}).config_overrides == \
         {"train": {"num_workers": 0, "seed": 1}}
     assert bench.training_config(q, "base").train.num_workers == 0
+    # a section a stage's file switches off stays off: the single-expert baselines get no support expert
+    wide = p.override({"config_overrides": {"policy": {"support": {"head": {"down_dims": [8, 16, 32]}}}}})
+    assert bench.training_config(wide, "support").policy.support.head.down_dims == [8, 16, 32]
+    assert bench.training_config(wide, "teleop").policy.support is None
+    assert bench.training_config(wide, "mix").policy.support is None
     with pytest.raises(ConfigError, match="no field 'stepz'"):
         p.override({"stepz": 1})
     with pytest.raises(ConfigError, match="obs_mode"):

@@ -106,10 +106,32 @@ def training_config(preset: Preset, stage: str, seed: int = 0, progress: bool = 
             if base.optim.warmup_steps > steps // 5:  # tiny runs: keep a warm-up shorter than the run
                 train["optim"] = {"warmup_steps": int(steps // 5)}
     if preset.config_overrides:
-        over = merge_overrides(over, preset.config_overrides)
+        over = merge_overrides(over, _where_present(preset.config_overrides, _raw_config(preset.config, stage)))
     if extra:
         over = merge_overrides(over, extra)
     return load_config(f"{preset.config}/{stage}", overrides=over)
+
+
+def _raw_config(name: str, stage: str) -> dict:
+    import yaml
+
+    from bridge.training.config import resolve_config_path
+
+    try:
+        return yaml.safe_load(resolve_config_path(f"{name}/{stage}").read_text()) or {}
+    except (OSError, yaml.YAMLError, BridgeError):  # load_config reports it
+        return {}
+
+
+def _where_present(over: dict, raw: dict) -> dict:
+    """The preset's config overrides without the sections a stage's file switches off (``support:
+    null`` in a single-expert baseline): a support-head width must not give the teleop baseline one."""
+    out = {}
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(raw, dict) and k in raw and raw[k] is None:
+            continue
+        out[k] = _where_present(v, raw.get(k) if isinstance(raw, dict) else None) if isinstance(v, dict) else v
+    return out
 
 
 def check_obs_mode(preset: Preset) -> None:

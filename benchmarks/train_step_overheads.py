@@ -58,7 +58,7 @@ def main() -> None:
     stages._fit_policy_to_data(pcfg, ds)
     torch.manual_seed(0)
     policy = BridgePolicy(pcfg, {"base": ds.normalizer})
-    module = stages.ExpertObjective(policy.experts["base"], policy.encoder).train()
+    module = stages.ExpertObjective(policy.experts["base"]).train()
     params = [p for p in module.parameters() if p.requires_grad]
     B = cfg.train.batch_size
     g = torch.Generator().manual_seed(0)

@@ -80,8 +80,9 @@ class DiffusionExpert(nn.Module):
     """One expert: latent adapter + U-Net head, its gains and its pre/post-processor.
 
     The shared encoder (and, for a support expert reading Z_latent, the base adapter) are
-    *referenced*, not owned: ``expert.parameters()`` are exactly the expert's own trainable
-    parameters, which is what the training stages give the optimiser and freeze.
+    *referenced*, not owned: ``expert.parameters()`` and ``expert.state_dict()`` are exactly the
+    expert's own (its checkpoint file, what a stage trains).  :meth:`upstream` names the referenced
+    modules, which whatever moves the expert to a device must move with it.
     """
 
     def __init__(self, name: str, cfg: ExpertConfig, policy_cfg: PolicyConfig, processor: ExpertProcessor | None = None,
@@ -112,6 +113,12 @@ class DiffusionExpert(nn.Module):
 
     def attach(self, encoder: nn.Module, base_adapter: nn.Module | None = None) -> None:
         self._refs = {"encoder": encoder, "base_adapter": base_adapter}
+
+    def upstream(self) -> dict[str, nn.Module]:
+        """The modules besides its own that this expert's loss and conditioning read: the shared
+        encoder and, when it reads Z_latent, the base adapter."""
+        names = ("encoder", "base_adapter") if self.reads_latent else ("encoder",)
+        return {k: self._refs[k] for k in names if self._refs[k] is not None}
 
     def condition(self, z_vision: torch.Tensor | None, state: torch.Tensor) -> torch.Tensor:
         """Flattened conditioning (B, n_tokens * D) of this expert from Z_vision and the state."""

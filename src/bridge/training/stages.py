@@ -120,12 +120,31 @@ def _recorded_stiffness(ds) -> list[float] | None:
 
 # ---------------------------------------------------------------------- modules the trainer sees
 class ExpertObjective(nn.Module):
-    """What one stage trains: the modules it owns (saved and averaged) and the expert's loss."""
+    """What the trainer of one expert prepares: the expert and every module its loss reads.
 
-    def __init__(self, expert: nn.Module, encoder: nn.Module | None = None):
+    The expert's upstream modules (the shared encoder; for a support expert on Z_latent, the base
+    adapter) are submodules here, so that moving this module to the trainer's device moves all the
+    loss touches.  Stage 1 trains the encoder; in stage 2 it and the base adapter are frozen: the
+    trainer gives the optimiser only parameters that require grad, the EMA copies frozen tensors
+    instead of averaging them, and frozen modules stay in eval mode whatever ``train()`` says.
+    The policy checkpoint is unaffected (the expert still does not own them).
+    """
+
+    def __init__(self, expert: nn.Module):
         super().__init__()
         self.expert = expert
-        self.encoder = encoder  # None when the encoder is frozen (stage 2): not trained, not saved
+        for name, module in expert.upstream().items():
+            self.add_module(name, module)
+
+    def _frozen(self) -> list[nn.Module]:
+        return [m for name, m in self.named_children()
+                if name != "expert" and not any(p.requires_grad for p in m.parameters())]
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        for m in self._frozen():
+            m.eval()
+        return self
 
     def compute_loss(self, batch):
         return self.expert.compute_loss(batch)
@@ -134,7 +153,7 @@ class ExpertObjective(nn.Module):
 def _param_groups(module: ExpertObjective, cfg: TrainConfig) -> list[dict]:
     """AdamW groups: the pretrained vision backbone at encoder_lr, everything else at lr."""
     backbone = set()
-    enc = module.encoder
+    enc = getattr(module, "encoder", None)
     if enc is not None and getattr(enc, "vision", None) is not None:
         backbone = {id(p) for p in enc.vision.parameters()}
     rest = [p for p in module.parameters() if p.requires_grad and id(p) not in backbone]
@@ -194,7 +213,7 @@ def _train_single_expert(cfg: ExperimentConfig, paths: Paths, out_dir, resume: b
     out = _prepare_out(out_dir, cfg)
     torch.manual_seed(cfg.train.seed)
     policy = BridgePolicy(pcfg, processors={"base": _processor(pcfg, ds.normalizer, ds)})
-    module = ExpertObjective(policy.experts["base"], policy.encoder)
+    module = ExpertObjective(policy.experts["base"])
     tcfg = _train_cfg(cfg, steps)
     from bridge.training.trainer import Trainer
 
@@ -272,7 +291,7 @@ def train_support(cfg: ExperimentConfig, base_ckpt, paths: Paths, out_dir, resum
         warnings.warn(f"{base_ckpt}: the base expert was trained on images preprocessed otherwise "
                       "(sampler.image_size / sampler.mask_path) than stage 2's support data", stacklevel=2)
     support.requires_grad_(True)
-    module = ExpertObjective(support)
+    module = ExpertObjective(support)  # with the frozen encoder (and base adapter): they move with it
     tcfg = _train_cfg(cfg, steps)
     from bridge.training.trainer import Trainer
 

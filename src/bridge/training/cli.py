@@ -1,7 +1,9 @@
 """``bridge train base|support|router|teleop|mix``: the training stages from the command line.
 
-Multi-GPU / multi-node: ``accelerate launch -m bridge.cli train base ...`` (the trainer picks the
-process group up from accelerate's environment).
+Several processes (DDP): ``torchrun --nproc_per_node N -m bridge.cli train STAGE ...`` (or
+``accelerate launch --num_processes N -m bridge.cli train STAGE ...``): the trainer picks the process
+group up from the launcher's environment (NCCL on GPUs, gloo with ``--device cpu``); ``batch_size``
+is per process, so N processes at B train on global batches of N * B; only rank 0 prints and writes.
 """
 
 from __future__ import annotations
@@ -71,5 +73,8 @@ def _handler(args: argparse.Namespace) -> int:
         path = stages.train_teleop(cfg, args.data, args.out, **kw)
     else:
         path = stages.train_mix(cfg, args.data, args.support_data, args.out, **kw)
-    print(f"bridge train {args.stage}: wrote {path}")
+    from bridge.training.trainer import is_main_process
+
+    if is_main_process():
+        print(f"bridge train {args.stage}: wrote {path}")
     return 0

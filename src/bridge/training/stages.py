@@ -174,10 +174,23 @@ def _train_cfg(cfg: ExperimentConfig, steps: int | None) -> TrainConfig:
 
 
 def _prepare_out(out_dir, cfg: ExperimentConfig) -> Path:
+    from bridge.training.trainer import is_main_process
+
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, out / "config.yaml")
+    if is_main_process():  # under torchrun / accelerate launch only rank 0 writes
+        out.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, out / "config.yaml")
     return out
+
+
+def _save_policy(policy, path: Path) -> Path:
+    """The policy checkpoint, written by the main process; every process returns once it exists."""
+    from bridge.training.trainer import is_main_process, wait_for_everyone
+
+    if is_main_process():
+        policy.save_pretrained(path)
+    wait_for_everyone()
+    return path
 
 
 def resolve_checkpoint(path: str | os.PathLike, what: str) -> Path:
@@ -191,7 +204,7 @@ def resolve_checkpoint(path: str | os.PathLike, what: str) -> Path:
 
 
 def _state_snapshot(module: nn.Module) -> dict[str, torch.Tensor]:
-    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+    return {k: v.detach().to("cpu", copy=True) for k, v in module.state_dict().items()}
 
 
 # ---------------------------------------------------------------------- stage 1 and baselines
@@ -222,7 +235,7 @@ def _train_single_expert(cfg: ExperimentConfig, paths: Paths, out_dir, resume: b
     result = trainer.fit(resume=resume)
     if result.ema is not None:
         result.ema.copy_to(module)
-    return policy.save_pretrained(out / "policy")
+    return _save_policy(policy, out / "policy")
 
 
 def train_base(cfg: ExperimentConfig, paths: Paths, out_dir, resume: bool = False, *, steps: int | None = None,
@@ -300,11 +313,11 @@ def train_support(cfg: ExperimentConfig, base_ckpt, paths: Paths, out_dir, resum
     result = trainer.fit(resume=resume)
     if result.ema is not None:
         result.ema.copy_to(module)
-    after = policy.state_dict()
+    after = _state_snapshot(policy)
     changed = [k for k, v in frozen_before.items() if not torch.equal(v, after[k])]
     if changed:
         raise RuntimeError(f"stage 2 changed frozen base/encoder weights: {changed[:3]}")
-    return policy.save_pretrained(out / "policy")
+    return _save_policy(policy, out / "policy")
 
 
 # ---------------------------------------------------------------------- stage 3
@@ -398,7 +411,7 @@ def train_router(cfg: ExperimentConfig, base_ckpt, support_ckpt, base_paths: Pat
     """
     from bridge.policy import BridgePolicy
     from bridge.training import knn
-    from bridge.training.trainer import Trainer
+    from bridge.training.trainer import Trainer, is_main_process, training_device
 
     base_paths = validate_datasets(base_paths, "base")
     support_paths = validate_datasets(support_paths, "support", need_desired=True)
@@ -416,6 +429,7 @@ def train_router(cfg: ExperimentConfig, base_ckpt, support_ckpt, base_paths: Pat
             raise ConfigError(f"{base_ckpt}: is not the base the support checkpoint {support_ckpt} was trained on")
         del base
     policy.requires_grad_(False)
+    policy.to(training_device(cfg.train))  # the frozen base extracts the latents where the router trains
     rc = cfg.router
     out = _prepare_out(out_dir, cfg)
     base_norm = policy.experts["base"].normalizer
@@ -475,8 +489,10 @@ def train_router(cfg: ExperimentConfig, base_ckpt, support_ckpt, base_paths: Pat
 
     # what the router learnt, against its teacher and (where recorded) the ground-truth phase
     router.eval()
+    dev = next(router.parameters()).device
     with torch.no_grad():
-        prob = torch.cat([policy.gate(torch.as_tensor(z[i:i + 4096])) for i in range(0, len(z), 4096)]).numpy()
+        prob = torch.cat([policy.gate(torch.as_tensor(z[i:i + 4096]).to(dev)).cpu()
+                          for i in range(0, len(z), 4096)]).numpy()
     gi = policy.cfg.switching.gate_index
     pred = prob[:, gi] > policy.cfg.switching.eta
     report = {"knn": labels.stats, "router": {
@@ -493,5 +509,6 @@ def train_router(cfg: ExperimentConfig, base_ckpt, support_ckpt, base_paths: Pat
         report["filter_removed_by_phase"] = {
             "support_phase": int((~kept & (gtb > 0.5)).sum()),
             "free_space": int((~kept & (gtb >= 0) & (gtb <= 0.5)).sum())}
-    write_json_atomic(out / "label_stats.json", report, indent=2)
-    return policy.save_pretrained(out / "policy")
+    if is_main_process():
+        write_json_atomic(out / "label_stats.json", report, indent=2)
+    return _save_policy(policy, out / "policy")

@@ -149,13 +149,12 @@ class Trainer:
         self.hooks = list(hooks)
         if cfg.num_threads:
             torch.set_num_threads(cfg.num_threads)
-        cpu = cfg.device == "cpu" or (cfg.device == "auto" and not torch.cuda.is_available())
-        if cfg.device == "cuda" and not torch.cuda.is_available():
-            raise ConfigError("train.device: 'cuda' requested but no CUDA device is available")
+        cpu = _on_cpu(cfg)
         probe = torch.device("cpu" if cpu else "cuda")
         mixed = "bf16" if precision.resolve(cfg.precision, probe, "training") == "bf16" else "no"
-        if int(os.environ.get("WORLD_SIZE", "1")) == 1:
-            AcceleratorState._reset_state()  # several trainers in one process (stages, tests)
+        # several trainers in one process (the stages, tests), each with its own precision; the
+        # process group (accelerate's PartialState) is kept
+        AcceleratorState._reset_state()
         self.accelerator = Accelerator(cpu=cpu, mixed_precision=mixed)
         self.precision = mixed
         acc = self.accelerator
@@ -253,7 +252,7 @@ class Trainer:
                     val_loss = self.validate()
                 if self.step % cfg.logging.every_steps == 0 or self.step == self.total_steps or val_loss is not None:
                     now = time.perf_counter()
-                    row = {"step": self.step, "epoch": self.sampler.epoch, "loss": float(np.mean(self._window)),
+                    row = {"step": self.step, "epoch": self.sampler.epoch, "loss": self._mean_loss(),
                            "lr": self.scheduler.get_last_lr()[0], "grad_norm": grad_norm,
                            "val_loss": "" if val_loss is None else val_loss,
                            "samples_per_s": samples_since * acc.num_processes / max(1e-9, now - t_last),
@@ -282,6 +281,15 @@ class Trainer:
         if ckpt is None or checkpoint_step(ckpt) != self.step:
             ckpt = self.save_checkpoint()
         return TrainResult(self.step, ckpt, history, self.ema)
+
+    def _mean_loss(self) -> float:
+        """The mean loss of the steps since the last row, over every process's share of the global
+        batches (each rank holds as many steps; shards are equal, so this is the global batch mean)."""
+        mean = float(np.mean(self._window))
+        if self.accelerator.num_processes == 1:
+            return mean
+        t = torch.tensor([mean], dtype=torch.float64, device=self.accelerator.device)
+        return float(self.accelerator.reduce(t, reduction="mean"))
 
     def _val_due(self) -> bool:
         if self.val_set is None or len(self.val_set) == 0:
@@ -427,6 +435,33 @@ class Trainer:
         for kind, w in self._writers or []:
             w.close() if kind == "tb" else w.finish()
         self._writers = None
+
+
+# ---------------------------------------------------------------------- processes and devices
+def _on_cpu(cfg: TrainConfig) -> bool:
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("train.device: 'cuda' requested but no CUDA device is available")
+    return cfg.device == "cpu" or (cfg.device == "auto" and not torch.cuda.is_available())
+
+
+def training_device(cfg: TrainConfig) -> torch.device:
+    """The device a :class:`Trainer` with ``cfg`` trains on in this process (its own GPU under
+    ``torchrun`` / ``accelerate launch``): where a stage runs the frozen networks it needs first."""
+    return torch.device("cpu") if _on_cpu(cfg) else torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def is_main_process() -> bool:
+    """Rank 0 of a ``torchrun`` / ``accelerate launch`` job, or a lone process: the one that prints
+    and writes files (before a trainer exists too: the launcher's RANK says it)."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank() == 0
+    return int(os.environ.get("RANK", "0")) == 0
+
+
+def wait_for_everyone() -> None:
+    """A barrier across the job's processes (nothing in a lone process)."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        torch.distributed.barrier()
 
 
 # ---------------------------------------------------------------------- helpers

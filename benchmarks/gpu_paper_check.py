@@ -1,153 +1,195 @@
-"""Paper-size training step on a GPU: step time, throughput and peak memory (random data).
+"""The three BRIDGE stages at the paper's size through ``bridge train``, for a GPU: time, throughput, memory.
 
-Builds the paper's policy (DINOv2 ViT-S/14 at 518 px, random init; Perceiver-IO adapter; base U-Net
-[128, 256, 512]; support U-Net [96, 192, 384]) and runs stage-1 steps (encoder fine-tuned at
-5e-5, AdamW, grad clip 1.0, bf16 autocast) and stage-2 steps (base frozen) on random batches that
-live on the device, so the figure is the model's, not a data loader's.  Prints per-stage median
-step time, samples/s, peak memory, the GPU-hours 300 epochs would take for ``--dataset-samples``,
-and one DDIM-16 action chunk's latency at batch 1.
+Writes small synthetic image datasets (handheld base episodes, teleop support episodes), then runs
+``bridge train base``, ``bridge train support`` and ``bridge train router`` exactly as a user does
+(``bridge.cli.main``, so the CLI's config loading, the stages, the trainer and accelerate all run),
+with the paper presets (DINOv2 ViT-S/14 at 518 px, random init here: the machine may be offline, the
+FLOPs are the real weights'; Perceiver-IO adapter; base U-Net [128, 256, 512]; support U-Net
+[96, 192, 384]; precision auto: bf16 on a GPU that has it).  Per stage it prints the wall time,
+the trainer's samples/s (its log.csv, data loading included), the peak GPU memory and the loss;
+then the GPU-hours 300 epochs of ``--dataset-samples`` would take at stage 1's rate and the latency
+of one ``policy.step`` of the trained three-stage checkpoint at batch 1.
 
-    python benchmarks/gpu_paper_check.py                  # on a GPU: 300 steps per stage, batch 64
-    python benchmarks/gpu_paper_check.py --cpu-smoke      # tiny sizes, a few steps, on this CPU
+    python benchmarks/gpu_paper_check.py                     # on a GPU: 200 steps per stage
+    python benchmarks/gpu_paper_check.py --tiny --out /tmp/g # tiny sizes, a few steps, on this CPU
+
+The data is written into ``--out`` (a temporary folder by default).  Several GPUs: write the data
+once, then run each ``bridge train`` command this script prints under ``torchrun --nproc_per_node N``.
 """
 
 from __future__ import annotations
 
 import argparse
-import copy
+import csv
 import statistics
+import sys
+import tempfile
 import time
+from pathlib import Path
 
+import numpy as np
 import torch
 
-VIT_S14 = {"hidden_size": 384, "num_attention_heads": 6, "num_hidden_layers": 12, "mlp_ratio": 4, "patch_size": 14}
-TINY_VIT = {"hidden_size": 32, "num_attention_heads": 2, "num_hidden_layers": 2, "mlp_ratio": 2, "patch_size": 14}
+TINY_VIT = {"hidden_size": 32, "num_attention_heads": 2, "num_hidden_layers": 1, "intermediate_size": 64,
+            "patch_size": 14}
 
 
-def build_policy(args):
-    from bridge.policy import BridgePolicy
-    from bridge.training.config import load_config
-
-    cfg = load_config("paper/base")
-    p = copy.deepcopy(cfg.policy)
-    p.encoder.weights = None  # random init: the machine may be offline; same FLOPs as the real weights
-    p.encoder.dino_overrides = dict(TINY_VIT if args.cpu_smoke else VIT_S14)
-    p.encoder.image_size = args.image_size
-    if args.cpu_smoke:
-        p.encoder.dim, p.encoder.n_heads, p.encoder.n_queries = 32, 2, 4
-        for ex in (p.base, p.support):
-            ex.adapter.n_heads = 2
-            ex.head.down_dims = [16, 32]
-        p.router.dim = p.router.hidden = 32
-    support_cfg, router_cfg = p.support, p.router
-    p.support, p.router = None, None
-    policy = BridgePolicy(p)
-    return cfg, policy, support_cfg, router_cfg
-
-
-def random_batch(policy, batch: int, device, generator):
-    c = policy.cfg
-    s = c.encoder.image_size
-    return {
-        "image": torch.rand(batch, c.window.image_horizon, 3, s, s, device=device, generator=generator),
-        "state": torch.randn(batch, c.window.state_horizon, c.state_dim, device=device, generator=generator),
-        "action": torch.rand(batch, c.window.action_horizon, c.action_dim, device=device, generator=generator) * 2 - 1,
-        "action_is_pad": torch.zeros(batch, c.window.action_horizon, dtype=torch.bool, device=device),
-    }
+def overrides(stage: str, args) -> dict:
+    """The paper preset of ``stage`` with random-init DINOv2 (and, with --tiny, CPU-sized networks)."""
+    enc = {"weights": None}
+    train = {"logging": {"progress_bar": False, "every_steps": max(1, args.steps // 10)},
+             "checkpoint_every_steps": 10**9}
+    if args.batch:
+        train["batch_size"] = args.batch
+    policy: dict = {"mode": "rgb", "encoder": enc}
+    out: dict = {"policy": policy, "train": train}
+    if stage == "router":  # synthetic latents are not the paper's: no epsilon filter, so every label exists
+        out["router"] = {"knn": {"epsilon": 1.0}}
+    if args.tiny:
+        enc.update({"dino_overrides": TINY_VIT, "image_size": 28, "dim": 32, "n_heads": 2, "n_queries": 4})
+        expert = {"adapter": {"n_heads": 2}, "head": {"down_dims": [16, 32], "num_inference_steps": 2}}
+        policy.update({"base": expert, "support": expert, "router": {"dim": 32, "hidden": 32}})
+        train.update({"batch_size": args.batch or 4, "num_workers": 0, "num_threads": 1})
+        out["sampler"] = {"image_size": 28}
+        if stage == "router":
+            out["router"].update({"batch_size": 32, "extract_batch_size": 16})
+    return out
 
 
-def run_stage(name, expert, trainable_groups, policy, args, device, amp_dtype):
-    opt = torch.optim.AdamW(trainable_groups, betas=(0.95, 0.999), eps=1e-8, weight_decay=1e-6)
-    params = [p for g in trainable_groups for p in g["params"]]
-    gen = torch.Generator(device=device).manual_seed(0)
-    batches = [random_batch(policy, args.batch, device, gen) for _ in range(2)]
+def write_data(root: Path, args) -> dict[str, Path]:
+    from bridge.data.synthetic import make_buffer
+
+    n, T, s = args.episodes, args.frames, args.record_size
+    return {"base": make_buffer(root / "base.zarr", n, [T] * n, image_size=s, source="handheld", role="base",
+                                seed=0),
+            "support": make_buffer(root / "support.zarr", n, [T] * n, image_size=s, source="teleop",
+                                   role="support", seed=1000)}
+
+
+def read_log(run: Path) -> list[dict]:
+    with open(run / "train" / "log.csv") as fh:
+        return list(csv.DictReader(fh))
+
+
+def run_stage(stage: str, argv: list[str], out: Path, device: torch.device) -> dict:
+    from bridge.cli import main as bridge
+
+    print(f"$ bridge {' '.join(argv)}", flush=True)
     if device.type == "cuda":
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
-    times, losses = [], []
-    for i in range(args.steps):
+    t0 = time.perf_counter()
+    code = bridge(argv)
+    if code != 0:
+        sys.exit(f"gpu_paper_check: bridge train {stage} exited {code}")
+    wall = time.perf_counter() - t0
+    rows = read_log(out / stage)
+    sps = [float(r["samples_per_s"]) for r in rows[1:]] or [float(rows[-1]["samples_per_s"])]
+    peak = torch.cuda.max_memory_allocated() / 2**30 if device.type == "cuda" else float("nan")
+    result = {"stage": stage, "steps": int(rows[-1]["step"]), "wall_s": wall, "samples_per_s": statistics.median(sps),
+              "peak_gib": peak, "loss_first": float(rows[0]["loss"]), "loss_last": float(rows[-1]["loss"])}
+    note = " (latents and kNN labels included)" if stage == "router" else ""
+    print(f"{stage:8s} {result['steps']:5d} steps in {wall:7.1f} s{note}  {result['samples_per_s']:8.1f} samples/s  "
+          f"peak mem {peak:6.2f} GiB  loss {result['loss_first']:.3f} -> {result['loss_last']:.3f}", flush=True)
+    return result
+
+
+def window(policy, rng: np.random.Generator, image_size: int) -> dict[str, np.ndarray]:
+    """An observation window of the policy's keys and shapes (images at ``image_size``)."""
+    from bridge.data.schema import START_POSE
+
+    w = {}
+    for key, shape in policy.cfg.observation_keys().items():
+        shape = [image_size if d == -1 else d for d in shape]
+        if key == "camera0_rgb":
+            w[key] = rng.integers(0, 256, size=shape, dtype=np.uint8)
+        elif key == START_POSE:
+            w[key] = np.array([0.4, 0.0, 0.3, np.pi, 0.0, 0.0])
+        elif key == "robot0_eef_rot_axis_angle":
+            w[key] = np.tile([np.pi, 0.0, 0.0], (shape[0], 1)) + rng.normal(size=shape) * 0.01
+        elif key == "robot0_gripper_width":
+            w[key] = np.full(shape, 0.05)
+        else:
+            w[key] = np.tile([0.4, 0.0, 0.3][: shape[-1]], (shape[0], 1)) + rng.normal(size=shape) * 0.01
+    return w
+
+
+def step_latency(ckpt: Path, device: torch.device, image_size: int, n: int = 5) -> float:
+    from bridge.policy import BridgePolicy
+
+    policy = BridgePolicy.from_pretrained(ckpt, map_location=device)
+    policy.reset(seed=0)
+    rng = np.random.default_rng(0)
+    times = []
+    for i in range(n):
+        w = window(policy, rng, image_size)
+        if device.type == "cuda":
+            torch.cuda.synchronize()
         t0 = time.perf_counter()
-        with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype != torch.float32):
-            loss = expert.compute_loss(batches[i % 2])
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
-        opt.step()
-        opt.zero_grad(set_to_none=True)
+        policy.step(w, 0.1 * i)
         if device.type == "cuda":
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
-        losses.append(float(loss.detach()))
-    warm = times[min(len(times) - 1, max(1, args.steps // 10)):]
-    med = statistics.median(warm)
-    peak = torch.cuda.max_memory_allocated() / 2**30 if device.type == "cuda" else float("nan")
-    n_params = sum(p.numel() for p in params)
-    print(f"{name:8s} trainable {n_params / 1e6:7.2f} M  step {med * 1e3:8.1f} ms (median of {len(warm)}; "
-          f"first {times[0] * 1e3:.0f} ms)  {args.batch / med:8.1f} samples/s  peak mem {peak:6.2f} GiB  "
-          f"loss {losses[0]:.3f} -> {losses[-1]:.3f}")
-    if device.type != "cuda":
-        return med
-    hours = 300 * args.dataset_samples / (args.batch / med) / 3600
-    print(f"{'':8s} 300 epochs x {args.dataset_samples} samples at this rate: {hours:.1f} GPU-hours on this device")
-    return med
+    return statistics.median(times[1:])
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--steps", type=int, default=300)
-    ap.add_argument("--batch", type=int, default=64)
-    ap.add_argument("--image-size", type=int, default=518)
-    ap.add_argument("--precision", choices=("bf16", "fp32"), default="bf16")
+    ap.add_argument("--steps", type=int, default=200, help="optimisation steps of stages 1 and 2")
+    ap.add_argument("--router-steps", type=int, default=500)
+    ap.add_argument("--batch", type=int, default=None, help="per-process batch (default: the preset's, 64)")
+    ap.add_argument("--episodes", type=int, default=8, help="episodes per synthetic dataset")
+    ap.add_argument("--frames", type=int, default=120, help="frames per episode")
+    ap.add_argument("--record-size", type=int, default=224, help="recorded image size (the sampler resizes)")
     ap.add_argument("--dataset-samples", type=int, default=50_000, help="for the GPU-hours estimate")
-    ap.add_argument("--cpu-smoke", action="store_true", help="tiny sizes on the CPU (checks the script runs)")
+    ap.add_argument("--out", default=None, help="folder for the data and the runs (default: a temporary one)")
+    ap.add_argument("--tiny", "--cpu-smoke", dest="tiny", action="store_true",
+                    help="tiny networks, images and data, a few steps, on the CPU (checks the script runs)")
     args = ap.parse_args()
-    if args.cpu_smoke:
-        args.steps, args.batch, args.image_size = min(args.steps, 4), min(args.batch, 2), 56
+    if args.tiny:
+        args.steps, args.router_steps = min(args.steps, 3), min(args.router_steps, 5)
+        args.episodes, args.frames, args.record_size = min(args.episodes, 2), min(args.frames, 24), 32
         torch.set_num_threads(1)
-    device = torch.device("cuda" if torch.cuda.is_available() and not args.cpu_smoke else "cpu")
-    if device.type == "cpu" and not args.cpu_smoke:
-        print("no CUDA device: running the paper-size check on the CPU will be slow (use --cpu-smoke)")
-    amp = torch.bfloat16 if args.precision == "bf16" else torch.float32
+    device = torch.device("cuda" if torch.cuda.is_available() and not args.tiny else "cpu")
+    if device.type == "cpu" and not args.tiny:
+        print("no CUDA device: the paper-size stages on the CPU will be very slow (use --tiny to smoke test)")
     if device.type == "cuda":
-        torch.backends.cuda.matmul.allow_tf32 = True
-        torch.backends.cudnn.allow_tf32 = True
-        print(f"device: {torch.cuda.get_device_name()}  torch {torch.__version__}  precision {args.precision}")
+        print(f"device: {torch.cuda.get_device_name()}  torch {torch.__version__}")
     else:
-        print(f"device: cpu ({torch.get_num_threads()} threads)  torch {torch.__version__}  precision {args.precision}")
+        print(f"device: cpu ({torch.get_num_threads()} threads)  torch {torch.__version__}")
 
-    cfg, policy, support_cfg, router_cfg = build_policy(args)
-    policy.to(device).train()
-    enc = policy.encoder
-    print(f"policy: image {args.image_size} px, ViT {enc.vision.backbone.config.hidden_size}-d x "
-          f"{enc.vision.backbone.config.num_hidden_layers} layers, patch tokens "
-          f"{(args.image_size // 14) ** 2}, batch {args.batch}, {args.steps} steps per stage")
-    o = cfg.train.optim
-    enc.requires_grad_(True)
-    vis = list(enc.vision.parameters())
-    vis_ids = {id(p) for p in vis}
-    rest = [p for p in list(enc.parameters()) + list(policy.experts["base"].parameters()) if id(p) not in vis_ids]
-    run_stage("stage1", policy.experts["base"], [{"params": rest, "lr": o.lr}, {"params": vis, "lr": o.encoder_lr}],
-              policy, args, device, amp)
+    from bridge.training.config import load_config, save_config
 
-    policy.requires_grad_(False)
-    support = policy.add_support(support_cfg).to(device)
-    support.requires_grad_(True)
-    run_stage("stage2", support, [{"params": list(support.parameters()), "lr": o.lr}], policy, args, device, amp)
+    root = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="gpu_paper_check_"))
+    root.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    data = write_data(root / "data", args)
+    print(f"data: {args.episodes} x {args.frames} frames per dataset at {args.record_size} px "
+          f"({time.perf_counter() - t0:.1f} s) in {root / 'data'}")
+    cfgs = {s: save_config(load_config(f"paper/{s}", overrides(s, args)), root / f"{s}.yaml")
+            for s in ("base", "support", "router")}
+    runs = root / "runs"
+    dev = ["--device", "cpu" if device.type == "cpu" else "cuda"]
 
-    policy.eval()
-    gen = torch.Generator(device=device).manual_seed(0)
-    b = random_batch(policy, 1, device, gen)
-    with torch.no_grad(), torch.autocast(device.type, dtype=amp, enabled=amp != torch.float32):
-        for _ in range(3):
-            if device.type == "cuda":
-                torch.cuda.synchronize()
-            t0 = time.perf_counter()
-            cond = policy.experts["base"].batch_condition(b)
-            policy.experts["base"].sample(cond)
-            if device.type == "cuda":
-                torch.cuda.synchronize()
-            dt = time.perf_counter() - t0
-    steps = policy.cfg.base.head.num_inference_steps
-    print(f"inference: encoder + base adapter + DDIM-{steps} chunk at batch 1: {dt * 1e3:.1f} ms")
+    def argv(stage: str, steps: int, *rest: str) -> list[str]:
+        return ["train", stage, "--config", str(cfgs[stage]), "--out", str(runs / stage), "--steps", str(steps),
+                *rest, *dev]
+
+    results = [
+        run_stage("base", argv("base", args.steps, "--data", str(data["base"])), runs, device),
+        run_stage("support", argv("support", args.steps, "--base", str(runs / "base"), "--data",
+                                  str(data["support"])), runs, device),
+        run_stage("router", argv("router", args.router_steps, "--base", str(runs / "base"), "--support",
+                                 str(runs / "support"), "--data", str(data["base"]), "--support-data",
+                                 str(data["support"])), runs, device),
+    ]
+    if device.type == "cuda":
+        hours = 300 * args.dataset_samples / results[0]["samples_per_s"] / 3600
+        print(f"stage 1: 300 epochs x {args.dataset_samples} samples at this rate: {hours:.1f} GPU-hours")
+    size = load_config("paper/base", overrides("base", args)).policy.encoder.image_size
+    latency = step_latency(runs / "router" / "policy", device, args.record_size)
+    print(f"inference: one policy.step of the three-stage checkpoint ({size} px encoder, batch 1): "
+          f"{latency * 1e3:.1f} ms")
 
 
 if __name__ == "__main__":

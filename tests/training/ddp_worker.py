@@ -36,13 +36,60 @@ class Regressor(nn.Module):
         return ((self.net(self.frozen(batch["x"])) - batch["y"]) ** 2).mean()
 
 
-def toy_config(batch_size: int, steps: int):
+def toy_config(batch_size: int, steps: int, checkpoint_every: int | None = None):
     from bridge.training.config import EMAConfig, LoggingConfig, OptimConfig, TrainConfig
 
-    return TrainConfig(batch_size=batch_size, max_steps=steps, checkpoint_every_steps=steps, seed=3, device="cpu",
+    return TrainConfig(batch_size=batch_size, max_steps=steps, checkpoint_every_steps=checkpoint_every or steps,
+                       seed=3, device="cpu",
                        precision="fp32", num_workers=0, val_fraction=0.0,
                        optim=OptimConfig(lr=3e-2, warmup_steps=2, grad_clip=1.0, schedule="constant"),
                        ema=EMAConfig(enabled=True), logging=LoggingConfig(every_steps=1, progress_bar=False))
+
+
+class NoiseRecorder(Regressor):
+    """The regression with the noise a diffusion loss would draw from the global RNG, recorded."""
+
+    def __init__(self):
+        super().__init__()
+        self.draws = []
+
+    def compute_loss(self, batch):
+        noise = torch.randn(3)
+        self.draws.append(noise.tolist())
+        return super().compute_loss(batch) + 0.0 * noise.sum()
+
+
+class Crash(RuntimeError):
+    pass
+
+
+def _crash_at(step: int):
+    def hook(s, loss):
+        if s == step:
+            raise Crash
+    return hook
+
+
+def noise_draws(out: Path, batch_size: int, steps: int = 3, crash_at: int | None = None) -> list[list[float]]:
+    """The noise of every step; with ``crash_at``, the run dies after that step (its last checkpoint
+    is the step before) and a new trainer resumes it."""
+    from bridge.training.trainer import Trainer
+
+    torch.manual_seed(0)
+    module = NoiseRecorder()
+    cfg = toy_config(batch_size, steps, checkpoint_every=1)
+    if crash_at is None:
+        Trainer(module, ToyData(96), cfg, out, name="noise").fit()
+        return module.draws
+    try:
+        Trainer(module, ToyData(96), cfg, out, name="noise", hooks=[_crash_at(crash_at)]).fit()
+    except Crash:
+        pass
+    draws = module.draws[:crash_at - 1]
+    torch.manual_seed(1)  # the resumed trainer restores the RNG state, whatever it is now
+    module = NoiseRecorder()
+    Trainer(module, ToyData(96), cfg, out, name="noise").fit(resume=True)
+    return draws + module.draws
 
 
 def train_toy(out: Path, batch_size: int, steps: int) -> None:
@@ -80,10 +127,13 @@ def main() -> None:
     sys.addaudithook(_audit(os.path.abspath(spec["out"]), writes))
     with contextlib.redirect_stdout(printed), contextlib.redirect_stderr(printed):
         train_toy(Path(spec["out"]) / "toy", spec["toy_batch"], spec["toy_steps"])
+        draws = noise_draws(Path(spec["out"]) / "noise", spec["toy_batch"], 5)
+        resumed = noise_draws(Path(spec["out"]) / "noise_resumed", spec["toy_batch"], 5, crash_at=3)
         from bridge.cli import main as bridge
 
         codes = [bridge(argv) for argv in spec["commands"]]
-    record = {"rank": rank, "codes": codes, "printed": printed.getvalue(), "writes": writes}
+    record = {"rank": rank, "codes": codes, "printed": printed.getvalue(), "writes": writes, "noise": draws,
+              "noise_resumed": resumed}
     Path(spec["records"], f"rank{rank}.json").write_text(json.dumps(record))
 
 

@@ -23,7 +23,7 @@ from bridge.policy import BridgePolicy
 from bridge.training.config import load_config, save_config
 
 sys.path.insert(0, str(Path(__file__).parent))
-from ddp_worker import train_toy  # noqa: E402
+from ddp_worker import noise_draws, train_toy  # noqa: E402
 from toy import write_support_segments  # noqa: E402
 
 B, TOY_STEPS, STAGE_STEPS = 8, 12, 2  # 96 samples at a global 16: the run crosses an epoch boundary
@@ -101,6 +101,21 @@ def test_two_processes_at_batch_b_follow_one_process_at_2b(job, tmp_path):
     state = json.loads((sorted((job["out"] / "toy" / "checkpoints").glob("step_*"))[-1]
                         / "trainer_state.json").read_text())
     assert state["world_size"] == 2
+
+
+def test_each_process_draws_its_own_noise(job, tmp_path):
+    """A diffusion loss's noise comes from the global RNG: rank 1 must not repeat rank 0's draws
+    (half the global batch would share its noise), and rank 0 draws what one process draws."""
+    rank0, rank1 = (r["noise"] for r in job["ranks"])
+    assert len(rank0) == len(rank1) == 5
+    assert all(a != b for a, b in zip(rank0, rank1))
+    assert rank0 == noise_draws(tmp_path / "single", 2 * B, 5)
+
+
+def test_each_process_resumes_its_own_stream(job):
+    """Killed after step 3 (checkpoint at step 2) and resumed: every rank draws what it would have."""
+    for r in job["ranks"]:
+        assert r["noise_resumed"] == r["noise"], r["rank"]
 
 
 def test_every_stage_trains_under_ddp(job):

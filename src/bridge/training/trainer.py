@@ -8,8 +8,8 @@ checkpoints that make ``resume=True`` continue exactly:
 * a checkpoint is a folder ``checkpoints/step_<N>`` written under a temporary name and renamed
   when complete, so a kill -9 at any moment leaves the previous checkpoints intact;
 * it holds the model and EMA weights (safetensors), the optimiser and scheduler state, the step,
-  the RNG states (python, numpy, torch) and the data order (a seeded per-epoch permutation and how
-  many batches of it were consumed);
+  the RNG states (python, numpy, torch; every process's) and the data order (a seeded per-epoch
+  permutation and how many batches of it were consumed);
 * on resume, CSV rows written after that checkpoint are dropped, so the loss curve continues as if
   the run had never stopped.  Bit-identical continuation holds for ``num_workers = 0`` (random
   augmentations drawn in the main process); with workers the data order is still exact.
@@ -176,6 +176,11 @@ class Trainer:
         self._trainable = trainable  # clipped with foreach kernels: no per-step module traversal
         self.train_set, self.val_set, self.collate_fn = train_set, val_set, collate_fn
         self.ema = EMA(module, cfg.ema) if cfg.ema.enabled else None
+        if acc.process_index > 0:
+            # each process's share of a global batch draws its own noise (diffusion timesteps and
+            # noise, augmentations), as one process drawing for the whole batch would; rank 0 keeps
+            # the caller's stream, so one process trains as it always did
+            _seed_all(cfg.seed * 1_000_003 + acc.process_index)
         self.step = 0
         self._window: list[float] = []
         self._writers = None
@@ -192,7 +197,8 @@ class Trainer:
     def _loader(self) -> DataLoader:
         # a private generator: creating an iterator must not draw from the global RNG (exact resume),
         # and worker seeds depend only on where in the data order the iterator starts
-        g = torch.Generator().manual_seed(self.cfg.seed * 7919 + self.sampler.epoch * 100_003 + self.sampler.position)
+        g = torch.Generator().manual_seed(self.cfg.seed * 7919 + self.sampler.epoch * 100_003 + self.sampler.position
+                                          + 1_000_000_007 * self.accelerator.process_index)
         return DataLoader(self.train_set, batch_sampler=self.sampler, collate_fn=self.collate_fn, generator=g,
                           num_workers=self.cfg.num_workers, pin_memory=self.accelerator.device.type == "cuda")
 
@@ -304,7 +310,8 @@ class Trainer:
         losses = []
         loader = DataLoader(self.val_set, batch_size=self.cfg.batch_size, shuffle=False, collate_fn=self.collate_fn)
         self.objective.eval()
-        with torch.random.fork_rng(devices=[]):
+        cuda = [torch.cuda.current_device()] if self.accelerator.device.type == "cuda" else []
+        with torch.random.fork_rng(devices=cuda):  # leaves the training stream (CPU and this GPU) as it was
             torch.manual_seed(self.cfg.seed + 12345)
             for i, batch in enumerate(loader):
                 if i >= self.cfg.val_batches:
@@ -318,17 +325,34 @@ class Trainer:
     def save_checkpoint(self) -> Path:
         acc = self.accelerator
         final = self.ckpt_root / f"step_{self.step:08d}"
+        others = []
+        if acc.num_processes > 1:  # the other processes' RNG states and loss windows, written by rank 0
+            from accelerate.utils import gather_object
+
+            others = gather_object([self._process_state()])[1:]
         acc.wait_for_everyone()
         if acc.is_main_process:
             with atomic_dir(final) as tmp:  # the same step saved twice (final == periodic) replaces it
-                self._write_checkpoint(tmp)
+                self._write_checkpoint(tmp, others)
                 _fsync_dir(tmp)
             _fsync_dir(self.ckpt_root)
             self._prune()
         acc.wait_for_everyone()
         return final
 
-    def _write_checkpoint(self, tmp: Path) -> None:
+    def _process_state(self) -> dict:
+        """What differs between processes: the RNG states and the loss window of this one."""
+        np_state = np.random.get_state()  # noqa: NPY002
+        py_state = random.getstate()
+        state = {"torch": torch.get_rng_state(), "window": list(self._window),
+                 "numpy_rng": [np_state[0], np_state[1].tolist(), int(np_state[2]), int(np_state[3]),
+                               float(np_state[4])],
+                 "python_rng": [py_state[0], list(py_state[1]), py_state[2]]}
+        if self.accelerator.device.type == "cuda":
+            state["cuda"] = torch.cuda.get_rng_state()
+        return state
+
+    def _write_checkpoint(self, tmp: Path, others: list[dict] = ()) -> None:
         save_file(_plain_tensors(self.module.state_dict()), str(tmp / "model.safetensors"))
         if self.ema is not None:
             save_file(_plain_tensors(self.ema.state_dict()), str(tmp / "ema.safetensors"))
@@ -337,6 +361,10 @@ class Trainer:
         rng = {"torch": torch.get_rng_state()}
         if torch.cuda.is_available():
             rng.update({f"cuda{i}": s for i, s in enumerate(torch.cuda.get_rng_state_all())})
+        for rank, other in enumerate(others, start=1):
+            rng[f"torch_rank{rank}"] = other["torch"]
+            if "cuda" in other:
+                rng[f"cuda_rank{rank}"] = other["cuda"]
         save_file(rng, str(tmp / "rng.safetensors"))
         # the legacy global generators are what third-party code draws from; resume restores them
         np_state = np.random.get_state()  # noqa: NPY002
@@ -347,6 +375,7 @@ class Trainer:
             "numpy_rng": [np_state[0], np_state[1].tolist(), int(np_state[2]), int(np_state[3]), float(np_state[4])],
             "python_rng": [py_state[0], list(py_state[1]), py_state[2]],
             "world_size": self.accelerator.num_processes, "precision": self.precision,
+            "other_processes": [{k: o[k] for k in ("window", "numpy_rng", "python_rng")} for o in others],
         }
         (tmp / "trainer_state.json").write_text(json.dumps(state))
 
@@ -371,21 +400,29 @@ class Trainer:
         self.optimizer.load_state_dict(opt["optimizer"])
         self.scheduler.load_state_dict(opt["scheduler"])
         rng = load_file(str(ckpt / "rng.safetensors"))
-        torch.set_rng_state(rng["torch"])
-        if torch.cuda.is_available() and "cuda0" in rng:
+        rank = self.accelerator.process_index
+        mine = state, rng["torch"]
+        if rank > 0 and len(state.get("other_processes", [])) >= rank:  # else (older checkpoints): rank 0's
+            mine = state["other_processes"][rank - 1], rng[f"torch_rank{rank}"]
+            if f"cuda_rank{rank}" in rng and self.accelerator.device.type == "cuda":
+                torch.cuda.set_rng_state(rng[f"cuda_rank{rank}"])
+        elif torch.cuda.is_available() and "cuda0" in rng:
             cuda = [rng[f"cuda{i}"] for i in range(torch.cuda.device_count()) if f"cuda{i}" in rng]
             torch.cuda.set_rng_state_all(cuda)
-        n = state["numpy_rng"]
+        proc, torch_state = mine
+        torch.set_rng_state(torch_state)
+        n = proc["numpy_rng"]
         np.random.set_state((n[0], np.asarray(n[1], dtype=np.uint32), n[2], n[3], n[4]))  # noqa: NPY002
-        p = state["python_rng"]
+        p = proc["python_rng"]
         random.setstate((p[0], tuple(p[1]), p[2]))
         self.sampler.load_state_dict(state["sampler"])
         self.step = int(state["step"])
-        self._window = list(state["window"])
+        self._window = list(proc["window"])
         if self.sampler.position >= self.sampler.batches_per_epoch:
             self.sampler.epoch += 1
             self.sampler.position = 0
-        _truncate_csv(self.out_dir / "log.csv", self.step)
+        if self.accelerator.is_main_process:
+            _truncate_csv(self.out_dir / "log.csv", self.step)
 
     # ------------------------------------------------------------------ logs
     def _open_logs(self) -> None:
@@ -479,6 +516,12 @@ def latest_checkpoint(root: str | os.PathLike) -> Path | None:
 
 def checkpoint_step(path: Path) -> int:
     return int(path.name.split("_")[-1])
+
+
+def _seed_all(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)  # noqa: NPY002
+    random.seed(seed)
 
 
 def _plain_tensors(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -110,3 +110,19 @@ def test_the_prepared_module_holds_everything_the_loss_reads(stage, data, checkp
         with _OnDevice("meta", stage) as mode:
             loss = objective(meta_batch)
     assert loss.device.type == "meta" and mode.ops > 10
+
+
+def test_stage2_optimises_and_averages_only_the_support_expert(data, checkpoints, tmp_path, monkeypatch):
+    """The frozen encoder and base adapter travel with the objective but get no optimiser state, are
+    copied (not averaged) by the EMA, and stay in eval mode while the support expert trains."""
+    trainer = _stopped_trainer(monkeypatch, lambda: STAGES["support"](data, checkpoints, tmp_path / "s"))
+    objective = trainer.accelerator.unwrap_model(trainer.objective).module
+    assert set(dict(objective.named_children())) == {"expert", "encoder", "base_adapter"}
+    own = {id(p) for p in objective.expert.parameters()}
+    frozen = [p for name in ("encoder", "base_adapter") for p in getattr(objective, name).parameters()]
+    assert frozen and not any(p.requires_grad for p in frozen)
+    assert {id(p) for g in trainer.optimizer.param_groups for p in g["params"]} == own
+    _, _, averaged, _, copied = trainer.ema._pairs_for(objective)
+    assert {id(p) for p in averaged} == own and {id(p) for p in frozen} <= {id(t) for t in copied}
+    objective.train()
+    assert objective.expert.training and not objective.encoder.training and not objective.base_adapter.training

@@ -38,24 +38,35 @@ TINY = {
 SINGLE = {**TINY, "policy": {k: v for k, v in TINY["policy"].items() if k in ("encoder", "base")}}
 
 
+RGB_DINO = dict(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64, patch_size=14)
+RGB = {"policy": {"mode": "rgb", "encoder": {"dim": 16, "n_heads": 2, "weights": None, "image_size": 28,
+                                             "dino_overrides": RGB_DINO, "freeze": False, "scene_dim": 0},
+                  "base": TINY["policy"]["base"]},
+       "sampler": {"image_size": 28}, "train": TINY["train"]}
+
+
 def _commands(d: Path) -> list[list[str]]:
     cfgs = {s: save_config(load_config(f"cpu/{s}", SINGLE if s in ("teleop", "mix") else TINY), d / f"{s}.yaml")
             for s in ("base", "support", "router", "teleop", "mix")}
+    cfgs["base_rgb"] = save_config(load_config("cpu/base", RGB), d / "base_rgb.yaml")
+    images = make_buffer(d / "images.zarr", 2, [20, 20], image_size=32, seed=0)
     base = make_buffer(d / "base.zarr", 3, [40] * 3, source="handheld", role="base", scene_dim=4, seed=0)
     support = write_support_segments(d / "support.zarr", 3, T=40)
     teleop = make_buffer(d / "teleop.zarr", 2, [40] * 2, source="teleop", role="full_teleop", scene_dim=4, seed=50)
     out = d / "out"
     common = ["--steps", str(STAGE_STEPS), "--device", "cpu"]
 
-    def train(stage, *args):
-        return ["train", stage, "--config", str(cfgs[stage]), "--out", str(out / stage), *args, *common]
+    def train(stage, *args, run=None):
+        return ["train", stage, "--config", str(cfgs[run or stage]), "--out", str(out / (run or stage)), *args,
+                *common]
 
     return [train("base", "--data", str(base)),
             train("support", "--base", str(out / "base"), "--data", str(support)),
             train("router", "--base", str(out / "base"), "--support", str(out / "support"), "--data", str(base),
                   "--support-data", str(support)),
             train("teleop", "--data", str(teleop)),
-            train("mix", "--data", str(base), "--support-data", str(support))]
+            train("mix", "--data", str(base), "--support-data", str(support)),
+            train("base", "--data", str(images), run="base_rgb")]  # a fine-tuned DINOv2: every weight gets a grad
 
 
 @pytest.fixture(scope="module")
@@ -119,10 +130,10 @@ def test_each_process_resumes_its_own_stream(job):
 
 
 def test_every_stage_trains_under_ddp(job):
-    assert [r["codes"] for r in job["ranks"]] == [[0] * 5, [0] * 5]
+    assert [r["codes"] for r in job["ranks"]] == [[0] * 6, [0] * 6]
     out = job["out"]
     experts = {"base": {"base"}, "support": {"base", "support"}, "router": {"base", "support"}, "teleop": {"base"},
-               "mix": {"base"}}
+               "mix": {"base"}, "base_rgb": {"base"}}
     for stage, names in experts.items():
         rows = _log(out / stage / "train")
         assert rows and int(rows[-1]["step"]) == STAGE_STEPS, stage
@@ -138,4 +149,5 @@ def test_only_rank_0_prints_and_writes(job):
     assert rank1["printed"] == ""
     assert any(p.startswith(out) for _, p in rank0["writes"])
     for stage in ("base", "support", "router", "teleop", "mix"):
-        assert rank0["printed"].count(f"bridge train {stage}: wrote") == 1, rank0["printed"][-2000:]
+        runs = 2 if stage == "base" else 1  # lowdim and rgb
+        assert rank0["printed"].count(f"bridge train {stage}: wrote") == runs, rank0["printed"][-2000:]

@@ -73,7 +73,7 @@ def _handler(args: argparse.Namespace) -> int:
         path = stages.train_teleop(cfg, args.data, args.out, **kw)
     else:
         path = stages.train_mix(cfg, args.data, args.support_data, args.out, **kw)
-    from bridge.training.trainer import is_main_process
+    from bridge.training.processes import is_main_process
 
     if is_main_process():
         print(f"bridge train {args.stage}: wrote {path}")

@@ -174,7 +174,7 @@ def _train_cfg(cfg: ExperimentConfig, steps: int | None) -> TrainConfig:
 
 
 def _prepare_out(out_dir, cfg: ExperimentConfig) -> Path:
-    from bridge.training.trainer import is_main_process
+    from bridge.training.processes import is_main_process
 
     out = Path(out_dir)
     if is_main_process():  # under torchrun / accelerate launch only rank 0 writes
@@ -185,7 +185,7 @@ def _prepare_out(out_dir, cfg: ExperimentConfig) -> Path:
 
 def _save_policy(policy, path: Path) -> Path:
     """The policy checkpoint, written by the main process; every process returns once it exists."""
-    from bridge.training.trainer import is_main_process, wait_for_everyone
+    from bridge.training.processes import is_main_process, wait_for_everyone
 
     if is_main_process():
         policy.save_pretrained(path)
@@ -411,7 +411,8 @@ def train_router(cfg: ExperimentConfig, base_ckpt, support_ckpt, base_paths: Pat
     """
     from bridge.policy import BridgePolicy
     from bridge.training import knn
-    from bridge.training.trainer import Trainer, is_main_process, training_device
+    from bridge.training.processes import is_main_process, training_device
+    from bridge.training.trainer import Trainer
 
     base_paths = validate_datasets(base_paths, "base")
     support_paths = validate_datasets(support_paths, "support", need_desired=True)

@@ -1,9 +1,10 @@
 """A small trainer for any module with ``compute_loss(batch) -> scalar``, on Hugging Face accelerate.
 
-One process on a CPU; DDP / multi-node on GPUs under ``accelerate launch``; bf16 mixed precision
-where the hardware has it.  AdamW with parameter groups, linear warmup then cosine, gradient
-clipping, EMA, a tqdm bar (loss, samples/s), a CSV log (tensorboard / wandb optional) and
-checkpoints that make ``resume=True`` continue exactly:
+One process, or DDP under ``torchrun`` / ``accelerate launch`` (NCCL on GPUs, gloo on CPUs: the
+batch size is per process, every global batch is split across the processes, so N processes at B
+train as one at N * B; only rank 0 logs and writes); bf16 mixed precision where the hardware has it.
+AdamW with parameter groups, linear warmup then cosine, gradient clipping, EMA, a tqdm bar (loss,
+samples/s), a CSV log (tensorboard / wandb optional) and checkpoints that make ``resume=True`` continue exactly:
 
 * a checkpoint is a folder ``checkpoints/step_<N>`` written under a temporary name and renamed
   when complete, so a kill -9 at any moment leaves the previous checkpoints intact;
@@ -21,7 +22,6 @@ import csv
 import json
 import math
 import os
-import random
 import shutil
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -39,6 +39,7 @@ from bridge.atomic_io import atomic_dir, atomic_open
 from bridge.errors import ConfigError
 from bridge.training.config import TrainConfig
 from bridge.training.ema import EMA
+from bridge.training.processes import on_cpu, rng_state, seed_all, set_rng_state
 
 CSV_FIELDS = ("step", "epoch", "loss", "lr", "grad_norm", "val_loss", "samples_per_s", "wall_s")
 
@@ -149,7 +150,7 @@ class Trainer:
         self.hooks = list(hooks)
         if cfg.num_threads:
             torch.set_num_threads(cfg.num_threads)
-        cpu = _on_cpu(cfg)
+        cpu = on_cpu(cfg)
         probe = torch.device("cpu" if cpu else "cuda")
         mixed = "bf16" if precision.resolve(cfg.precision, probe, "training") == "bf16" else "no"
         # several trainers in one process (the stages, tests), each with its own precision; the
@@ -180,7 +181,7 @@ class Trainer:
             # each process's share of a global batch draws its own noise (diffusion timesteps and
             # noise, augmentations), as one process drawing for the whole batch would; rank 0 keeps
             # the caller's stream, so one process trains as it always did
-            _seed_all(cfg.seed * 1_000_003 + acc.process_index)
+            seed_all(cfg.seed * 1_000_003 + acc.process_index)
         self.step = 0
         self._window: list[float] = []
         self._writers = None
@@ -342,15 +343,7 @@ class Trainer:
 
     def _process_state(self) -> dict:
         """What differs between processes: the RNG states and the loss window of this one."""
-        np_state = np.random.get_state()  # noqa: NPY002
-        py_state = random.getstate()
-        state = {"torch": torch.get_rng_state(), "window": list(self._window),
-                 "numpy_rng": [np_state[0], np_state[1].tolist(), int(np_state[2]), int(np_state[3]),
-                               float(np_state[4])],
-                 "python_rng": [py_state[0], list(py_state[1]), py_state[2]]}
-        if self.accelerator.device.type == "cuda":
-            state["cuda"] = torch.cuda.get_rng_state()
-        return state
+        return {**rng_state(cuda=self.accelerator.device.type == "cuda"), "window": list(self._window)}
 
     def _write_checkpoint(self, tmp: Path, others: list[dict] = ()) -> None:
         save_file(_plain_tensors(self.module.state_dict()), str(tmp / "model.safetensors"))
@@ -358,7 +351,8 @@ class Trainer:
             save_file(_plain_tensors(self.ema.state_dict()), str(tmp / "ema.safetensors"))
         torch.save({"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict()},
                    tmp / "optimizer.pt")
-        rng = {"torch": torch.get_rng_state()}
+        mine = rng_state()
+        rng = {"torch": mine["torch"]}
         if torch.cuda.is_available():
             rng.update({f"cuda{i}": s for i, s in enumerate(torch.cuda.get_rng_state_all())})
         for rank, other in enumerate(others, start=1):
@@ -366,14 +360,10 @@ class Trainer:
             if "cuda" in other:
                 rng[f"cuda_rank{rank}"] = other["cuda"]
         save_file(rng, str(tmp / "rng.safetensors"))
-        # the legacy global generators are what third-party code draws from; resume restores them
-        np_state = np.random.get_state()  # noqa: NPY002
-        py_state = random.getstate()
         state = {
             "step": self.step, "sampler": self.sampler.state_dict(), "total_steps": self.total_steps,
             "ema_step": None if self.ema is None else self.ema.step, "window": self._window,
-            "numpy_rng": [np_state[0], np_state[1].tolist(), int(np_state[2]), int(np_state[3]), float(np_state[4])],
-            "python_rng": [py_state[0], list(py_state[1]), py_state[2]],
+            "numpy_rng": mine["numpy_rng"], "python_rng": mine["python_rng"],
             "world_size": self.accelerator.num_processes, "precision": self.precision,
             "other_processes": [{k: o[k] for k in ("window", "numpy_rng", "python_rng")} for o in others],
         }
@@ -401,20 +391,16 @@ class Trainer:
         self.scheduler.load_state_dict(opt["scheduler"])
         rng = load_file(str(ckpt / "rng.safetensors"))
         rank = self.accelerator.process_index
-        mine = state, rng["torch"]
         if rank > 0 and len(state.get("other_processes", [])) >= rank:  # else (older checkpoints): rank 0's
-            mine = state["other_processes"][rank - 1], rng[f"torch_rank{rank}"]
+            proc = {**state["other_processes"][rank - 1], "torch": rng[f"torch_rank{rank}"]}
             if f"cuda_rank{rank}" in rng and self.accelerator.device.type == "cuda":
-                torch.cuda.set_rng_state(rng[f"cuda_rank{rank}"])
-        elif torch.cuda.is_available() and "cuda0" in rng:
-            cuda = [rng[f"cuda{i}"] for i in range(torch.cuda.device_count()) if f"cuda{i}" in rng]
-            torch.cuda.set_rng_state_all(cuda)
-        proc, torch_state = mine
-        torch.set_rng_state(torch_state)
-        n = proc["numpy_rng"]
-        np.random.set_state((n[0], np.asarray(n[1], dtype=np.uint32), n[2], n[3], n[4]))  # noqa: NPY002
-        p = proc["python_rng"]
-        random.setstate((p[0], tuple(p[1]), p[2]))
+                proc["cuda"] = rng[f"cuda_rank{rank}"]
+        else:
+            proc = {**state, "torch": rng["torch"]}
+            if torch.cuda.is_available() and "cuda0" in rng:
+                cuda = [rng[f"cuda{i}"] for i in range(torch.cuda.device_count()) if f"cuda{i}" in rng]
+                torch.cuda.set_rng_state_all(cuda)
+        set_rng_state(proc)
         self.sampler.load_state_dict(state["sampler"])
         self.step = int(state["step"])
         self._window = list(proc["window"])
@@ -474,33 +460,6 @@ class Trainer:
         self._writers = None
 
 
-# ---------------------------------------------------------------------- processes and devices
-def _on_cpu(cfg: TrainConfig) -> bool:
-    if cfg.device == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("train.device: 'cuda' requested but no CUDA device is available")
-    return cfg.device == "cpu" or (cfg.device == "auto" and not torch.cuda.is_available())
-
-
-def training_device(cfg: TrainConfig) -> torch.device:
-    """The device a :class:`Trainer` with ``cfg`` trains on in this process (its own GPU under
-    ``torchrun`` / ``accelerate launch``): where a stage runs the frozen networks it needs first."""
-    return torch.device("cpu") if _on_cpu(cfg) else torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
-
-
-def is_main_process() -> bool:
-    """Rank 0 of a ``torchrun`` / ``accelerate launch`` job, or a lone process: the one that prints
-    and writes files (before a trainer exists too: the launcher's RANK says it)."""
-    if torch.distributed.is_available() and torch.distributed.is_initialized():
-        return torch.distributed.get_rank() == 0
-    return int(os.environ.get("RANK", "0")) == 0
-
-
-def wait_for_everyone() -> None:
-    """A barrier across the job's processes (nothing in a lone process)."""
-    if torch.distributed.is_available() and torch.distributed.is_initialized():
-        torch.distributed.barrier()
-
-
 # ---------------------------------------------------------------------- helpers
 def list_checkpoints(root: str | os.PathLike) -> list[Path]:
     root = Path(root)
@@ -516,12 +475,6 @@ def latest_checkpoint(root: str | os.PathLike) -> Path | None:
 
 def checkpoint_step(path: Path) -> int:
     return int(path.name.split("_")[-1])
-
-
-def _seed_all(seed: int) -> None:
-    torch.manual_seed(seed)
-    np.random.seed(seed % 2**32)  # noqa: NPY002
-    random.seed(seed)
 
 
 def _plain_tensors(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

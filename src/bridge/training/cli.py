@@ -1,9 +1,10 @@
 """``bridge train base|support|router|teleop|mix``: the training stages from the command line.
 
-Several processes (DDP): ``torchrun --nproc_per_node N -m bridge.cli train STAGE ...`` (or
-``accelerate launch --num_processes N -m bridge.cli train STAGE ...``): the trainer picks the process
-group up from the launcher's environment (NCCL on GPUs, gloo with ``--device cpu``); ``batch_size``
-is per process, so N processes at B train on global batches of N * B; only rank 0 prints and writes.
+Several processes (DDP): ``torchrun --nproc_per_node N -m bridge.cli train STAGE ...`` (GPUs, or
+CPUs with ``--device cpu``; on GPUs ``accelerate launch --multi_gpu --num_processes N -m bridge.cli
+...`` too): the trainer picks the process group up from the launcher's environment (NCCL on GPUs,
+gloo on CPUs); ``batch_size`` is per process, so N processes at B train on global batches of N * B;
+only rank 0 prints and writes.
 """
 
 from __future__ import annotations

@@ -126,3 +126,21 @@ def test_stage2_optimises_and_averages_only_the_support_expert(data, checkpoints
     assert {id(p) for p in averaged} == own and {id(p) for p in frozen} <= {id(t) for t in copied}
     objective.train()
     assert objective.expert.training and not objective.encoder.training and not objective.base_adapter.training
+
+
+def test_stage2_resumes_a_checkpoint_without_the_frozen_modules(data, checkpoints, tmp_path):
+    """A stage-2 trainer checkpoint holding only the support expert (as written before the frozen
+    encoder and base adapter travelled with it) resumes: the frozen tensors come from --base."""
+    from safetensors.torch import load_file, save_file
+
+    cfg = load_config("cpu/support", TINY)
+    first = stages.train_support(cfg, checkpoints["base"], [data["support"]], tmp_path / "s", steps=2)
+    weights = load_file(str(first / "expert_support.safetensors"))
+    last = sorted((tmp_path / "s" / "train" / "checkpoints").glob("step_*"))[-1]
+    for name in ("model.safetensors", "ema.safetensors"):
+        saved = load_file(str(last / name))
+        assert any(k.startswith("encoder.") for k in saved)
+        save_file({k: v for k, v in saved.items() if k.startswith("expert.")}, str(last / name))
+    again = stages.train_support(cfg, checkpoints["base"], [data["support"]], tmp_path / "s", resume=True, steps=2)
+    for k, v in load_file(str(again / "expert_support.safetensors")).items():
+        assert torch.equal(v, weights[k]), k

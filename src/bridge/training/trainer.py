@@ -383,9 +383,9 @@ class Trainer:
         if state["world_size"] != self.accelerator.num_processes:
             raise ConfigError(f"{ckpt}: written with {state['world_size']} processes, resuming with "
                               f"{self.accelerator.num_processes}; exact resume needs the same number")
-        self.module.load_state_dict(load_file(str(ckpt / "model.safetensors")))
+        self.module.load_state_dict(self._saved_weights(ckpt / "model.safetensors"))
         if self.ema is not None:
-            self.ema.load_state_dict(load_file(str(ckpt / "ema.safetensors")), state["ema_step"])
+            self.ema.load_state_dict(self._saved_weights(ckpt / "ema.safetensors"), state["ema_step"])
         opt = torch.load(ckpt / "optimizer.pt", map_location="cpu", weights_only=True)
         self.optimizer.load_state_dict(opt["optimizer"])
         self.scheduler.load_state_dict(opt["scheduler"])
@@ -409,6 +409,14 @@ class Trainer:
             self.sampler.position = 0
         if self.accelerator.is_main_process:
             _truncate_csv(self.out_dir / "log.csv", self.step)
+
+    def _saved_weights(self, path: Path) -> dict[str, torch.Tensor]:
+        """A checkpoint's weights; frozen tensors it lacks keep their current values (a stage-2
+        checkpoint written before its frozen encoder travelled with the trained module)."""
+        saved = load_file(str(path))
+        frozen = {n for n, p in self.module.named_parameters() if not p.requires_grad}
+        current = self.module.state_dict()
+        return {**{k: v for k, v in current.items() if k in frozen and k not in saved}, **saved}
 
     # ------------------------------------------------------------------ logs
     def _open_logs(self) -> None:

@@ -66,7 +66,7 @@ def _commands(d: Path) -> list[list[str]]:
                   "--support-data", str(support)),
             train("teleop", "--data", str(teleop)),
             train("mix", "--data", str(base), "--support-data", str(support)),
-            train("base", "--data", str(images), run="base_rgb")]  # a fine-tuned DINOv2: every weight gets a grad
+            train("base", "--data", str(images), run="base_rgb")]  # DINOv2 fine-tuned: its mask token gets no grad
 
 
 @pytest.fixture(scope="module")

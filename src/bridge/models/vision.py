@@ -66,8 +66,6 @@ class DinoV2Encoder(nn.Module):
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         if freeze:
             self.backbone.requires_grad_(False)
-        # masked-image modelling's token gets no gradient here; DDP needs every trainable one to get one
-        self.backbone.embeddings.mask_token.requires_grad_(False)
 
     def n_tokens(self, n_images: int = 1) -> int:
         per = 1 if self.cls_only else (self.image_size // self.patch_size) ** 2

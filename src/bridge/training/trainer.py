@@ -143,6 +143,7 @@ class Trainer:
                  name: str = "train"):
         from accelerate import Accelerator
         from accelerate.state import AcceleratorState
+        from accelerate.utils import DistributedDataParallelKwargs
 
         self.cfg, self.module, self.name = cfg, module, name
         self.out_dir = Path(out_dir)
@@ -156,7 +157,10 @@ class Trainer:
         # several trainers in one process (the stages, tests), each with its own precision; the
         # process group (accelerate's PartialState) is kept
         AcceleratorState._reset_state()
-        self.accelerator = Accelerator(cpu=cpu, mixed_precision=mixed)
+        # DDP must be told that a loss may leave trainable parameters without a gradient (DINOv2's
+        # mask token serves masked-image pretraining only); one process is unaffected
+        ddp = DistributedDataParallelKwargs(find_unused_parameters=True)
+        self.accelerator = Accelerator(cpu=cpu, mixed_precision=mixed, kwargs_handlers=[ddp])
         self.precision = mixed
         acc = self.accelerator
 

@@ -120,12 +120,31 @@ def _recorded_stiffness(ds) -> list[float] | None:
 
 # ---------------------------------------------------------------------- modules the trainer sees
 class ExpertObjective(nn.Module):
-    """What one stage trains: the modules it owns (saved and averaged) and the expert's loss."""
+    """What the trainer of one expert prepares: the expert and every module its loss reads.
 
-    def __init__(self, expert: nn.Module, encoder: nn.Module | None = None):
+    The expert's upstream modules (the shared encoder; for a support expert on Z_latent, the base
+    adapter) are submodules here, so that moving this module to the trainer's device moves all the
+    loss touches.  Stage 1 trains the encoder; in stage 2 it and the base adapter are frozen: the
+    trainer gives the optimiser only parameters that require grad, the EMA copies frozen tensors
+    instead of averaging them, and frozen modules stay in eval mode whatever ``train()`` says.
+    The policy checkpoint is unaffected (the expert still does not own them).
+    """
+
+    def __init__(self, expert: nn.Module):
         super().__init__()
         self.expert = expert
-        self.encoder = encoder  # None when the encoder is frozen (stage 2): not trained, not saved
+        for name, module in expert.upstream().items():
+            self.add_module(name, module)
+
+    def _frozen(self) -> list[nn.Module]:
+        return [m for name, m in self.named_children()
+                if name != "expert" and not any(p.requires_grad for p in m.parameters())]
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        for m in self._frozen():
+            m.eval()
+        return self
 
     def compute_loss(self, batch):
         return self.expert.compute_loss(batch)
@@ -134,7 +153,7 @@ class ExpertObjective(nn.Module):
 def _param_groups(module: ExpertObjective, cfg: TrainConfig) -> list[dict]:
     """AdamW groups: the pretrained vision backbone at encoder_lr, everything else at lr."""
     backbone = set()
-    enc = module.encoder
+    enc = getattr(module, "encoder", None)
     if enc is not None and getattr(enc, "vision", None) is not None:
         backbone = {id(p) for p in enc.vision.parameters()}
     rest = [p for p in module.parameters() if p.requires_grad and id(p) not in backbone]
@@ -155,10 +174,23 @@ def _train_cfg(cfg: ExperimentConfig, steps: int | None) -> TrainConfig:
 
 
 def _prepare_out(out_dir, cfg: ExperimentConfig) -> Path:
+    from bridge.training.processes import is_main_process
+
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, out / "config.yaml")
+    if is_main_process():  # under torchrun / accelerate launch only rank 0 writes
+        out.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, out / "config.yaml")
     return out
+
+
+def _save_policy(policy, path: Path) -> Path:
+    """The policy checkpoint, written by the main process; every process returns once it exists."""
+    from bridge.training.processes import is_main_process, wait_for_everyone
+
+    if is_main_process():
+        policy.save_pretrained(path)
+    wait_for_everyone()
+    return path
 
 
 def resolve_checkpoint(path: str | os.PathLike, what: str) -> Path:
@@ -172,7 +204,7 @@ def resolve_checkpoint(path: str | os.PathLike, what: str) -> Path:
 
 
 def _state_snapshot(module: nn.Module) -> dict[str, torch.Tensor]:
-    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+    return {k: v.detach().to("cpu", copy=True) for k, v in module.state_dict().items()}
 
 
 # ---------------------------------------------------------------------- stage 1 and baselines
@@ -194,7 +226,7 @@ def _train_single_expert(cfg: ExperimentConfig, paths: Paths, out_dir, resume: b
     out = _prepare_out(out_dir, cfg)
     torch.manual_seed(cfg.train.seed)
     policy = BridgePolicy(pcfg, processors={"base": _processor(pcfg, ds.normalizer, ds)})
-    module = ExpertObjective(policy.experts["base"], policy.encoder)
+    module = ExpertObjective(policy.experts["base"])
     tcfg = _train_cfg(cfg, steps)
     from bridge.training.trainer import Trainer
 
@@ -203,7 +235,7 @@ def _train_single_expert(cfg: ExperimentConfig, paths: Paths, out_dir, resume: b
     result = trainer.fit(resume=resume)
     if result.ema is not None:
         result.ema.copy_to(module)
-    return policy.save_pretrained(out / "policy")
+    return _save_policy(policy, out / "policy")
 
 
 def train_base(cfg: ExperimentConfig, paths: Paths, out_dir, resume: bool = False, *, steps: int | None = None,
@@ -272,7 +304,7 @@ def train_support(cfg: ExperimentConfig, base_ckpt, paths: Paths, out_dir, resum
         warnings.warn(f"{base_ckpt}: the base expert was trained on images preprocessed otherwise "
                       "(sampler.image_size / sampler.mask_path) than stage 2's support data", stacklevel=2)
     support.requires_grad_(True)
-    module = ExpertObjective(support)
+    module = ExpertObjective(support)  # with the frozen encoder (and base adapter): they move with it
     tcfg = _train_cfg(cfg, steps)
     from bridge.training.trainer import Trainer
 
@@ -281,11 +313,11 @@ def train_support(cfg: ExperimentConfig, base_ckpt, paths: Paths, out_dir, resum
     result = trainer.fit(resume=resume)
     if result.ema is not None:
         result.ema.copy_to(module)
-    after = policy.state_dict()
+    after = _state_snapshot(policy)
     changed = [k for k, v in frozen_before.items() if not torch.equal(v, after[k])]
     if changed:
         raise RuntimeError(f"stage 2 changed frozen base/encoder weights: {changed[:3]}")
-    return policy.save_pretrained(out / "policy")
+    return _save_policy(policy, out / "policy")
 
 
 # ---------------------------------------------------------------------- stage 3
@@ -379,6 +411,7 @@ def train_router(cfg: ExperimentConfig, base_ckpt, support_ckpt, base_paths: Pat
     """
     from bridge.policy import BridgePolicy
     from bridge.training import knn
+    from bridge.training.processes import is_main_process, training_device
     from bridge.training.trainer import Trainer
 
     base_paths = validate_datasets(base_paths, "base")
@@ -397,6 +430,7 @@ def train_router(cfg: ExperimentConfig, base_ckpt, support_ckpt, base_paths: Pat
             raise ConfigError(f"{base_ckpt}: is not the base the support checkpoint {support_ckpt} was trained on")
         del base
     policy.requires_grad_(False)
+    policy.to(training_device(cfg.train))  # the frozen base extracts the latents where the router trains
     rc = cfg.router
     out = _prepare_out(out_dir, cfg)
     base_norm = policy.experts["base"].normalizer
@@ -456,8 +490,10 @@ def train_router(cfg: ExperimentConfig, base_ckpt, support_ckpt, base_paths: Pat
 
     # what the router learnt, against its teacher and (where recorded) the ground-truth phase
     router.eval()
+    dev = next(router.parameters()).device
     with torch.no_grad():
-        prob = torch.cat([policy.gate(torch.as_tensor(z[i:i + 4096])) for i in range(0, len(z), 4096)]).numpy()
+        prob = torch.cat([policy.gate(torch.as_tensor(z[i:i + 4096]).to(dev)).cpu()
+                          for i in range(0, len(z), 4096)]).numpy()
     gi = policy.cfg.switching.gate_index
     pred = prob[:, gi] > policy.cfg.switching.eta
     report = {"knn": labels.stats, "router": {
@@ -474,5 +510,6 @@ def train_router(cfg: ExperimentConfig, base_ckpt, support_ckpt, base_paths: Pat
         report["filter_removed_by_phase"] = {
             "support_phase": int((~kept & (gtb > 0.5)).sum()),
             "free_space": int((~kept & (gtb >= 0) & (gtb <= 0.5)).sum())}
-    write_json_atomic(out / "label_stats.json", report, indent=2)
-    return policy.save_pretrained(out / "policy")
+    if is_main_process():
+        write_json_atomic(out / "label_stats.json", report, indent=2)
+    return _save_policy(policy, out / "policy")

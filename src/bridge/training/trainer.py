@@ -1,15 +1,16 @@
 """A small trainer for any module with ``compute_loss(batch) -> scalar``, on Hugging Face accelerate.
 
-One process on a CPU; DDP / multi-node on GPUs under ``accelerate launch``; bf16 mixed precision
-where the hardware has it.  AdamW with parameter groups, linear warmup then cosine, gradient
-clipping, EMA, a tqdm bar (loss, samples/s), a CSV log (tensorboard / wandb optional) and
-checkpoints that make ``resume=True`` continue exactly:
+One process, or DDP under ``torchrun`` / ``accelerate launch`` (NCCL on GPUs, gloo on CPUs: the
+batch size is per process, every global batch is split across the processes, so N processes at B
+train as one at N * B; only rank 0 logs and writes); bf16 mixed precision where the hardware has it.
+AdamW with parameter groups, linear warmup then cosine, gradient clipping, EMA, a tqdm bar (loss,
+samples/s), a CSV log (tensorboard / wandb optional) and checkpoints that make ``resume=True`` continue exactly:
 
 * a checkpoint is a folder ``checkpoints/step_<N>`` written under a temporary name and renamed
   when complete, so a kill -9 at any moment leaves the previous checkpoints intact;
 * it holds the model and EMA weights (safetensors), the optimiser and scheduler state, the step,
-  the RNG states (python, numpy, torch) and the data order (a seeded per-epoch permutation and how
-  many batches of it were consumed);
+  the RNG states (python, numpy, torch; every process's) and the data order (a seeded per-epoch
+  permutation and how many batches of it were consumed);
 * on resume, CSV rows written after that checkpoint are dropped, so the loss curve continues as if
   the run had never stopped.  Bit-identical continuation holds for ``num_workers = 0`` (random
   augmentations drawn in the main process); with workers the data order is still exact.
@@ -21,7 +22,6 @@ import csv
 import json
 import math
 import os
-import random
 import shutil
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -39,6 +39,7 @@ from bridge.atomic_io import atomic_dir, atomic_open
 from bridge.errors import ConfigError
 from bridge.training.config import TrainConfig
 from bridge.training.ema import EMA
+from bridge.training.processes import on_cpu, rng_state, seed_all, set_rng_state
 
 CSV_FIELDS = ("step", "epoch", "loss", "lr", "grad_norm", "val_loss", "samples_per_s", "wall_s")
 
@@ -142,6 +143,7 @@ class Trainer:
                  name: str = "train"):
         from accelerate import Accelerator
         from accelerate.state import AcceleratorState
+        from accelerate.utils import DistributedDataParallelKwargs
 
         self.cfg, self.module, self.name = cfg, module, name
         self.out_dir = Path(out_dir)
@@ -149,14 +151,16 @@ class Trainer:
         self.hooks = list(hooks)
         if cfg.num_threads:
             torch.set_num_threads(cfg.num_threads)
-        cpu = cfg.device == "cpu" or (cfg.device == "auto" and not torch.cuda.is_available())
-        if cfg.device == "cuda" and not torch.cuda.is_available():
-            raise ConfigError("train.device: 'cuda' requested but no CUDA device is available")
+        cpu = on_cpu(cfg)
         probe = torch.device("cpu" if cpu else "cuda")
         mixed = "bf16" if precision.resolve(cfg.precision, probe, "training") == "bf16" else "no"
-        if int(os.environ.get("WORLD_SIZE", "1")) == 1:
-            AcceleratorState._reset_state()  # several trainers in one process (stages, tests)
-        self.accelerator = Accelerator(cpu=cpu, mixed_precision=mixed)
+        # several trainers in one process (the stages, tests), each with its own precision; the
+        # process group (accelerate's PartialState) is kept
+        AcceleratorState._reset_state()
+        # DDP must be told that a loss may leave trainable parameters without a gradient (DINOv2's
+        # mask token serves masked-image pretraining only); one process is unaffected
+        ddp = DistributedDataParallelKwargs(find_unused_parameters=True)
+        self.accelerator = Accelerator(cpu=cpu, mixed_precision=mixed, kwargs_handlers=[ddp])
         self.precision = mixed
         acc = self.accelerator
 
@@ -177,6 +181,11 @@ class Trainer:
         self._trainable = trainable  # clipped with foreach kernels: no per-step module traversal
         self.train_set, self.val_set, self.collate_fn = train_set, val_set, collate_fn
         self.ema = EMA(module, cfg.ema) if cfg.ema.enabled else None
+        if acc.process_index > 0:
+            # each process's share of a global batch draws its own noise (diffusion timesteps and
+            # noise, augmentations), as one process drawing for the whole batch would; rank 0 keeps
+            # the caller's stream, so one process trains as it always did
+            seed_all(cfg.seed * 1_000_003 + acc.process_index)
         self.step = 0
         self._window: list[float] = []
         self._writers = None
@@ -193,7 +202,8 @@ class Trainer:
     def _loader(self) -> DataLoader:
         # a private generator: creating an iterator must not draw from the global RNG (exact resume),
         # and worker seeds depend only on where in the data order the iterator starts
-        g = torch.Generator().manual_seed(self.cfg.seed * 7919 + self.sampler.epoch * 100_003 + self.sampler.position)
+        g = torch.Generator().manual_seed(self.cfg.seed * 7919 + self.sampler.epoch * 100_003 + self.sampler.position
+                                          + 1_000_000_007 * self.accelerator.process_index)
         return DataLoader(self.train_set, batch_sampler=self.sampler, collate_fn=self.collate_fn, generator=g,
                           num_workers=self.cfg.num_workers, pin_memory=self.accelerator.device.type == "cuda")
 
@@ -253,7 +263,7 @@ class Trainer:
                     val_loss = self.validate()
                 if self.step % cfg.logging.every_steps == 0 or self.step == self.total_steps or val_loss is not None:
                     now = time.perf_counter()
-                    row = {"step": self.step, "epoch": self.sampler.epoch, "loss": float(np.mean(self._window)),
+                    row = {"step": self.step, "epoch": self.sampler.epoch, "loss": self._mean_loss(),
                            "lr": self.scheduler.get_last_lr()[0], "grad_norm": grad_norm,
                            "val_loss": "" if val_loss is None else val_loss,
                            "samples_per_s": samples_since * acc.num_processes / max(1e-9, now - t_last),
@@ -283,6 +293,15 @@ class Trainer:
             ckpt = self.save_checkpoint()
         return TrainResult(self.step, ckpt, history, self.ema)
 
+    def _mean_loss(self) -> float:
+        """The mean loss of the steps since the last row, over every process's share of the global
+        batches (each rank holds as many steps; shards are equal, so this is the global batch mean)."""
+        mean = float(np.mean(self._window))
+        if self.accelerator.num_processes == 1:
+            return mean
+        t = torch.tensor([mean], dtype=torch.float64, device=self.accelerator.device)
+        return float(self.accelerator.reduce(t, reduction="mean"))
+
     def _val_due(self) -> bool:
         if self.val_set is None or len(self.val_set) == 0:
             return False
@@ -296,7 +315,8 @@ class Trainer:
         losses = []
         loader = DataLoader(self.val_set, batch_size=self.cfg.batch_size, shuffle=False, collate_fn=self.collate_fn)
         self.objective.eval()
-        with torch.random.fork_rng(devices=[]):
+        cuda = [torch.cuda.current_device()] if self.accelerator.device.type == "cuda" else []
+        with torch.random.fork_rng(devices=cuda):  # leaves the training stream (CPU and this GPU) as it was
             torch.manual_seed(self.cfg.seed + 12345)
             for i, batch in enumerate(loader):
                 if i >= self.cfg.val_batches:
@@ -310,35 +330,46 @@ class Trainer:
     def save_checkpoint(self) -> Path:
         acc = self.accelerator
         final = self.ckpt_root / f"step_{self.step:08d}"
+        others = []
+        if acc.num_processes > 1:  # the other processes' RNG states and loss windows, written by rank 0
+            from accelerate.utils import gather_object
+
+            others = gather_object([self._process_state()])[1:]
         acc.wait_for_everyone()
         if acc.is_main_process:
             with atomic_dir(final) as tmp:  # the same step saved twice (final == periodic) replaces it
-                self._write_checkpoint(tmp)
+                self._write_checkpoint(tmp, others)
                 _fsync_dir(tmp)
             _fsync_dir(self.ckpt_root)
             self._prune()
         acc.wait_for_everyone()
         return final
 
-    def _write_checkpoint(self, tmp: Path) -> None:
+    def _process_state(self) -> dict:
+        """What differs between processes: the RNG states and the loss window of this one."""
+        return {**rng_state(cuda=self.accelerator.device.type == "cuda"), "window": list(self._window)}
+
+    def _write_checkpoint(self, tmp: Path, others: list[dict] = ()) -> None:
         save_file(_plain_tensors(self.module.state_dict()), str(tmp / "model.safetensors"))
         if self.ema is not None:
             save_file(_plain_tensors(self.ema.state_dict()), str(tmp / "ema.safetensors"))
         torch.save({"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict()},
                    tmp / "optimizer.pt")
-        rng = {"torch": torch.get_rng_state()}
+        mine = rng_state()
+        rng = {"torch": mine["torch"]}
         if torch.cuda.is_available():
             rng.update({f"cuda{i}": s for i, s in enumerate(torch.cuda.get_rng_state_all())})
+        for rank, other in enumerate(others, start=1):
+            rng[f"torch_rank{rank}"] = other["torch"]
+            if "cuda" in other:
+                rng[f"cuda_rank{rank}"] = other["cuda"]
         save_file(rng, str(tmp / "rng.safetensors"))
-        # the legacy global generators are what third-party code draws from; resume restores them
-        np_state = np.random.get_state()  # noqa: NPY002
-        py_state = random.getstate()
         state = {
             "step": self.step, "sampler": self.sampler.state_dict(), "total_steps": self.total_steps,
             "ema_step": None if self.ema is None else self.ema.step, "window": self._window,
-            "numpy_rng": [np_state[0], np_state[1].tolist(), int(np_state[2]), int(np_state[3]), float(np_state[4])],
-            "python_rng": [py_state[0], list(py_state[1]), py_state[2]],
+            "numpy_rng": mine["numpy_rng"], "python_rng": mine["python_rng"],
             "world_size": self.accelerator.num_processes, "precision": self.precision,
+            "other_processes": [{k: o[k] for k in ("window", "numpy_rng", "python_rng")} for o in others],
         }
         (tmp / "trainer_state.json").write_text(json.dumps(state))
 
@@ -356,28 +387,40 @@ class Trainer:
         if state["world_size"] != self.accelerator.num_processes:
             raise ConfigError(f"{ckpt}: written with {state['world_size']} processes, resuming with "
                               f"{self.accelerator.num_processes}; exact resume needs the same number")
-        self.module.load_state_dict(load_file(str(ckpt / "model.safetensors")))
+        self.module.load_state_dict(self._saved_weights(ckpt / "model.safetensors"))
         if self.ema is not None:
-            self.ema.load_state_dict(load_file(str(ckpt / "ema.safetensors")), state["ema_step"])
+            self.ema.load_state_dict(self._saved_weights(ckpt / "ema.safetensors"), state["ema_step"])
         opt = torch.load(ckpt / "optimizer.pt", map_location="cpu", weights_only=True)
         self.optimizer.load_state_dict(opt["optimizer"])
         self.scheduler.load_state_dict(opt["scheduler"])
         rng = load_file(str(ckpt / "rng.safetensors"))
-        torch.set_rng_state(rng["torch"])
-        if torch.cuda.is_available() and "cuda0" in rng:
-            cuda = [rng[f"cuda{i}"] for i in range(torch.cuda.device_count()) if f"cuda{i}" in rng]
-            torch.cuda.set_rng_state_all(cuda)
-        n = state["numpy_rng"]
-        np.random.set_state((n[0], np.asarray(n[1], dtype=np.uint32), n[2], n[3], n[4]))  # noqa: NPY002
-        p = state["python_rng"]
-        random.setstate((p[0], tuple(p[1]), p[2]))
+        rank = self.accelerator.process_index
+        if rank > 0 and len(state.get("other_processes", [])) >= rank:  # else (older checkpoints): rank 0's
+            proc = {**state["other_processes"][rank - 1], "torch": rng[f"torch_rank{rank}"]}
+            if f"cuda_rank{rank}" in rng and self.accelerator.device.type == "cuda":
+                proc["cuda"] = rng[f"cuda_rank{rank}"]
+        else:
+            proc = {**state, "torch": rng["torch"]}
+            if torch.cuda.is_available() and "cuda0" in rng:
+                cuda = [rng[f"cuda{i}"] for i in range(torch.cuda.device_count()) if f"cuda{i}" in rng]
+                torch.cuda.set_rng_state_all(cuda)
+        set_rng_state(proc)
         self.sampler.load_state_dict(state["sampler"])
         self.step = int(state["step"])
-        self._window = list(state["window"])
+        self._window = list(proc["window"])
         if self.sampler.position >= self.sampler.batches_per_epoch:
             self.sampler.epoch += 1
             self.sampler.position = 0
-        _truncate_csv(self.out_dir / "log.csv", self.step)
+        if self.accelerator.is_main_process:
+            _truncate_csv(self.out_dir / "log.csv", self.step)
+
+    def _saved_weights(self, path: Path) -> dict[str, torch.Tensor]:
+        """A checkpoint's weights; frozen tensors it lacks keep their current values (a stage-2
+        checkpoint written before its frozen encoder travelled with the trained module)."""
+        saved = load_file(str(path))
+        frozen = {n for n, p in self.module.named_parameters() if not p.requires_grad}
+        current = self.module.state_dict()
+        return {**{k: v for k, v in current.items() if k in frozen and k not in saved}, **saved}
 
     # ------------------------------------------------------------------ logs
     def _open_logs(self) -> None:

@@ -3,7 +3,7 @@
 Every default is the paper's (appendix table, see docs/training.md).  A config file holds the
 sections ``stage``, ``policy`` (a :class:`bridge.policy.config.PolicyConfig`), ``sampler``,
 ``train`` and ``router``; keys left out keep their defaults, unknown keys are an error naming the
-file and the dotted field.  Presets ship in ``bridge/configs/{paper,cpu}/<stage>.yaml`` and are
+file and the dotted field.  Presets ship in ``bridge/configs/{paper,cpu,cpu_rgb}/<stage>.yaml`` and are
 named ``"paper/base"``, ``"cpu/router"``...
 """
 

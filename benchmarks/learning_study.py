@@ -6,6 +6,8 @@ steps, for each lever, on the full task (issue: experts that learn what they wer
     python benchmarks/learning_study.py --out runs/learning --shard 1/2 &
     python benchmarks/learning_study.py --out runs/learning --report             # tables + figure
 
+Processes given overlapping ``--levers`` share the work: a job another process runs is skipped.
+
 Datasets are the ``cpu`` bench's (``bridge.eval.bench.Bench.datasets``: the same scripted demos a
 ``bridge bench --preset cpu`` run trains on); ``--data-from DIR`` reuses a bench directory's. A
 *training lever* trains the teleop baseline (``configs/cpu/teleop.yaml`` plus its overrides) on the
@@ -191,6 +193,23 @@ class Study:
         _say(f"{task} {lever.name} seed {tseed} step {n}: {ok} successes in {len(trial_outcomes(trials))} trials")
 
 
+@contextlib.contextmanager
+def _job_lock(where: Path):
+    """True when this process holds the job (several processes with overlapping --levers skip each
+    other's running jobs instead of training into the same folder)."""
+    where.mkdir(parents=True, exist_ok=True)
+    with open(where / ".lock", "w") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            yield False
+            return
+        try:
+            yield True
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def jobs(tasks, levers, seeds, shard: int, shards: int) -> list[tuple[str, Lever, int]]:
     """This shard's jobs: training levers dealt out in turn (seed-major, so a partial run has every
     lever at the first seed), then the inference levers of the trainings this shard ran."""
@@ -321,10 +340,14 @@ def main(argv=None) -> int:
         levers += missing  # an inference lever needs its training lever
     todo = jobs(a.tasks.split(","), levers, [int(s) for s in a.seeds.split(",")], i, n)
     for task, lever, tseed in todo:
-        if lever.of is None:
-            study.run_training(task, lever, tseed, steps)
-        else:
-            study.run_inference(task, lever, tseed, steps)
+        with _job_lock(a.out / task / lever.name / f"seed{tseed}") as mine:
+            if not mine:
+                _say(f"{task} {lever.name} seed {tseed}: another process runs it, skipped")
+                continue
+            if lever.of is None:
+                study.run_training(task, lever, tseed, steps)
+            else:
+                study.run_inference(task, lever, tseed, steps)
     report(a.out)
     return 0
 

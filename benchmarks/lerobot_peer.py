@@ -1,0 +1,245 @@
+"""LeRobot's DiffusionPolicy as a peer of our teleop base, on the same demonstrations and the same
+step budget, evaluated closed loop in our sim through our evaluation (issue 16, item 4).
+
+    python benchmarks/lerobot_peer.py all --task battery \\
+        --data /root/bench/cpu/battery/data/full_teleop.zarr --reference /root/bench/cpu/battery/ckpt/teleop
+
+Stages (``all`` runs them in order; each skips what is already done, training resumes):
+
+* ``setup``: LeRobot 0.4.4 in its own virtual environment (``--venv``, ``$BRIDGE_LEROBOT_VENV``,
+  default ``runs/peers/lerobot-venv``), created when missing: torch and torchvision first (a
+  matched pair that pip takes from this machine's disk; LeRobot's DiffusionPolicy and dataset
+  modules import torchvision, and PyPI's torchvision does not load beside the CPU-only torch
+  2.13.0 wheel), then lerobot ``--no-deps`` and its own requirement list (read from its
+  metadata) minus torch/torchvision/torchcodec (videos decode with pyav), plus scipy (our pose
+  arithmetic).  LeRobot pins torch<2.11, which is not on this disk; no pin is overridden but that.
+* ``convert``: ``bridge data convert DATA --to lerobot``.
+* ``train``: ``benchmarks/peers/lerobot_worker.py train`` in that venv at the configuration of our
+  teleop head (``--reference``: a teleop checkpoint whose config.yaml gives the window, head,
+  optimiser, batch and steps; without it the cpu preset's values).
+* ``eval``: the peer behind :class:`bridge.eval.peer_adapter.LeRobotPeerPolicy` (the worker
+  process serves chunks over a pipe) through ``bridge.eval.trials.evaluate`` with our bench's
+  protocol (seed 0, 10 retries, 0.4 s replanning); trials are saved as they finish and a rerun
+  resumes.  Results: ``<out>/<task>/eval.json`` and ``<out>/<task>/summary.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+from bridge.atomic_io import write_json_atomic  # noqa: E402
+from bridge.data.schema import WindowSpec  # noqa: E402
+
+WORKER = ROOT / "benchmarks" / "peers" / "lerobot_worker.py"
+LEROBOT = "lerobot==0.4.4"
+# torch 2.14.1 + torchvision 0.29.1: the matched pair on this disk (a CUDA build, run on the CPU)
+TORCH, TORCHVISION = "torch==2.14.1", "torchvision==0.29.1"
+SKIP_REQS = ("torch", "torchvision", "torchcodec")
+EXTRA_REQS = ("scipy",)
+
+
+def _env() -> dict:
+    env = dict(os.environ)
+    env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1",
+               WANDB_MODE="disabled")
+    return env
+
+
+def _run(cmd: list[str], **kw) -> None:
+    print("+", " ".join(str(c) for c in cmd), flush=True)
+    rc = subprocess.call([str(c) for c in cmd], **kw)
+    if rc != 0:
+        sys.exit(f"command failed (rc={rc}): {' '.join(str(c) for c in cmd)}")
+
+
+# ---------------------------------------------------------------------- setup
+def venv_python(args) -> Path:
+    return Path(args.venv) / "bin" / "python"
+
+
+def setup(args) -> dict:
+    venv = Path(args.venv)
+    marker = venv / "bridge_peer_versions.json"
+    py = venv_python(args)
+    if marker.is_file() and py.is_file():
+        return json.loads(marker.read_text())
+    if not py.is_file():
+        _run([sys.executable, "-m", "venv", venv])
+    pip = [py, "-m", "pip", "install", "--disable-pip-version-check"]
+    _run(pip + [args.torch, args.torchvision])
+    _run(pip + ["--no-deps", LEROBOT])
+    reqs = subprocess.run([py, "-c", "import importlib.metadata as m; print('\\n'.join(m.requires('lerobot')))"],
+                          check=True, capture_output=True, text=True).stdout.splitlines()
+    keep = []
+    for r in reqs:
+        name = r.split(";")[0].strip()
+        base = name.split("[")[0].split("<")[0].split(">")[0].split("=")[0].split("!")[0].split("~")[0].strip()
+        if "extra ==" in r or base.lower() in SKIP_REQS:
+            continue
+        keep.append(r)
+    # the torch pair is named again so no requirement can replace it
+    _run(pip + keep + list(EXTRA_REQS) + [args.torch, args.torchvision])
+    versions = json.loads(subprocess.run([py, WORKER, "versions"], check=True, capture_output=True, text=True,
+                                         env=_env()).stdout)
+    versions["skipped_requirements"] = [r for r in reqs if "extra ==" not in r and r not in keep]
+    write_json_atomic(marker, versions)
+    print(json.dumps(versions), flush=True)
+    return versions
+
+
+# ---------------------------------------------------------------------- reference configuration
+def reference(args) -> dict:
+    """Our teleop head's training setup: from a checkpoint's config.yaml, else the cpu preset's."""
+    ref = {"window": WindowSpec().to_dict(), "down_dims": [32, 64, 128], "kernel_size": 5, "n_groups": 8,
+           "step_embed_dim": 32, "train_timesteps": 50, "inference_steps": 16, "prediction_type": "epsilon",
+           "lr": 5e-4, "warmup_steps": 100, "schedule": "constant", "grad_clip": 1.0, "batch_size": 64,
+           "steps": 5000, "stiffness": None, "damping": None, "source": "cpu preset defaults"}
+    if args.reference:
+        import yaml
+
+        f = Path(args.reference) / "config.yaml"
+        if not f.is_file():
+            sys.exit(f"{f}: missing (--reference must be a teleop checkpoint folder)")
+        c = yaml.safe_load(f.read_text())
+        head, optim, train = c["policy"]["base"]["head"], c["train"]["optim"], c["train"]
+        ref.update(window=c["policy"]["window"], down_dims=head["down_dims"], kernel_size=head["kernel_size"],
+                   n_groups=head["n_groups"], step_embed_dim=head["step_embed_dim"],
+                   train_timesteps=head["num_train_timesteps"], inference_steps=head["num_inference_steps"],
+                   prediction_type=head["prediction_type"], lr=optim["lr"], warmup_steps=optim["warmup_steps"],
+                   schedule=optim["schedule"], grad_clip=optim["grad_clip"], batch_size=train["batch_size"],
+                   steps=train["max_steps"], stiffness=c["policy"]["base"]["gains"]["stiffness"],
+                   damping=c["policy"]["base"]["gains"]["damping"], source=str(f))
+    if args.steps is not None:
+        ref["steps"] = args.steps
+    return ref
+
+
+# ---------------------------------------------------------------------- convert / train
+def convert(args) -> Path:
+    from bridge.data.convert import umi_to_lerobot
+
+    dst = Path(args.out) / args.task / "lerobot_dataset"
+    if not (dst / "meta" / "info.json").is_file():
+        umi_to_lerobot(args.data, dst)
+    return dst
+
+
+def train_command(args, ref: dict, dataset: Path) -> list:
+    schedule = {"constant": "constant_with_warmup", "cosine": "cosine"}[ref["schedule"]]
+    return [venv_python(args), WORKER, "train", "--dataset", dataset, "--out", Path(args.out) / args.task / "model",
+            "--window", json.dumps(ref["window"]), "--steps", ref["steps"], "--batch-size", ref["batch_size"],
+            "--lr", ref["lr"], "--warmup-steps", ref["warmup_steps"], "--scheduler", schedule,
+            "--grad-clip", ref["grad_clip"], "--down-dims", *ref["down_dims"], "--kernel-size", ref["kernel_size"],
+            "--n-groups", ref["n_groups"], "--step-embed-dim", ref["step_embed_dim"],
+            "--train-timesteps", ref["train_timesteps"], "--inference-steps", ref["inference_steps"],
+            "--prediction-type", ref["prediction_type"], "--seed", args.seed, "--threads", 1]
+
+
+def train(args, ref: dict, dataset: Path) -> dict:
+    model = Path(args.out) / args.task / "model"
+    summary = model / "train_summary.json"
+    if summary.is_file() and json.loads(summary.read_text())["steps"] >= ref["steps"]:
+        return json.loads(summary.read_text())
+    _run(train_command(args, ref, dataset), env=_env())
+    return json.loads(summary.read_text())
+
+
+# ---------------------------------------------------------------------- eval
+def evaluate_peer(args, ref: dict) -> dict:
+    from bridge.control.gains import Gains, profile
+    from bridge.eval import peer_adapter as A
+    from bridge.eval.success_stats import TrialResult, aggregate
+    from bridge.eval.trials import evaluate
+    from bridge.sim import make_env
+
+    task_dir = Path(args.out) / args.task
+    model = task_dir / "model"
+    if not (model / "pretrained_model").is_dir():
+        sys.exit(f"{model}: no trained peer (run the train stage first)")
+    info = json.loads((task_dir / "lerobot_dataset" / "meta" / "info.json").read_text())
+    scene = info["features"].get(A.EXPORT_SCENE)
+    scene_dim = int(scene["shape"][0]) if scene else 0
+    gains = (Gains(np.asarray(ref["stiffness"]), np.asarray(ref["damping"])) if ref["stiffness"] is not None
+             else profile("teleop"))
+    results_file = task_dir / "eval.json"
+    done = [TrialResult.from_dict(r) for r in json.loads(results_file.read_text())] if results_file.is_file() else []
+    backend = A.WorkerBackend([venv_python(args), WORKER, "serve", model, "--threads", 1], env=_env())
+    policy = A.LeRobotPeerPolicy(backend, WindowSpec(**ref["window"]), scene_dim, gains=gains)
+    t0 = time.perf_counter()
+    try:
+        trials = evaluate(policy, args.task, trials_per_position=args.trials, seed=0, method="lerobot_dp",
+                          max_retries=10, replan_period_s=0.4, done=done, workers=1,
+                          on_trial=lambda rs: write_json_atomic(results_file, [r.to_dict() for r in rs]),
+                          progress=True)
+    finally:
+        backend.close()
+    write_json_atomic(results_file, [r.to_dict() for r in trials])
+    env = make_env(args.task)
+    positions, rubric = list(env.positions), dict(env.rubric)
+    env.close()
+    summary = aggregate(trials, positions, rubric)
+    summary["eval_wall_s_this_run"] = time.perf_counter() - t0
+    return summary
+
+
+def report(args, ref: dict, versions: dict, train_summary: dict | None, eval_summary: dict | None) -> None:
+    out = {"task": args.task, "data": str(args.data), "reference": ref, "versions": versions,
+           "train": train_summary, "eval": eval_summary,
+           "protocol": {"trials_per_position": args.trials, "seed": 0, "max_retries": 10, "replan_period_s": 0.4}}
+    write_json_atomic(Path(args.out) / args.task / "summary.json", out)
+    if eval_summary:
+        print(f"{args.task}: LeRobot DP {eval_summary['successes']}/{eval_summary['trials']} success "
+              f"(ci95 {eval_summary['ci95']}), {eval_summary['faults']} faulted attempts", flush=True)
+    if train_summary:
+        print(f"train: {train_summary['steps']} steps, {1000 * train_summary['step_s_mean']:.1f} ms/step mean, "
+              f"{train_summary['train_s']:.0f} s", flush=True)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("stage", choices=("setup", "convert", "train", "eval", "all"))
+    p.add_argument("--task", default="battery")
+    p.add_argument("--data", help="our full-teleop replay buffer (.zarr) of the task")
+    p.add_argument("--reference", help="our teleop checkpoint folder: the configuration to match")
+    p.add_argument("--out", default=str(ROOT / "runs" / "peers"))
+    venv = os.environ.get("BRIDGE_LEROBOT_VENV", str(ROOT / "runs" / "peers" / "lerobot-venv"))
+    p.add_argument("--venv", default=venv,
+                   help="LeRobot's virtual environment (created when missing)")
+    p.add_argument("--torch", default=TORCH)
+    p.add_argument("--torchvision", default=TORCHVISION)
+    p.add_argument("--steps", type=int, help="training steps (default: the reference's)")
+    p.add_argument("--trials", type=int, default=3, help="trials per fixture position")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    versions = setup(args)
+    if args.stage == "setup":
+        return
+    ref = reference(args)
+    if args.stage in ("convert", "train", "all") and not args.data:
+        sys.exit("--data is required to convert the demonstrations")
+    dataset = convert(args) if args.data else Path(args.out) / args.task / "lerobot_dataset"
+    train_summary = eval_summary = None
+    if args.stage in ("train", "all"):
+        train_summary = train(args, ref, dataset)
+    summary_file = Path(args.out) / args.task / "model" / "train_summary.json"
+    if train_summary is None and summary_file.is_file():
+        train_summary = json.loads(summary_file.read_text())
+    if args.stage in ("eval", "all"):
+        eval_summary = evaluate_peer(args, ref)
+    if args.stage != "convert":
+        report(args, ref, versions, train_summary, eval_summary)
+
+
+if __name__ == "__main__":
+    main()

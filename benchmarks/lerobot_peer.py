@@ -179,6 +179,7 @@ def evaluate_peer(args, ref: dict) -> dict:
     t0 = time.perf_counter()
     try:
         trials = evaluate(policy, args.task, trials_per_position=args.trials, seed=0, method="lerobot_dp",
+                          positions=args.positions,
                           max_retries=10, replan_period_s=0.4, done=done, workers=1,
                           on_trial=lambda rs: write_json_atomic(results_file, [r.to_dict() for r in rs]),
                           progress=True)
@@ -220,6 +221,7 @@ def main(argv=None) -> None:
     p.add_argument("--torchvision", default=TORCHVISION)
     p.add_argument("--steps", type=int, help="training steps (default: the reference's)")
     p.add_argument("--trials", type=int, default=3, help="trials per fixture position")
+    p.add_argument("--positions", nargs="+", help="fixture positions to evaluate (default: all the task's)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     versions = setup(args)

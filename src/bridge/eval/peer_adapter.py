@@ -114,7 +114,7 @@ class WorkerBackend:
     scene width) comes in the first message."""
 
     def __init__(self, command: Sequence[str], env: Mapping[str, str] | None = None):
-        self.command = list(command)
+        self.command = [str(c) for c in command]
         self._proc = subprocess.Popen(self.command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
         self._lock = threading.Lock()
         hello = read_message(self._proc.stdout)

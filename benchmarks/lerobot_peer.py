@@ -21,6 +21,10 @@ Stages (``all`` runs them in order; each skips what is already done, training re
   process serves chunks over a pipe) through ``bridge.eval.trials.evaluate`` with our bench's
   protocol (seed 0, 10 retries, 0.4 s replanning); trials are saved as they finish and a rerun
   resumes.  Results: ``<out>/<task>/eval.json`` and ``<out>/<task>/summary.json``.
+
+``--normalization ours`` trains a second peer whose LeRobot MIN_MAX bounds reproduce our teleop
+base's normaliser (files suffixed ``_ours_norm``): LeRobot's own statistics stretch the
+near-constant rot6d dimensions (ranges of 1e-5) to [-1, 1], which our rule does not.
 """
 
 from __future__ import annotations
@@ -135,9 +139,26 @@ def convert(args) -> Path:
     return dst
 
 
+def suffix(args) -> str:
+    """File and folder suffix of a normalisation variant ("" for LeRobot's own)."""
+    return "" if args.normalization == "lerobot" else "_ours_norm"
+
+
+def model_dir(args) -> Path:
+    return Path(args.out) / args.task / ("model" + suffix(args))
+
+
+def our_normalizer(args) -> Path:
+    f = Path(args.reference or "") / "policy" / "normalizer_base.json"
+    if not args.reference or not f.is_file():
+        sys.exit(f"--normalization ours needs --reference with {f}")
+    return f
+
+
 def train_command(args, ref: dict, dataset: Path) -> list:
     schedule = {"constant": "constant_with_warmup", "cosine": "cosine"}[ref["schedule"]]
-    return [venv_python(args), WORKER, "train", "--dataset", dataset, "--out", Path(args.out) / args.task / "model",
+    extra = ["--stats-from", our_normalizer(args)] if args.normalization == "ours" else []
+    return [venv_python(args), WORKER, "train", "--dataset", dataset, "--out", model_dir(args), *extra,
             "--window", json.dumps(ref["window"]), "--steps", ref["steps"], "--batch-size", ref["batch_size"],
             "--lr", ref["lr"], "--warmup-steps", ref["warmup_steps"], "--scheduler", schedule,
             "--grad-clip", ref["grad_clip"], "--down-dims", *ref["down_dims"], "--kernel-size", ref["kernel_size"],
@@ -147,8 +168,7 @@ def train_command(args, ref: dict, dataset: Path) -> list:
 
 
 def train(args, ref: dict, dataset: Path) -> dict:
-    model = Path(args.out) / args.task / "model"
-    summary = model / "train_summary.json"
+    summary = model_dir(args) / "train_summary.json"
     if summary.is_file() and json.loads(summary.read_text())["steps"] >= ref["steps"]:
         return json.loads(summary.read_text())
     _run(train_command(args, ref, dataset), env=_env())
@@ -164,7 +184,7 @@ def evaluate_peer(args, ref: dict) -> dict:
     from bridge.sim import make_env
 
     task_dir = Path(args.out) / args.task
-    model = task_dir / "model"
+    model = model_dir(args)
     if not (model / "pretrained_model").is_dir():
         sys.exit(f"{model}: no trained peer (run the train stage first)")
     info = json.loads((task_dir / "lerobot_dataset" / "meta" / "info.json").read_text())
@@ -172,7 +192,7 @@ def evaluate_peer(args, ref: dict) -> dict:
     scene_dim = int(scene["shape"][0]) if scene else 0
     gains = (Gains(np.asarray(ref["stiffness"]), np.asarray(ref["damping"])) if ref["stiffness"] is not None
              else profile("teleop"))
-    results_file = task_dir / "eval.json"
+    results_file = task_dir / f"eval{suffix(args)}.json"
     done = [TrialResult.from_dict(r) for r in json.loads(results_file.read_text())] if results_file.is_file() else []
     backend = A.WorkerBackend([venv_python(args), WORKER, "serve", model, "--threads", 1], env=_env())
     policy = A.LeRobotPeerPolicy(backend, WindowSpec(**ref["window"]), scene_dim, gains=gains)
@@ -196,11 +216,13 @@ def evaluate_peer(args, ref: dict) -> dict:
 
 def report(args, ref: dict, versions: dict, train_summary: dict | None, eval_summary: dict | None) -> None:
     out = {"task": args.task, "data": str(args.data), "reference": ref, "versions": versions,
+           "normalization": args.normalization,
            "train": train_summary, "eval": eval_summary,
            "protocol": {"trials_per_position": args.trials, "seed": 0, "max_retries": 10, "replan_period_s": 0.4}}
-    write_json_atomic(Path(args.out) / args.task / "summary.json", out)
+    write_json_atomic(Path(args.out) / args.task / f"summary{suffix(args)}.json", out)
     if eval_summary:
-        print(f"{args.task}: LeRobot DP {eval_summary['successes']}/{eval_summary['trials']} success "
+        print(f"{args.task} ({args.normalization} normalisation): LeRobot DP "
+              f"{eval_summary['successes']}/{eval_summary['trials']} success "
               f"(ci95 {eval_summary['ci95']}), {eval_summary['faults']} faulted attempts", flush=True)
     if train_summary:
         print(f"train: {train_summary['steps']} steps, {1000 * train_summary['step_s_mean']:.1f} ms/step mean, "
@@ -223,6 +245,9 @@ def main(argv=None) -> None:
     p.add_argument("--trials", type=int, default=3, help="trials per fixture position")
     p.add_argument("--positions", nargs="+", help="fixture positions to evaluate (default: all the task's)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--normalization", choices=("lerobot", "ours"), default="lerobot",
+                   help="lerobot: its MIN_MAX over the training windows; ours: bounds that reproduce our teleop "
+                        "base's normaliser (--reference's normalizer_base.json)")
     args = p.parse_args(argv)
     versions = setup(args)
     if args.stage == "setup":
@@ -234,7 +259,7 @@ def main(argv=None) -> None:
     train_summary = eval_summary = None
     if args.stage in ("train", "all"):
         train_summary = train(args, ref, dataset)
-    summary_file = Path(args.out) / args.task / "model" / "train_summary.json"
+    summary_file = model_dir(args) / "train_summary.json"
     if train_summary is None and summary_file.is_file():
         train_summary = json.loads(summary_file.read_text())
     if args.stage in ("eval", "all"):

@@ -4,7 +4,8 @@
 ``train``: LeRobot 0.4.4's DiffusionPolicy on a ``bridge data convert --to lerobot`` export, read
 through ``LeRobotDataset`` (``video_backend="pyav"``) with our window's offsets, turned into our
 relative representation by ``bridge.eval.peer_adapter.training_batch`` (our sampler's arithmetic),
-normalised by LeRobot's processor pipeline (its MIN_MAX defaults, statistics from these windows)
+normalised by LeRobot's processor pipeline (its MIN_MAX defaults, statistics from these windows,
+or with ``--stats-from`` bounds that reproduce our expert's normaliser)
 and optimised by LeRobot's own ``update_policy`` step (accelerate, grad clipping, scheduler).
 Checkpoints every ``--checkpoint-every`` steps; a rerun resumes from the last one.
 
@@ -86,6 +87,32 @@ def feature_stats(arrays: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarr
             for k, v in arrays.items() if k in (A.OBS_STATE, A.OBS_ENV, A.ACTION)}
 
 
+OUR_KEYS = {"state": A.OBS_STATE, "scene": A.OBS_ENV, "action": A.ACTION}
+
+
+def stats_from_normalizer(stats: dict, path: Path) -> dict:
+    """``stats`` with min/max replaced so that LeRobot's MIN_MAX ((x - min) / (max - min) * 2 - 1)
+    is our normaliser's affine map (x * scale + offset) from a ``normalizer_<expert>.json``: the
+    peer then sees its inputs and targets scaled exactly as our expert does (our rule clamps the
+    range of near-constant dimensions and keeps the state's rot6d as it is)."""
+    d = json.loads(path.read_text())
+    if d.get("format") != "bridge-normalizer/1":
+        sys.exit(f"{path}: format {d.get('format')!r}, expected 'bridge-normalizer/1'")
+    out = {k: dict(v) for k, v in stats.items()}
+    for ours, theirs in OUR_KEYS.items():
+        if theirs not in out:
+            continue
+        if ours not in d["keys"]:
+            sys.exit(f"{path}: key {ours!r} missing (needed for {theirs})")
+        scale = np.asarray(d["keys"][ours]["scale"], dtype=np.float64)
+        offset = np.asarray(d["keys"][ours]["offset"], dtype=np.float64)
+        if scale.shape != out[theirs]["min"].shape:
+            sys.exit(f"{path}: key {ours!r}: {scale.shape[0]} dimensions, the data has {out[theirs]['min'].shape[0]}")
+        out[theirs]["min"] = (-1.0 - offset) / scale
+        out[theirs]["max"] = (1.0 - offset) / scale
+    return out
+
+
 def make_config(args, window: WindowSpec, arrays: dict[str, np.ndarray]):
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
@@ -134,6 +161,8 @@ def train(args) -> None:
     n_episodes = int(arrays.pop("_episodes"))
     load_s = time.perf_counter() - t0
     stats = feature_stats(arrays)
+    if args.stats_from:
+        stats = stats_from_normalizer(stats, Path(args.stats_from))
     cfg = make_config(args, window, arrays)
     torch.manual_seed(args.seed)
     policy = DiffusionPolicy(cfg)
@@ -266,6 +295,8 @@ def main(argv=None) -> None:
     t.add_argument("--prediction-type", default="epsilon")
     t.add_argument("--n-action-steps", type=int, default=4)
     t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--stats-from", help="our normalizer_<expert>.json: normalise as that expert does "
+                                        "(default: LeRobot's MIN_MAX over these windows)")
     t.add_argument("--threads", type=int, default=1)
     t.add_argument("--log-every", type=int, default=100)
     t.add_argument("--checkpoint-every", type=int, default=500)

@@ -126,6 +126,8 @@ def reference(args) -> dict:
                    damping=c["policy"]["base"]["gains"]["damping"], source=str(f))
     if args.steps is not None:
         ref["steps"] = args.steps
+    if args.optim == "lerobot":
+        ref.update(LEROBOT_OPTIM)
     return ref
 
 
@@ -139,9 +141,15 @@ def convert(args) -> Path:
     return dst
 
 
+# LeRobot 0.4.4's DiffusionConfig optimiser preset (Adam, cosine after warmup) and its train
+# config's gradient clip (AdamConfig.grad_clip_norm)
+LEROBOT_OPTIM = {"lr": 1e-4, "warmup_steps": 500, "schedule": "cosine", "grad_clip": 10.0}
+
+
 def suffix(args) -> str:
-    """File and folder suffix of a normalisation variant ("" for LeRobot's own)."""
-    return "" if args.normalization == "lerobot" else "_ours_norm"
+    """File and folder suffix of a variant ("" for LeRobot's normalisation and our optimiser settings)."""
+    norm = "" if args.normalization == "lerobot" else "_ours_norm"
+    return norm + ("" if args.optim == "ours" else "_lerobot_optim")
 
 
 def model_dir(args) -> Path:
@@ -216,7 +224,7 @@ def evaluate_peer(args, ref: dict) -> dict:
 
 def report(args, ref: dict, versions: dict, train_summary: dict | None, eval_summary: dict | None) -> None:
     out = {"task": args.task, "data": str(args.data), "reference": ref, "versions": versions,
-           "normalization": args.normalization,
+           "normalization": args.normalization, "optim": args.optim,
            "train": train_summary, "eval": eval_summary,
            "protocol": {"trials_per_position": args.trials, "seed": 0, "max_retries": 10, "replan_period_s": 0.4}}
     write_json_atomic(Path(args.out) / args.task / f"summary{suffix(args)}.json", out)
@@ -245,6 +253,8 @@ def main(argv=None) -> None:
     p.add_argument("--trials", type=int, default=3, help="trials per fixture position")
     p.add_argument("--positions", nargs="+", help="fixture positions to evaluate (default: all the task's)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--optim", choices=("ours", "lerobot"), default="ours",
+                   help="ours: the reference's lr, warmup, schedule and clip; lerobot: LeRobot DP's own preset")
     p.add_argument("--normalization", choices=("lerobot", "ours"), default="lerobot",
                    help="lerobot: its MIN_MAX over the training windows; ours: bounds that reproduce our teleop "
                         "base's normaliser (--reference's normalizer_base.json)")

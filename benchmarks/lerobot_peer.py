@@ -21,6 +21,8 @@ Stages (``all`` runs them in order; each skips what is already done, training re
   process serves chunks over a pipe) through ``bridge.eval.trials.evaluate`` with our bench's
   protocol (seed 0, 10 retries, 0.4 s replanning); trials are saved as they finish and a rerun
   resumes.  Results: ``<out>/<task>/eval.json`` and ``<out>/<task>/summary.json``.
+* ``offline``: the open-loop chunk error against the recorded desired actions on 40
+  demonstration windows, the peer beside our teleop base (``--reference``).
 
 ``--normalization ours`` trains a second peer whose LeRobot MIN_MAX bounds reproduce our teleop
 base's normaliser (files suffixed ``_ours_norm``): LeRobot's own statistics stretch the
@@ -222,10 +224,63 @@ def evaluate_peer(args, ref: dict) -> dict:
     return summary
 
 
-def report(args, ref: dict, versions: dict, train_summary: dict | None, eval_summary: dict | None) -> None:
+def offline(args, ref: dict, n: int = 40) -> dict:
+    """Open-loop chunk error against the recorded desired actions on ``n`` demonstration windows
+    (random episodes and anchors, seed 0): the peer beside our teleop base (``--reference``)."""
+    from bridge.control.gains import profile
+    from bridge.data import schema
+    from bridge.data.replay_buffer import ReplayBuffer
+    from bridge.eval import peer_adapter as A
+    from bridge.policy.bridge_policy import BridgePolicy
+
+    window = WindowSpec(**ref["window"])
+    rb = ReplayBuffer.open(args.data)
+    keys = (schema.POS, schema.ROT, schema.GRIPPER, schema.SCENE, schema.START_POSE, schema.ACTION)
+    arr = {k: np.asarray(rb.array(k)[:]) for k in keys if k in rb}
+    rng = np.random.default_rng(0)
+    reach = (window.state_horizon - 1) * window.state_step
+    span = (window.action_horizon - 1) * window.action_step
+    wins, targets, ts = [], [], []
+    for e in rng.choice(rb.n_episodes, n):
+        sl = rb.episode_slice(int(e))
+        t = int(rng.integers(sl.start + reach, sl.stop - span))
+        idx = t - np.arange(window.state_horizon - 1, -1, -1) * window.state_step
+        w = {k: arr[k][idx] for k in (schema.POS, schema.ROT, schema.GRIPPER, schema.SCENE) if k in arr}
+        w[schema.START_POSE] = arr[schema.START_POSE][t]
+        wins.append(w)
+        targets.append(arr[schema.ACTION][t + np.arange(window.action_horizon) * window.action_step])
+        ts.append((t - sl.start) / window.fps)
+    backend = A.WorkerBackend([venv_python(args), WORKER, "serve", model_dir(args), "--threads", 1], env=_env())
+    try:
+        scene_dim = wins[0][schema.SCENE].shape[-1] if schema.SCENE in wins[0] else 0
+        peer = A.LeRobotPeerPolicy(backend, window, scene_dim, gains=profile("teleop"))
+        streams = [peer] + [peer.fork() for _ in wins[1:]]
+        for i, s in enumerate(streams):
+            s.reset(i)
+        outs = {"lerobot_dp": A.LeRobotPeerPolicy.step_batch(streams, wins, ts)}
+    finally:
+        backend.close()
+    if args.reference:
+        ours = BridgePolicy.from_pretrained(args.reference)
+        outs["ours_teleop"] = []
+        for i, (w, t) in enumerate(zip(wins, ts)):
+            ours.reset(i)
+            outs["ours_teleop"].append(ours.step(w, t))
+    res = {}
+    for name, o in outs.items():
+        pos = np.array([np.linalg.norm(x.actions[:, :3] - y[:, :3], axis=-1) for x, y in zip(o, targets)])
+        grip = np.array([np.abs(x.actions[:, 6] - y[:, 6]) for x, y in zip(o, targets)])
+        res[name] = {"pos_err_mm_first": 1000 * float(pos[:, 0].mean()), "pos_err_mm_mean": 1000 * float(pos.mean()),
+                     "grip_err_mm_mean": 1000 * float(grip.mean())}
+    print(json.dumps(res), flush=True)
+    return {"windows": n, **res}
+
+
+def report(args, ref: dict, versions: dict, train_summary: dict | None, eval_summary: dict | None,
+           offline_summary: dict | None = None) -> None:
     out = {"task": args.task, "data": str(args.data), "reference": ref, "versions": versions,
            "normalization": args.normalization, "optim": args.optim,
-           "train": train_summary, "eval": eval_summary,
+           "train": train_summary, "eval": eval_summary, "offline": offline_summary,
            "protocol": {"trials_per_position": args.trials, "seed": 0, "max_retries": 10, "replan_period_s": 0.4}}
     write_json_atomic(Path(args.out) / args.task / f"summary{suffix(args)}.json", out)
     if eval_summary:
@@ -239,7 +294,7 @@ def report(args, ref: dict, versions: dict, train_summary: dict | None, eval_sum
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("stage", choices=("setup", "convert", "train", "eval", "all"))
+    p.add_argument("stage", choices=("setup", "convert", "train", "eval", "offline", "all"))
     p.add_argument("--task", default="battery")
     p.add_argument("--data", help="our full-teleop replay buffer (.zarr) of the task")
     p.add_argument("--reference", help="our teleop checkpoint folder: the configuration to match")
@@ -266,16 +321,23 @@ def main(argv=None) -> None:
     if args.stage in ("convert", "train", "all") and not args.data:
         sys.exit("--data is required to convert the demonstrations")
     dataset = convert(args) if args.data else Path(args.out) / args.task / "lerobot_dataset"
-    train_summary = eval_summary = None
+    train_summary = None
     if args.stage in ("train", "all"):
         train_summary = train(args, ref, dataset)
     summary_file = model_dir(args) / "train_summary.json"
     if train_summary is None and summary_file.is_file():
         train_summary = json.loads(summary_file.read_text())
+    summary_out = Path(args.out) / args.task / f"summary{suffix(args)}.json"
+    earlier = json.loads(summary_out.read_text()) if summary_out.is_file() else {}
+    eval_summary, offline_summary = earlier.get("eval"), earlier.get("offline")
     if args.stage in ("eval", "all"):
         eval_summary = evaluate_peer(args, ref)
+    if args.stage in ("offline", "all"):
+        if not args.data:
+            sys.exit("--data is required for the offline check")
+        offline_summary = offline(args, ref)
     if args.stage != "convert":
-        report(args, ref, versions, train_summary, eval_summary)
+        report(args, ref, versions, train_summary, eval_summary, offline_summary)
 
 
 if __name__ == "__main__":

@@ -21,6 +21,8 @@ Stages (``all`` runs them in order; each skips what is already done, training re
   process serves chunks over a pipe) through ``bridge.eval.trials.evaluate`` with our bench's
   protocol (seed 0, 10 retries, 0.4 s replanning); trials are saved as they finish and a rerun
   resumes.  Results: ``<out>/<task>/eval.json`` and ``<out>/<task>/summary.json``.
+* ``ours``: our teleop base (``--reference``) under the same protocol, for the side-by-side
+  (``eval_ours_teleop.json``, ``summary_ours_teleop.json``).
 * ``offline``: the open-loop chunk error against the recorded desired actions on 40
   demonstration windows, the peer beside our teleop base (``--reference``).
 
@@ -130,6 +132,8 @@ def reference(args) -> dict:
         ref["steps"] = args.steps
     if args.optim == "lerobot":
         ref.update(LEROBOT_OPTIM)
+    if args.schedule:
+        ref["schedule"] = args.schedule
     return ref
 
 
@@ -151,7 +155,8 @@ LEROBOT_OPTIM = {"lr": 1e-4, "warmup_steps": 500, "schedule": "cosine", "grad_cl
 def suffix(args) -> str:
     """File and folder suffix of a variant ("" for LeRobot's normalisation and our optimiser settings)."""
     norm = "" if args.normalization == "lerobot" else "_ours_norm"
-    return norm + ("" if args.optim == "ours" else "_lerobot_optim")
+    sched = f"_{args.schedule}" if args.schedule else ""
+    return norm + ("" if args.optim == "ours" else "_lerobot_optim") + sched
 
 
 def model_dir(args) -> Path:
@@ -224,6 +229,32 @@ def evaluate_peer(args, ref: dict) -> dict:
     return summary
 
 
+def evaluate_ours(args) -> dict:
+    """Our teleop base (``--reference``) under the same protocol, in the same run as the peer."""
+    from bridge.eval.success_stats import TrialResult, aggregate
+    from bridge.eval.trials import evaluate
+    from bridge.sim import make_env
+
+    if not args.reference:
+        sys.exit("the ours stage needs --reference (our teleop checkpoint folder)")
+    task_dir = Path(args.out) / args.task
+    results_file = task_dir / "eval_ours_teleop.json"
+    done = [TrialResult.from_dict(r) for r in json.loads(results_file.read_text())] if results_file.is_file() else []
+    t0 = time.perf_counter()
+    trials = evaluate(str(args.reference), args.task, trials_per_position=args.trials, seed=0, method="ours_teleop",
+                      positions=args.positions, max_retries=10, replan_period_s=0.4, done=done, workers=1,
+                      on_trial=lambda rs: write_json_atomic(results_file, [r.to_dict() for r in rs]), progress=True)
+    write_json_atomic(results_file, [r.to_dict() for r in trials])
+    env = make_env(args.task)
+    summary = aggregate(trials, list(env.positions), dict(env.rubric))
+    env.close()
+    summary["eval_wall_s_this_run"] = time.perf_counter() - t0
+    write_json_atomic(task_dir / "summary_ours_teleop.json", {"reference": str(args.reference), "eval": summary})
+    print(f"{args.task}: our teleop base {summary['successes']}/{summary['trials']} success "
+          f"(ci95 {summary['ci95']}), {summary['faults']} faulted attempts", flush=True)
+    return summary
+
+
 def offline(args, ref: dict, n: int = 40) -> dict:
     """Open-loop chunk error against the recorded desired actions on ``n`` demonstration windows
     (random episodes and anchors, seed 0): the peer beside our teleop base (``--reference``)."""
@@ -279,7 +310,7 @@ def offline(args, ref: dict, n: int = 40) -> dict:
 def report(args, ref: dict, versions: dict, train_summary: dict | None, eval_summary: dict | None,
            offline_summary: dict | None = None) -> None:
     out = {"task": args.task, "data": str(args.data), "reference": ref, "versions": versions,
-           "normalization": args.normalization, "optim": args.optim,
+           "normalization": args.normalization, "optim": args.optim, "schedule": ref["schedule"],
            "train": train_summary, "eval": eval_summary, "offline": offline_summary,
            "protocol": {"trials_per_position": args.trials, "seed": 0, "max_retries": 10, "replan_period_s": 0.4}}
     write_json_atomic(Path(args.out) / args.task / f"summary{suffix(args)}.json", out)
@@ -294,7 +325,7 @@ def report(args, ref: dict, versions: dict, train_summary: dict | None, eval_sum
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("stage", choices=("setup", "convert", "train", "eval", "offline", "all"))
+    p.add_argument("stage", choices=("setup", "convert", "train", "eval", "offline", "ours", "all"))
     p.add_argument("--task", default="battery")
     p.add_argument("--data", help="our full-teleop replay buffer (.zarr) of the task")
     p.add_argument("--reference", help="our teleop checkpoint folder: the configuration to match")
@@ -310,10 +341,15 @@ def main(argv=None) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--optim", choices=("ours", "lerobot"), default="ours",
                    help="ours: the reference's lr, warmup, schedule and clip; lerobot: LeRobot DP's own preset")
+    p.add_argument("--schedule", choices=("constant", "cosine"),
+                   help="learning-rate schedule after the warmup (default: the --optim choice's)")
     p.add_argument("--normalization", choices=("lerobot", "ours"), default="lerobot",
                    help="lerobot: its MIN_MAX over the training windows; ours: bounds that reproduce our teleop "
                         "base's normaliser (--reference's normalizer_base.json)")
     args = p.parse_args(argv)
+    if args.stage == "ours":
+        evaluate_ours(args)
+        return
     versions = setup(args)
     if args.stage == "setup":
         return

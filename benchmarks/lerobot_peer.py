@@ -4,7 +4,8 @@ step budget, evaluated closed loop in our sim through our evaluation (issue 16, 
     python benchmarks/lerobot_peer.py all --task battery \\
         --data /root/bench/cpu/battery/data/full_teleop.zarr --reference /root/bench/cpu/battery/ckpt/teleop
 
-Stages (``all`` runs them in order; each skips what is already done, training resumes):
+Stages (``all`` runs setup, convert, train, eval and offline in order; each skips what is already
+done, training resumes; ``ours`` runs only when asked):
 
 * ``setup``: LeRobot 0.4.4 in its own virtual environment (``--venv``, ``$BRIDGE_LEROBOT_VENV``,
   default ``runs/peers/lerobot-venv``), created when missing: torch and torchvision first (a
@@ -26,9 +27,11 @@ Stages (``all`` runs them in order; each skips what is already done, training re
 * ``offline``: the open-loop chunk error against the recorded desired actions on 40
   demonstration windows, the peer beside our teleop base (``--reference``).
 
-``--normalization ours`` trains a second peer whose LeRobot MIN_MAX bounds reproduce our teleop
+``--normalization ours`` trains another peer whose LeRobot MIN_MAX bounds reproduce our teleop
 base's normaliser (files suffixed ``_ours_norm``): LeRobot's own statistics stretch the
 near-constant rot6d dimensions (ranges of 1e-5) to [-1, 1], which our rule does not.
+``--optim lerobot`` uses LeRobot DP's own optimiser preset, ``--schedule`` another learning-rate
+schedule (benchmarks/peers/README.md).
 """
 
 from __future__ import annotations

@@ -69,6 +69,9 @@ def _build():
         "coverage": {"pos": np.cumsum(rng.normal(size=(50, 3)), 0) * 0.01, "support": np.arange(50) > 40,
                      "distance_fraction": 0.149},
     }
+    task["demonstrator"] = {"teleop": {"trials": 30, "successes": 29, "success_rate": 29 / 30, "ci95": [0.833, 0.994],
+                                       "faults": 1, "score": 29.0, "outcomes": {"full": 29, "faulted": 1},
+                                       "start": "reset"}}
     return {"_meta": {"preset": "test", "seed": 0, "version": "0", "command": "constructed"}, "battery": task}
 
 
@@ -94,6 +97,7 @@ def test_report_renders_every_table_and_figure(tmp_path):
     # the contact phase: only base-handheld has records; 3 seated of 30, 27 unseated of which 13 touched (even index)
     assert "| Base Policy (Handheld) | 16/30 | 3/30 | 0/30 | 3.0 | 2.50 | 0 / 0 / 3 | 1.25 of 5.0 |" in md
     assert md.count("| Naive Mix") == 1  # no contact row for methods without records
+    assert "| teleop | 29/30 (96.7%) | [83.3, 99.4] | 1 | reset |" in md  # the demonstrator's ceiling
     # results.json is the per-task, per-method layout, and re-renders identically
     on_disk = json.loads((tmp_path / "results.json").read_text())
     assert set(on_disk["battery"]) >= set(report.METHODS)

@@ -376,6 +376,21 @@ class Bench:
         entry = self._step(f"{task}/analysis", run, f"{task}: router analysis, dataset statistics, figures data")
         return json.loads((self.out / entry["output"]).read_text())
 
+    def demonstrator(self, task: str) -> dict:
+        """The scripted demonstrators' success from this bench's evaluation resets (the experts' ceiling)."""
+        final = self.task_dir(task) / "demonstrator.json"
+
+        def run():
+            from bridge.eval.demonstrator import demonstrator_success
+
+            res = demonstrator_success(task, self.preset.trials(task), seed=self.opts.seed)
+            write_json_atomic(final, res)
+            return final, {}
+
+        entry = self._step(f"{task}/demonstrator", run,
+                           f"{task}: the scripted demonstrators from the evaluation resets")
+        return json.loads((self.out / entry["output"]).read_text())
+
     # -- the whole task
     def seed_run(self, task: str, data: dict[str, Path], tseed: int) -> tuple[dict[str, Path], dict[str, list]]:
         """Every method trained with training seed ``tseed`` and evaluated: (checkpoints, trials per method)."""
@@ -419,6 +434,8 @@ class Bench:
             res["studies"] = studies
         res["analysis"] = self.analysis(task, data, ckpts["bridge"])
         res["analysis"]["time_match"] = self.ledger.get(f"{task}/time_match")
+        if self.preset.demonstrator:
+            res["demonstrator"] = self.demonstrator(task)
         return res
 
     # -- 5. optional studies (appendix)

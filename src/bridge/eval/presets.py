@@ -49,6 +49,9 @@ class Preset:
     # deep-merged onto every stage's training config (after the preset's steps and batch size):
     # `bridge bench --set KEY=VALUE`
     config_overrides: dict = field(default_factory=dict)
+    # run the scripted demonstrators from the evaluation resets (results.json "demonstrator": the
+    # ceiling of every expert; bridge.eval.demonstrator)
+    demonstrator: bool = True
 
     def counts(self, task: str) -> tuple[int, int]:
         base, support, _ = PAPER_COUNTS[task]
@@ -108,14 +111,14 @@ PRESETS: dict[str, Preset] = {
     # unit tests: a few demos, a few steps, one trial per position
     "tiny": Preset("tiny", scale=0.0, min_demos=3, eval_demos=2, max_teleop=3,
                    steps={"base": 3, "support": 3, "router": 3, "teleop": 3, "mix": 3}, batch_size=8,
-                   trials_per_position=1, max_fault_retries=1, max_episode_s=3.0),
+                   trials_per_position=1, max_fault_retries=1, max_episode_s=3.0, demonstrator=False),
     # `bridge demo`: battery only, within 15 minutes on 2 cores with its default --jobs 2 (the
     # baselines' 2 x 2000 steps on the second core, BRIDGE's 2000 + 1000 + router on the first; with
     # both cores training a batch-64 step takes ~0.13 s each).  Fewer steps per head (800) faulted in
     # every attempt.  Timings and outcomes: docs/experiments.md.
     "demo": Preset("demo", scale=0.1, min_demos=6, eval_demos=4, max_teleop=12,
                    steps={"base": 2000, "support": 1000, "router": 200, "teleop": 2000, "mix": 2000},
-                   trials_per_position=1, max_fault_retries=2, replan_period_s=0.4),
+                   trials_per_position=1, max_fault_retries=2, replan_period_s=0.4, demonstrator=False),
     # `bridge bench --task all --preset cpu --jobs 2` (results/cpu): half of cpu_long's steps (at 2000
     # steps the heads never picked, docs/experiments.md) and the paper's evaluation protocol: 10
     # trials per position for pipe and battery, 5 for pulley, a faulted trial re-run up to 10 times

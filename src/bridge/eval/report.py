@@ -208,6 +208,13 @@ def contact_rows(task_res: dict, methods=METHODS) -> tuple[list[str], list[list[
     return header, rows
 
 
+def demonstrator_rows(task_res: dict) -> tuple[list[str], list[list[str]]]:
+    demo = task_res.get("demonstrator") or {}
+    rows = [[kind, f"{r['successes']}/{r['trials']} ({fmt_pct(r['success_rate'])})", fmt_ci(r["ci95"]),
+             str(r["faults"]), r.get("start", "")] for kind, r in demo.items()]
+    return ["demonstrator", "success", "Wilson 95 %", "faults", "start"], rows
+
+
 def md_table(header, rows) -> str:
     out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     out += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
@@ -403,6 +410,12 @@ def _task_markdown(task: str, tr: dict, figures: set[str]) -> list[str]:
                md_table(h, rows), ""]
     if "success" in figures:
         md += [f"![success {task}](figures/success_{task}.png)", ""]
+    h, rows = demonstrator_rows(tr)
+    if rows:
+        md += ["### The scripted demonstrators from the same resets", "",
+               "Each demonstrator once per evaluation trial (its reset seed and fixture; the support operator "
+               "from its own start, pre_insert): the ceiling of the expert trained on its demonstrations.", "",
+               md_table(h, rows), ""]
     h, rows = contact_rows(tr)
     if rows:
         md += ["### Contact phase: pushes against the spring terminal", "",

@@ -138,7 +138,7 @@ class Study:
                     final.parent.mkdir(parents=True, exist_ok=True)
                     with atomic_dir(final) as tmp:
                         demos.generate(task, "teleop", extra, seed=SEED_STRIDE * (1 + self.seed), out=str(tmp),
-                                       progress=False)
+                                       progress=False, overwrite=True)  # atomic_dir made the empty temp folder
             paths.append(str(final))
         return paths
 

@@ -10,51 +10,17 @@ import math
 import numpy as np
 import pytest
 import zarr
-from scipy.spatial.transform import Rotation
 
 from bridge.cli import main
-from bridge.data.replay_buffer import ReplayBuffer, image_compressor
+from bridge.data.replay_buffer import ReplayBuffer
 from bridge.data.sampler import SamplerConfig, SequenceDataset
 from bridge.data.validate import check, validate
 from bridge.errors import DataError
 
-LENGTHS = (40, 36)
-IMG = 32
-
-
-def write_umi_zip(path, lengths=LENGTHS):
-    rng = np.random.default_rng(0)
-    T = sum(lengths)
-    t = np.arange(T) / 30.0
-    pos = np.stack([0.4 + 0.05 * np.sin(t), 0.02 * np.cos(t), 0.3 - 0.01 * t], axis=1)
-    # a gripper pointing down: SciPy gives exactly [pi, 0, 0]; float32 rounds it to 3.1415927 > pi
-    down = Rotation.from_euler("x", 180, degrees=True)
-    wobble = Rotation.from_rotvec(np.c_[np.zeros(T), 0.05 * np.sin(2 * t), np.zeros(T)])
-    rot = (wobble * down).as_rotvec()
-    rot[0] = down.as_rotvec()
-    tcp = np.concatenate([pos, rot], axis=1)  # float64, as UMI computes it
-    ends = np.cumsum(lengths)
-    starts = ends - np.asarray(lengths)
-    start_pose, end_pose = np.empty_like(tcp), np.empty_like(tcp)
-    for s, e in zip(starts, ends):
-        start_pose[s:e], end_pose[s:e] = tcp[s], tcp[e - 1]
-    img = rng.integers(0, 255, size=(T, IMG, IMG, 3), dtype=np.uint8)
-    with zarr.ZipStore(str(path), mode="w") as store:
-        root = zarr.group(store=store)
-        data, meta = root.require_group("data"), root.require_group("meta")
-        meta.array("episode_ends", ends.astype(np.int64), compressor=None)
-        data.array("robot0_eef_pos", pos.astype(np.float32))
-        data.array("robot0_eef_rot_axis_angle", rot.astype(np.float32))
-        data.array("robot0_gripper_width", (0.05 + 0.02 * np.sin(t))[:, None].astype(np.float32))
-        data.array("robot0_demo_start_pose", start_pose)
-        data.array("robot0_demo_end_pose", end_pose)
-        data.array("camera0_rgb", img, chunks=(1, IMG, IMG, 3), compressor=image_compressor("jpegxl"))
-    return path
-
 
 @pytest.fixture(scope="module")
-def umi_zip(tmp_path_factory):
-    return write_umi_zip(tmp_path_factory.mktemp("umi") / "dataset.zarr.zip")
+def umi_zip(tmp_path_factory, write_umi_zip):
+    return write_umi_zip(tmp_path_factory.mktemp("umi") / "dataset.zarr.zip")  # tests/conftest.py
 
 
 def test_umi_file_has_umi_dtypes_and_validates_clean(umi_zip, capsys):

@@ -116,35 +116,7 @@ def test_preset_overrides_are_checked():
     bench.check_obs_mode(get_preset("cpu"))
 
 
-def write_umi_zip(path, lengths=(40, 36), size=96):
-    """A buffer with only the keys UMI's pipeline writes, its dtypes (float64 demo start/end poses),
-    no metadata of ours and images larger than the configs' 56 px."""
-    import zarr
-
-    T = sum(lengths)
-    t = np.arange(T) / 30.0
-    pos = np.stack([0.45 + 0.05 * np.sin(t), 0.02 * np.cos(t), 0.25 - 0.01 * t], axis=1)
-    rot = np.c_[np.full(T, np.pi), 0.05 * np.sin(2 * t), np.zeros(T)]
-    tcp = np.concatenate([pos, rot], axis=1)
-    ends = np.cumsum(lengths)
-    start_pose, end_pose = np.empty_like(tcp), np.empty_like(tcp)
-    for s, e in zip(ends - np.asarray(lengths), ends):
-        start_pose[s:e], end_pose[s:e] = tcp[s], tcp[e - 1]
-    img = np.random.default_rng(0).integers(0, 255, size=(T, size, size, 3), dtype=np.uint8)
-    with zarr.ZipStore(str(path), mode="w") as store:
-        root = zarr.group(store=store)
-        data, meta = root.require_group("data"), root.require_group("meta")
-        meta.array("episode_ends", ends.astype(np.int64), compressor=None)
-        data.array("robot0_eef_pos", pos.astype(np.float32))
-        data.array("robot0_eef_rot_axis_angle", rot.astype(np.float32))
-        data.array("robot0_gripper_width", (0.05 + 0.02 * np.sin(t))[:, None].astype(np.float32))
-        data.array("robot0_demo_start_pose", start_pose)
-        data.array("robot0_demo_end_pose", end_pose)
-        data.array("camera0_rgb", img, chunks=(1, size, size, 3))
-    return path
-
-
-def test_cpu_rgb_configs_train_bridge_on_a_umi_file_as_it_is(tmp_path):
+def test_cpu_rgb_configs_train_bridge_on_a_umi_file_as_it_is(tmp_path, write_umi_zip):
     """The cpu_rgb configs as shipped (only steps and batch size changed): base on a UMI file, support
     on sim teleop segments with 56-px images, router on both; the policy then steps on a 96-px frame."""
     from bridge.policy import BridgePolicy
@@ -152,7 +124,7 @@ def test_cpu_rgb_configs_train_bridge_on_a_umi_file_as_it_is(tmp_path):
     from bridge.training import stages
     from bridge.training.config import load_config
 
-    umi = write_umi_zip(tmp_path / "dataset.zarr.zip")
+    umi = write_umi_zip(tmp_path / "dataset.zarr.zip", size=96, jpegxl=False)  # images larger than the 56 px
     sup = tmp_path / "support.zarr"
     demos.generate("battery", "support", 2, 3, str(sup), image_size=56, progress=False)
     quick = {"train": {"max_steps": 2, "batch_size": 4, "val_every_steps": 2, "checkpoint_every_steps": 2,

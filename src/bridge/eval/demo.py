@@ -35,6 +35,31 @@ def size_note(task_res: dict) -> str:
     return "\n".join(lines)
 
 
+def comparison_line(task_res: dict, alpha: float = 0.05) -> str:
+    """One line: BRIDGE against the handheld base on the same trials, with Wilson intervals and the
+    paired exact McNemar p-value, and what that lets one conclude at this size."""
+    b, h = task_res.get("bridge"), task_res.get("base_handheld")
+    if not b or not h:
+        return ""
+
+    def rate(r: dict) -> str:
+        lo, hi = r["ci95"]
+        pct = f"{100 * r['success_rate']:.0f} %, 95 % CI {100 * lo:.0f}-{100 * hi:.0f} %"
+        return f"{r['successes']}/{r['trials']} ({pct})"
+
+    c = (task_res.get("comparisons") or {}).get("bridge_vs_base_handheld")
+    if c is None:
+        return f"BRIDGE {rate(b)} against the handheld base {rate(h)}; no paired trials to test."
+    p = float(c["p_value"])
+    if p < alpha:
+        ahead = "BRIDGE" if c["diff"] > 0 else "the handheld base"
+        verdict = f"{ahead} is ahead on the same trials (p < {alpha:g})"
+    else:
+        verdict = ("not distinguishable at this size; results/cpu has the paired comparison at the paper's "
+                   "protocol (battery: 90 trials per method)")
+    return f"BRIDGE {rate(b)} against the handheld base {rate(h)}, exact McNemar p = {p:.2g}: {verdict}."
+
+
 def default_jobs() -> int:
     """Two processes where there are two cores: the baselines train beside BRIDGE's stages."""
     return 2 if (os.cpu_count() or 1) >= 2 else 1
@@ -62,6 +87,7 @@ def run_demo(out: str = "runs/demo", seed: int = 0, command: str = "bridge demo"
     print(f"Sizes used: {meta.get('base')} base, {meta.get('support')} support, {meta.get('full_teleop')} full-teleop "
           f"demos; {preset.trials(TASK)} trials x {len(results[TASK]['info']['positions'])} positions per method; "
           f"steps {preset.steps}.")
+    print(comparison_line(results[TASK]))
     print(size_note(results[TASK]))
     print(f"report: {Path(out) / 'report.md'}\nfigures: {Path(out) / 'figures'}\ntime: {elapsed / 60:.1f} min")
     return 0

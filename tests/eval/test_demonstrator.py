@@ -2,6 +2,7 @@
 
 import pytest
 
+from bridge.errors import BridgeError
 from bridge.eval.demonstrator import demonstrator_success
 
 
@@ -14,6 +15,8 @@ def test_scripted_demonstrators_succeed_from_the_evaluation_resets():
         assert r["successes"] == 1 and r["outcomes"] == {"full": 1}, (kind, r)
         assert r["ci95"][0] < 1.0 == r["ci95"][1]
     assert res["support"]["start"] == "pre_insert" and res["teleop"]["start"] == "reset"
+    with pytest.raises(BridgeError, match="not \\['X'\\]"):
+        demonstrator_success("battery", 1, positions=["X"])
 
 
 def test_the_bench_records_the_demonstrators_once(tmp_path):

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from bridge.errors import BridgeError
 from bridge.eval.success_stats import wilson
 from bridge.eval.trials import trial_seed
 
@@ -22,23 +23,21 @@ def demonstrator_success(task: str, trials_per_position: int, seed: int = 0, kin
                          positions: Sequence[str] | None = None) -> dict:
     """Per demonstrator kind: trials, successes, success_rate, ci95 (Wilson), faults, score and the
     outcome counts, over ``trials_per_position`` trials at each fixture position."""
-    import numpy as np
-
     from bridge.sim import make_env
     from bridge.sim.demos import record_episode
 
     env = make_env(task, obs_mode="lowdim", seed=seed)
     try:
-        positions = list(positions or env.positions)
-        rubric = dict(env.rubric)
+        positions = list(positions or env.positions)  # indexed as evaluate indexes them (trial seeds)
+        bad = [p for p in positions if p not in env.positions]
+        if bad:
+            raise BridgeError(f"demonstrator_success: task {task!r} has positions {list(env.positions)}, not {bad}")
         out: dict = {}
         for kind in kinds:
             successes = faults = 0
             score = 0.0
             outcomes: dict[str, int] = {}
-            for pi, pos in enumerate(env.positions):
-                if pos not in positions:
-                    continue
+            for pi, pos in enumerate(positions):
                 for i in range(trials_per_position):
                     s = trial_seed(seed, pi, i, 0)
                     _, _, info = record_episode(env, task, kind, s, fixture=pos)
@@ -48,11 +47,11 @@ def demonstrator_success(task: str, trials_per_position: int, seed: int = 0, kin
                     faults += bad
                     if not bad:
                         successes += bool(info["success"])
-                        score += float(rubric.get(info["outcome"], info["score"]))
+                        score += float(info["score"])
             n = trials_per_position * len(positions)
             lo, hi = wilson(successes, n)
             out[kind] = {"trials": n, "successes": successes, "success_rate": successes / n if n else 0.0,
-                         "ci95": [lo, hi], "faults": faults, "score": float(np.round(score, 6)),
+                         "ci95": [lo, hi], "faults": faults, "score": round(score, 6),
                          "outcomes": outcomes, "start": "pre_insert" if kind == "support" else "reset"}
         return out
     finally:

@@ -125,3 +125,27 @@ def test_resize_and_masks(tmp_path):
     frames = (np.random.default_rng(0).random((2, 20, 20, 3)) * 255).astype(np.uint8)
     out = I.ImageTransform(size=10, jitter=None, mask=m)(frames)
     assert out.shape == (2, 3, 10, 10) and out[:, :, 0, 0].abs().sum() == 0
+
+
+def test_per_step_action_ranges_resolve_the_near_waypoints():
+    """A chunk relative to the current pose: step 0 spans millimetres, step 23 decimetres.  Per-step
+    statistics give each step its own range, so the near waypoints fill [-1, 1] too."""
+    rng = np.random.default_rng(3)
+    chunk = np.cumsum(rng.normal(0.0, 0.005, size=(400, 24, 10)), axis=1)  # a random walk from 0
+    glob = Normalizer.fit({"action": chunk}, identity_dims={"action": ()})
+    per = Normalizer.fit({"action": chunk}, identity_dims={"action": ()}, per_step_keys=("action",))
+    assert per.per_step("action") and not glob.per_step("action")
+    assert per.params["action"]["scale"].shape == (24, 10)
+    y_glob, y_per = glob.normalize("action", chunk), per.normalize("action", chunk)
+    assert y_per.min() == pytest.approx(-1.0) and y_per.max() == pytest.approx(1.0)
+    # step 0 (one 5 mm step): all of [-1, 1] per step, under a third of it with one global range
+    assert (np.ptp(y_per[:, 0, :3], axis=0) > 1.99).all() and (np.ptp(y_glob[:, 0, :3], axis=0) < 0.6).all()
+    np.testing.assert_allclose(per.unnormalize("action", y_per), chunk, atol=1e-9)
+    t = torch.from_numpy(chunk[:8].astype(np.float32))
+    np.testing.assert_allclose(per.unnormalize("action", per.normalize("action", t)).numpy(), chunk[:8], atol=1e-6)
+    # the (H, D) statistics survive a save and load; a chunk of another length is refused
+    assert Normalizer.from_dict(json.loads(json.dumps(per.to_dict()))) == per
+    with pytest.raises(DataError, match="per-step statistics for 24 steps"):
+        per.normalize("action", chunk[:, :12])
+    with pytest.raises(DataError, match=r"key=action: per-step statistics need \(N, H, D\)"):
+        Normalizer.fit({"action": chunk[:, 0]}, per_step_keys=("action",))

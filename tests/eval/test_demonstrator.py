@@ -35,3 +35,51 @@ def test_the_bench_records_the_demonstrators_once(tmp_path):
     path = tmp_path / "battery" / "demonstrator.json"
     path.write_text(json.dumps({**first, "marker": {}}))
     assert b.demonstrator("battery") == {**first, "marker": {}}  # resumed: read back, not re-run
+
+
+def test_the_sim_backend_records_whether_the_support_phase_was_reached():
+    pytest.importorskip("mujoco")
+    from bridge.runtime.backends import SimBackend
+
+    be = SimBackend.make("battery", seed=0, start="pre_insert")  # part in hand at the opening
+    try:
+        be.advance()
+        assert be.reached_phase and be.outcome()["reached_phase"]
+        be.reset(seed=0)  # from the tray: the phase is seconds away
+        for _ in range(3):
+            be.advance()
+        assert not be.reached_phase and not be.outcome()["reached_phase"]
+    finally:
+        be.close()
+
+
+def test_each_expert_is_measured_against_its_own_demonstrator():
+    from bridge.eval.demonstrator import experts_against_demonstrators
+    from bridge.eval.trials import TrialResult
+
+    def trial(method, i, success=False, reached=False, faulted=False, attempt=0, gave_up=False):
+        return TrialResult(task="battery", method=method, position="C", trial=i, seed=i, label="" if faulted else "x",
+                           score=0.0, success=success, faulted=faulted, attempt=attempt, gave_up=gave_up,
+                           extra={"reached_phase": reached and not faulted})
+
+    per_seed = {
+        "base_teleop": {0: [trial("t", 0, True), trial("t", 1, True), trial("t", 2)],
+                        1: [trial("t", 0, True), trial("t", 1), trial("t", 2, faulted=True), trial("t", 2, True, attempt=1)]},
+        "support_alone": {0: [trial("s", i, True) for i in range(3)]},
+        # the handheld base never seats, but reaches the support phase in 2 of 3 (a given-up trial counts as not)
+        "base_handheld": {0: [trial("h", 0, reached=True), trial("h", 1, reached=True),
+                              trial("h", 2, faulted=True, gave_up=True)]},
+    }
+    demo = {kind: {"success_rate": 1.0} for kind in ("teleop", "support", "handheld")}
+    out = experts_against_demonstrators(per_seed, demo)
+    assert list(out) == ["base_teleop", "support_alone", "base_handheld"]
+    t = out["base_teleop"]
+    assert (t["successes"], t["trials"]) == (4, 6) and [s["successes"] for s in t["seeds"]] == [2, 2]
+    assert t["ratio"] == pytest.approx(4 / 6) and not t["meets_target"]
+    assert out["support_alone"]["ratio"] == 1.0 and out["support_alone"]["meets_target"]
+    h = out["base_handheld"]
+    assert (h["successes"], h["trials"]) == (2, 3) and h["measure"] == "reaching the support phase"
+    assert h["ci95"][0] < 2 / 3 < h["ci95"][1]
+    half = experts_against_demonstrators(per_seed, {**demo, "teleop": {"success_rate": 0.8}})["base_teleop"]
+    assert half["ratio"] == pytest.approx((4 / 6) / 0.8) and half["meets_target"]
+    assert experts_against_demonstrators({"base_teleop": per_seed["base_teleop"]}, {}) == {}

@@ -10,6 +10,7 @@ from bridge.data.schema import WindowSpec
 from bridge.errors import BridgeError, ConfigError, DataError
 from bridge.policy import AdapterConfig, BridgePolicy, ExpertConfig, HeadConfig, PolicyConfig, RouterConfig
 from bridge.policy.processor import current_pose
+from bridge.policy.config import SwitchingConfig
 
 torch.set_num_threads(1)
 
@@ -42,6 +43,10 @@ def test_config_json_round_trip_and_errors():
         PolicyConfig(window=WindowSpec(action_horizon=10)).validate()
     with pytest.raises(ConfigError, match="router needs a support"):
         PolicyConfig(support=None).validate()
+    with pytest.raises(ConfigError, match=r"switching.pin: 'teleop' is not null"):
+        PolicyConfig(switching=SwitchingConfig(pin="teleop")).validate()
+    with pytest.raises(ConfigError, match="switching.pin: 'support' needs a support expert"):
+        PolicyConfig(support=None, router=None, switching=SwitchingConfig(pin="support")).validate()
     lowdim = PolicyConfig.lowdim(12, support=None, router=None)
     assert lowdim.mode == "lowdim" and lowdim.encoder.scene_dim == 12
 
@@ -68,6 +73,23 @@ def test_only_the_active_expert_denoises(kit):
     assert counts == {"base": 20, "support": 12}
     assert set(out.extra) == {"actions_base", "actions_support", "actions_mixed"}
     np.testing.assert_array_equal(out.extra["actions_mixed"], out.extra["actions_support"])  # all steps masked
+
+
+def test_a_pinned_support_expert_runs_alone_without_a_router_and_survives_a_save(kit, tmp_path):
+    """Evaluating the support expert alone (the bench's support_alone, from the support start): a
+    stage-2 checkpoint has no router; pinned, its support expert acts from the first call at its gains."""
+    policy = BridgePolicy(kit.tiny_cfg(router=False))
+    counts = count_unet_calls(policy)
+    rng = np.random.default_rng(0)
+    policy.reset(seed=0)
+    assert policy.step(kit.make_window(rng), 0.0).expert == "base"  # no router: the base, as before
+    policy.cfg.switching.pin = "support"
+    policy.reset(seed=0)
+    outs = [policy.step(kit.make_window(rng), t) for t in (0.0, 0.1)]
+    assert [o.expert for o in outs] == ["support", "support"] and counts == {"base": 4, "support": 8}
+    np.testing.assert_allclose(outs[0].gains.K, policy.experts["support"].gains.K)
+    policy.save_pretrained(tmp_path / "pinned")
+    assert BridgePolicy.from_pretrained(tmp_path / "pinned").cfg.switching.pin == "support"
 
 
 def test_support_expert_window_starts_at_the_switch_pose(kit):

@@ -102,3 +102,11 @@ def test_blend_chunks_starts_at_the_old_chunk_and_ends_at_the_new():
     np.testing.assert_allclose(out[1, :3], (1 - w) * np.array([0.6, 0, 0]) + w * np.array([0, 0.1, 0]), atol=1e-9)
     np.testing.assert_allclose(out[1, 5], w * 0.4, atol=1e-9)
     np.testing.assert_array_equal(blend_chunks(ts_old, old, ts_new, new, 0.5, 0.0), new)  # off
+
+
+def test_a_pinned_expert_runs_from_the_first_call_whatever_the_gate():
+    sw = Switcher(SwitchingConfig(pin="support"))
+    assert run(sw, [(0.0, 0.0), (0.0, 0.1), (0.9, 0.2), (0.0, 5.0)]) == ["support"] * 4
+    assert sw.switch_time == 0.0  # the support segment starts where the episode does
+    sw = Switcher(SwitchingConfig(pin="base"))
+    assert run(sw, high_for(1.0)) == ["base"] * 51

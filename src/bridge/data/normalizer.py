@@ -1,6 +1,11 @@
 """Per-dimension affine normalisation: positions, gripper and force to [-1, 1], rot6d left as is.
 
 Fitted on training data (min/max per feature dimension), saved as plain JSON next to a checkpoint.
+A key fitted *per step* (``per_step_keys``; the action chunk under ``SamplerConfig.action_norm =
+"per_step"``) gets one range per position of its window, shape (H, D): a chunk's first waypoints,
+relative to the current pose, span a few millimetres while its last span decimetres, so one range
+for all of them spends the network's [-1, 1] on the far waypoints and resolves the ones executed
+next coarsely.
 ``y = x * scale + offset``; each range is floored (``MIN_RANGE``) so a nearly constant dimension
 cannot amplify small live deviations, identity dimensions have scale 1 and offset 0.  Works on numpy
 arrays and torch tensors.
@@ -34,6 +39,9 @@ MIN_RANGE_DEFAULT = 0.01
 # How the action's rot6d is treated (SamplerConfig.action_rot6d): "identity" as above, "range"
 # scaled over its fitted range like the positions.
 ACTION_ROT6D = ("identity", "range")
+# How the action chunk's ranges are fitted (SamplerConfig.action_norm): "global", one range per
+# dimension over every step of the chunk; "per_step", one per (step, dimension).
+ACTION_NORM = ("global", "per_step")
 FORMAT = "bridge-normalizer/1"
 
 
@@ -53,9 +61,11 @@ class Normalizer:
     # ----------------------------------------------------------------- fitting
     @classmethod
     def fit(cls, source, identity_dims: Mapping[str, Iterable[int]] | None = None,
-            min_range: Mapping[str, float] | None = None) -> Normalizer:
+            min_range: Mapping[str, float] | None = None, per_step_keys: Iterable[str] = ()) -> Normalizer:
         """From a ``SequenceDataset`` (its raw features over every sample) or ``{key: (N, D) array}``
-        (or an iterable of such dicts, reduced batch by batch)."""
+        (or an iterable of such dicts, reduced batch by batch).  Keys in ``per_step_keys`` must come
+        as (N, H, D) and get (H, D) statistics."""
+        per_step = set(per_step_keys)
         identity_dims = {**IDENTITY_DIMS, **(identity_dims or {})}
         if hasattr(source, "iter_raw_features"):
             batches = source.iter_raw_features()
@@ -68,12 +78,19 @@ class Normalizer:
         for batch in batches:
             for k, x in batch.items():
                 x = np.asarray(x, dtype=np.float64)
-                x = x.reshape(-1, x.shape[-1])
+                if k in per_step:
+                    if x.ndim != 3:
+                        raise DataError(f"Normalizer.fit: key={k}: per-step statistics need (N, H, D) features, "
+                                        f"got shape {x.shape}")
+                else:
+                    x = x.reshape(-1, x.shape[-1])
                 if not len(x):
                     continue
                 if not np.isfinite(x).all():
                     raise DataError(f"Normalizer.fit: key={k}: non-finite values in the training features")
                 mn, mx = x.min(axis=0), x.max(axis=0)
+                if k in lo and lo[k].shape != mn.shape:
+                    raise DataError(f"Normalizer.fit: key={k}: features of shape {mn.shape} after {lo[k].shape}")
                 lo[k] = mn if k not in lo else np.minimum(lo[k], mn)
                 hi[k] = mx if k not in hi else np.maximum(hi[k], mx)
         if not lo:
@@ -122,8 +139,8 @@ class Normalizer:
         if d.get("format") != FORMAT or "keys" not in d:
             raise DataError(f"not a normalizer file (format={d.get('format')!r}, expected {FORMAT!r})")
         for k, p in d["keys"].items():
-            if "scale" not in p or "offset" not in p or len(p["scale"]) != len(p["offset"]):
-                raise DataError(f"normalizer: key={k}: needs 'scale' and 'offset' of equal length")
+            if "scale" not in p or "offset" not in p or np.shape(p["scale"]) != np.shape(p["offset"]):
+                raise DataError(f"normalizer: key={k}: needs 'scale' and 'offset' of equal shape")
         return cls(d["keys"])
 
     def save(self, path: str | os.PathLike) -> Path:
@@ -148,8 +165,12 @@ class Normalizer:
         return isinstance(other, Normalizer) and self.keys == other.keys and all(
             np.array_equal(self.params[k][n], other.params[k][n]) for k in self.keys for n in ("scale", "offset"))
 
+    def per_step(self, key: str) -> bool:
+        """Whether ``key`` has one range per window step ((H, D) statistics)."""
+        return self.params[key]["scale"].ndim == 2
+
     def __repr__(self) -> str:
-        return "Normalizer(" + ", ".join(f"{k}[{len(p['scale'])}]" for k, p in self.params.items()) + ")"
+        return "Normalizer(" + ", ".join(f"{k}{list(p['scale'].shape)}" for k, p in self.params.items()) + ")"
 
 
 def _range_params(lo: np.ndarray, hi: np.ndarray, identity: Iterable[int],
@@ -163,8 +184,8 @@ def _range_params(lo: np.ndarray, hi: np.ndarray, identity: Iterable[int],
         scale = np.where(flat, 1.0, 2.0 / np.where(flat, 1.0, rng))
         offset = np.where(flat, -(hi + lo) / 2.0, -1.0 - lo * scale)
     ident = [i for i in identity if i < len(lo)]
-    scale[ident] = 1.0
-    offset[ident] = 0.0
+    scale[..., ident] = 1.0
+    offset[..., ident] = 0.0
     return {"scale": scale, "offset": offset, "min": lo, "max": hi}
 
 
@@ -175,3 +196,6 @@ def _is_torch(x) -> bool:
 def _check_dim(key: str, x, scale) -> None:
     if x.shape[-1] != scale.shape[-1]:
         raise DataError(f"Normalizer: key={key}: last dimension {x.shape[-1]} != fitted {scale.shape[-1]}")
+    if scale.ndim == 2 and (x.ndim < 2 or x.shape[-2] != scale.shape[0]):
+        raise DataError(f"Normalizer: key={key}: per-step statistics for {scale.shape[0]} steps, "
+                        f"got features of shape {tuple(x.shape)}")

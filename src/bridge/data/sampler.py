@@ -28,7 +28,7 @@ from torch.utils.data import Dataset
 
 from bridge.data import features, poses, schema
 from bridge.data.images import ImageMask, ImageTransform, JitterConfig
-from bridge.data.normalizer import ACTION_ROT6D, Normalizer
+from bridge.data.normalizer import ACTION_NORM, ACTION_ROT6D, Normalizer
 from bridge.data.replay_buffer import ReplayBuffer
 from bridge.data.validate import check as validate_check
 from bridge.errors import DataError
@@ -54,6 +54,10 @@ class SamplerConfig:
     # positions, so a small network resolves the few hundredths of rot6d a task's rotations span
     # (docs/experiments.md: the CPU battery experts' rotation error drove them off the path).
     action_rot6d: str = "identity"
+    # How the action chunk's ranges are fitted: "global", one per dimension over the whole chunk (the
+    # default); "per_step", one per chunk step and dimension, so the waypoints executed next, a few
+    # millimetres from the current pose, fill [-1, 1] as the far ones do (docs/experiments.md).
+    action_norm: str = "global"
 
     @classmethod
     def from_policy(cls, policy_cfg, **rest) -> SamplerConfig:
@@ -72,6 +76,8 @@ class SamplerConfig:
             raise DataError(f"SamplerConfig.extra_latency_steps must be >= 0, got {self.extra_latency_steps}")
         if self.action_rot6d not in ACTION_ROT6D:
             raise DataError(f"SamplerConfig.action_rot6d: {self.action_rot6d!r} is not one of {ACTION_ROT6D}")
+        if self.action_norm not in ACTION_NORM:
+            raise DataError(f"SamplerConfig.action_norm: {self.action_norm!r} is not one of {ACTION_NORM}")
 
 
 @dataclass
@@ -224,7 +230,8 @@ class SequenceDataset(Dataset):
         self._handles_pid: int | None = None
         identity = {"action": ()} if cfg.action_rot6d == "range" else None
         self.normalizer = normalizer if normalizer is not None else (
-            Normalizer.fit(self, identity_dims=identity) if len(self) else None)
+            Normalizer.fit(self, identity_dims=identity,
+                           per_step_keys=("action",) if cfg.action_norm == "per_step" else ()) if len(self) else None)
 
     # ------------------------------------------------------------------ indexing
     def _build_index(self) -> None:

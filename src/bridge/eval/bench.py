@@ -47,6 +47,7 @@ from bridge.eval.success_stats import TrialResult, aggregate, comparisons, poole
 
 METHODS = report_mod.METHODS
 BESIDE_METHODS = ("naive_mix", "base_teleop")  # with jobs=2 trained and evaluated in the second process
+SUPPORT_ALONE = "support_alone"  # the support expert alone from the support demos' start (evaluation's pin)
 CKPT_OF = {"base_handheld": "base", "naive_mix": "mix", "bridge": "router", "base_teleop": "teleop"}
 # seed slot of each dataset role (seed_for); a study's own datasets are declared with the study
 DATASET_SEEDS = {"eval": 1, "base": 2, "support": 3, "full_teleop": 4,
@@ -313,12 +314,15 @@ class Bench:
 
     # -- 3. evaluation
     def evaluation(self, task: str, method: str, ckpt: Path, smooth_s: float | None = None, robot: str = "A",
-                   image_size: int | None = None, tseed: int | None = None) -> list[TrialResult]:
+                   image_size: int | None = None, tseed: int | None = None, pin: str | None = None,
+                   start: str | None = None) -> list[TrialResult]:
         """The paper's protocol on ``ckpt`` (on sim ``robot``, with wrist images of ``image_size``
         pixels when given; ``smooth_s``: the runtime's smooth transitions, gain ramp and action blend
         of that many seconds, instead of a hard switch).  ``tseed`` (the training seed of ``ckpt``)
         only files the trials: every training seed meets the same trial seeds (the bench's
-        ``--seed``), so methods pair up trial for trial within each training seed."""
+        ``--seed``), so methods pair up trial for trial within each training seed.  ``pin``: run
+        that expert alone (``SwitchingConfig.pin``); ``start``: the reset's start (``pre_insert``:
+        where the support demos start)."""
         from bridge.eval.trials import evaluate
         from bridge.policy import BridgePolicy
 
@@ -331,6 +335,9 @@ class Bench:
         def run():
             done = _load_trials(partial)
             policy = BridgePolicy.from_pretrained(str(ckpt))
+            if pin is not None:
+                policy.cfg.switching.pin = pin
+                policy.cfg.validate()
             if smooth_s is not None:
                 policy.cfg.switching.ramp_s = smooth_s
                 policy.cfg.switching.blend_s = smooth_s
@@ -350,7 +357,8 @@ class Bench:
                               method=method, max_retries=self.preset.max_fault_retries, done=done, on_trial=keep,
                               max_episode_s=self.preset.max_episode_s, replan_period_s=self.preset.replan_period_s,
                               progress=self.opts.progress, threads=1,  # batch-1 steps: see evaluate
-                              env_kwargs=_env_kwargs(robot, image_size), **batching)
+                              env_kwargs=_env_kwargs(robot, image_size),
+                              reset_options={"start": start} if start else None, **batching)
             write_json_atomic(final, [t.to_dict() for t in trials])
             partial.unlink(missing_ok=True)
             return final, {"trials": len(trials)}
@@ -405,6 +413,9 @@ class Bench:
         for m in METHODS:
             if m not in done:  # jobs=2: read back
                 done[m] = self.evaluation(task, m, ck[CKPT_OF[m]], tseed=tseed)
+        if self.preset.demonstrator:  # each expert against its demonstrator: the support expert alone
+            done[SUPPORT_ALONE] = self.evaluation(task, SUPPORT_ALONE, ck["support"], tseed=tseed, pin="support",
+                                                  start="pre_insert")
         return ck, done
 
     def run_task(self, task: str) -> dict:
@@ -435,7 +446,12 @@ class Bench:
         res["analysis"] = self.analysis(task, data, ckpts["bridge"])
         res["analysis"]["time_match"] = self.ledger.get(f"{task}/time_match")
         if self.preset.demonstrator:
+            from bridge.eval.demonstrator import experts_against_demonstrators
+
             res["demonstrator"] = self.demonstrator(task)
+            res["experts"] = experts_against_demonstrators(
+                {m: per_method[m] for m in ("base_teleop", "base_handheld")} |
+                {SUPPORT_ALONE: {ts: runs[ts][1][SUPPORT_ALONE] for ts in seeds}}, res["demonstrator"])
         return res
 
     # -- 5. optional studies (appendix)

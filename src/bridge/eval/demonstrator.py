@@ -56,3 +56,46 @@ def demonstrator_success(task: str, trials_per_position: int, seed: int = 0, kin
         return out
     finally:
         env.close()
+
+
+# Each expert, what it is measured on, and the demonstrator whose demos it was trained on.  The
+# handheld base is trained on handheld demos that the paper does not expect it to finish: its own
+# part is the approach, so it is measured on reaching the task's support phase (``env.task.phase()``,
+# e.g. the battery at the holder's opening in the hand; a success counts as reached).
+EXPERTS = (
+    ("base_teleop", "teleop", "success on the full task", "success"),
+    ("support_alone", "support", "success from the support start (pre_insert)", "success"),
+    ("base_handheld", "handheld", "reaching the support phase", "reached_phase"),
+)
+TARGET_RATIO = 0.8  # an expert "learned what it was shown" at >= 80 % of its demonstrator's success
+
+
+def experts_against_demonstrators(per_seed: dict, demonstrator: dict) -> dict:
+    """``per_seed[method][training seed]``: the attempts of ``base_teleop``, ``support_alone`` and
+    ``base_handheld`` (missing methods are skipped); ``demonstrator``: :func:`demonstrator_success`.
+
+    Per expert: what it is measured on, trials, successes, rate, Wilson ci95 pooled over the
+    training seeds, the per-seed counts, the demonstrator's rate on the same resets and the ratio of
+    the two (``meets_target``: ratio >= ``TARGET_RATIO``).  The demonstrator's rate for the
+    ``reached_phase`` measure is its success rate (a success reaches the phase on the way)."""
+    from bridge.eval.success_stats import trial_outcomes
+
+    out = {}
+    for method, kind, what, measure in EXPERTS:
+        if method not in per_seed or kind not in demonstrator:
+            continue
+        seeds, k_all, n_all = [], 0, 0
+        for ts in sorted(per_seed[method]):
+            outs = trial_outcomes(per_seed[method][ts])
+            k = sum(bool(o.success if measure == "success" else o.extra.get("reached_phase", o.success))
+                    for o in outs)
+            seeds.append({"seed": int(ts), "trials": len(outs), "successes": k})
+            k_all, n_all = k_all + k, n_all + len(outs)
+        rate = k_all / n_all if n_all else 0.0
+        demo = float(demonstrator[kind]["success_rate"])
+        ratio = rate / demo if demo > 0 else None
+        out[method] = {"measure": what, "trials": n_all, "successes": k_all, "rate": rate,
+                       "ci95": list(wilson(k_all, n_all)), "seeds": seeds, "demonstrator": kind,
+                       "demonstrator_rate": demo, "ratio": ratio,
+                       "meets_target": ratio is not None and ratio >= TARGET_RATIO}
+    return out

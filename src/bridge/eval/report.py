@@ -215,6 +215,19 @@ def demonstrator_rows(task_res: dict) -> tuple[list[str], list[list[str]]]:
     return ["demonstrator", "success", "Wilson 95 %", "faults", "start"], rows
 
 
+EXPERT_NAMES = {"base_teleop": "Base (teleop)", "support_alone": "Support expert alone", "base_handheld": "Base (handheld)"}
+
+
+def expert_rows(task_res: dict) -> tuple[list[str], list[list[str]]]:
+    ex = task_res.get("experts") or {}
+    rows = [[EXPERT_NAMES.get(m, m), r["measure"], f"{r['successes']}/{r['trials']} ({fmt_pct(r['rate'])})",
+             fmt_ci(r["ci95"]), " / ".join(str(s["successes"]) for s in r["seeds"]),
+             f"{r['demonstrator']} {fmt_pct(r['demonstrator_rate'])}",
+             "--" if r["ratio"] is None else f"{r['ratio']:.2f}" + (" (>= 0.8)" if r["meets_target"] else "")]
+            for m, r in ex.items()]
+    return ["expert", "measured on", "success", "Wilson 95 %", "per seed", "its demonstrator", "ratio"], rows
+
+
 def md_table(header, rows) -> str:
     out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     out += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
@@ -415,6 +428,13 @@ def _task_markdown(task: str, tr: dict, figures: set[str]) -> list[str]:
         md += ["### The scripted demonstrators from the same resets", "",
                "Each demonstrator once per evaluation trial (its reset seed and fixture; the support operator "
                "from its own start, pre_insert): the ceiling of the expert trained on its demonstrations.", "",
+               md_table(h, rows), ""]
+    h, rows = expert_rows(tr)
+    if rows:
+        md += ["### Each expert against its demonstrator", "",
+               "The teleop base on the full task; the support expert alone (pinned, no router) from the support "
+               "demos' start; the handheld base on reaching the task's support phase (its part of the task). "
+               "Pooled over training seeds; the ratio is to the demonstrator's success on the same resets.", "",
                md_table(h, rows), ""]
     h, rows = contact_rows(tr)
     if rows:

@@ -310,6 +310,7 @@ def _result(task: str, opts: EvalOptions, pos: str, i: int, attempt: int, s: int
         gave_up=faulted and attempt >= opts.max_retries, steps=summary.policy_calls,
         sim_time_s=summary.duration_s, wall_time_s=wall_s, support_fraction=summary.support_fraction,
         extra={"switches": summary.switches, "safety": summary.safety_counts, "mean_step_ms": summary.mean_step_ms,
+               "reached_phase": (not faulted) and bool(out.get("reached_phase", False)),
                **({"contact": out["contact"]} if out.get("contact") else {})},
     )
 

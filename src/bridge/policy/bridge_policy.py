@@ -316,7 +316,8 @@ class BridgePolicy(nn.Module):
         gates = lead.gate(z_base).float().cpu().numpy()
         active = []
         for p, w, t, gate in zip(policies, windows, ts, gates):
-            a = p.switching.update(gate[cfg.switching.gate_index], t) if lead.router is not None else "base"
+            a = (p.switching.update(gate[cfg.switching.gate_index], t)
+                 if lead.router is not None or cfg.switching.pin is not None else "base")
             if p.switching.switched:
                 p._support_start = current_pose(w) if a == "support" else None
             active.append(a)

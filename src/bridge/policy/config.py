@@ -90,6 +90,8 @@ class SwitchingConfig:
     gate_index: int = 0                          # which step of g_{t:t+H} drives the switch (0 = now)
     ramp_s: float = 0.0                          # smooth option: gain ramp duration at a switch (0 = hard)
     blend_s: float = 0.0                         # smooth option: action blend window at a switch (0 = hard)
+    pin: str | None = None                       # "base" | "support": that expert throughout, whatever the
+    #                                              gate (evaluating one expert alone, e.g. support from its start)
 
     def exit_threshold(self) -> float:
         if self.eta_exit is not None:
@@ -164,6 +166,10 @@ class PolicyConfig:
             bad("switching", "durations must be >= 0")
         if not 0 <= sw.gate_index < self.window.action_horizon:
             bad("switching.gate_index", f"{sw.gate_index} outside the horizon {self.window.action_horizon}")
+        if sw.pin not in (None, "base", "support"):
+            bad("switching.pin", f"{sw.pin!r} is not null, 'base' or 'support'")
+        if sw.pin == "support" and self.support is None:
+            bad("switching.pin", "'support' needs a support expert")
         return self
 
     # ------------------------------------------------------------------ JSON

@@ -47,6 +47,10 @@ class Switcher:
             self.reset()  # time went backwards: a new episode
         self.last_t = t
         self.switched = False
+        if cfg.pin is not None:  # one expert throughout: switched to at the first call
+            if self.active != cfg.pin:
+                self._switch(cfg.pin, t)
+            return self.active
         if self.active == "base":
             if gate > cfg.eta:
                 if self._pending_since is None:

@@ -119,6 +119,7 @@ class SimBackend:
         self.info: dict = {}
         self.terminated = False
         self.truncated = False
+        self.reached_phase = False
         if reset_seed is not None or reset_options is not None:
             self.reset(seed=reset_seed, options=reset_options)
 
@@ -135,6 +136,7 @@ class SimBackend:
         self._pending.clear()
         self.info = dict(info)
         self.terminated = self.truncated = False
+        self.reached_phase = False  # whether the task's support phase (env.task.phase()) was reached
         self._state = _state_from_obs(obs, self.info)
         return self._state
 
@@ -173,6 +175,7 @@ class SimBackend:
             self._pending.clear()
         obs, _reward, terminated, truncated, info = self.env.step_frame()
         self.info = dict(info)
+        self.reached_phase = self.reached_phase or bool(self.info.get("phase", 0))
         self.terminated, self.truncated = bool(terminated), bool(truncated)
         self._state = _state_from_obs(obs, self.info)
         return self._state
@@ -184,7 +187,8 @@ class SimBackend:
         """The env's verdict on the episode (label, score, success, faulted; ``contact``: how the
         contact phase went, where the task measures it)."""
         o = self.env.evaluate()
-        out: dict[str, Any] = {"outcome": o.label, "score": float(o.score), "success": bool(o.success)}
+        out: dict[str, Any] = {"outcome": o.label, "score": float(o.score), "success": bool(o.success),
+                               "reached_phase": self.reached_phase or bool(o.success)}
         if stats := self.env.contact_stats():
             out["contact"] = stats
         out["faulted"] = bool(self.info.get("faulted", False))

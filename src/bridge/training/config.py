@@ -17,7 +17,7 @@ from typing import Any
 import yaml
 
 from bridge.atomic_io import write_text_atomic
-from bridge.data.normalizer import ACTION_ROT6D
+from bridge.data.normalizer import ACTION_NORM, ACTION_ROT6D
 from bridge.dataclass_build import build_dataclass
 from bridge.errors import ConfigError
 from bridge.policy.config import PolicyConfig
@@ -123,6 +123,7 @@ class SamplerSection:
     mask_path: str | None = None  # gripper-body mask
     validate: bool = True
     action_rot6d: str = "identity"  # "range": normalise the action's rot6d like positions (SamplerConfig)
+    action_norm: str = "global"  # "per_step": one action range per chunk step (SamplerConfig)
 
 
 @dataclass
@@ -156,7 +157,8 @@ class ExperimentConfig:
                          ("router.knn.precision", self.router.knn.precision in ("auto", "bf16", "fp32")),
                          ("router.targets", self.router.targets in ("future", "broadcast")),
                          ("router.steps", self.router.steps >= 1),
-                         ("sampler.action_rot6d", self.sampler.action_rot6d in ACTION_ROT6D)):
+                         ("sampler.action_rot6d", self.sampler.action_rot6d in ACTION_ROT6D),
+                         ("sampler.action_norm", self.sampler.action_norm in ACTION_NORM)):
             if not ok:
                 raise ConfigError(f"{where}: {name}: invalid value {_get(self, name)!r}")
         if self.support_stiffness is not None and len(self.support_stiffness) != 6:

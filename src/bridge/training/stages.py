@@ -50,7 +50,7 @@ def sampler_config(cfg: ExperimentConfig):
     return SamplerConfig.from_policy(
         p, extra_latency_steps=s.latency_steps, image_size=(s.image_size or p.encoder.image_size) if rgb else None,
         jitter=JitterConfig() if s.jitter else None, mask_path=s.mask_path, validate=s.validate,
-        action_rot6d=s.action_rot6d,
+        action_rot6d=s.action_rot6d, action_norm=s.action_norm,
     )
 
 

@@ -64,7 +64,8 @@ def test_each_expert_is_measured_against_its_own_demonstrator():
 
     per_seed = {
         "base_teleop": {0: [trial("t", 0, True), trial("t", 1, True), trial("t", 2)],
-                        1: [trial("t", 0, True), trial("t", 1), trial("t", 2, faulted=True), trial("t", 2, True, attempt=1)]},
+                        1: [trial("t", 0, True), trial("t", 1), trial("t", 2, faulted=True),
+                            trial("t", 2, True, attempt=1)]},
         "support_alone": {0: [trial("s", i, True) for i in range(3)]},
         # the handheld base never seats, but reaches the support phase in 2 of 3 (a given-up trial counts as not)
         "base_handheld": {0: [trial("h", 0, reached=True), trial("h", 1, reached=True),

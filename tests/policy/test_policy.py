@@ -9,8 +9,8 @@ import torch
 from bridge.data.schema import WindowSpec
 from bridge.errors import BridgeError, ConfigError, DataError
 from bridge.policy import AdapterConfig, BridgePolicy, ExpertConfig, HeadConfig, PolicyConfig, RouterConfig
-from bridge.policy.processor import current_pose
 from bridge.policy.config import SwitchingConfig
+from bridge.policy.processor import current_pose
 
 torch.set_num_threads(1)
 

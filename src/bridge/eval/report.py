@@ -215,7 +215,8 @@ def demonstrator_rows(task_res: dict) -> tuple[list[str], list[list[str]]]:
     return ["demonstrator", "success", "Wilson 95 %", "faults", "start"], rows
 
 
-EXPERT_NAMES = {"base_teleop": "Base (teleop)", "support_alone": "Support expert alone", "base_handheld": "Base (handheld)"}
+EXPERT_NAMES = {"base_teleop": "Base (teleop)", "support_alone": "Support expert alone",
+                "base_handheld": "Base (handheld)"}
 
 
 def expert_rows(task_res: dict) -> tuple[list[str], list[list[str]]]:

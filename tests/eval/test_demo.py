@@ -1,6 +1,6 @@
 """`bridge demo`'s closing note says what its numbers mean at its size."""
 
-from bridge.eval.demo import comparison_line, size_note
+from bridge.eval.demo import comparison_line, experts_lines, size_note
 
 
 def test_size_note_names_methods_whose_every_attempt_faulted():
@@ -9,11 +9,21 @@ def test_size_note_names_methods_whose_every_attempt_faulted():
     note = size_note(res)
     assert note.startswith("Every attempt of Base Policy (Handheld) faulted")
     assert "BRIDGE" not in note.splitlines()[0] and "Teleoperated" not in note  # some valid trials / no attempts
-    assert "results/cpu_long" in note
+    assert "results/cpu" in note
     assert size_note({"bridge": {"trials": 3, "faults": 0}}).startswith("At this size")
     # given-up trials are in the denominator now: all three given up is still "every attempt faulted"
     assert size_note({"bridge": {"trials": 3, "gave_up": 3, "faults": 6}}).startswith("Every attempt of BRIDGE")
     assert size_note({"bridge": {"trials": 3, "gave_up": 2, "faults": 6}}).startswith("At this size")
+
+
+def test_experts_lines_put_each_expert_beside_its_demonstrator():
+    res = {"experts": {"support_alone": {"measure": "success from the support start (pre_insert)", "trials": 12,
+                                         "successes": 11, "rate": 11 / 12, "ci95": [0.646, 0.989],
+                                         "demonstrator_rate": 1.0, "ratio": 11 / 12}}}
+    assert experts_lines(res) == ("Each expert against its demonstrator:\n  Support expert alone, success from the "
+                                  "support start (pre_insert): 11/12 (92 %, 95 % CI 65-99 %), 0.92 of its "
+                                  "demonstrator's 100 %")
+    assert experts_lines({}) == ""
 
 
 def test_comparison_line_says_what_the_paired_test_allows():

@@ -72,6 +72,11 @@ def _build():
     task["demonstrator"] = {"teleop": {"trials": 30, "successes": 29, "success_rate": 29 / 30, "ci95": [0.833, 0.994],
                                        "faults": 1, "score": 29.0, "outcomes": {"full": 29, "faulted": 1},
                                        "start": "reset"}}
+    task["experts"] = {"support_alone": {"measure": "success from the support start (pre_insert)", "trials": 30,
+                                         "successes": 27, "rate": 0.9, "ci95": [0.744, 0.965],
+                                         "seeds": [{"seed": 0, "trials": 30, "successes": 27}],
+                                         "demonstrator": "support", "demonstrator_rate": 1.0, "ratio": 0.9,
+                                         "meets_target": True}}
     return {"_meta": {"preset": "test", "seed": 0, "version": "0", "command": "constructed"}, "battery": task}
 
 
@@ -98,6 +103,8 @@ def test_report_renders_every_table_and_figure(tmp_path):
     assert "| Base Policy (Handheld) | 16/30 | 3/30 | 0/30 | 3.0 | 2.50 | 0 / 0 / 3 | 1.25 of 5.0 |" in md
     assert md.count("| Naive Mix") == 1  # no contact row for methods without records
     assert "| teleop | 29/30 (96.7%) | [83.3, 99.4] | 1 | reset |" in md  # the demonstrator's ceiling
+    assert ("| Support expert alone | success from the support start (pre_insert) | 27/30 (90.0%) | [74.4, 96.5] "
+            "| 27 | support 100.0% | 0.90 (>= 0.8) |") in md
     # results.json is the per-task, per-method layout, and re-renders identically
     on_disk = json.loads((tmp_path / "results.json").read_text())
     assert set(on_disk["battery"]) >= set(report.METHODS)

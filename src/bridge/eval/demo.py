@@ -2,9 +2,10 @@
 
 A reduced bench (preset ``demo``): generate handheld base demos, targeted support segments, a
 time-matched full-teleop set and held-out labelled episodes; train base -> support -> router and
-the two baselines; evaluate all four on the paper's L-C-R positions; write the report.  It says
-how small it is (demos, steps, trials), because numbers at this size are a smoke test of the
-pipeline, not the paper's result.
+the two baselines; evaluate all four on the paper's L-C-R positions; run the scripted
+demonstrators from the same resets and each expert against its own (the support expert alone from
+the support demos' start); write the report.  It says how small it is (demos, steps, trials) and
+what its comparison can and cannot tell at that size.
 """
 
 from __future__ import annotations
@@ -29,10 +30,24 @@ def size_note(task_res: dict) -> str:
     if faulted:
         lines.append(f"Every attempt of {', '.join(faulted)} faulted (the sim's contact-force reflex): policies "
                      "trained for this few steps are not yet precise enough to stay under it.")
-    lines.append("At this size the numbers exercise the pipeline; they are not the paper's result. The same "
-                 "pipeline at 5x the steps succeeds: results/cpu_long, docs/experiments.md, "
-                 "`bridge bench --preset cpu_long --jobs 2`.")
+    lines.append("At this size the full-task numbers exercise the pipeline; they are not the paper's result. "
+                 "The committed runs at the paper's protocol: results/cpu (`bridge bench --preset cpu --jobs 2`), "
+                 "docs/experiments.md.")
     return "\n".join(lines)
+
+
+def experts_lines(task_res: dict) -> str:
+    """Each expert against its scripted demonstrator on the same resets (results.json "experts")."""
+    from bridge.eval.report import EXPERT_NAMES
+
+    out = []
+    for m, r in (task_res.get("experts") or {}).items():
+        lo, hi = r["ci95"]
+        ratio = ("" if r["ratio"] is None else
+                 f", {r['ratio']:.2f} of its demonstrator's {100 * r['demonstrator_rate']:.0f} %")
+        out.append(f"  {EXPERT_NAMES.get(m, m)}, {r['measure']}: {r['successes']}/{r['trials']} "
+                   f"({100 * r['rate']:.0f} %, 95 % CI {100 * lo:.0f}-{100 * hi:.0f} %){ratio}")
+    return "Each expert against its demonstrator:\n" + "\n".join(out) if out else ""
 
 
 def comparison_line(task_res: dict, alpha: float = 0.05) -> str:
@@ -88,6 +103,8 @@ def run_demo(out: str = "runs/demo", seed: int = 0, command: str = "bridge demo"
           f"demos; {preset.trials(TASK)} trials x {len(results[TASK]['info']['positions'])} positions per method; "
           f"steps {preset.steps}.")
     print(comparison_line(results[TASK]))
+    if lines := experts_lines(results[TASK]):
+        print(lines)
     print(size_note(results[TASK]))
     print(f"report: {Path(out) / 'report.md'}\nfigures: {Path(out) / 'figures'}\ntime: {elapsed / 60:.1f} min")
     return 0

@@ -114,11 +114,12 @@ PRESETS: dict[str, Preset] = {
                    trials_per_position=1, max_fault_retries=1, max_episode_s=3.0, demonstrator=False),
     # `bridge demo`: battery only, within 15 minutes on 2 cores with its default --jobs 2 (the
     # baselines' 2 x 2000 steps on the second core, BRIDGE's 2000 + 1000 + router on the first; with
-    # both cores training a batch-64 step takes ~0.13 s each).  Fewer steps per head (800) faulted in
-    # every attempt.  Timings and outcomes: docs/experiments.md.
+    # both cores training a batch-64 step takes ~0.09-0.13 s each).  4 trials per position (12 per
+    # method, batched), the demonstrators from the same resets and each expert against its own (the
+    # support expert alone from pre_insert).  Timings and outcomes: docs/experiments.md, results/demo.
     "demo": Preset("demo", scale=0.1, min_demos=6, eval_demos=4, max_teleop=12,
                    steps={"base": 2000, "support": 1000, "router": 200, "teleop": 2000, "mix": 2000},
-                   trials_per_position=1, max_fault_retries=2, replan_period_s=0.4, demonstrator=False),
+                   trials_per_position=4, max_fault_retries=2, replan_period_s=0.4),
     # `bridge bench --task all --preset cpu --jobs 2` (results/cpu): half of cpu_long's steps (at 2000
     # steps the heads never picked, docs/experiments.md) and the paper's evaluation protocol: 10
     # trials per position for pipe and battery, 5 for pulley, a faulted trial re-run up to 10 times

@@ -1,0 +1,122 @@
+"""Where a battery rollout loses the insertion: a policy beside the teleop demonstrator, from the same
+evaluation resets.
+
+    python benchmarks/insertion_trace.py CKPT [--positions L,C,R] [--trials 0,1,2] [--ddim-steps N]
+
+For each trial (the evaluation's trial seed at attempt 0) it rolls the policy out through the
+runtime exactly as ``bridge eval`` does (replan 0.4 s, the task's time limit) and then runs the
+scripted teleop demonstrator from the same reset, and prints for both: the outcome; when the
+battery was lifted, reached the support phase and latched; and the lateral offset of the battery's
+bottom from the hole's axis when it first came down through 60 mm and through 35 mm above the rig
+(the rim is at 27 mm, the radial clearance 0.75 mm).  Prints what it measures; asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+
+import numpy as np  # noqa: E402
+
+HEIGHTS_MM = (60, 35)  # battery bottom above the rig: coming down over the opening, just above the rim
+
+
+def sample(env) -> tuple:
+    """(t, lifted, phase, latched, lateral m, height m) of the battery's bottom now."""
+    task = env.task
+    lateral, height = task.bottom_offset()
+    return env.time, int(task.lifted), task.phase(), int(task.latched), lateral, height
+
+
+def milestones(rows: list[tuple]) -> dict:
+    r = np.asarray(rows, dtype=np.float64)
+    t = r[:, 0]
+
+    def first(mask) -> float | None:
+        i = np.flatnonzero(mask)
+        return float(t[i[0]]) if len(i) else None
+
+    out = {"lifted_s": first(r[:, 1] > 0), "phase_s": first(r[:, 2] > 0), "latched_s": first(r[:, 3] > 0)}
+    lifted = r[:, 1] > 0
+    for h in HEIGHTS_MM:  # first time the lifted battery comes down through h, after having been above it
+        above = lifted & (r[:, 5] > h / 1000)
+        below = np.flatnonzero(lifted & (r[:, 5] <= h / 1000) & (np.cumsum(above) > 0))
+        out[f"lateral_mm_at_{h}mm"] = float(1000 * r[below[0], 4]) if len(below) else None
+    return out
+
+
+def recorder(step, env, rows: list):
+    """``step`` that also appends :func:`sample` of ``env`` to ``rows`` after every frame."""
+    def stepped(*args, **kw):
+        out = step(*args, **kw)
+        rows.append(sample(env))
+        return out
+    return stepped
+
+
+def fmt(v, unit: str = "") -> str:
+    return "-" if v is None else f"{v:.1f}{unit}"
+
+
+def line(name: str, outcome: str, m: dict) -> str:
+    lat = "  ".join(f"lateral at {h} mm {fmt(m[f'lateral_mm_at_{h}mm'], ' mm'):>8s}" for h in HEIGHTS_MM)
+    return (f"  {name:6s} {outcome:18s} lifted {fmt(m['lifted_s'], ' s'):>7s}  phase {fmt(m['phase_s'], ' s'):>7s}  "
+            f"latched {fmt(m['latched_s'], ' s'):>7s}  {lat}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("ckpt", help="a policy checkpoint folder (teleop base, BRIDGE, ...)")
+    ap.add_argument("--positions", default="L,C,R")
+    ap.add_argument("--trials", default="0,1,2", help="trial indices per position")
+    ap.add_argument("--ddim-steps", type=int, default=None, help="sample with this many DDIM steps")
+    ap.add_argument("--seed", type=int, default=0, help="the evaluation's seed (bench --seed)")
+    a = ap.parse_args()
+    import torch
+
+    from bridge.eval import trials as T
+    from bridge.policy import BridgePolicy
+    from bridge.precision import cpu_model
+    from bridge.runtime.loop import run_episode
+    from bridge.sim import make_env
+    from bridge.sim.demos import record_episode
+
+    torch.set_num_threads(1)
+    print(f"cpu: {cpu_model()}; load average {os.getloadavg()[0]:.1f}")
+    policy = BridgePolicy.from_pretrained(a.ckpt)
+    if a.ddim_steps:
+        for expert in policy.experts.values():
+            expert.head.set_sampler(a.ddim_steps)
+    opts = T.EvalOptions(trials_per_position=1, seed=a.seed, method="trace", replan_period_s=0.4)
+    backend = T._make_backend("battery", opts)
+    cfg = T._loop_config(backend.env, opts)
+    demo_env = make_env("battery", obs_mode="lowdim", seed=a.seed)
+    positions = list(backend.env.positions)
+    step_sim, step_demo = backend.advance, demo_env.step_frame
+    try:
+        for pos in a.positions.split(","):
+            for i in (int(x) for x in a.trials.split(",")):
+                s = T.trial_seed(a.seed, positions.index(pos), i, 0)
+                rows: list[tuple] = []
+                backend.advance = recorder(step_sim, backend.env, rows)
+                backend.reset(seed=s, options={"fixture": pos})
+                T._seed_everything(s)
+                policy.reset(seed=s)
+                summary = run_episode(policy, backend, cfg, reset_policy=False)
+                print(f"trial {pos}{i} (seed {s})")
+                print(line("policy", str(summary.outcome.get("outcome")), milestones(rows)))
+                demo_rows: list[tuple] = []
+                demo_env.step_frame = recorder(step_demo, demo_env, demo_rows)
+                _, _, info = record_episode(demo_env, "battery", "teleop", s, fixture=pos)
+                print(line("demo", str(info["outcome"]), milestones(demo_rows)))
+    finally:
+        backend.close()
+        demo_env.close()
+
+
+if __name__ == "__main__":
+    main()

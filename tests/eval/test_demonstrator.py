@@ -84,3 +84,6 @@ def test_each_expert_is_measured_against_its_own_demonstrator():
     half = experts_against_demonstrators(per_seed, {**demo, "teleop": {"success_rate": 0.8}})["base_teleop"]
     assert half["ratio"] == pytest.approx((4 / 6) / 0.8) and half["meets_target"]
     assert experts_against_demonstrators({"base_teleop": per_seed["base_teleop"]}, {}) == {}
+    old = {0: [TrialResult(task="battery", method="h", position="C", trial=0, seed=0, label="x", score=0.0,
+                           success=False, faulted=False)]}  # evaluated before reached_phase was recorded
+    assert "base_handheld" not in experts_against_demonstrators({"base_handheld": old}, demo)

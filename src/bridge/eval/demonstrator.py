@@ -77,18 +77,21 @@ def experts_against_demonstrators(per_seed: dict, demonstrator: dict) -> dict:
     Per expert: what it is measured on, trials, successes, rate, Wilson ci95 pooled over the
     training seeds, the per-seed counts, the demonstrator's rate on the same resets and the ratio of
     the two (``meets_target``: ratio >= ``TARGET_RATIO``).  The demonstrator's rate for the
-    ``reached_phase`` measure is its success rate (a success reaches the phase on the way)."""
+    ``reached_phase`` measure is its success rate (a success reaches the phase on the way); an
+    expert whose attempts do not record the measure is left out."""
     from bridge.eval.success_stats import trial_outcomes
 
     out = {}
     for method, kind, what, measure in EXPERTS:
         if method not in per_seed or kind not in demonstrator:
             continue
+        attempts = [t for ts in per_seed[method].values() for t in ts]
+        if measure != "success" and not all(measure in t.extra for t in attempts if not t.faulted):
+            continue  # evaluated by code that did not record the measure
         seeds, k_all, n_all = [], 0, 0
         for ts in sorted(per_seed[method]):
             outs = trial_outcomes(per_seed[method][ts])
-            k = sum(bool(o.success if measure == "success" else o.extra.get("reached_phase", o.success))
-                    for o in outs)
+            k = sum(bool(o.success if measure == "success" else o.extra.get(measure, False)) for o in outs)
             seeds.append({"seed": int(ts), "trials": len(outs), "successes": k})
             k_all, n_all = k_all + k, n_all + len(outs)
         rate = k_all / n_all if n_all else 0.0

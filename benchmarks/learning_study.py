@@ -46,6 +46,9 @@ class Lever:
     help: str
     train: dict = field(default_factory=dict)  # overrides of configs/cpu/teleop.yaml
     demos_scale: float = 1.0  # full-teleop demos: this many times the bench's (extra demos, other seeds)
+    # full-teleop demos recorded again, same count and episode seeds, with the commands perturbed by
+    # this much (m) and the recorded actions recovering (bridge.sim.recording.Perturbation): instead of the bench's
+    perturb: float = 0.0
     of: str | None = None  # an inference lever: re-evaluate this training lever's final policy ...
     sampler: dict = field(default_factory=dict)  # ... with DDIM {"steps": n, "eta": e}
     replan_period_s: float | None = None  # ... or this replanning period (None: the bench's 0.4 s)
@@ -63,6 +66,8 @@ LEVERS = {lv.name: lv for lv in [
           {"train": {"batch_size": 128, "optim": {"lr": 1e-3}}}),
     Lever("wide", "U-Net down dims 64/128/256 (baseline 32/64/128)", _head(down_dims=[64, 128, 256])),
     Lever("demos_x2", "twice the full-teleop demonstrations", demos_scale=2.0),
+    Lever("perturbed", "the same full-teleop demos recorded with 3 mm command perturbations (DART-style recoveries)",
+          perturb=0.003),
     Lever("per_step", "the action chunk normalised per step (sampler.action_norm: per_step)",
           {"sampler": {"action_norm": "per_step"}}),
     Lever("per_step_b32", "per-step action normalisation at batch 32 (half the cost of a step)",
@@ -134,6 +139,8 @@ class Study:
 
         data = self.datasets(task)
         paths = [str(data["full_teleop"])]
+        if lever.perturb > 0:
+            return [str(self.perturbed_teleop(task, lever.perturb, paths[0]))]
         if lever.demos_scale > 1.0:
             n = ReplayBuffer.open(str(data["full_teleop"])).n_episodes
             extra = int(round(n * (lever.demos_scale - 1.0)))
@@ -147,6 +154,27 @@ class Study:
                                        progress=False, overwrite=True)  # atomic_dir made the empty temp folder
             paths.append(str(final))
         return paths
+
+    def perturbed_teleop(self, task: str, perturb: float, like: str) -> Path:
+        """The bench's full-teleop set recorded again from the same episode seeds with perturbed commands."""
+        from bridge.atomic_io import atomic_dir
+        from bridge.data.replay_buffer import ReplayBuffer
+        from bridge.eval.bench import Bench, BenchOptions
+        from bridge.eval.presets import get_preset
+        from bridge.sim import demos
+
+        n = ReplayBuffer.open(like).n_episodes
+        final = self.out / task / "data" / f"full_teleop_perturb{perturb * 1000:g}mm.zarr"
+        with self._data_lock():
+            if not final.exists():
+                bench = Bench(BenchOptions(out=self.bench_dir, tasks=(task,), preset=get_preset("cpu"),
+                                           seed=self.seed, progress=False))
+                _say(f"{task}: record the {n} full-teleop demos again with {perturb * 1000:g} mm perturbations")
+                final.parent.mkdir(parents=True, exist_ok=True)
+                with atomic_dir(final) as tmp:
+                    demos.generate(task, "teleop", n, seed=bench.seed_for(task, "full_teleop"), out=str(tmp),
+                                   progress=False, overwrite=True, perturb=perturb)
+        return final
 
     # -- one job: a training lever on one task and training seed, to every step count
     def run_training(self, task: str, lever: Lever, tseed: int, steps: list[int]) -> None:

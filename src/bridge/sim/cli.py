@@ -18,6 +18,10 @@ def register(subparsers) -> None:
     d.add_argument("--image-size", type=int, default=None, help="also record the wrist camera at this size")
     d.add_argument("--robot", default="A", help="simulated arm to collect on: A (default) or B, the "
                    "cross-robot study's second arm (see docs/sim.md)")
+    d.add_argument("--perturb", type=float, default=0.0, metavar="M",
+                   help="robot demos: the executed commands wander off the demonstrator's path by about M metres "
+                        "outside the contact phase and the recorded actions bring them back (DART-style "
+                        "recovery data; docs/sim.md)")
     d.add_argument("--overwrite", action="store_true")
     d.set_defaults(func=_demos)
 
@@ -44,7 +48,7 @@ def _demos(args: argparse.Namespace) -> int:
     from bridge.sim.demos import generate
 
     r = generate(args.task, args.kind, args.n, seed=args.seed, out=args.out, image_size=args.image_size,
-                 overwrite=args.overwrite, robot=args.robot)
+                 overwrite=args.overwrite, robot=args.robot, perturb=args.perturb)
     on = "" if r.robot == "A" else f" on robot {r.robot}"
     print(f"{r.task}/{r.kind}{on}: kept {r.kept}/{r.attempts} (yield {r.yield_rate:.2f}); outcomes {r.outcomes}; "
           f"episode {r.mean_duration_s:.1f} +- {r.std_duration_s:.1f} s; wall {r.wall_s:.1f} s -> {r.path}")

@@ -60,11 +60,13 @@ def stiffness_for(task_spec, kind: str):
 
 
 def record_episode(env, task: str, kind: str, ep_seed: int, fixture: str | None = None, rgb: bool = False,
-                slam: SlamErrorModel | None = None, start_options: dict | None = None):
+                slam: SlamErrorModel | None = None, start_options: dict | None = None, perturb: float = 0.0):
     """One scripted episode -> (frames dict in the replay-buffer schema, EpisodeMeta kwargs, final info).
 
     ``start_options`` go to the env's reset for a support demo's intermediate start (e.g.
-    ``{"start_lateral": 0.01}``)."""
+    ``{"start_lateral": 0.01}``); ``perturb`` (m): the executed commands wander off the
+    demonstrator's path by about that much outside the support phase and the recorded actions bring
+    them back (``recording.Perturbation``, DART-style recovery data)."""
     if kind not in KINDS:
         raise ConfigError(f"unknown demo kind {kind!r}; choose one of {KINDS}")
     source, role = ROLE[kind]
@@ -79,10 +81,12 @@ def record_episode(env, task: str, kind: str, ep_seed: int, fixture: str | None 
     if gains is not None:
         env.set_gains(gains)
     env.reset(seed=ep_seed, options=options)
-    frames, info, script = record_scripted(env, rng, kind, rgb=rgb)
+    frames, info, script = record_scripted(env, rng, kind, rgb=rgb, perturb=perturb)
     extra = {"seed": ep_seed, "outcome": info["outcome"], "score": info["score"], "faulted": info["faulted"],
              "error": info["error"], "duration_s": float(frames[TIMESTAMP][-1]), "kind": kind,
              "robot": getattr(env, "robot", "A")}
+    if perturb > 0:
+        extra["perturb_m"] = float(perturb)
     out = {k: v for k, v in frames.items() if k != CONTACT_FORCE}
     if kind == "handheld":
         slam = slam or SlamErrorModel()
@@ -102,16 +106,21 @@ def record_episode(env, task: str, kind: str, ep_seed: int, fixture: str | None 
 
 def generate(task: str, kind: str, n: int, seed: int = 0, out: str | Path = "demos.zarr", *,
              image_size: int | None = None, overwrite: bool = False, progress: bool = True,
-             max_attempts: int | None = None, robot: str = "A", start_options: dict | None = None) -> GenerationReport:
+             max_attempts: int | None = None, robot: str = "A", start_options: dict | None = None,
+             perturb: float = 0.0) -> GenerationReport:
     """Write ``n`` successful scripted episodes to a replay buffer at ``out``; returns the report.
 
-    ``start_options``: reset options of support demos' intermediate starts (see ``record_episode``)."""
+    ``start_options``: reset options of support demos' intermediate starts; ``perturb``: command
+    perturbation with recovering actions (both: see ``record_episode``)."""
     from bridge.data.replay_buffer import ReplayBuffer
     from bridge.data.schema import EpisodeMeta
     from bridge.sim import make_env
 
     if n <= 0:
         raise ConfigError(f"--n must be positive, got {n}")
+    if perturb < 0 or (perturb > 0 and kind == "handheld"):
+        raise ConfigError(f"--perturb {perturb}: must be >= 0, and only robot demos (teleop, support, eval) "
+                          "record the actions that recover (a handheld demo records no commands)")
     env = make_env(task, obs_mode="lowdim", image_size=image_size or 96, seed=seed, robot=robot)
     rgb = image_size is not None
     max_attempts = max_attempts or 3 * n + 5
@@ -129,7 +138,7 @@ def generate(task: str, kind: str, n: int, seed: int = 0, out: str | Path = "dem
         while report.kept < n and report.attempts < max_attempts:
             fixture = env.positions[i % len(env.positions)] if kind == "eval" else None
             frames, meta, info = record_episode(env, task, kind, episode_seed(seed, i), fixture=fixture, rgb=rgb,
-                                             start_options=start_options)
+                                                start_options=start_options, perturb=perturb)
             i += 1
             report.attempts += 1
             report.outcomes[info["outcome"] if not info["faulted"] else "faulted"] = \

@@ -16,12 +16,18 @@ CONTACT_FORCE = "contact_force"
 _OBS_KEYS = (POS, ROT, GRIPPER, FORCE, SCENE)
 
 
-def record_frame(buf: dict, env, obs: dict, info: dict, cmd_width: float, rgb: bool) -> None:
+def record_frame(buf: dict, env, obs: dict, info: dict, cmd_width: float, rgb: bool,
+                 offset: np.ndarray | None = None) -> None:
+    """``offset``: the position perturbation in the executed command (m), taken out of the recorded
+    action, so the action is what the demonstrator meant."""
     for k in _OBS_KEYS:
         buf.setdefault(k, []).append(obs[k])
     buf.setdefault(SUPPORT_LABEL, []).append(info["phase"])
     buf.setdefault(TIMESTAMP, []).append(obs[TIMESTAMP])
-    buf.setdefault(ACTION, []).append(np.r_[info["desired_pose"], cmd_width])
+    desired = np.array(info["desired_pose"], dtype=np.float64)
+    if offset is not None:
+        desired[:3] -= offset
+    buf.setdefault(ACTION, []).append(np.r_[desired, cmd_width])
     buf.setdefault(CONTACT_FORCE, []).append(info["contact_force"])
     if rgb:
         buf.setdefault(RGB, []).append(obs[RGB] if RGB in obs else env.render_camera())
@@ -40,11 +46,38 @@ def finish(buf: dict) -> dict[str, np.ndarray]:
     return out
 
 
-def record_scripted(env, rng: np.random.Generator, kind: str, rgb: bool = False, max_time: float | None = None):
-    """One scripted episode from the env's current (just reset) state; returns (frames, final info, script)."""
+class Perturbation:
+    """A slowly wandering position offset added to the commands a demonstrator sends (DART, Laskey
+    et al. 2017): the robot drifts off the demonstrator's path and the recorded actions, which are
+    the demonstrator's own (offset removed), bring it back, so the demos show recoveries from the
+    off-path states a learned policy reaches.  Ornstein-Uhlenbeck per axis with stationary standard
+    deviation ``std`` (m, x/y; z at a third) and correlation time ``tau`` (s); off (zero) while the
+    task is in its support phase, so contact itself is demonstrated as is."""
+
+    def __init__(self, std: float, rng: np.random.Generator, tau: float = 0.5, dt: float = 0.1):
+        self.sigma = std * np.array([1.0, 1.0, 1.0 / 3.0])
+        self.rng, self.a = rng, float(np.exp(-dt / tau))
+        self.value = self.rng.normal(0.0, 1.0, 3) * self.sigma
+
+    def step(self, in_phase: bool) -> np.ndarray:
+        if in_phase:
+            self.value = np.zeros(3)
+        else:
+            self.value = self.a * self.value + np.sqrt(1 - self.a ** 2) * self.rng.normal(0.0, 1.0, 3) * self.sigma
+        return self.value
+
+
+def record_scripted(env, rng: np.random.Generator, kind: str, rgb: bool = False, max_time: float | None = None,
+                    perturb: float = 0.0):
+    """One scripted episode from the env's current (just reset) state; returns (frames, final info, script).
+
+    ``perturb`` > 0: the executed commands wander off the demonstrator's path by about that much
+    (m, :class:`Perturbation`); the recorded actions are the demonstrator's."""
     script = make_script(env, rng, kind)
     if env.device == "handheld":
         env.set_grip_force(script.style.grip_force)
+    noise = Perturbation(perturb, np.random.default_rng(rng.integers(2 ** 32))) if perturb > 0 else None
+    offset = np.zeros(3)
     buf: dict = {}
     obs, info = env.observation(), env.info()
     record_frame(buf, env, obs, info, env.gripper_width(), rgb)
@@ -55,10 +88,16 @@ def record_scripted(env, rng: np.random.Generator, kind: str, rgb: bool = False,
             c = script.chunk(env.time)
             if c is None:
                 break
+            if noise is not None:
+                times, poses, widths = c
+                offset = noise.step(bool(info["phase"]))
+                poses = poses.copy()
+                poses[:, :3] += offset
+                c = (times, poses, widths)
             env.set_action_chunk(*c)
         k += 1
         obs, _, term, trunc, info = env.step_frame()
-        record_frame(buf, env, obs, info, env.desired_gripper(), rgb)
+        record_frame(buf, env, obs, info, env.desired_gripper(), rgb, offset if noise is not None else None)
         if term or trunc or env.time >= max_time:
             break
     return finish(buf), info, script

@@ -217,3 +217,29 @@ def test_scene_state_ignores_the_parts_invisible_roll(task):
     t.place_object(pos, (q[3], q[0], q[1], q[2]))
     mujoco.mj_forward(env.model, env.data)
     assert np.abs(env.scene_state()[9:] - states[0][9:]).max() > 0.1
+
+
+def test_perturbed_teleop_demos_wander_off_the_path_and_record_the_recovery(env):
+    """DART-style data: outside the support phase the executed commands carry a wandering offset, so
+    the observed pose leaves the recorded (the demonstrator's own) actions by millimetres, where an
+    unperturbed teleop demo tracks them to a fraction of one; inside the phase nothing is added,
+    and the demo still seats the battery."""
+    from bridge.errors import ConfigError
+    from bridge.sim.recording import Perturbation
+
+    gaps = {}
+    for perturb in (0.0, 0.003):
+        frames, meta, info = record_episode(env, "battery", "teleop", 3, fixture="C", perturb=perturb)
+        assert info["success"] and not info["faulted"], (perturb, info["outcome"])
+        free = frames["support_label"] == 0
+        gap = frames["action"][free, :2] - frames["robot0_eef_pos"][free, :2]  # lateral: no contact push there
+        gaps[perturb] = float(np.abs(gap).mean())
+        assert ("perturb_m" in meta["extra"]) == (perturb > 0)
+    assert gaps[0.0] < 0.0005 and gaps[0.003] > 0.0015, gaps
+    noise = Perturbation(0.003, np.random.default_rng(0))
+    walk = np.array([noise.step(False) for _ in range(2000)])
+    assert walk[:, 0].std() == pytest.approx(0.003, rel=0.2) and walk[:, 2].std() == pytest.approx(0.001, rel=0.2)
+    assert np.abs(np.diff(walk[:, 0])).mean() < 0.003  # correlated over chunks, not white
+    assert not noise.step(True).any()
+    with pytest.raises(ConfigError, match="only robot demos"):
+        generate("battery", "handheld", 1, out="unused.zarr", perturb=0.003)

@@ -52,6 +52,9 @@ CKPT_OF = {"base_handheld": "base", "naive_mix": "mix", "bridge": "router", "bas
 # seed slot of each dataset role (seed_for); a study's own datasets are declared with the study
 DATASET_SEEDS = {"eval": 1, "base": 2, "support": 3, "full_teleop": 4,
                  **{role: slot for st in STUDY_REGISTRY.values() for role, slot in st.datasets.items()}}
+# the teleoperated training sets a preset's ``perturb`` records with DART-style perturbations (the
+# held-out eval episodes stay as the operator moves; handheld demos record no commands)
+PERTURBED_ROLES = ("support", "full_teleop")
 DATASET_KIND = {"eval": "eval", "base": "handheld", "support": "support", "full_teleop": "teleop"}
 
 
@@ -211,6 +214,8 @@ class Bench:
             gen_kw["image_size"] = int(image_size)
         if start_options:
             gen_kw["start_options"] = dict(start_options)
+        if self.preset.perturb > 0 and role in PERTURBED_ROLES:
+            gen_kw["perturb"] = float(self.preset.perturb)
 
         def make():
             with staged_output(final) as tmp:
@@ -221,6 +226,7 @@ class Bench:
                                   f"in {rep.attempts} attempts (outcomes {rep.outcomes})")
             return final, {"n": int(n), "kind": kind, "seed": self.seed_for(task, role), "robot": robot,
                            "attempts": rep.attempts, "wall_s": rep.wall_s,
+                           **({"perturb": gen_kw["perturb"]} if "perturb" in gen_kw else {}),
                            **({"start_options": dict(start_options)} if start_options else {})}
 
         where = "" if robot == "A" else f" on robot {robot}"

@@ -50,8 +50,12 @@ class Preset:
     # `bridge bench --set KEY=VALUE`
     config_overrides: dict = field(default_factory=dict)
     # run the scripted demonstrators from the evaluation resets (results.json "demonstrator": the
-    # ceiling of every expert; bridge.eval.demonstrator)
+    # ceiling of every expert; bridge.eval.demonstrator) and each expert against its own ("experts")
     demonstrator: bool = True
+    # m: the teleoperated training sets (full teleop, support) are recorded with the commands
+    # perturbed by about this much outside the support phase and the operator's recovering actions
+    # (DART-style; `bridge sim demos --perturb`); 0: as the operator moves
+    perturb: float = 0.0
 
     def counts(self, task: str) -> tuple[int, int]:
         base, support, _ = PAPER_COUNTS[task]
@@ -100,6 +104,7 @@ class Preset:
             raise ConfigError(f"{where}: steps: unknown stage {bad[0]!r}; stages: {', '.join(STAGES)}")
         for name, ok in (("scale", self.scale >= 0), ("min_demos", self.min_demos >= 1),
                          ("eval_demos", self.eval_demos >= 1), ("image_size", self.image_size >= 1),
+                         ("perturb", 0 <= self.perturb <= 0.02),
                          ("max_fault_retries", self.max_fault_retries >= 0),
                          ("steps", all(int(v) >= 1 for v in self.steps.values()))):
             if not ok:
@@ -119,7 +124,7 @@ PRESETS: dict[str, Preset] = {
     # support expert alone from pre_insert).  Timings and outcomes: docs/experiments.md, results/demo.
     "demo": Preset("demo", scale=0.1, min_demos=6, eval_demos=4, max_teleop=12,
                    steps={"base": 2000, "support": 1000, "router": 200, "teleop": 2000, "mix": 2000},
-                   trials_per_position=4, max_fault_retries=2, replan_period_s=0.4),
+                   trials_per_position=4, max_fault_retries=2, replan_period_s=0.4, perturb=0.003),
     # `bridge bench --task all --preset cpu --jobs 2` (results/cpu): half of cpu_long's steps (at 2000
     # steps the heads never picked, docs/experiments.md) and the paper's evaluation protocol: 10
     # trials per position for pipe and battery, 5 for pulley, a faulted trial re-run up to 10 times

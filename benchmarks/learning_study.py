@@ -8,8 +8,9 @@ steps, for each lever, on the full task (issue: experts that learn what they wer
 
 Processes given overlapping ``--levers`` share the work: a job another process runs is skipped.
 
-Datasets are the ``cpu`` bench's (``bridge.eval.bench.Bench.datasets``: the same scripted demos a
-``bridge bench --preset cpu`` run trains on); ``--data-from DIR`` reuses a bench directory's. A
+Datasets are the ``cpu`` bench's without perturbations (``bridge.eval.bench.Bench.datasets``: the
+scripted demos a ``bridge bench --preset cpu --preset-set perturb=0`` run trains on, as in
+results/cpu); ``--data-from DIR`` reuses a bench directory's. A
 *training lever* trains the teleop baseline (``configs/cpu/teleop.yaml`` plus its overrides) on the
 full-teleop demos, in stages to each of ``--steps`` (a run resumed to more steps is the same run:
 the learning rate is constant after warm-up), and evaluates the policy after each stage with the
@@ -87,6 +88,14 @@ LEVERS = {lv.name: lv for lv in [
     Lever("sample_ddim4", "sample-prediction policy, DDIM 4 steps", of="sample", sampler={"steps": 4}),
 ]}
 REPLAN_S = 0.4  # the cpu preset's replanning period
+
+
+def data_preset():
+    """The study's datasets: the cpu preset's, recorded as the operators move (no perturbation: the
+    ``perturbed`` lever is the comparison)."""
+    from bridge.eval.presets import get_preset
+
+    return get_preset("cpu").override({"perturb": 0.0})
 SEED_STRIDE = 7919  # extra demos: seeds far from the bench's
 
 
@@ -125,10 +134,9 @@ class Study:
     # -- data
     def datasets(self, task: str) -> dict[str, Path]:
         from bridge.eval.bench import Bench, BenchOptions
-        from bridge.eval.presets import get_preset
 
         with self._data_lock():
-            b = Bench(BenchOptions(out=self.bench_dir, tasks=(task,), preset=get_preset("cpu"), seed=self.seed,
+            b = Bench(BenchOptions(out=self.bench_dir, tasks=(task,), preset=data_preset(), seed=self.seed,
                                    progress=False))
             return b.datasets(task)
 
@@ -160,14 +168,13 @@ class Study:
         from bridge.atomic_io import atomic_dir
         from bridge.data.replay_buffer import ReplayBuffer
         from bridge.eval.bench import Bench, BenchOptions
-        from bridge.eval.presets import get_preset
         from bridge.sim import demos
 
         n = ReplayBuffer.open(like).n_episodes
         final = self.out / task / "data" / f"full_teleop_perturb{perturb * 1000:g}mm.zarr"
         with self._data_lock():
             if not final.exists():
-                bench = Bench(BenchOptions(out=self.bench_dir, tasks=(task,), preset=get_preset("cpu"),
+                bench = Bench(BenchOptions(out=self.bench_dir, tasks=(task,), preset=data_preset(),
                                            seed=self.seed, progress=False))
                 _say(f"{task}: record the {n} full-teleop demos again with {perturb * 1000:g} mm perturbations")
                 final.parent.mkdir(parents=True, exist_ok=True)

@@ -168,3 +168,23 @@ def test_bad_training_seeds_are_refused(tmp_path, capsys):
     assert e.value.code == 2 and "--seeds: expected comma-separated integers" in capsys.readouterr().err
     with pytest.raises(ConfigError, match="twice"):
         bench.run(task="battery", preset="tiny", out=tmp_path / "b", seeds=(0, 1, 0), progress=False)
+
+
+def test_a_preset_field_added_since_counts_as_its_default_on_resume(tmp_path):
+    """A bench started before a preset field existed resumes with the field at its default, and is
+    refused with any other value (its datasets were made without it)."""
+    from dataclasses import replace
+
+    opts = _opts(tmp_path)
+    check_or_write_manifest(opts, None, {"commit": None})
+    path = tmp_path / "manifest.json"
+    m = json.loads(path.read_text())
+    del m["preset"]["perturb"]  # as a manifest written before Preset.perturb
+    path.write_text(json.dumps(m))
+    check_or_write_manifest(opts, None, {"commit": None})  # perturb 0: the default, resumes
+    m = json.loads(path.read_text())
+    del m["preset"]["perturb"]
+    path.write_text(json.dumps(m))
+    with pytest.raises(ConfigError, match=r"preset 'tiny' changed since this bench started \(perturb\)"):
+        check_or_write_manifest(replace(opts, preset=opts.preset.override({"perturb": 0.003})), None,
+                                {"commit": None})

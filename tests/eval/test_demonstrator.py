@@ -87,3 +87,21 @@ def test_each_expert_is_measured_against_its_own_demonstrator():
     old = {0: [TrialResult(task="battery", method="h", position="C", trial=0, seed=0, label="x", score=0.0,
                            success=False, faulted=False)]}  # evaluated before reached_phase was recorded
     assert "base_handheld" not in experts_against_demonstrators({"base_handheld": old}, demo)
+
+
+def test_a_perturbed_preset_records_its_teleoperated_sets_with_recoveries(tmp_path):
+    pytest.importorskip("mujoco")
+    from bridge.data.replay_buffer import ReplayBuffer
+    from bridge.errors import ConfigError
+    from bridge.eval.bench import Bench, BenchOptions
+    from bridge.eval.presets import get_preset
+
+    preset = get_preset("tiny").override({"perturb": 0.003})
+    b = Bench(BenchOptions(out=tmp_path, tasks=("battery",), preset=preset, progress=False))
+    for role, perturbed in (("full_teleop", True), ("support", True), ("base", False)):
+        metas = ReplayBuffer.open(str(b.dataset("battery", role, 1))).episode_metas()
+        assert all(m.extra.get("perturb_m") == (0.003 if perturbed else None) for m in metas), role
+    assert b.ledger.entries["battery/data/full_teleop"]["perturb"] == 0.003
+    assert "perturb" not in b.ledger.entries["battery/data/base"]
+    with pytest.raises(ConfigError, match="perturb: invalid value 0.5"):
+        get_preset("tiny").override({"perturb": 0.5})

@@ -12,6 +12,7 @@ results (or anything outside the package) between resumes is not a code change.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import platform
 import subprocess
@@ -147,14 +148,19 @@ def check_or_write_manifest(opts: BenchOptions, training_config: dict | None, co
             f"{path}: this directory holds a bench with preset {old.get('preset', {}).get('name')!r} "
             f"seed {old.get('seed')}; resume it with the same --preset/--seed or choose another --out")
     old_p, new_p = old.get("preset", {}), new["preset"]
-    changed = sorted(k for k in old_p if old_p[k] != new_p.get(k))  # fields added since are fine
+    # a field added since the bench started counts as its default there
+    defaults = {f.name: (f.default if f.default is not dataclasses.MISSING else f.default_factory())
+                for f in dataclasses.fields(type(opts.preset)) if f.default is not dataclasses.MISSING
+                or f.default_factory is not dataclasses.MISSING}
+    as_json = lambda d: json.loads(json.dumps(d))  # noqa: E731  (tuples read back as lists)
+    changed = sorted(k for k in new_p if (old_p[k] if k in old_p else as_json(defaults.get(k, new_p[k])))
+                     != new_p[k])
     if changed:
         raise ConfigError(f"{path}: preset {opts.preset.name!r} changed since this bench started "
                           f"({', '.join(changed)}); use another --out")
     from bridge.training.config import ExperimentConfig
 
-    as_json = lambda d: json.loads(json.dumps(d or {}))  # noqa: E731  (tuples read back as lists)
-    default, now = as_json(ExperimentConfig().to_dict()), as_json(new["training_config"])
+    default, now = as_json(ExperimentConfig().to_dict()), as_json(new["training_config"] or {})
     drift = changed_leaves(old.get("training_config") or {}, now, {stage: default for stage in now})
     if drift:
         more = f" and {len(drift) - 3} more" if len(drift) > 3 else ""

@@ -125,12 +125,16 @@ PRESETS: dict[str, Preset] = {
     "demo": Preset("demo", scale=0.1, min_demos=6, eval_demos=4, max_teleop=12,
                    steps={"base": 2000, "support": 1000, "router": 200, "teleop": 2000, "mix": 2000},
                    trials_per_position=4, max_fault_retries=2, replan_period_s=0.4, perturb=0.003),
-    # `bridge bench --task all --preset cpu --jobs 2` (results/cpu): half of cpu_long's steps (at 2000
-    # steps the heads never picked, docs/experiments.md) and the paper's evaluation protocol: 10
-    # trials per position for pipe and battery, 5 for pulley, a faulted trial re-run up to 10 times
+    # `bridge bench --task all --preset cpu --jobs 2`: half of cpu_long's steps (at 2000 steps the
+    # heads never picked, docs/experiments.md) and the paper's evaluation protocol: 10 trials per
+    # position for pipe and battery, 5 for pulley, a faulted trial re-run up to 10 times.  The
+    # teleoperated sets carry 3 mm DART-style perturbations: on battery they take the full-teleop
+    # base from 8/30 to 20/30 on the same trials (docs/experiments.md, "Learning").  results/cpu was
+    # made before, with perturb 0 (`--preset-set perturb=0` reproduces it)
     "cpu": Preset("cpu", scale=0.2, min_demos=10, eval_demos=6, max_teleop=40,
                   steps={"base": 5000, "support": 2500, "router": 400, "teleop": 5000, "mix": 5000},
-                  trials_per_position=dict(PAPER_TRIALS), max_fault_retries=10, replan_period_s=0.4),
+                  trials_per_position=dict(PAPER_TRIALS), max_fault_retries=10, replan_period_s=0.4,
+                  perturb=0.003),
     # the cpu data and trials with 2x the training steps: what the experts need to be precise enough
     # to succeed on this machine (battery teleop head, 2 x L-C-R: 2000 steps no pick, 4000 steps
     # 3 picks, docs/experiments.md); ~1 h of training per task on one core, so run tasks side by side

@@ -91,7 +91,9 @@ def run_demo(out: str = "runs/demo", seed: int = 0, command: str = "bridge demo"
           f"  demos: {n_base} handheld base, {n_support} support, {preset.eval_demos} held-out teleop, "
           f"full teleop time-matched (at most {preset.max_teleop})\n"
           f"  training steps: {preset.steps}\n"
-          f"  evaluation: {preset.trials(TASK)} trials per position (paper: 10), seed {seed}\n"
+          + (f"  teleoperated demos recorded with {1000 * preset.perturb:g} mm DART-style command perturbations\n"
+             if preset.perturb > 0 else "")
+          + f"  evaluation: {preset.trials(TASK)} trials per position (paper: 10), seed {seed}\n"
           + ("  jobs: 2 (the naive-mix and teleop baselines train and evaluate in a second process, "
              "which prints its stages without bars)\n" if jobs > 1 else ""), flush=True)
     results = bench.run(task=TASK, preset="demo", out=out, seed=seed, command=command, progress=True, jobs=jobs)

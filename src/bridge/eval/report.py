@@ -229,6 +229,12 @@ def expert_rows(task_res: dict) -> tuple[list[str], list[list[str]]]:
     return ["expert", "measured on", "success", "Wilson 95 %", "per seed", "its demonstrator", "ratio"], rows
 
 
+def titled_table(title: str, note: str, header_rows: tuple[list[str], list[list[str]]]) -> list[str]:
+    """A report section (heading, one-paragraph note, table) as markdown lines; none without rows."""
+    header, rows = header_rows
+    return [f"### {title}", "", note, "", md_table(header, rows), ""] if rows else []
+
+
 def md_table(header, rows) -> str:
     out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     out += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
@@ -416,34 +422,26 @@ def _task_markdown(task: str, tr: dict, figures: set[str]) -> list[str]:
     h, rows = eval_table_rows(tr)
     if rows:
         md += [md_table(h, rows), ""]
-    h, rows = comparison_rows(tr)
-    if rows:
-        md += ["### BRIDGE against each baseline on the same trials", "",
-               "Pairs: the same trial (position, index) of the same training seed; b and c count the pairs where only "
-               "one of the two succeeded; two-sided exact McNemar (binomial on the b + c discordant pairs).", "",
-               md_table(h, rows), ""]
+    md += titled_table("BRIDGE against each baseline on the same trials",
+                       "Pairs: the same trial (position, index) of the same training seed; b and c count the pairs "
+                       "where only one of the two succeeded; two-sided exact McNemar (binomial on the b + c "
+                       "discordant pairs).", comparison_rows(tr))
     if "success" in figures:
         md += [f"![success {task}](figures/success_{task}.png)", ""]
-    h, rows = demonstrator_rows(tr)
-    if rows:
-        md += ["### The scripted demonstrators from the same resets", "",
-               "Each demonstrator once per evaluation trial (its reset seed and fixture; the support operator "
-               "from its own start, pre_insert): the ceiling of the expert trained on its demonstrations.", "",
-               md_table(h, rows), ""]
-    h, rows = expert_rows(tr)
-    if rows:
-        md += ["### Each expert against its demonstrator", "",
-               "The teleop base on the full task; the support expert alone (pinned, no router) from the support "
-               "demos' start; the handheld base on reaching the task's support phase (its part of the task). "
-               "Pooled over training seeds; the ratio is to the demonstrator's success on the same resets.", "",
-               md_table(h, rows), ""]
-    h, rows = contact_rows(tr)
-    if rows:
-        md += ["### Contact phase: pushes against the spring terminal", "",
-               "Per valid trial, from the sim's terminal: a push is one compression past 0.5 mm (ended by "
-               "springing back above 0.2 mm); seated = latched. A command that tracks an observed "
-               "trajectory stops short of the seat, so a policy that seats must push past what it saw.",
-               "", md_table(h, rows), ""]
+    md += titled_table("The scripted demonstrators from the same resets",
+                       "Each demonstrator once per evaluation trial (its reset seed and fixture; the support operator "
+                       "from its own start, pre_insert): the ceiling of the expert trained on its demonstrations.",
+                       demonstrator_rows(tr))
+    md += titled_table("Each expert against its demonstrator",
+                       "The teleop base on the full task; the support expert alone (pinned, no router) from the "
+                       "support demos' start; the handheld base on reaching the task's support phase (its part of "
+                       "the task). Pooled over training seeds; the ratio is to the demonstrator's success on the "
+                       "same resets.", expert_rows(tr))
+    md += titled_table("Contact phase: pushes against the spring terminal",
+                       "Per valid trial, from the sim's terminal: a push is one compression past 0.5 mm (ended by "
+                       "springing back above 0.2 mm); seated = latched. A command that tracks an observed "
+                       "trajectory stops short of the seat, so a policy that seats must push past what it saw.",
+                       contact_rows(tr))
     an = tr.get("analysis", {})
     router = an.get("router")
     if router:

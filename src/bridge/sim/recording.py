@@ -97,7 +97,7 @@ def record_scripted(env, rng: np.random.Generator, kind: str, rgb: bool = False,
             env.set_action_chunk(*c)
         k += 1
         obs, _, term, trunc, info = env.step_frame()
-        record_frame(buf, env, obs, info, env.desired_gripper(), rgb, offset if noise is not None else None)
+        record_frame(buf, env, obs, info, env.desired_gripper(), rgb, offset)
         if term or trunc or env.time >= max_time:
             break
     return finish(buf), info, script

@@ -16,7 +16,9 @@ from bridge.eval import bench, studies  # noqa: E402
 from bridge.eval.ledger import Ledger  # noqa: E402
 
 pytestmark = pytest.mark.timeout(600)
-STUDIES = ("switching", "data_scaling", "cross_robot", "tokens", "support_coverage")
+# every study but takeover, whose rollouts need a base that reaches the contact phase (a tiny one
+# does not): its recording is tested in tests/runtime/test_takeover.py
+STUDIES = ("switching", "data_scaling", "cross_robot", "tokens", "support_coverage", "gains", "auto_labels")
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +72,7 @@ def test_tiny_bench_resume_redoes_nothing(tiny_bench, capsys):
 def test_each_study_collects_trains_and_evaluates_what_it_declares(tiny_bench):
     out, results = tiny_bench
     led = Ledger(out).entries
-    for study in studies.REGISTRY.values():
+    for study in (studies.REGISTRY[name] for name in STUDIES):
         keys = ([f"battery/data/{r}" for r in study.datasets] + [f"battery/train/{n}" for n in study.trains]
                 + [f"battery/eval/{m}" for m in study.evaluates])
         assert [k for k in keys if k not in led] == [], study.name
@@ -117,6 +119,43 @@ def test_support_coverage_study_retrains_on_wider_support_starts(tiny_bench):
     md = (out / "report.md").read_text()
     assert "Study: support_coverage" in md and "BRIDGE (support from where the base hands over)" in md
     assert "Contact phase: pushes against the spring terminal" in md
+
+
+def test_gains_study_runs_the_support_expert_at_its_own_and_at_the_base_gains(tiny_bench):
+    """Same checkpoints and trial seeds; only the support expert's gains differ (checked in the rollouts)."""
+    out, results = tiny_bench
+    g = results["battery"]["studies"]["gains"]
+    assert {"support_alone", "support_alone_base_gains", "bridge", "bridge_base_gains"} <= set(g)
+    assert [(r["method"], r["against"]) for r in g["_paired"]] == [("support_alone", "support_alone_base_gains"),
+                                                          ("bridge", "bridge_base_gains")]
+    assert all(r["n_pairs"] > 0 for r in g["_paired"])
+    led = Ledger(out).entries
+    assert "battery/train/support_base_gains" not in led  # no retraining: the same checkpoint
+    # the support expert was recorded (and so runs) at the battery's insertion gains, not the base's
+    from bridge.policy import BridgePolicy
+    from bridge.sim.tasks.battery import INSERTION_GAINS
+
+    policy = BridgePolicy.from_pretrained(out / led["battery/train/support"]["output"])
+    assert policy.experts["support"].gains.stiffness == INSERTION_GAINS.stiffness
+    assert policy.experts["base"].gains.stiffness[:3] == [1000.0] * 3
+    assert "p = " in g["_note"] and "Study: gains" in (out / "report.md").read_text()
+
+
+def test_auto_labels_study_cuts_the_same_teleop_demos_two_ways(tiny_bench):
+    out, results = tiny_bench
+    al = results["battery"]["studies"]["auto_labels"]
+    assert {"bridge_clutch_labels", "bridge_gap_labels"} <= set(al)
+    led = Ledger(out).entries
+    clutch, gap = led["battery/data/support_clutch"], led["battery/data/support_gap"]
+    assert clutch["src"] == gap["src"] and clutch["episodes"] == gap["episodes"] >= 2
+    assert gap["segments"] >= gap["episodes"] and gap["score"]["recall"] > 0.5  # every push found
+    from bridge.data.replay_buffer import ReplayBuffer
+
+    for role in ("support_clutch", "support_gap"):
+        rb = ReplayBuffer.open(out / led[f"battery/data/{role}"]["output"])
+        assert all(m.role == "support" for m in rb.episode_metas())
+    assert led["battery/train/router_gap"]["stage"] == "router"
+    assert "BRIDGE (support cut by the desired-observed gap)" in (out / "report.md").read_text()
 
 
 def test_cross_robot_study_evaluates_on_robot_b_and_adapts(tiny_bench):

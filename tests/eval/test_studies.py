@@ -6,14 +6,16 @@ from bridge.eval.studies import REGISTRY, STUDIES
 
 
 def test_every_study_is_declared_with_names_the_report_and_the_bench_know():
-    assert STUDIES == ("switching", "data_scaling", "cross_robot", "tokens", "support_coverage")
+    assert STUDIES == ("switching", "data_scaling", "cross_robot", "tokens", "support_coverage", "takeover", "gains",
+                       "auto_labels")
     for study in REGISTRY.values():
         assert study.evaluates, study.name
         assert [m for m in study.evaluates if m not in report.METHOD_NAMES] == [], study.name
         assert set(study.tasks) <= set(TASKS) and study.help
     # a study's datasets get their own seed slots, beside the main four
     assert bench.DATASET_SEEDS == {"eval": 1, "base": 2, "support": 3, "full_teleop": 4, "base_extra": 5,
-                                   "support_more": 6, "support_robotB": 7, "full_teleop_rgb": 4, "support_wide": 3}
+                                   "support_more": 6, "support_robotB": 7, "full_teleop_rgb": 4, "support_wide": 3,
+                                   "support_takeover": 8}
     evaluated = [m for s in REGISTRY.values() for m in s.evaluates]
     assert len(evaluated) == len(set(evaluated)) and not set(evaluated) & set(bench.METHODS)
 

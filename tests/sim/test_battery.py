@@ -6,8 +6,9 @@ import pytest
 
 from bridge.data.replay_buffer import ReplayBuffer
 from bridge.sim import make_env, validity
-from bridge.sim.demos import generate, record_episode
+from bridge.sim.demos import gains_for, generate, record_episode
 from bridge.sim.tasks import battery as B
+from bridge.sim.tasks.battery import SPEC
 
 
 @pytest.fixture(scope="module")
@@ -167,12 +168,15 @@ def test_scripted_demos_write_a_valid_buffer(tmp_path):
     assert r2.kept == 2
     rb2 = ReplayBuffer.open(out2)
     m = rb2.episode_meta(0)
-    assert m.source == "teleop" and m.role == "support" and m.stiffness == [1000.0] * 3 + [30.0] * 3
+    # recorded at the contact phase's gains: compliant across the insertion axis, stiff along it
+    assert m.source == "teleop" and m.role == "support" and m.stiffness == [300.0, 300.0, 2000.0, 30.0, 30.0, 30.0]
+    assert m.damping == gains_for(SPEC, "support").damping
     ep = rb2.get_episode(0)
     assert ep["support_label"].mean() > 0.5
-    # desired goes well past the observed pose while pushing against the spring
+    # desired goes past the observed pose while pushing against the spring: at least the spring's
+    # force over the axial stiffness, k (T + p) / K_z
     gap = ep["action"][:, 2] - ep["robot0_eef_pos"][:, 2]
-    assert gap.min() < -0.012
+    assert gap.min() < -SPEC.extra["spring_k"] * (SPEC.extra["travel"] + SPEC.extra["preload"]) / 2000.0
 
 
 def test_teleop_is_slower_than_handheld(env):

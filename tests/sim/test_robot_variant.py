@@ -4,14 +4,15 @@ import gymnasium
 import numpy as np
 import pytest
 
+from bridge.control.gains import profile
 from bridge.data import poses as P
 from bridge.data.replay_buffer import ReplayBuffer
 from bridge.errors import ConfigError
 from bridge.sim import make_env
 from bridge.sim.config import ROBOTS, SimConfig, robot_config
-from bridge.sim.demos import generate, record_episode, stiffness_for
+from bridge.sim.demos import gains_for, generate, record_episode
 from bridge.sim.fastrot import pose6_to_mat
-from bridge.sim.recording import record_replay
+from bridge.sim.recording import record_replay, record_scripted
 
 DOWN = np.array([np.pi, 0.0, 0.0])
 FREE = np.r_[-0.25, 0.20, 0.12, DOWN]  # free space, away from the rig and the pipe holder
@@ -151,13 +152,17 @@ def test_scripted_demos_succeed_on_b_and_a_commands_do_not(tmp_path):
     env_a, env_b = make_env("pipe", seed=0), make_env("pipe", seed=0, robot="B")
     _, _, info = record_episode(env_b, "pipe", "teleop", 21)
     assert info["success"] and not info["faulted"]
-    frames, _, info = record_episode(env_a, "pipe", "support", 7)
+    # A's support demo at the isotropic teleop profile, replayed on A and on B at that profile: its
+    # exact commands only align on B (at the task's support gains, compliant across the insertion
+    # axis, the chamfer can take up part of B's offset)
+    env_a.set_gains(profile("teleop"))
+    env_a.reset(seed=7, options={"device": "robot", "start": "pre_insert"})
+    frames, info, _ = record_scripted(env_a, np.random.default_rng(7), "support")
     assert info["success"]
-    g = stiffness_for(env_a.task.spec, "support")
+    a = frames["action"]
     for env, want in ((env_a, True), (env_b, False)):
-        env.set_gains(g)
+        env.set_gains(profile("teleop"))
         env.reset(seed=7, options={"device": "robot", "start": "pre_insert"})
-        a = frames["action"]
         _, out = record_replay(env, frames["timestamp"], a[:, :6], a[:, 6])
         assert out["success"] is want, out["outcome"]
     assert out["outcome"] in ("aligned", "partial")
@@ -222,7 +227,7 @@ def _tcp_when_closing(robot: str, seed: int = 2) -> np.ndarray:
     from bridge.sim.scripts import make_script
 
     env = make_env("pulley", seed=0, robot=robot)
-    g = stiffness_for(env.task.spec, "teleop")
+    g = gains_for(env.task.spec, "teleop")
     env.set_gains(g)
     env.reset(seed=seed, options={"device": "robot"})
     script = make_script(env, np.random.default_rng(seed), "teleop")

@@ -93,7 +93,9 @@ def test_pipeline_yields_a_loadable_bridge_checkpoint(pipeline, data):
 
     policy = BridgePolicy.from_pretrained(pipeline["router"])
     assert set(policy.experts) == {"base", "support"} and policy.router is not None
-    assert policy.experts["support"].gains.stiffness == [500.0] * 3 + [20.0] * 3  # from the support metadata
+    # the gains the support segments were recorded at (their metadata), stiffness and damping
+    assert policy.experts["support"].gains.stiffness == [500.0] * 3 + [20.0] * 3
+    assert policy.experts["support"].gains.damping == [40.0] * 3 + [1.5] * 3
     assert policy.experts["base"].gains.stiffness[0] == 1000.0  # teleop profile
     # the support expert reads inputs through the base encoder: base input statistics, its own actions
     nb, ns = policy.experts["base"].normalizer.params, policy.experts["support"].normalizer.params

@@ -31,7 +31,8 @@ class ToyData(Dataset):
         return {"x": self.x[i], "y": self.y[i]}
 
 
-def write_support_segments(path, n_episodes=6, T=80, seed=100, scene_dim=4, stiffness=(500.0,) * 3 + (20.0,) * 3):
+def write_support_segments(path, n_episodes=6, T=80, seed=100, scene_dim=4, stiffness=(500.0,) * 3 + (20.0,) * 3,
+                           damping=(40.0,) * 3 + (1.5,) * 3):
     """Teleop episodes cut to their contact phase, as support demos are (start pose = segment start)."""
     import numpy as np
 
@@ -45,5 +46,6 @@ def write_support_segments(path, n_episodes=6, T=80, seed=100, scene_dim=4, stif
             start = int(np.argmax(data["support_label"] > 0))
             seg = {k: v[start:] for k, v in data.items()}
             seg["timestamp"] = seg["timestamp"] - seg["timestamp"][0]
+            meta.damping = list(damping)
             rb.add_episode(seg, meta)
     return path

@@ -130,7 +130,8 @@ class EpisodeMeta:
     task: str = ""
     fixture: str | None = None
     fixture_offset: list[float] | None = None
-    stiffness: list[float] | None = None
+    stiffness: list[float] | None = None  # the controller's gains while recording (6 values each; N/m, N m/rad)
+    damping: list[float] | None = None  # N s/m, N m s/rad
     start_time: float = 0.0
     fps: float = 30.0
     extra: dict = field(default_factory=dict)
@@ -146,10 +147,13 @@ class EpisodeMeta:
             self.fixture_offset = [float(x) for x in np.asarray(self.fixture_offset).reshape(-1)]
             if len(self.fixture_offset) != 3:
                 raise DataError(f"EpisodeMeta: fixture_offset must have 3 values, got {self.fixture_offset}")
-        if self.stiffness is not None:
-            self.stiffness = [float(x) for x in np.asarray(self.stiffness).reshape(-1)]
-            if len(self.stiffness) != 6:
-                raise DataError(f"EpisodeMeta: stiffness must have 6 values, got {self.stiffness}")
+        for name in ("stiffness", "damping"):
+            value = getattr(self, name)
+            if value is not None:
+                value = [float(x) for x in np.asarray(value).reshape(-1)]
+                if len(value) != 6:
+                    raise DataError(f"EpisodeMeta: {name} must have 6 values, got {value}")
+                setattr(self, name, value)
         self.fps = float(self.fps)
         self.start_time = float(self.start_time)
 

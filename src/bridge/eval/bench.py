@@ -28,7 +28,7 @@ import os
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -233,6 +233,47 @@ class Bench:
         self._step(f"{task}/data/{role}", make, f"{task}: generate {n} {kind} demos ({role}){where}")
         return final
 
+    def takeover_dataset(self, task: str, role: str, n: int, ckpt: Path, handover: str = "auto",
+                         policy=None) -> Path:
+        """``n`` takeover segments (``bridge.runtime.takeover``): ``ckpt`` (or ``policy``, loaded from it)
+        drives from full-task starts and the scripted operator takes over at the handover (the
+        router's switch for a BRIDGE)."""
+        from bridge.runtime.takeover import generate_takeover
+
+        final = self.task_dir(task) / "data" / f"{role}.zarr"
+        seed = self.seed_for(task, role)
+
+        def make():
+            with staged_output(final) as tmp:
+                rep = generate_takeover(task, ckpt, int(n), seed=seed, out=str(tmp), handover=handover,
+                                        progress=self.opts.progress,
+                                        replan_period_s=self.preset.replan_period_s or 0.2, policy=policy)
+            if rep.kept < n:
+                raise BridgeError(f"{task}: the takeover kept {rep.kept} of {n} segments in {rep.attempts} attempts "
+                                  f"(handovers {rep.handovers}, operator outcomes {rep.outcomes})")
+            return final, {"n": int(n), "kind": "takeover", "seed": seed, "checkpoint": str(ckpt),
+                           "handover": handover, "attempts": rep.attempts, "handovers": rep.handovers,
+                           "outcomes": rep.outcomes, "wall_s": rep.wall_s}
+
+        self._step(f"{task}/data/{role}", make, f"{task}: record {n} takeover segments ({role})")
+        return final
+
+    def segments_dataset(self, task: str, role: str, src: Path, labels: str) -> Path:
+        """The support segments of the teleop episodes at ``src``, cut by their recorded labels (the
+        operator's clutch; the sim's phase) or by the desired-observed gap (``bridge.data.support_labels``)."""
+        from bridge.data.support_labels import label_buffer
+
+        final = self.task_dir(task) / "data" / f"{role}.zarr"
+
+        def make():
+            with staged_output(final) as tmp:
+                rep = label_buffer(src, tmp, as_segments=True, labels=labels)
+            return final, {"kind": f"segments ({labels} labels)", "src": str(src), "segments": rep["segments"],
+                           "episodes": rep["episodes"], "score": rep["score"]}
+
+        self._step(f"{task}/data/{role}", make, f"{task}: support segments of {Path(src).name} by {labels} labels")
+        return final
+
     def datasets(self, task: str) -> dict[str, Path]:
         p = self.preset
         n_base, n_support = p.counts(task)
@@ -321,14 +362,15 @@ class Bench:
     # -- 3. evaluation
     def evaluation(self, task: str, method: str, ckpt: Path, smooth_s: float | None = None, robot: str = "A",
                    image_size: int | None = None, tseed: int | None = None, pin: str | None = None,
-                   start: str | None = None) -> list[TrialResult]:
+                   start: str | None = None, support_gains: str | None = None) -> list[TrialResult]:
         """The paper's protocol on ``ckpt`` (on sim ``robot``, with wrist images of ``image_size``
         pixels when given; ``smooth_s``: the runtime's smooth transitions, gain ramp and action blend
         of that many seconds, instead of a hard switch).  ``tseed`` (the training seed of ``ckpt``)
         only files the trials: every training seed meets the same trial seeds (the bench's
         ``--seed``), so methods pair up trial for trial within each training seed.  ``pin``: run
         that expert alone (``SwitchingConfig.pin``); ``start``: the reset's start (``pre_insert``:
-        where the support demos start)."""
+        where the support demos start); ``support_gains="base"``: the support expert runs at the base
+        expert's gains instead of those recorded with its training data."""
         from bridge.eval.trials import evaluate
         from bridge.policy import BridgePolicy
 
@@ -344,6 +386,10 @@ class Bench:
             if pin is not None:
                 policy.cfg.switching.pin = pin
                 policy.cfg.validate()
+            if support_gains == "base":
+                policy.set_gains("support", replace(policy.experts["base"].gains))
+            elif support_gains is not None:
+                raise ConfigError(f"support_gains={support_gains!r}: only 'base' is known")
             if smooth_s is not None:
                 policy.cfg.switching.ramp_s = smooth_s
                 policy.cfg.switching.blend_s = smooth_s

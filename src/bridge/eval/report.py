@@ -48,6 +48,12 @@ METHOD_NAMES = {
     "base_teleop_spatial": "Base Policy (Teleoperated), spatial tokens",
     "base_teleop_cls": "Base Policy (Teleoperated), CLS only",
     "bridge_wide_support": "BRIDGE (support from where the base hands over)",
+    "bridge_takeover": "BRIDGE (takeover support segments)",
+    "support_alone": "Support expert alone",
+    "support_alone_base_gains": "Support expert alone, at the base's gains",
+    "bridge_base_gains": "BRIDGE, support at the base's gains",
+    "bridge_clutch_labels": "BRIDGE (support cut by the clutch labels)",
+    "bridge_gap_labels": "BRIDGE (support cut by the desired-observed gap)",
 }
 TASK_NAMES = {"pulley": "NIST Pulley Routing", "pipe": "Pipe Insertion", "battery": "Battery Insertion"}
 TASK_ORDER = ("pulley", "pipe", "battery")

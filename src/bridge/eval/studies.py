@@ -139,6 +139,81 @@ def _support_coverage(b: Bench, run: TaskRun) -> dict:
     return out
 
 
+def _paired(out: dict, trials: dict[str, list], pairs: tuple[tuple[str, str], ...]) -> None:
+    """Exact McNemar of each (a, b) on the same trials, into ``out["_paired"]`` and the note."""
+    from bridge.eval.success_stats import paired_comparison
+
+    rows, words = [], []
+    for a, b in pairs:
+        c = paired_comparison({0: trials[a]}, {0: trials[b]})
+        rows.append({"method": a, "against": b, **c})
+        words.append(f"{a} vs {b}: {c['b']} won, {c['c']} lost of {c['n_pairs']} paired trials, "
+                     f"p = {c['p_value']:.2g}" if c["n_pairs"] else f"{a} vs {b}: no paired trials")
+    out["_paired"] = rows
+    out["_note"] = out.get("_note", "") + " Paired (exact McNemar): " + "; ".join(words) + "."
+
+
+def _takeover(b: Bench, run: TaskRun) -> dict:
+    task = run.task
+    n_support = b.preset.counts(task)[1]
+    taken = b.takeover_dataset(task, "support_takeover", n_support, run.ckpts["router"], handover="router")
+    bridge_to = b.bridge_on(task, "takeover", run.ckpts["base"], [str(run.data["base"])], [str(taken)])
+    rec = b.ledger.get(f"{task}/data/support_takeover")
+    trials = {"bridge": b.evaluation(task, "bridge", run.ckpts["router"]),
+              "bridge_takeover": b.evaluation(task, "bridge_takeover", bridge_to)}
+    out = {"base_handheld": run.results["base_handheld"], "bridge": run.results["bridge"],
+           "bridge_takeover": run.aggregate(trials["bridge_takeover"]), "base_teleop": run.results["base_teleop"]}
+    out["_note"] = (f"BRIDGE with {n_support} support demos from the operator's own start near the opening (the "
+                    f"default) vs {n_support} takeover segments recorded from where BRIDGE's router switched "
+                    f"({rec['attempts']} rollouts; handovers {rec['handovers']}); same base, support expert and "
+                    "router retrained.")
+    _paired(out, trials, (("bridge_takeover", "bridge"),))
+    return out
+
+
+def _gains(b: Bench, run: TaskRun) -> dict:
+    from bridge.eval.bench import SUPPORT_ALONE
+
+    task, ck = run.task, run.ckpts
+    alone = dict(pin="support", start="pre_insert")
+    trials = {SUPPORT_ALONE: b.evaluation(task, SUPPORT_ALONE, ck["support"], **alone),
+              "support_alone_base_gains": b.evaluation(task, "support_alone_base_gains", ck["support"],
+                                                       support_gains="base", **alone),
+              "bridge": b.evaluation(task, "bridge", ck["router"]),
+              "bridge_base_gains": b.evaluation(task, "bridge_base_gains", ck["router"], support_gains="base")}
+    out = {m: run.aggregate(t) for m, t in trials.items()}
+    cfg = json.loads((Path(ck["router"]) / "config.json").read_text())["config"]
+    k = {e: cfg[e]["gains"]["stiffness"][:3] for e in ("base", "support")}
+    out["_note"] = (f"The support expert at the gains its demos were recorded at (K = {k['support']} N/m) vs at "
+                    f"the base's (K = {k['base']} N/m): alone from the support demos' start, and within BRIDGE on "
+                    "the full task; same checkpoints, same trial seeds.")
+    _paired(out, trials, ((SUPPORT_ALONE, "support_alone_base_gains"), ("bridge", "bridge_base_gains")))
+    return out
+
+
+def _auto_labels(b: Bench, run: TaskRun) -> dict:
+    task, ck = run.task, run.ckpts
+    src = run.data["full_teleop"]
+    clutch = b.segments_dataset(task, "support_clutch", src, "recorded")
+    gap = b.segments_dataset(task, "support_gap", src, "gap")
+    base = [str(run.data["base"])]
+    with_clutch = b.bridge_on(task, "clutch", ck["base"], base, [str(clutch)])
+    with_gap = b.bridge_on(task, "gap", ck["base"], base, [str(gap)])
+    rec = b.ledger.get(f"{task}/data/support_gap")
+    sc = rec.get("score") or {}
+    trials = {"bridge_clutch_labels": b.evaluation(task, "bridge_clutch_labels", with_clutch),
+              "bridge_gap_labels": b.evaluation(task, "bridge_gap_labels", with_gap)}
+    out = {"base_handheld": run.results["base_handheld"],
+           **{m: run.aggregate(t) for m, t in trials.items()}, "bridge": run.results["bridge"]}
+    out["_note"] = (f"Support segments cut from the {rec['episodes']} full-teleop demos by their recorded phase labels "
+                    f"(the clutch) vs by the desired-observed gap (`bridge data label-support`, defaults: "
+                    f"{rec['segments']} segments; frame precision {sc.get('precision', float('nan')):.2f}, recall "
+                    f"{sc.get('recall', float('nan')):.2f} against the phase); same base, support expert and router "
+                    "retrained on each.")
+    _paired(out, trials, (("bridge_gap_labels", "bridge_clutch_labels"),))
+    return out
+
+
 # in this order they run and are reported
 REGISTRY: dict[str, Study] = {s.name: s for s in (
     Study("switching", "hard vs smooth expert switching, same checkpoint and trial seeds", _switching,
@@ -158,5 +233,13 @@ REGISTRY: dict[str, Study] = {s.name: s for s in (
           evaluates=("bridge_wide_support",), trains=("support_wide", "router_wide"),
           datasets={"support_wide": 3},  # the support episodes (same seed) from wider starts
           tasks=("pipe", "battery")),  # the pulley's intermediate start is another shape
+    Study("takeover", "BRIDGE on support segments recorded from where the base hands over (DAgger-style)",
+          _takeover, evaluates=("bridge_takeover",), trains=("support_takeover", "router_takeover"),
+          datasets={"support_takeover": 8}),
+    Study("gains", "the support expert at its recorded gains vs at the base's, alone and within BRIDGE", _gains,
+          evaluates=("support_alone_base_gains", "bridge_base_gains")),
+    Study("auto_labels", "BRIDGE on support segments labelled by the desired-observed gap vs by the clutch",
+          _auto_labels, evaluates=("bridge_clutch_labels", "bridge_gap_labels"),
+          trains=("support_clutch", "router_clutch", "support_gap", "router_gap")),
 )}
 STUDIES = tuple(REGISTRY)

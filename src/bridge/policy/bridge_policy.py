@@ -16,12 +16,14 @@ from __future__ import annotations
 import copy
 import os
 from collections.abc import Mapping, Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
+from bridge.control.gains import Gains
 from bridge.data.normalizer import Normalizer
 from bridge.errors import ConfigError, DataError
 from bridge.models import (
@@ -186,6 +188,13 @@ class BridgePolicy(nn.Module):
         self.cfg.validate()
         self._build_support(scfg, ExpertProcessor.for_policy(self.cfg, normalizer))
         return self.experts["support"]
+
+    def set_gains(self, expert: str, gains: Gains) -> None:
+        """Run ``expert`` at ``gains`` from now on (and save them with it)."""
+        if expert not in self.experts:
+            raise ConfigError(f"policy: no expert {expert!r} (have {sorted(self.experts)})")
+        self.experts[expert].gains = gains
+        setattr(self.cfg, expert, replace(getattr(self.cfg, expert), gains=gains))
 
     def add_router(self, rcfg: RouterConfig | None = None) -> Router:
         """Stage 3: add a (fresh) router; needs a support expert."""

@@ -209,9 +209,14 @@ def _record(args) -> int:
         raise BridgeError(f"device {args.device!r}: only 'scripted' is built in; a real device implements "
                           "bridge.runtime.teleop.PoseDevice.read(t)")
     try:
-        gains = profile(args.stiffness)
+        gains = profile(args.stiffness or "teleop")
     except ValueError as e:
         raise BridgeError(f"--stiffness: {e}") from None
+    policy = None
+    if args.takeover is not None:
+        if args.role != "support":
+            raise BridgeError(f"--takeover records support segments: --role support (got --role {args.role})")
+        policy = load_policy(args.takeover)
     out = Path(args.out)
     source = args.robot or args.backend or "sim"
     _workspace(args)
@@ -223,11 +228,23 @@ def _record(args) -> int:
                 backend = _backend_for(args, seed=args.seed + i, rgb=args.rgb)
             else:  # the same arm for every episode
                 backend.reset()
-            if isinstance(backend, SimBackend):  # the sim's scripted teleoperator holds the device
-                device = SimOperator(backend.env, seed=args.seed + i)
+            sim = isinstance(backend, SimBackend)
+            extra = {"device": args.device, "seed": args.seed + i, "backend": source}
+            ep_gains = gains
+            if policy is not None:
+                handover = _takeover_handover(args, policy, backend, i)
+                if handover is None:
+                    continue
+                extra.update(takeover=True, handover=handover.reason, handover_t=float(handover.t))
+                if sim and args.stiffness is None:  # the sim knows the gains its contact phase calls for
+                    from bridge.sim.demos import gains_for
+
+                    ep_gains = gains_for(backend.env.task.spec, "support")
+            if sim:  # the sim's scripted teleoperator holds the device (from here: a takeover's support part)
+                device = SimOperator(backend.env, seed=args.seed + i, kind="support" if policy else "teleop")
             else:
                 device = ScriptedDevice.demo_pattern(duration=args.duration)
-            ep = record_episode(backend, device, args.duration, gains=gains, safety=_safety(args, backend))
+            ep = record_episode(backend, device, args.duration, gains=ep_gains, safety=_safety(args, backend))
             outcome = backend.outcome()
             fps = round(1.0 / backend.frame_dt, 6)
             if not args.robot:
@@ -235,17 +252,43 @@ def _record(args) -> int:
                 backend = None
             print(f"episode {i}: {len(ep['timestamp'])} frames, outcome={outcome}", flush=True)
             episodes.append(ep)
-            extra = {"device": args.device, "seed": args.seed + i, "backend": source, "outcome": outcome}
+            extra["outcome"] = outcome
             if args.robot:
                 extra["robot_host"] = args.robot_host
             metas.append(EpisodeMeta(source="teleop", role=args.role, task=args.task, fixture=args.fixture,
-                                     stiffness=gains.stiffness, fps=fps, extra=extra))
+                                     stiffness=ep_gains.stiffness, damping=ep_gains.damping, fps=fps, extra=extra))
     finally:
         if backend is not None:
             backend.close()  # the Franka: franky's TorqueStopMotion brings the arm to rest
+    if not episodes:
+        raise BridgeError(f"bridge record: no episode recorded (no handover in {args.episodes}); {out} unchanged")
     n = record_to_buffer(out, episodes, metas)
     print(f"bridge record: wrote {len(episodes)} episode(s) to {out} ({n} in total)")
     return 0
+
+
+def _takeover_handover(args, policy, backend, i: int):
+    """Drive ``policy`` until the handover: the router's switch or the task's phase in the sim, the
+    operator's clutch on a robot.  None (and a line saying why) when the rollout ended first."""
+    from bridge.runtime.backends import SimBackend
+    from bridge.runtime.loop import LoopConfig
+    from bridge.runtime.takeover import drive_until_handover, handover_rule
+    from bridge.runtime.teleop import ScriptedDevice
+
+    policy.reset(seed=args.seed + i)
+    if isinstance(backend, SimBackend):
+        rule = handover_rule(policy, args.handover)
+    else:  # the operator presses the clutch to take over (the scripted stand-in: its pattern's first engage)
+        clutch = ScriptedDevice.demo_pattern(duration=args.duration)
+        t0 = backend.get_state().t
+
+        def rule(ep):
+            return "clutch" if clutch.read(ep.state.t - t0).engaged else None
+    cfg = LoopConfig(max_duration_s=args.duration, replan_period_s=args.replan_period)
+    h = drive_until_handover(policy, backend, rule, cfg)
+    if h.t is None:
+        print(f"episode {i}: no handover ({h.reason}); not recorded", flush=True)
+    return h if h.t is not None else None
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -290,7 +333,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     c.add_argument("--duration", type=float, default=30.0,
                    help="max seconds per episode (the sim operator may finish earlier)")
     c.add_argument("--role", default="support", choices=["support", "full_teleop"])
-    c.add_argument("--stiffness", default="teleop", help="gain profile: low | teleop | high")
+    c.add_argument("--stiffness", default=None,
+                   help="gain profile: low | teleop | high (default teleop; a sim takeover: the task's support gains)")
+    c.add_argument("--takeover", default=None, metavar="CKPT",
+                   help="a trained policy drives until the handover, then the operator takes over and the "
+                        "segment from there is recorded as support (bridge.runtime.takeover)")
+    c.add_argument("--handover", default="auto", choices=["auto", "router", "phase"],
+                   help="sim --takeover: the router's switch (auto with a router) or the task's phase; a robot "
+                        "hands over at the operator's clutch")
+    c.add_argument("--replan-period", type=float, default=0.4, help="--takeover: seconds between policy steps")
     c.add_argument("--fixture", default=None)
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--rgb", action="store_true", help="record camera0_rgb")

@@ -172,7 +172,7 @@ class Episode:
     def run(self) -> None:
         try:
             while not self.time_up():
-                self._frame()
+                self.frame()
                 if self.over():
                     break
         finally:
@@ -192,7 +192,8 @@ class Episode:
         """Checked after each frame: the time is up, or the back-end ended the episode."""
         return self.time_up() or (self.cfg.stop_when_done and self.backend.done)
 
-    def _frame(self) -> None:
+    def frame(self) -> None:
+        """One frame with a plain ``policy.step`` between the halves (a takeover drives it frame by frame)."""
         request = self.begin_frame()
         answer = None
         if request is not None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 
 def register(subparsers) -> None:
@@ -22,6 +23,12 @@ def register(subparsers) -> None:
                    help="robot demos: the executed commands wander off the demonstrator's path by about M metres "
                         "outside the contact phase and the recorded actions bring them back (DART-style "
                         "recovery data; docs/sim.md)")
+    d.add_argument("--takeover", default=None, metavar="CKPT",
+                   help="--kind support: a trained policy drives and the scripted operator takes over at the "
+                        "handover; the segments from there are the support demos (bridge.runtime.takeover)")
+    d.add_argument("--handover", default="auto", choices=["auto", "router", "phase"],
+                   help="with --takeover: the router's switch (auto, where the checkpoint has a router) or the "
+                        "task's support phase beginning (auto for a base-only checkpoint)")
     d.add_argument("--overwrite", action="store_true")
     d.set_defaults(func=_demos)
 
@@ -45,6 +52,8 @@ def _check_task(task: str) -> None:
 
 def _demos(args: argparse.Namespace) -> int:
     _check_task(args.task)
+    if args.takeover is not None:
+        return _takeover(args)
     from bridge.sim.demos import generate
 
     r = generate(args.task, args.kind, args.n, seed=args.seed, out=args.out, image_size=args.image_size,
@@ -52,6 +61,25 @@ def _demos(args: argparse.Namespace) -> int:
     on = "" if r.robot == "A" else f" on robot {r.robot}"
     print(f"{r.task}/{r.kind}{on}: kept {r.kept}/{r.attempts} (yield {r.yield_rate:.2f}); outcomes {r.outcomes}; "
           f"episode {r.mean_duration_s:.1f} +- {r.std_duration_s:.1f} s; wall {r.wall_s:.1f} s -> {r.path}")
+    return 0 if r.kept == args.n else 1
+
+
+def _takeover(args: argparse.Namespace) -> int:
+    from bridge.errors import ConfigError
+    from bridge.runtime.takeover import generate_takeover
+
+    if args.kind != "support":
+        raise ConfigError(f"--takeover records support segments: use --kind support (got --kind {args.kind})")
+    if args.perturb or args.image_size is not None or args.robot != "A":
+        raise ConfigError("--takeover: --perturb, --image-size and --robot are not supported with a takeover")
+    if not Path(args.takeover).exists():
+        raise ConfigError(f"--takeover {args.takeover}: no such checkpoint folder")
+    if Path(args.out).exists() and not args.overwrite:
+        raise ConfigError(f"{args.out}: exists (pass --overwrite to replace it)")
+    r = generate_takeover(args.task, args.takeover, args.n, seed=args.seed, out=args.out, handover=args.handover,
+                          overwrite=args.overwrite)
+    print(f"{r.task}/takeover: kept {r.kept}/{r.attempts} (yield {r.yield_rate:.2f}); handovers {r.handovers}; "
+          f"operator outcomes {r.outcomes}; segment {r.mean_duration_s:.1f} s; wall {r.wall_s:.1f} s -> {r.path}")
     return 0 if r.kept == args.n else 1
 
 

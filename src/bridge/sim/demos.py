@@ -13,12 +13,12 @@ in each episode's ``extra["robot"]``.  Handheld demos involve no robot, so it do
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from bridge.control.gains import profile
+from bridge.control.gains import Gains, profile
 from bridge.data.schema import ACTION, GRIPPER, POS, ROT, TIMESTAMP
 from bridge.errors import ConfigError
 from bridge.sim.recording import CONTACT_FORCE, record_scripted
@@ -51,12 +51,15 @@ def episode_seed(seed: int, i: int) -> int:
     return int(seed) * 1_000_003 + int(i)
 
 
-def stiffness_for(task_spec, kind: str):
-    """Gains a teleop kind runs at (support: the profile its contact phase wants)."""
+def gains_for(task_spec, kind: str) -> Gains | None:
+    """Gains a robot kind is recorded at: support demos at the gains the task's contact phase calls
+    for (``TaskSpec.support_gains``), the full-task kinds at the teleop profile; a handheld demo has
+    no controller (None)."""
     if kind == "handheld":
         return None
-    name = task_spec.extra.get("support_profile", "teleop") if kind == "support" else "teleop"
-    return profile(name)
+    if kind == "support" and task_spec.support_gains is not None:
+        return replace(task_spec.support_gains)
+    return profile("teleop")
 
 
 def record_episode(env, task: str, kind: str, ep_seed: int, fixture: str | None = None, rgb: bool = False,
@@ -77,7 +80,7 @@ def record_episode(env, task: str, kind: str, ep_seed: int, fixture: str | None 
     if kind == "support":
         options["start"] = "pre_insert"
         options.update(start_options or {})
-    gains = stiffness_for(env.task.spec, kind)
+    gains = gains_for(env.task.spec, kind)
     if gains is not None:
         env.set_gains(gains)
     env.reset(seed=ep_seed, options=options)
@@ -100,8 +103,56 @@ def record_episode(env, task: str, kind: str, ep_seed: int, fixture: str | None 
         del out[ACTION]
     meta = dict(source=source, role=role, task=task, fixture=env.fixture_label,
                 fixture_offset=[float(v) for v in env.fixture_offset_xyz],
-                stiffness=None if gains is None else list(gains.stiffness), fps=env.fps, extra=extra)
+                stiffness=None if gains is None else list(gains.stiffness),
+                damping=None if gains is None else list(gains.damping), fps=env.fps, extra=extra)
     return out, meta, info
+
+
+def collect(out: str | Path, n: int, max_attempts: int, attempt, report, *, overwrite: bool = False,
+            progress: bool = True, desc: str = "demos", unit: str = "demo") -> None:
+    """Keep the first ``n`` successful episodes ``attempt(i)`` records into a replay buffer at ``out``.
+
+    ``attempt(i) -> (frames, meta kwargs, final info) | None`` (None: nothing to record this time,
+    counted as an attempt); an episode that faulted, errored or did not succeed is counted under
+    its outcome and dropped.  Fills ``report``'s kept / attempts / outcomes / durations / wall time."""
+    from bridge.data.replay_buffer import ReplayBuffer
+    from bridge.data.schema import EpisodeMeta
+
+    durations = []
+    t0 = time.time()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n, desc=desc, unit=unit)
+    rb = ReplayBuffer.create(out, overwrite=overwrite)
+    try:
+        i = 0
+        while report.kept < n and report.attempts < max_attempts:
+            got = attempt(i)
+            i += 1
+            report.attempts += 1
+            if got is None:
+                continue
+            frames, meta, info = got
+            label = "faulted" if info["faulted"] else info["outcome"]
+            report.outcomes[label] = report.outcomes.get(label, 0) + 1
+            if not info["success"] or info["faulted"] or info["error"]:
+                continue
+            rb.add_episode(frames, EpisodeMeta(**meta))
+            durations.append(meta["extra"]["duration_s"])
+            report.kept += 1
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(yield_=f"{report.kept / report.attempts:.2f}")
+    finally:
+        if bar is not None:
+            bar.close()
+        rb.close()
+    report.wall_s = time.time() - t0
+    if durations:
+        report.mean_duration_s = float(np.mean(durations))
+        report.std_duration_s = float(np.std(durations))
 
 
 def generate(task: str, kind: str, n: int, seed: int = 0, out: str | Path = "demos.zarr", *,
@@ -112,8 +163,6 @@ def generate(task: str, kind: str, n: int, seed: int = 0, out: str | Path = "dem
 
     ``start_options``: reset options of support demos' intermediate starts; ``perturb``: command
     perturbation with recovering actions (both: see ``record_episode``)."""
-    from bridge.data.replay_buffer import ReplayBuffer
-    from bridge.data.schema import EpisodeMeta
     from bridge.sim import make_env
 
     if n <= 0:
@@ -123,41 +172,16 @@ def generate(task: str, kind: str, n: int, seed: int = 0, out: str | Path = "dem
                           "record the actions that recover (a handheld demo records no commands)")
     env = make_env(task, obs_mode="lowdim", image_size=image_size or 96, seed=seed, robot=robot)
     rgb = image_size is not None
-    max_attempts = max_attempts or 3 * n + 5
     report = GenerationReport(path=str(out), task=task, kind=kind, kept=0, attempts=0, robot=env.robot)
-    durations = []
-    t0 = time.time()
-    bar = None
-    if progress:
-        from tqdm import tqdm
 
-        bar = tqdm(total=n, desc=f"{task}/{kind}" + ("" if env.robot == "A" else f"@{env.robot}"), unit="demo")
-    rb = ReplayBuffer.create(out, overwrite=overwrite)
+    def attempt(i: int):
+        fixture = env.positions[i % len(env.positions)] if kind == "eval" else None
+        return record_episode(env, task, kind, episode_seed(seed, i), fixture=fixture, rgb=rgb,
+                              start_options=start_options, perturb=perturb)
+
     try:
-        i = 0
-        while report.kept < n and report.attempts < max_attempts:
-            fixture = env.positions[i % len(env.positions)] if kind == "eval" else None
-            frames, meta, info = record_episode(env, task, kind, episode_seed(seed, i), fixture=fixture, rgb=rgb,
-                                                start_options=start_options, perturb=perturb)
-            i += 1
-            report.attempts += 1
-            report.outcomes[info["outcome"] if not info["faulted"] else "faulted"] = \
-                report.outcomes.get(info["outcome"] if not info["faulted"] else "faulted", 0) + 1
-            if not info["success"] or info["faulted"] or info["error"]:
-                continue
-            rb.add_episode(frames, EpisodeMeta(**meta))
-            durations.append(meta["extra"]["duration_s"])
-            report.kept += 1
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(yield_=f"{report.yield_rate:.2f}")
+        collect(out, n, max_attempts or 3 * n + 5, attempt, report, overwrite=overwrite, progress=progress,
+                desc=f"{task}/{kind}" + ("" if env.robot == "A" else f"@{env.robot}"))
     finally:
-        if bar is not None:
-            bar.close()
-        rb.close()
         env.close()
-    report.wall_s = time.time() - t0
-    if durations:
-        report.mean_duration_s = float(np.mean(durations))
-        report.std_duration_s = float(np.std(durations))
     return report

@@ -109,13 +109,20 @@ def _fit_policy_to_data(pcfg, ds) -> None:
                         f"data has {got}")
 
 
-def _recorded_stiffness(ds) -> list[float] | None:
-    """The stiffness the episodes were recorded with (their metadata), if they agree on one."""
-    values = [tuple(m.stiffness) for m in ds.source.metas if m.stiffness is not None]
-    if not values:
+def _recorded_gains(ds) -> Gains | None:
+    """The controller gains the episodes were recorded with (their metadata), so that an expert runs
+    at the gains its demonstrations were made at.  Episodes that disagree give the per-axis median,
+    with a warning; damping where every episode records it, else critical for the stiffness."""
+    metas = [m for m in ds.source.metas if m.stiffness is not None]
+    if not metas:
         return None
-    arr = np.asarray(values, dtype=np.float64)
-    return [float(v) for v in np.median(arr, axis=0)]
+    k = np.asarray([m.stiffness for m in metas], dtype=np.float64)
+    d = np.asarray([m.damping for m in metas], dtype=np.float64) if all(m.damping is not None for m in metas) else None
+    if np.ptp(k, axis=0).max() > 1e-6 * max(1.0, float(np.abs(k).max())):
+        warnings.warn(f"{ds.source.paths[0]}: episodes were recorded at different stiffnesses "
+                      f"({np.unique(k, axis=0).tolist()}); the expert runs at their per-axis median", stacklevel=3)
+    return Gains(stiffness=[float(v) for v in np.median(k, axis=0)],
+                 damping=None if d is None else [float(v) for v in np.median(d, axis=0)])
 
 
 # ---------------------------------------------------------------------- modules the trainer sees
@@ -221,8 +228,8 @@ def _train_single_expert(cfg: ExperimentConfig, paths: Paths, out_dir, resume: b
     pcfg.support, pcfg.router, pcfg.name = None, None, name
     pcfg.base = replace(pcfg.base, target=target if target != "auto" else "mixed")
     _fit_policy_to_data(pcfg, ds)
-    if gains_from_data and (k := _recorded_stiffness(ds)) is not None:
-        pcfg.base = replace(pcfg.base, gains=Gains(stiffness=k))
+    if gains_from_data and (g := _recorded_gains(ds)) is not None:
+        pcfg.base = replace(pcfg.base, gains=g)
     out = _prepare_out(out_dir, cfg)
     torch.manual_seed(cfg.train.seed)
     policy = BridgePolicy(pcfg, processors={"base": _processor(pcfg, ds.normalizer, ds)})
@@ -290,9 +297,11 @@ def train_support(cfg: ExperimentConfig, base_ckpt, paths: Paths, out_dir, resum
     scfg = copy.deepcopy(cfg.policy.support)
     if scfg is None:
         raise ConfigError(f"{cfg.source}: policy.support is null; stage 2 needs a support expert config")
-    stiffness = _recorded_stiffness(ds) or cfg.support_stiffness
-    if stiffness is not None:
-        scfg.gains = Gains(stiffness=list(stiffness))
+    recorded = _recorded_gains(ds)
+    if recorded is not None:
+        scfg.gains = recorded
+    elif cfg.support_stiffness is not None:
+        scfg.gains = Gains(stiffness=list(cfg.support_stiffness))
     scfg.target = "desired"
     out = _prepare_out(out_dir, cfg)
     torch.manual_seed(cfg.train.seed)

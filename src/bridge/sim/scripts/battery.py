@@ -57,6 +57,17 @@ class BatteryScript(Script):
             off = in_hand_offset()
             return cmd(np.r_[w["hole"][:2] + off[:2], w["contact_z"] - 0.0005 + off[2], rot])
 
+        def clear(t: float) -> Segment | None:
+            """A takeover can start low beside the opening: rise above the rim before aligning.
+            (None, skipped, where the battery is already above the rim or over the opening.)"""
+            w = wp()
+            lateral = float(np.linalg.norm(w["object_bottom"][:2] - w["hole"][:2]))
+            if w["object_bottom"][2] > w["rim_z"] + 0.005 or lateral < 0.0015:
+                return None
+            goal = seen(self.cmd_pose)
+            goal[2] = w["rim_z"] + 0.008 + in_hand_offset()[2]
+            return self.move("clear", cmd(np.r_[goal[:3], rot]), speed=0.5 * st.speed, min_time=0.5)(t)
+
         def push(t: float) -> Segment:
             w = wp()
             start = self.cmd_pose.copy()
@@ -75,6 +86,7 @@ class BatteryScript(Script):
                       self.move("transfer", over_hole, min_time=0.6)]
         else:
             self.cmd_width = 0.0
+            steps.append(clear)
         steps += [self.move("align", align, speed=0.5 * st.speed, min_time=0.5),
                   self.move("enter", enter, speed=0.35 * st.speed, min_time=0.5),
                   push,

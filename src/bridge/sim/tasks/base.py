@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from bridge.control.gains import Gains
 from bridge.errors import ConfigError
 
 
@@ -37,6 +38,10 @@ class TaskSpec:
     time_limit: float  # s, episode truncation
     train_offset_range: tuple[float, float, float]  # half-range of continuous training offsets (m)
     scene_dim: int = 18
+    # the controller gains the contact phase is demonstrated and executed at (support demos, takeover
+    # segments, the support expert); None: the teleop profile.  Chosen per task from
+    # benchmarks/contact_gains.py (docs/sim.md, "Gains of the contact phase")
+    support_gains: Gains | None = None
     extra: dict = field(default_factory=dict)
 
 

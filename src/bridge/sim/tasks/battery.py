@@ -13,6 +13,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from bridge.control.gains import Gains
 from bridge.sim.tasks.base import Outcome, Task, TaskSpec
 from bridge.sim.tasks.geometry import ring_walls
 
@@ -31,6 +32,12 @@ SEAT_TOL = 0.001  # latch when the bottom is within this of the seat
 TRAY = np.array([-0.14, 0.0, 0.0])  # battery tray in the rig frame
 RIG_NOMINAL = np.array([0.10, 0.0, 0.0])
 
+# Insertion against a sprung seat: compliant across the insertion axis, so the chamfer can centre a
+# part that arrives off axis instead of the controller pressing it into the rim; stiff along it, so
+# the seat's spring force k (T + p) needs a small overshoot of the command.  Measured with
+# `python benchmarks/contact_gains.py --task battery --lateral-mm 6` (docs/sim.md).
+INSERTION_GAINS = Gains(stiffness=[300.0, 300.0, 2000.0, 30.0, 30.0, 30.0])
+
 SPEC = TaskSpec(
     name="battery",
     positions=("L", "C", "R"),
@@ -42,6 +49,7 @@ SPEC = TaskSpec(
     torque_limit=25.0,
     time_limit=40.0,
     train_offset_range=(0.005, 0.015, 0.0),
+    support_gains=INSERTION_GAINS,
     extra={"spring_k": SPRING_K, "travel": TRAVEL, "preload": PRELOAD},
 )
 

@@ -11,7 +11,7 @@ control (Delta = k (T + p) / (K + k)).
 from __future__ import annotations
 
 from bridge.sim.tasks.base import Outcome, TaskSpec
-from bridge.sim.tasks.battery import BatteryTask
+from bridge.sim.tasks.battery import INSERTION_GAINS, BatteryTask
 
 RADIUS = 0.010
 LENGTH = 0.090
@@ -32,6 +32,7 @@ SPEC = TaskSpec(
     torque_limit=25.0,
     time_limit=40.0,
     train_offset_range=(0.005, 0.025, 0.0),
+    support_gains=INSERTION_GAINS,
     extra={"spring_k": SPRING_K, "travel": TRAVEL, "preload": PRELOAD, "clearance": CLEARANCE},
 )
 

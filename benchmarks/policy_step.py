@@ -5,9 +5,9 @@
 Low-dim BRIDGE with the paper's heads (base U-Net 128/256/512, support 96/192/384, D = 384,
 Z_latent 4 x 384, H = 24, DDIM 16) against the same network without support expert and router.
 Variants are interleaved step by step (the machine is shared; interleaving spreads the noise evenly)
-and the medians are reported, in fp32 and with bf16 inference heads.  Targets (DESIGN.md):
-BRIDGE <= 1.15x base-only; a whole step well under ~55 ms here (LeRobot's DiffusionPolicy: 162 ms).
-Prints figures and ratios; asserts nothing.
+and the medians are reported, in fp32 and with bf16 inference heads.  Target (DESIGN.md): BRIDGE
+<= 1.15x base-only.  LeRobot's DiffusionPolicy beside ours, timed in the same run:
+``benchmarks/peer_speed.py``.  Prints figures and ratios; asserts nothing.
 """
 
 from __future__ import annotations
@@ -101,14 +101,12 @@ def main() -> None:
         extra = f" (compile/setup {setup:.0f} s)" if compiled else ""
         print(f"\n[{prec}]{extra}  ms per control step over {args.steps} interleaved steps (wall clock; cpu = this"
               f" process's CPU time, which waiting for a shared core does not inflate)")
-        print(f"  {'variant':26s} {'median':>8s} {'min':>8s} {'cpu med':>8s}   ratio vs base-only (median / min / cpu)"
-              f"   LeRobot DP 162 ms / min")
+        print(f"  {'variant':26s} {'median':>8s} {'min':>8s} {'cpu med':>8s}   ratio vs base-only (median / min / cpu)")
         ref_cpu = statistics.median(cpu["base-only DP"])
         for name, ts in times.items():
             med, mn, mc = statistics.median(ts), min(ts), statistics.median(cpu[name])
             print(f"  {name:26s} {med:8.1f} {mn:8.1f} {mc:8.1f}   "
-                  f"{med / ref_med:5.2f}x / {mn / ref_min:5.2f}x / {mc / ref_cpu:5.2f}x"
-                  f"                  {162.0 / mn:5.2f}x")
+                  f"{med / ref_med:5.2f}x / {mn / ref_min:5.2f}x / {mc / ref_cpu:5.2f}x")
     print(f"\nload average at the end: {os.getloadavg()[0]:.1f}")
 
 

@@ -3,8 +3,8 @@
     python benchmarks/policy_train_step.py [--steps 6] [--threads 1] [--batch 64]
 
 compute_loss + backward + AdamW step on random normalised data, the work one stage-1 iteration
-does (no data loading).  Reference: LeRobot's DiffusionPolicy with the same head, 344 ms per step
-at batch 64 on 2 cores (DESIGN.md).  Prints figures; asserts nothing.
+does (no data loading).  LeRobot's DiffusionPolicy beside ours, timed in the same run:
+``benchmarks/peer_speed.py``.  Prints figures; asserts nothing.
 """
 
 from __future__ import annotations
@@ -51,8 +51,7 @@ def main() -> None:
                 wall.append((time.perf_counter() - t) * 1e3)
                 cpu.append((time.process_time() - c) * 1e3)
         med = statistics.median(wall)
-        print(f"  {name:14s} median {med:7.1f} ms  min {min(wall):7.1f} ms  cpu {statistics.median(cpu):7.1f} ms"
-              f"   LeRobot DP 344 ms / min: {344.0 / min(wall):4.2f}x")
+        print(f"  {name:14s} median {med:7.1f} ms  min {min(wall):7.1f} ms  cpu {statistics.median(cpu):7.1f} ms")
 
 
 if __name__ == "__main__":

@@ -273,6 +273,62 @@ def serve(args) -> None:
         stdout.flush()
 
 
+# ---------------------------------------------------------------------- speed
+def speed(args) -> None:
+    """Time LeRobot's DiffusionPolicy at a given size (random weights, one thread): one action chunk
+    (``generate_actions``: conditioning + DDIM) at batch 1, and one training step (``forward`` +
+    backward + Adam) at ``--batch``; prints one JSON object."""
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+    inputs = {A.OBS_STATE: PolicyFeature(FeatureType.STATE, (args.state_dim,)),
+              A.OBS_ENV: PolicyFeature(FeatureType.ENV, (args.env_dim,))}
+    outputs = {A.ACTION: PolicyFeature(FeatureType.ACTION, (args.action_dim,))}
+    cfg = DiffusionConfig(
+        input_features=inputs, output_features=outputs, device="cpu", push_to_hub=False, n_obs_steps=args.n_obs,
+        horizon=args.horizon, n_action_steps=args.horizon - args.n_obs + 1, down_dims=tuple(args.down_dims),
+        kernel_size=5, n_groups=8, diffusion_step_embed_dim=args.step_embed_dim, use_film_scale_modulation=True,
+        noise_scheduler_type="DDIM", num_train_timesteps=args.train_timesteps,
+        num_inference_steps=args.inference_steps, beta_schedule="squaredcos_cap_v2", prediction_type="epsilon",
+        clip_sample=True, do_mask_loss_for_padding=True)
+    policy = DiffusionPolicy(cfg)
+    model = policy.diffusion
+
+    def obs(b):
+        return {A.OBS_STATE: torch.randn(b, args.n_obs, args.state_dim),
+                A.OBS_ENV: torch.randn(b, args.n_obs, args.env_dim)}
+
+    chunk_ms, train_ms = [], []
+    model.eval()
+    with torch.no_grad():
+        for i in range(args.steps + 1):
+            batch = obs(1)
+            t = time.perf_counter()
+            model.generate_actions(batch)
+            if i:
+                chunk_ms.append((time.perf_counter() - t) * 1e3)
+    model.train()
+    opt = torch.optim.Adam(policy.parameters(), lr=1e-4, betas=(0.95, 0.999), eps=1e-8, weight_decay=1e-6)
+    B = args.batch
+    batch = {**obs(B), A.ACTION: torch.rand(B, args.horizon, args.action_dim) * 2 - 1,
+             "action_is_pad": torch.zeros(B, args.horizon, dtype=torch.bool)}
+    for i in range(args.train_steps + 1):
+        t = time.perf_counter()
+        loss, _ = policy.forward(batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        opt.step()
+        if i:
+            train_ms.append((time.perf_counter() - t) * 1e3)
+    print(json.dumps({"params_m": sum(p.numel() for p in model.unet.parameters()) / 1e6,
+                      "global_cond_dim": args.n_obs * (args.state_dim + args.env_dim), "chunk_ms": chunk_ms,
+                      "train_ms": train_ms, "versions": _versions()}))
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -305,6 +361,21 @@ def main(argv=None) -> None:
     s.add_argument("checkpoint")
     s.add_argument("--threads", type=int, default=1)
     s.set_defaults(func=serve)
+    sp = sub.add_parser("speed")
+    sp.add_argument("--state-dim", type=int, required=True)
+    sp.add_argument("--env-dim", type=int, required=True)
+    sp.add_argument("--action-dim", type=int, default=10)
+    sp.add_argument("--n-obs", type=int, default=3)
+    sp.add_argument("--horizon", type=int, default=24)
+    sp.add_argument("--down-dims", type=int, nargs="+", default=[128, 256, 512])
+    sp.add_argument("--step-embed-dim", type=int, default=32)
+    sp.add_argument("--train-timesteps", type=int, default=50)
+    sp.add_argument("--inference-steps", type=int, default=16)
+    sp.add_argument("--steps", type=int, default=10, help="timed action chunks")
+    sp.add_argument("--train-steps", type=int, default=6, help="timed training steps")
+    sp.add_argument("--batch", type=int, default=64)
+    sp.add_argument("--threads", type=int, default=1)
+    sp.set_defaults(func=speed)
     v = sub.add_parser("versions")
     v.set_defaults(func=lambda a: print(json.dumps(_versions())))
     args = p.parse_args(argv)

@@ -279,6 +279,32 @@ def test_record_franka_writes_desired_and_observed(franky, tmp_path, capsys):
         rb.close()
 
 
+def test_record_franka_takeover_starts_where_the_policy_left_the_arm(franky, tmp_path):
+    """--takeover: the policy drives at its experts' gains until the clutch engages; the operator's
+    segment from there is recorded at --stiffness, and its first frame is the arm at the handover."""
+    out = tmp_path / "takeover.zarr"
+    assert main(["record", "--robot", "franka", "--robot-host", HOST, "--task", "battery", "--out", str(out),
+                 "--duration", "4", "--takeover", "scripted", "--stiffness", "low", "--no-gripper"]) == 0
+    high, low = profile("high"), profile("low")  # the scripted policy's base expert, the operator's profile
+    sent = [k for k, _ in _gains_sent(franky)]
+    np.testing.assert_allclose(sent[0], high.stiffness)
+    np.testing.assert_allclose(sent[-1], low.stiffness)
+    _assert_stopped_last(franky)
+    from bridge.data.replay_buffer import ReplayBuffer
+
+    rb = ReplayBuffer.open(out, mode="r")
+    try:
+        meta, ep = rb.episode_meta(0), rb.get_episode(0)
+        assert meta.role == "support" and meta.extra["takeover"] and meta.extra["handover"] == "clutch"
+        assert meta.stiffness == low.stiffness and meta.damping == low.damping
+        assert 0.3 < meta.extra["handover_t"] < 0.6  # the stand-in device's clutch engages at 0.1 x duration
+        # the policy moved the arm down before the clutch: the segment starts below where the arm began
+        assert ep["timestamp"][0] == 0.0 and ep["action"].shape[1] == 7
+        assert ep["robot0_eef_pos"][0][2] < franky.START_TRANSLATION[2] - 0.005
+    finally:
+        rb.close()
+
+
 @pytest.mark.parametrize("command", [["run"], ["record", "--task", "battery", "--out", "x.zarr"]])
 def test_without_franky_the_franka_exits_2_with_one_line(monkeypatch, capsys, tmp_path, command):
     monkeypatch.setitem(sys.modules, "franky", None)  # `import franky` raises ImportError

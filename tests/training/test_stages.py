@@ -200,3 +200,40 @@ def test_cli_train_base_and_errors(data, tmp_path, capsys):
                  "--out", str(tmp_path / "s"),
                  "--base", str(tmp_path / "o")]) == 2
     assert "stage is 'base'" in capsys.readouterr().err
+
+
+def test_cli_distill_writes_a_checkpoint_with_both_samplers(pipeline, data, tmp_path, capsys):
+    """`bridge train distill`: the student is added beside the untouched teacher; the step runs
+    with it (2 evaluations) and, switched back, with DDIM as before."""
+    from bridge.cli import main
+    from bridge.policy import BridgePolicy
+
+    out = tmp_path / "cd"
+    assert main(["train", "distill", "--checkpoint", str(pipeline["out"] / "base"), "--data", str(data["base"]),
+                 "--out", str(out), "--steps", "5", "--batch-size", "16", "--timesteps", "45,21"]) == 0
+    assert "wrote" in capsys.readouterr().out
+    before = BridgePolicy.from_pretrained(pipeline["base"])
+    after = BridgePolicy.from_pretrained(out / "policy")
+    head = after.experts["base"].head
+    assert head.sampler == "consistency" and head.cfg.consistency_timesteps == [45, 21] and head.evaluations == 2
+    for k, v in before.state_dict().items():  # everything but the student is the checkpoint's
+        torch.testing.assert_close(after.state_dict()[k], v)
+    assert any(k.startswith("experts.base.head.student.") for k in after.state_dict())
+    assert json.loads((out / "distill.json").read_text())["steps"] == 5
+    from bridge.data.replay_buffer import ReplayBuffer
+
+    ep = ReplayBuffer.open(data["base"]).get_episode(0)
+    keys = ("robot0_eef_pos", "robot0_eef_rot_axis_angle", "robot0_gripper_width", "scene_state")
+    window = {key: ep[key][[40, 43, 46]] for key in keys}
+    window[START_POSE] = np.concatenate([ep["robot0_eef_pos"][0], ep["robot0_eef_rot_axis_angle"][0]])
+    for pol in (before, after):
+        pol.reset(seed=1)
+    assert np.isfinite(after.step(window, 46 / 30).actions).all()
+    head.set_sampler(kind="ddim")
+    after.reset(seed=1)
+    before.reset(seed=1)
+    np.testing.assert_allclose(after.step(window, 46 / 30).actions, before.step(window, 46 / 30).actions, atol=1e-5)
+    # a bad timestep list is one line, exit 2
+    assert main(["train", "distill", "--checkpoint", str(pipeline["out"] / "base"), "--data", str(data["base"]),
+                 "--out", str(tmp_path / "bad"), "--steps", "1", "--timesteps", "10,30"]) == 2
+    assert "decreasing order" in capsys.readouterr().err

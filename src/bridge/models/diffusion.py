@@ -41,6 +41,10 @@ class HeadConfig:
     # at each step.  Measured on the CPU battery base (docs/experiments.md): with an undertrained
     # noise model eta = 1 gives 8 mm first-action error against 31 mm for eta = 0.
     ddim_eta: float = 0.0
+    # a consistency student distilled from this head (bridge.training.distill): the training
+    # timesteps it evaluates at, first the one pure noise starts from (None: no student)
+    consistency_timesteps: list[int] | None = None
+    sampler: str = "ddim"  # ddim (the noise model, num_inference_steps) | consistency (the student)
 
 
 @dataclass
@@ -70,6 +74,7 @@ class DiffusionHead(nn.Module):
                              f"<= num_train_timesteps ({cfg.num_train_timesteps})")
         if not 0.0 <= cfg.ddim_eta <= 1.0:
             raise ValueError(f"ddim_eta must be in [0, 1], got {cfg.ddim_eta}")
+        _check_sampler(cfg)
         self.cfg = cfg
         self.ddim_eta = float(cfg.ddim_eta)
         self.action_dim, self.horizon, self.cond_dim = action_dim, horizon, cond_dim
@@ -77,6 +82,8 @@ class DiffusionHead(nn.Module):
         self.prediction_type = cfg.prediction_type
         self.unet = ConditionalUnet1D(action_dim, cond_dim, tuple(cfg.down_dims), cfg.kernel_size, cfg.n_groups,
                                       cfg.step_embed_dim)
+        # the consistency student: the same network, predicting the end of the teacher's ODE path
+        self.student = copy.deepcopy(self.unet) if cfg.consistency_timesteps is not None else None
         sched = dict(
             num_train_timesteps=cfg.num_train_timesteps, beta_schedule=cfg.beta_schedule, beta_start=cfg.beta_start,
             beta_end=cfg.beta_end, prediction_type=cfg.prediction_type, clip_sample=cfg.clip_sample,
@@ -88,7 +95,17 @@ class DiffusionHead(nn.Module):
         self.inference_dtype: torch.dtype = torch.float32
         self.inference_compile = False
         self._inference: InferenceCopy | None = None
+        self._student_inference: InferenceCopy | None = None
         self.register_load_state_dict_post_hook(lambda module, keys: module.refresh_inference())
+
+    @property
+    def sampler(self) -> str:
+        return self.cfg.sampler
+
+    @property
+    def evaluations(self) -> int:
+        """Network evaluations per sampled chunk."""
+        return len(self.cfg.consistency_timesteps) if self.sampler == "consistency" else self.num_inference_steps
 
     def set_inference(self, dtype: torch.dtype = torch.float32, compile: bool = False) -> None:
         """Sample with an inference copy of the U-Net in ``dtype`` (bf16 halves the weight traffic
@@ -97,9 +114,22 @@ class DiffusionHead(nn.Module):
         self.inference_dtype, self.inference_compile = dtype, compile
         self.refresh_inference()
 
-    def set_sampler(self, num_inference_steps: int | None = None, eta: float | None = None) -> None:
+    def set_sampler(self, num_inference_steps: int | None = None, eta: float | None = None,
+                    kind: str | None = None, consistency_timesteps: Sequence[int] | None = None) -> None:
         """Sample with another DDIM step count and/or eta (a trained head needs no retraining for
-        either: the noise model is the same; studies compare 16 / 8 / 4 steps, eta 0 / 1)."""
+        either: the noise model is the same; studies compare 16 / 8 / 4 steps, eta 0 / 1), or with
+        the other sampler (``kind``: ddim | consistency, the latter where a student was distilled;
+        ``consistency_timesteps``: where the student evaluates, e.g. one or two of them)."""
+        if kind is not None or consistency_timesteps is not None:
+            new = dataclasses.replace(self.cfg, sampler=kind or self.cfg.sampler,
+                                      consistency_timesteps=([int(t) for t in consistency_timesteps]
+                                                             if consistency_timesteps is not None
+                                                             else self.cfg.consistency_timesteps))
+            _check_sampler(new)
+            if new.sampler == "consistency" and self.student is None:
+                raise ValueError("sampler 'consistency': this head has no distilled student "
+                                 "(bridge train distill makes one)")
+            self.cfg = new
         if num_inference_steps is not None:
             n = int(num_inference_steps)
             if not 0 < n <= self.cfg.num_train_timesteps:
@@ -116,8 +146,17 @@ class DiffusionHead(nn.Module):
         self.refresh_inference()  # the cached step FiLMs belong to the old timesteps
 
     def refresh_inference(self) -> None:
-        """Drop the inference copy; the next :meth:`sample` rebuilds it from the current weights."""
+        """Drop the inference copies; the next :meth:`sample` rebuilds them from the current weights."""
         self._inference = None
+        self._student_inference = None
+
+    def add_student(self, timesteps: Sequence[int]) -> ConditionalUnet1D:
+        """A consistency student initialised from the noise model (distillation starts here)."""
+        self.student = copy.deepcopy(self.unet).requires_grad_(True)
+        self.cfg = dataclasses.replace(self.cfg, consistency_timesteps=[int(t) for t in timesteps])
+        _check_sampler(self.cfg)
+        self.refresh_inference()
+        return self.student
 
     def train(self, mode: bool = True):
         if mode != self.training:
@@ -128,14 +167,39 @@ class DiffusionHead(nn.Module):
         self.refresh_inference()
         return super()._apply(fn, *args, **kwargs)
 
-    def _inference_copy(self) -> InferenceCopy:
-        if self._inference is None:
-            unet = copy.deepcopy(self.unet).to(self.inference_dtype).eval().requires_grad_(False)
+    def _inference_copy(self, student: bool = False) -> InferenceCopy:
+        if (self._student_inference if student else self._inference) is None:
+            unet = copy.deepcopy(self.student if student else self.unet).to(self.inference_dtype).eval()
+            unet.requires_grad_(False)
             for m in unet.modules():
                 if isinstance(m, (MatmulConv1d, MatmulConvTranspose1d)):
                     m.pack()
-            self._inference = InferenceCopy(unet, torch.compile(unet) if self.inference_compile else unet)
-        return self._inference
+            held = InferenceCopy(unet, torch.compile(unet) if self.inference_compile else unet)
+            if student:
+                self._student_inference = held
+            else:
+                self._inference = held
+        return self._student_inference if student else self._inference
+
+    # ------------------------------------------------------------------ the noise model's x0
+    def alpha_bar(self, t: torch.Tensor) -> torch.Tensor:
+        """Cumulative alpha of training timesteps ``t`` (B,); t = -1 is the clean end (1)."""
+        ab = self.train_scheduler.alphas_cumprod.to(t.device)
+        return torch.where(t >= 0, ab[t.clamp(min=0)], torch.ones((), device=t.device))
+
+    def predict_x0(self, unet: nn.Module, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor | None = None,
+                   film: list[torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(x0, eps) the network ``unet`` implies for noisy ``x`` at timesteps ``t`` (B,): its
+        prediction turned into the clean sample (clipped to [-1, 1] like the sampler's) and the
+        noise that goes with it."""
+        out = unet(x, t, cond=cond, film=film).float()
+        ab = self.alpha_bar(t).view(-1, 1, 1)
+        x = x.float()
+        x0 = (x - (1 - ab).sqrt() * out) / ab.sqrt() if self.prediction_type == "epsilon" else out
+        if self.cfg.clip_sample:
+            x0 = x0.clamp(-1.0, 1.0)
+        eps = (x - ab.sqrt() * x0) / (1 - ab).sqrt().clamp(min=1e-8)
+        return x0, eps
 
     def loss(
         self,
@@ -170,6 +234,8 @@ class DiffusionHead(nn.Module):
         configured by :meth:`set_inference` (fp32 by default); the scheduler arithmetic stays in
         float32.
         """
+        if self.sampler == "consistency":
+            return self._sample_consistency(cond, generator)
         inference = self._inference_copy()
         unet, call = inference.unet, inference.call
         dtype = next(unet.parameters()).dtype
@@ -195,6 +261,31 @@ class DiffusionHead(nn.Module):
                                ).prev_sample
         return x
 
+    def _sample_consistency(self, cond: torch.Tensor, generator) -> torch.Tensor:
+        """Multistep consistency sampling (Song et al. 2023): the student maps pure noise at the
+        first timestep to a clean chunk; each further timestep re-noises that chunk to its level
+        and maps it again.  One network evaluation per timestep."""
+        inference = self._inference_copy(student=True)
+        dtype = next(inference.unet.parameters()).dtype
+        B = cond.shape[0]
+        shape = (B, self.horizon, self.action_dim)
+        per_row = generator is not None and not isinstance(generator, torch.Generator)
+        gen = list(generator) if per_row else generator
+        cond_film = inference.unet.prepare_cond(cond.to(dtype))
+        x0 = None
+        for k, t in enumerate(self.cfg.consistency_timesteps):
+            tt = torch.full((B,), int(t), device=cond.device, dtype=torch.long)
+            noise = self._noise(shape, gen, cond.device)
+            if k == 0:
+                x = noise
+            else:
+                ab = self.alpha_bar(tt).view(-1, 1, 1)
+                x = ab.sqrt() * x0 + (1 - ab).sqrt() * noise
+            steps = inference.unet.step_films(tt[:1], dtype)
+            film = [s_ if c is None else s_ + c for s_, c in zip(steps, cond_film)]
+            x0, _ = self.predict_x0(inference.call, x.to(dtype), tt, film=film)
+        return x0
+
     @staticmethod
     def _noise(shape: tuple[int, ...], generator, device) -> torch.Tensor:
         """Standard normal float32 noise: from one generator, or row by row from one generator per row."""
@@ -209,3 +300,15 @@ class DiffusionHead(nn.Module):
         if key not in inference.step_films:
             inference.step_films[key] = inference.unet.step_films(self.sample_scheduler.timesteps.to(device), dtype)
         return inference.step_films[key]
+
+
+def _check_sampler(cfg: HeadConfig) -> None:
+    if cfg.sampler not in ("ddim", "consistency"):
+        raise ValueError(f"sampler must be 'ddim' or 'consistency', got {cfg.sampler!r}")
+    ts = cfg.consistency_timesteps
+    if ts is not None:
+        if not ts or any(not 0 <= int(t) < cfg.num_train_timesteps for t in ts) or list(ts) != sorted(ts, reverse=True):
+            raise ValueError(f"consistency_timesteps must be training timesteps in [0, {cfg.num_train_timesteps}) "
+                             f"in decreasing order, got {ts}")
+    if cfg.sampler == "consistency" and ts is None:
+        raise ValueError("sampler 'consistency' needs consistency_timesteps (a distilled student)")

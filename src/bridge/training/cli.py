@@ -48,6 +48,22 @@ def register(subparsers) -> None:
         s.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None, help="overrides train.device")
         s.add_argument("--threads", type=int, default=None, help="torch CPU threads (overrides train.num_threads)")
         s.set_defaults(func=_handler)
+    d = sub.add_parser("distill", help="consistency-distil a trained expert's head: a few-step sampler beside DDIM",
+                       description="Consistency distillation (bridge.training.distill): the written checkpoint "
+                                   "carries the teacher (DDIM) and the student (sampler 'consistency').")
+    d.add_argument("--checkpoint", required=True, help="stage output folder or policy checkpoint")
+    d.add_argument("--data", nargs="+", required=True, metavar="ZARR", help="the data the expert was trained on")
+    d.add_argument("--out", required=True, help="output folder (policy/, distill.json)")
+    d.add_argument("--expert", default="base", help="which expert's head (base or support)")
+    d.add_argument("--steps", type=int, default=2000)
+    d.add_argument("--batch-size", type=int, default=64)
+    d.add_argument("--lr", type=float, default=1e-4)
+    d.add_argument("--timesteps", default=None, metavar="T1,T2",
+                   help="training timesteps the student samples at, decreasing (default: two over the DDIM grid)")
+    d.add_argument("--config", default=None, help="experiment config for the data sampler (default: the "
+                   "checkpoint's config.yaml)")
+    d.add_argument("--threads", type=int, default=None)
+    d.set_defaults(func=_distill)
 
 
 def _handler(args: argparse.Namespace) -> int:
@@ -78,4 +94,25 @@ def _handler(args: argparse.Namespace) -> int:
 
     if is_main_process():
         print(f"bridge train {args.stage}: wrote {path}")
+    return 0
+
+
+def _distill(args: argparse.Namespace) -> int:
+    import torch
+
+    from bridge.training.distill import DistillConfig, distill
+
+    if args.steps < 1:
+        raise ConfigError(f"--steps must be >= 1, got {args.steps}")
+    ts = None
+    if args.timesteps:
+        try:
+            ts = tuple(int(t) for t in args.timesteps.split(","))
+        except ValueError:
+            raise ConfigError(f"--timesteps {args.timesteps!r}: expected integers like 45,21") from None
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    cfg = DistillConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, timesteps=ts)
+    path = distill(args.checkpoint, args.data, args.out, expert=args.expert, cfg=cfg, config=args.config)
+    print(f"bridge train distill: wrote {path}")
     return 0

@@ -1,0 +1,186 @@
+"""Consistency distillation of a trained expert's diffusion head (Consistency Policy, Prasad et al.,
+RSS 2024; the discrete form of Song et al. 2023 and of latent consistency models).
+
+The student starts as a copy of the head's noise model and learns to map a noisy chunk at any
+timestep of the teacher's DDIM grid straight to the end of the teacher's deterministic DDIM path
+through it.  Per sample: a training chunk a0, noised to x_t at a grid timestep t; the teacher's
+DDIM step takes x_t to the next grid timestep s; the target is the EMA student's clean chunk from
+(x_s, s), or the teacher's own clean chunk when t is the grid's last step (the boundary: at the
+clean end the map is the identity).  The loss is the masked mean squared error between the
+student's clean chunk from (x_t, t) and that target.  At run time the student samples in one or a
+few evaluations (``HeadConfig.consistency_timesteps``) instead of the teacher's 16.
+
+    bridge train distill --checkpoint runs/base --data data/battery_base.zarr --out runs/base_cd \\
+        [--expert base] [--steps 2000] [--timesteps 45,21]
+
+The checkpoint written carries both samplers: the teacher's noise model (DDIM) and the student
+(``head.sampler`` consistency by default; ``set_sampler(kind="ddim")`` goes back).  The encoder, the
+adapters, the normalisers and every other expert stay as they were.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bridge.errors import ConfigError
+
+
+@dataclass
+class DistillConfig:
+    steps: int = 2000
+    batch_size: int = 64
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    grad_clip: float = 1.0
+    target_ema: float = 0.95  # the target network's EMA of the student (latent consistency models)
+    timesteps: tuple[int, ...] | None = None  # where the student samples; None: the grid's first and middle
+    seed: int = 0
+    log_every: int = 100
+
+
+def grid(head) -> torch.Tensor:
+    """The teacher's DDIM timesteps (decreasing), the discretisation the student learns along."""
+    return head.sample_scheduler.timesteps.to(torch.long).clone()
+
+
+@torch.no_grad()
+def teacher_step(head, x: torch.Tensor, t: torch.Tensor, s: torch.Tensor,
+                 cond_film) -> tuple[torch.Tensor, torch.Tensor]:
+    """(x_s, x0): the teacher's deterministic DDIM step from ``x`` at ``t`` to ``s`` (-1: the clean end)."""
+    x0, eps = head.predict_x0(head.unet, x, t, film=_films(head.unet, t, cond_film))
+    ab_s = head.alpha_bar(s).view(-1, 1, 1)
+    return ab_s.sqrt() * x0 + (1 - ab_s).sqrt() * eps, x0
+
+
+def _films(unet, t: torch.Tensor, cond_film) -> list[torch.Tensor]:
+    steps = unet.step_films(t)
+    return [s_ if c is None else s_ + c for s_, c in zip(steps, cond_film)]
+
+
+def consistency_loss(head, target_net, a0: torch.Tensor, cond: torch.Tensor, pad: torch.Tensor | None,
+                     generator: torch.Generator | None = None) -> torch.Tensor:
+    """The distillation loss of one batch (see the module docstring)."""
+    g = grid(head).to(a0.device)
+    B = a0.shape[0]
+    n = torch.randint(0, len(g), (B,), generator=generator, device=a0.device)
+    t = g[n]
+    s = torch.where(n + 1 < len(g), g[(n + 1).clamp(max=len(g) - 1)], torch.full_like(t, -1))
+    noise = torch.randn(a0.shape, generator=generator, device=a0.device)
+    ab_t = head.alpha_bar(t).view(-1, 1, 1)
+    x_t = ab_t.sqrt() * a0 + (1 - ab_t).sqrt() * noise
+    with torch.no_grad():
+        teacher_film = head.unet.prepare_cond(cond)
+        x_s, x0_teacher = teacher_step(head, x_t, t, s, teacher_film)
+        target_x0, _ = head.predict_x0(target_net, x_s, s.clamp(min=0),
+                                       film=_films(target_net, s.clamp(min=0), target_net.prepare_cond(cond)))
+        target = torch.where((s >= 0).view(-1, 1, 1), target_x0, x0_teacher)
+    pred, _ = head.predict_x0(head.student, x_t, t, cond=cond)
+    err = (pred - target) ** 2
+    if pad is None:
+        return err.mean()
+    keep = (~pad.bool()).unsqueeze(-1).to(err.dtype)
+    return (err * keep).sum() / (keep.sum() * err.shape[-1]).clamp(min=1.0)
+
+
+def default_timesteps(head, n: int = 2) -> list[int]:
+    """``n`` student timesteps spread over the teacher's grid, the first where pure noise starts."""
+    g = grid(head).tolist()
+    idx = np.linspace(0, len(g) - 1, n + 1)[:-1].round().astype(int)
+    return [int(g[i]) for i in idx]
+
+
+def train_student(head, batches, cfg: DistillConfig, log=print, name: str = "head") -> dict:
+    """Distil ``head``'s noise model into a student on ``batches`` (an iterable yielding
+    (normalised action chunk, conditioning, pad mask or None), as long as the steps need);
+    returns the loss log.  Only the student learns."""
+    timesteps = list(cfg.timesteps) if cfg.timesteps else default_timesteps(head)
+    try:
+        student = head.add_student(timesteps)
+    except ValueError as e:
+        raise ConfigError(f"distill: --timesteps: {e}") from None
+    head.unet.requires_grad_(False)
+    student.train()
+    target_net = copy.deepcopy(student).requires_grad_(False)
+    opt = torch.optim.AdamW(student.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    losses, t0 = [], time.time()
+    for step, (a0, cond, pad) in enumerate(batches, start=1):
+        loss = consistency_loss(head, target_net, a0, cond, pad, gen)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(student.parameters(), cfg.grad_clip)
+        opt.step()
+        with torch.no_grad():
+            for pt, ps in zip(target_net.parameters(), student.parameters()):
+                pt.lerp_(ps, 1.0 - cfg.target_ema)
+        losses.append(loss.item())
+        if log is not None and (step % cfg.log_every == 0 or step == cfg.steps):
+            log(f"distill {name}: step {step}/{cfg.steps} loss {np.mean(losses[-cfg.log_every:]):.5f} "
+                f"({time.time() - t0:.0f} s)")
+        if step >= cfg.steps:
+            break
+    student.eval().requires_grad_(False)
+    head.set_sampler(kind="consistency")
+    return {"steps": len(losses), "timesteps": timesteps, "loss": losses, "seconds": time.time() - t0}
+
+
+def distill_expert(policy, expert: str, dataset, cfg: DistillConfig, log=print) -> dict:
+    """Distil ``policy.experts[expert]``'s head on batches of ``dataset`` (the expert's normalised
+    training windows, conditioned through the frozen encoder and adapters)."""
+    from torch.utils.data import DataLoader
+
+    if expert not in policy.experts:
+        raise ConfigError(f"distill: no expert {expert!r} in the checkpoint (have {sorted(policy.experts)})")
+    ex = policy.experts[expert]
+    policy.eval().requires_grad_(False)
+    loader = DataLoader(dataset, batch_size=cfg.batch_size, shuffle=True, drop_last=len(dataset) > cfg.batch_size,
+                        generator=torch.Generator().manual_seed(cfg.seed))
+
+    def batches():
+        while True:
+            for batch in loader:
+                with torch.no_grad():
+                    cond = ex.batch_condition(batch)
+                yield batch["action"].float(), cond, batch.get("action_is_pad")
+
+    report = train_student(ex.head, batches(), cfg, log, name=expert)
+    setattr(policy.cfg, expert, replace(getattr(policy.cfg, expert), head=ex.head.cfg))
+    return {"expert": expert, **report}
+
+
+def distill(checkpoint: str | Path, data, out: str | Path, expert: str = "base", cfg: DistillConfig | None = None,
+            config: str | None = None) -> Path:
+    """``bridge train distill``: load ``checkpoint``, distil one expert on ``data`` (the data it was
+    trained on), write the checkpoint with both samplers to ``out/policy``."""
+    from bridge.atomic_io import write_json_atomic
+    from bridge.policy import BridgePolicy
+    from bridge.training.config import load_config
+    from bridge.training.stages import _dataset, resolve_checkpoint, validate_datasets
+
+    cfg = cfg or DistillConfig()
+    ckpt = resolve_checkpoint(checkpoint, "policy")
+    policy = BridgePolicy.from_pretrained(ckpt)
+    if expert not in policy.experts:
+        raise ConfigError(f"{ckpt}: no expert {expert!r} to distil (have {sorted(policy.experts)})")
+    beside = ckpt.parent / "config.yaml"
+    preset = f"cpu/{'support' if expert == 'support' else 'base'}"
+    exp = load_config(config or (str(beside) if beside.is_file() else preset))
+    exp.policy = policy.cfg
+    ex = policy.experts[expert]
+    paths = validate_datasets(data, expert, need_desired=ex.cfg.target == "desired")
+    ds = _dataset(exp, paths, "auto" if ex.cfg.target == "mixed" else ex.cfg.target, normalizer=ex.normalizer)
+    torch.manual_seed(cfg.seed)
+    report = distill_expert(policy, expert, ds, cfg)
+    out = Path(out)
+    path = policy.save_pretrained(out / "policy")
+    write_json_atomic(out / "distill.json", {**{k: v for k, v in report.items() if k != "loss"},
+                                             "final_loss": float(np.mean(report["loss"][-50:])),
+                                             "checkpoint": str(ckpt), "data": [str(p) for p in paths],
+                                             "config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__}})
+    return path

@@ -5,14 +5,17 @@
 Low-dim BRIDGE with the paper's heads (base U-Net 128/256/512, support 96/192/384, D = 384,
 Z_latent 4 x 384, H = 24, DDIM 16) against the same network without support expert and router.
 Variants are interleaved step by step (the machine is shared; interleaving spreads the noise evenly)
-and the medians are reported, in fp32 and with bf16 inference heads.  Target (DESIGN.md): BRIDGE
-<= 1.15x base-only.  LeRobot's DiffusionPolicy beside ours, timed in the same run:
-``benchmarks/peer_speed.py``.  Prints figures and ratios; asserts nothing.
+and the medians are reported, in fp32 and with bf16 inference heads, beside the base with a
+consistency student (``bridge train distill``) sampling in 2 and in 1 evaluations.  Targets:
+BRIDGE <= 1.15x base-only (DESIGN.md); a control step <= 30 ms on one core.  LeRobot's
+DiffusionPolicy beside ours, timed in the same run: ``benchmarks/peer_speed.py``.  Prints figures
+and ratios; asserts nothing.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import statistics
 import time
@@ -55,6 +58,13 @@ def main() -> None:
     bridge = BridgePolicy(PolicyConfig.lowdim(args.scene_dim)).eval()
     base_only = BridgePolicy(PolicyConfig.lowdim(args.scene_dim, support=None, router=None)).eval()
     base_only.load_state_dict({k: v for k, v in bridge.state_dict().items() if k in base_only.state_dict()})
+    # the same base with a consistency student (random weights: the timing is the weights'), 2 and 1 evaluations
+    distilled = {}
+    for ts in ([45, 21], [45]):
+        d = copy.deepcopy(base_only)
+        d.experts["base"].head.add_student(ts)
+        d.experts["base"].head.set_sampler(kind="consistency")
+        distilled[len(ts)] = d.eval()
     n_params = {name: sum(p.numel() for p in ex.parameters()) / 1e6 for name, ex in bridge.experts.items()}
     print(f"torch {torch.__version__}, {args.threads} thread(s), "
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cpus")
@@ -66,7 +76,7 @@ def main() -> None:
     for prec in precisions:
         p_name, compiled = prec.split("+")[0], prec.endswith("compile")
         t0 = time.perf_counter()
-        for pol in (bridge, base_only):
+        for pol in (bridge, base_only, *distilled.values()):
             pol.set_inference(p_name, compile=compiled)
         setup = time.perf_counter() - t0
         variants = {
@@ -74,6 +84,8 @@ def main() -> None:
             "BRIDGE (base active)": (bridge, -10.0),
             "BRIDGE (support active)": (bridge, 10.0),
             "BRIDGE compute_both": (bridge, 10.0),
+            "base-only, consistency 2": (distilled[2], None),
+            "base-only, consistency 1": (distilled[1], None),
         }
         times = {k: [] for k in variants}
         cpu = {k: [] for k in variants}

@@ -1,0 +1,146 @@
+"""Fewer network evaluations per action: a trained expert's DDIM step counts beside its consistency-
+distilled student, success measured closed loop in the sim on the same trials.
+
+    python benchmarks/sampler_study.py CKPT --data DATA --task battery --out runs/sampler/battery \\
+        [--trials 10] [--distill-steps 2000] [--expert base]
+
+CKPT is a trained single-expert or BRIDGE checkpoint and DATA the replay buffer(s) its expert was
+trained on.  The script distils the expert's head once (``bridge.training.distill``; kept in
+``OUT/distilled``), then evaluates one checkpoint that carries both samplers with DDIM 16 (the
+head as trained), 8, 4 and 2 steps and with the student at 2 and 1 evaluations, under the bench's
+protocol (the bench's trial seeds, ``--trials`` per fixture position, faulted attempts re-run up
+to 10 times, replanning every 0.4 s).  Every variant meets the same trials, so each is compared
+with DDIM 16 by an exact McNemar test; the table also says whether its success lies inside the
+16-step head's Wilson interval.  Each variant's trials are saved as they finish (a rerun resumes).
+The control step's latency at the paper's head sizes is ``benchmarks/policy_step.py``'s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+# name -> (sampler kind, DDIM steps or student timesteps)
+VARIANTS = {"ddim16": ("ddim", 16), "ddim8": ("ddim", 8), "ddim4": ("ddim", 4), "ddim2": ("ddim", 2),
+            "consistency2": ("consistency", [45, 21]), "consistency1": ("consistency", [45])}
+REPLAN_S = 0.4
+
+
+def commit() -> str | None:
+    try:
+        return subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=20).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def configure(policy, expert: str, kind: str, arg) -> int:
+    head = policy.experts[expert].head
+    if kind == "ddim":
+        head.set_sampler(num_inference_steps=arg, kind="ddim")
+    else:
+        head.set_sampler(kind="consistency", consistency_timesteps=arg)
+    return head.evaluations
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("checkpoint")
+    ap.add_argument("--data", nargs="+", required=True)
+    ap.add_argument("--task", required=True, choices=("battery", "pipe", "pulley"))
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--expert", default="base")
+    ap.add_argument("--trials", type=int, default=10, help="trials per fixture position")
+    ap.add_argument("--seed", type=int, default=0, help="trial seeds (the bench's --seed)")
+    ap.add_argument("--distill-steps", type=int, default=2000)
+    ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--workers", type=int, default=1)
+    args = ap.parse_args(argv)
+
+    from bridge.atomic_io import write_json_atomic
+    from bridge.eval.success_stats import TrialResult, paired_comparison, trial_outcomes, wilson
+    from bridge.eval.trials import evaluate
+    from bridge.policy import BridgePolicy
+    from bridge.training.distill import DistillConfig, distill
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cpu = platform.processor() or platform.machine()
+    distilled = out / "distilled" / "policy"
+    if not (distilled / "config.json").is_file():
+        t0 = time.time()
+        distill(args.checkpoint, args.data, out / "distilled", expert=args.expert,
+                cfg=DistillConfig(steps=args.distill_steps))
+        print(f"[sampler] distilled in {time.time() - t0:.0f} s", flush=True)
+    names = [v for v in args.variants.split(",") if v]
+    unknown = [v for v in names if v not in VARIANTS]
+    if unknown:
+        sys.exit(f"--variants: unknown {unknown}; choose from {list(VARIANTS)}")
+    trials: dict[str, list] = {}
+    for name in names:
+        final, partial = out / f"eval_{name}.json", out / f"eval_{name}.trials.json"
+        if final.is_file():
+            trials[name] = [TrialResult.from_dict(d) for d in json.loads(final.read_text())["trials"]]
+            continue
+        policy = BridgePolicy.from_pretrained(str(distilled))
+        evals = configure(policy, args.expert, *VARIANTS[name])
+        done = [TrialResult.from_dict(d) for d in json.loads(partial.read_text())] if partial.is_file() else []
+        t0 = time.time()
+        res = evaluate(policy, args.task, trials_per_position=args.trials, seed=args.seed, method=name, max_retries=10,
+                       replan_period_s=REPLAN_S, threads=1, workers=args.workers, done=done,
+                       on_trial=lambda ts: write_json_atomic(partial, [t.to_dict() for t in ts]))
+        write_json_atomic(final, {"variant": name, "evaluations": evals, "task": args.task,
+                                  "checkpoint": str(args.checkpoint), "wall_s": time.time() - t0,
+                                  "trials": [t.to_dict() for t in res], "commit": commit(), "cpu": cpu,
+                                  "load": os.getloadavg()[0]})
+        partial.unlink(missing_ok=True)
+        trials[name] = res
+        ok = sum(t.success for t in trial_outcomes(res))
+        print(f"[sampler] {args.task} {name}: {ok}/{len(trial_outcomes(res))} ({time.time() - t0:.0f} s)", flush=True)
+
+    ref = "ddim16"
+    rows, table = [], []
+    lo16 = hi16 = None
+    if ref in trials:
+        o = trial_outcomes(trials[ref])
+        lo16, hi16 = wilson(sum(t.success for t in o), len(o))
+    for name in names:
+        o = trial_outcomes(trials[name])
+        k, n = sum(t.success for t in o), len(o)
+        lo, hi = wilson(k, n)
+        kind, arg = VARIANTS[name]
+        evals = arg if kind == "ddim" else len(arg)
+        row = {"variant": name, "evaluations": evals, "successes": k, "trials": n, "ci95": [lo, hi]}
+        if ref in trials and name != ref:
+            row["vs_ddim16"] = paired_comparison({0: trials[name]}, {0: trials[ref]})
+            row["inside_ddim16_interval"] = lo16 <= k / max(n, 1) <= hi16
+        rows.append(row)
+        vs = row.get("vs_ddim16")
+        table.append(f"| {name} | {evals} | {k}/{n} | [{100 * lo:.0f}, {100 * hi:.0f}] | "
+                     + (f"{vs['b']} won, {vs['c']} lost, p = {vs['p_value']:.2g} | "
+                        f"{'yes' if row['inside_ddim16_interval'] else 'no'} |" if vs else "-- | -- |"))
+    md = ([f"{args.task}, {args.checkpoint} ({args.expert} expert); {args.trials} trials per position, trial seed "
+           f"{args.seed}; commit {commit()}; cpu {cpu}", "",
+           "| sampler | network evaluations | success | Wilson 95 % | vs DDIM 16 (exact McNemar) | inside DDIM 16's "
+           "interval |", "|---|---|---|---|---|---|"] + table)
+    write_json_atomic(out / "results.json", {"task": args.task, "checkpoint": str(args.checkpoint), "rows": rows,
+                                             "commit": commit(), "cpu": cpu})
+    (out / "table.md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -100,7 +100,7 @@ def main(argv=None) -> int:
         t0 = time.time()
         res = evaluate(policy, args.task, trials_per_position=args.trials, seed=args.seed, method=name, max_retries=10,
                        replan_period_s=REPLAN_S, threads=1, workers=args.workers, done=done,
-                       on_trial=lambda ts: write_json_atomic(partial, [t.to_dict() for t in ts]))
+                       on_trial=lambda ts, p=partial: write_json_atomic(p, [t.to_dict() for t in ts]))
         write_json_atomic(final, {"variant": name, "evaluations": evals, "task": args.task,
                                   "checkpoint": str(args.checkpoint), "wall_s": time.time() - t0,
                                   "trials": [t.to_dict() for t in res], "commit": commit(), "cpu": cpu,

@@ -1,6 +1,7 @@
 """kNN pseudo-labels equal a brute-force fp64 reference: epsilon filter, self-exclusion, both precisions."""
 
 import numpy as np
+import torch
 import pytest
 
 from bridge.errors import ConfigError
@@ -106,3 +107,23 @@ def test_privileged_features_are_weighted_and_unit_norm():
 def test_bad_precision_is_a_config_error():
     with pytest.raises(ConfigError, match="precision"):
         knn.knn_topk(np.ones((2, 2)), np.ones((2, 2)), precision="fp16")
+
+
+@pytest.mark.parametrize("precision", ["bf16", "fp32"])
+def test_a_bank_against_itself_from_half_the_blocks_equals_the_full_search(precision):
+    """The symmetric scan (each off-diagonal block computed once, read both ways) finds what the
+    query-by-query search finds, over several blocks and a ragged last one."""
+    base, _ = _banks(n_base=700)
+    z = knn.normalize_rows(base)
+    full = knn.knn_topk(z, z, k=16, self_index=np.arange(700), precision=precision, chunk_bytes=64 << 10,
+                        normalized=True)
+    half = knn.knn_topk(z, z, k=16, symmetric=True, precision=precision, chunk_bytes=64 << 10, normalized=True)
+    np.testing.assert_allclose(half.mean, full.mean, atol=1e-6)
+    np.testing.assert_allclose(half.max, full.max, atol=1e-6)
+    np.testing.assert_allclose(half.mean_upper, full.mean_upper, atol=1e-6)
+    v, i = knn._scan_self(z, 16, torch.float32, 64 << 10)  # 128-row blocks: 6 of them, the last ragged
+    assert (i != torch.arange(700)[:, None]).all() and (i >= 0).all()
+    ref = (z @ z.T).fill_diagonal_(-np.inf).topk(16, dim=1).values
+    torch.testing.assert_close(v, ref, atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="not the bank"):
+        knn.knn_topk(z[:5], z, symmetric=True, normalized=True)

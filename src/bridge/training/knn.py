@@ -17,14 +17,17 @@ epsilon-neighbourhood of the support bank are dropped.  Definitions used here (d
   its sigma is -1 (the lowest cosine);
 * sigma- of a support latent and sigma+ of a base latent are taken against the whole other bank.
 
-Speed: the similarity matrix is never materialised.  Queries and bank are processed in chunks
-whose size is bounded by ``chunk_bytes``; per chunk a matmul (bf16 on CPUs with AMX, or fp32)
-is followed by an exact top-k that only sorts the best k' groups of ``GROUP`` strided columns (the
-k'-th largest group maximum bounds the k'-th largest value, so the top-k' values lie in the k'
-best groups).  With bf16 the k' = k + margin candidates are re-scored in fp32 and each result
-carries a certified upper bound (a left-out candidate scored <= the k'-th bf16 score, so its fp32
-score is at most that plus ``BF16_ERROR_BOUND``).  Filter decisions and labels the bounds do not
-settle are recomputed exactly in fp32 for those rows, so bf16 labels equal fp32 labels.
+Speed: the similarity matrix is never materialised, and in fp32 a bank searched against itself
+(sigma+ of support latents, sigma- of base latents) computes each block of it once for both of its
+row sets.
+Queries and bank are processed in chunks whose size is bounded by ``chunk_bytes``; per chunk a
+matmul (bf16 on CPUs with AMX, or fp32) is followed by an exact top-k that only sorts the best k'
+groups of ``GROUP`` strided columns (the k'-th largest group maximum bounds the k'-th largest
+value, so the top-k' values lie in the k' best groups).  With bf16 the k' = k + margin candidates
+are re-scored in fp32 and each result carries a certified upper bound (a left-out candidate
+scored <= the k'-th bf16 score, so its fp32 score is at most that plus ``BF16_ERROR_BOUND``).
+Filter decisions and labels the bounds do not settle are recomputed exactly in fp32 for those
+rows, so bf16 labels equal fp32 labels.
 """
 
 from __future__ import annotations
@@ -195,6 +198,41 @@ def _scan(
     return out_v, out_i
 
 
+def _merge(run_v: torch.Tensor, run_i: torch.Tensor, r0: int, r1: int, sims: torch.Tensor, c0: int, k: int) -> None:
+    """Fold a block of scores (rows r0:r1, columns from c0) into the running top-k of those rows."""
+    v, i = _grouped_topk(sims, min(k, sims.shape[1]))
+    v = v.float()
+    i = (i + c0).masked_fill(~torch.isfinite(v), -1)
+    vals, pos = torch.cat([run_v[r0:r1], v], 1).topk(k, dim=1)
+    run_i[r0:r1] = torch.cat([run_i[r0:r1], i], 1).gather(1, pos)
+    run_v[r0:r1] = vals
+
+
+def _scan_self(x: torch.Tensor, k: int, dtype: torch.dtype, chunk_bytes: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Top-k of every row of ``x`` against ``x`` itself, itself excluded by index, from half the
+    similarity matrix: each off-diagonal block X_i X_j^T is computed once and read both ways
+    (its rows for block i, its columns for block j), so a bank against itself costs about half
+    the matmuls a search of the bank with its own rows as queries does."""
+    n = x.shape[0]
+    elt = torch.finfo(dtype).bits // 8
+    bs = max(GROUP, min(n, int(math.isqrt(max(1, chunk_bytes // elt))) // GROUP * GROUP))
+    xd = x.to(dtype)
+    run_v = torch.full((n, k), -math.inf)
+    run_i = torch.full((n, k), -1, dtype=torch.long)
+    starts = list(range(0, n, bs))
+    for i0 in starts:
+        i1 = min(n, i0 + bs)
+        for j0 in (j for j in starts if j >= i0):
+            j1 = min(n, j0 + bs)
+            sims = xd[i0:i1] @ xd[j0:j1].T
+            if i0 == j0:
+                sims.fill_diagonal_(-math.inf)
+            _merge(run_v, run_i, i0, i1, sims, j0, k)
+            if j0 != i0:
+                _merge(run_v, run_i, j0, j1, sims.T.contiguous(), i0, k)
+    return run_v, run_i
+
+
 def _summarise(vals: torch.Tensor, k: int, upper: torch.Tensor | None = None) -> TopK:
     """TopK from sorted (descending) exact scores; ``upper`` bounds every score left out."""
     top = vals[:, :k]
@@ -219,13 +257,15 @@ def _summarise(vals: torch.Tensor, k: int, upper: torch.Tensor | None = None) ->
 def knn_topk(
     queries: np.ndarray | torch.Tensor, bank: np.ndarray | torch.Tensor, k: int = 16, *,
     self_index: np.ndarray | None = None, precision: str = "auto", margin: int = 8,
-    chunk_bytes: int = 256 << 20, normalized: bool = False,
+    chunk_bytes: int = 256 << 20, normalized: bool = False, symmetric: bool = False,
 ) -> TopK:
     """Mean and max cosine of each query to its ``k`` nearest rows of ``bank``, chunked.
 
     ``self_index[i]`` is the bank row that *is* query i (excluded), or -1.  ``precision``:
     ``"fp32"`` (exact) or ``"bf16"`` (matmul in bf16; the best k + margin candidates re-scored
     in fp32; certified bounds for what the left-out candidates could add, see ``TopK``).
+    ``symmetric``: the queries are the bank's own rows, each excluded as its own neighbour
+    (``self_index`` is ignored): in fp32 half the matmuls (:func:`_scan_self`).
     """
     if precision not in ("auto", "bf16", "fp32"):
         raise ConfigError(f"knn precision must be 'auto', 'bf16' or 'fp32', got {precision!r}")
@@ -234,15 +274,22 @@ def knn_topk(
     q, b = torch.as_tensor(q).float(), torch.as_tensor(b).float()
     if q.shape[1] != b.shape[1]:
         raise ValueError(f"queries have {q.shape[1]} features, bank {b.shape[1]}")
+    if symmetric and q.shape != b.shape:
+        raise ValueError(f"symmetric search: queries {tuple(q.shape)} are not the bank {tuple(b.shape)}")
     si = None if self_index is None else torch.as_tensor(np.asarray(self_index), dtype=torch.long)
+    if symmetric:
+        si = torch.arange(b.shape[0])
     if b.shape[0] == 0 or q.shape[0] == 0:
         return _summarise(torch.full((q.shape[0], 1), -math.inf), 1)
     if precision == "auto" and b.shape[0] < AUTO_BF16_MIN_BANK:
         precision = "fp32"  # bf16 pays off only once the matmul outweighs the fp32 re-scoring gather
     precision = resolve_precision(precision, b.device, "kNN labelling")
     if precision == "fp32":
-        v, _ = _scan(q, b, k, si, torch.float32, chunk_bytes)
+        v, _ = _scan_self(b, k, torch.float32, chunk_bytes) if symmetric else _scan(q, b, k, si, torch.float32,
+                                                                                   chunk_bytes)
         return _summarise(v, k)
+    # bf16 scans the query-by-query way: its matmuls are cheap beside the grouping and re-scoring,
+    # and the symmetric scan's transposed blocks cost more than the matmuls it saves there
     exact, upper = _bf16_rescored(q, b, k + margin, si, chunk_bytes)
     return _summarise(exact, k, upper)
 
@@ -305,9 +352,9 @@ def pseudo_label(
             "of the support bank, so the non-support bank is empty and kNN labels are undefined (paper: 0.75)")
     zk = zb[torch.as_tensor(kept)]
     s_self, k_self = np.arange(ns), np.arange(kept.size)
-    s_to_s = knn_topk(zs, zs, k, self_index=s_self, **kw)
+    s_to_s = knn_topk(zs, zs, k, symmetric=True, **kw)
     s_to_b = knn_topk(zs, zk, k, **kw)
-    b_to_b = knn_topk(zk, zk, k, self_index=k_self, **kw)
+    b_to_b = knn_topk(zk, zk, k, symmetric=True, **kw)
     b_plus = TopK(*(getattr(b_to_s, n)[kept] for n in ("mean", "max", "mean_upper", "max_upper")))
     # labels the bf16 bounds leave open are recomputed exactly (both banks, those rows only)
     for plus, minus, zq, plus_bank, minus_bank, plus_self, minus_self in (

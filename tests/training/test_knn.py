@@ -17,9 +17,11 @@ def _banks(n_base=600, n_support=150, d=24, seed=0):
     return base.astype(np.float32), support.astype(np.float32)
 
 
-@pytest.mark.parametrize("precision", ["bf16", "fp32"])
+@pytest.mark.parametrize("precision", ["bf16", "fp32", "faiss"])
 @pytest.mark.parametrize("epsilon", [0.5, 0.75, 0.9, 1.0])
 def test_labels_equal_brute_force(precision, epsilon):
+    if precision == "faiss":
+        pytest.importorskip("faiss")
     base, support = _banks()
     got = knn.pseudo_label(base, support, k=16, epsilon=epsilon, precision=precision, chunk_bytes=64 << 10)
     keep, bl, sl = knn.reference_pseudo_labels(base, support, k=16, epsilon=epsilon)
@@ -127,3 +129,19 @@ def test_a_bank_against_itself_from_half_the_blocks_equals_the_full_search(preci
     torch.testing.assert_close(v, ref, atol=1e-6, rtol=0)
     with pytest.raises(ValueError, match="not the bank"):
         knn.knn_topk(z[:5], z, symmetric=True, normalized=True)
+
+
+def test_auto_takes_faiss_where_the_cpu_has_no_native_bf16(monkeypatch):
+    pytest.importorskip("faiss")
+    calls = []
+    real = knn._faiss_topk
+    monkeypatch.setattr(knn, "_faiss_topk", lambda *a: calls.append(1) or real(*a))
+    monkeypatch.setattr(knn, "resolve_precision", lambda p, device, what: "fp32")  # an AVX2-only CPU
+    base, support = _banks(n_base=300, n_support=80)
+    got = knn.pseudo_label(base, support, k=16, epsilon=0.75, precision="auto")
+    keep, bl, sl = knn.reference_pseudo_labels(base, support, k=16, epsilon=0.75)
+    assert calls and np.array_equal(got.keep_base, keep) and np.array_equal(got.base_labels, bl)
+    assert np.array_equal(got.support_labels, sl)
+    calls.clear()
+    knn.pseudo_label(base, support, k=16, epsilon=0.75, precision="fp32")  # asked for: our own scan
+    assert not calls

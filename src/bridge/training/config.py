@@ -94,7 +94,9 @@ class KnnConfig:
     use_privileged: bool = True  # concatenate the pose relative to the episode start (labelling only)
     privileged_weight: float = 1.0
     center: bool = False  # subtract the mean latent of both banks before the cosine (paper: no)
-    precision: str = "auto"  # auto (bf16 for banks >= 16k rows where fast) | bf16 (certified exact labels) | fp32
+    # auto: bf16 for banks >= 16k rows where the CPU runs it natively, else faiss's exact search where
+    # installed, else fp32 | bf16 (certified exact labels) | fp32 | faiss (IndexFlatIP, exact fp32)
+    precision: str = "auto"
     chunk_mb: int = 256  # bound on one similarity block
 
 
@@ -154,7 +156,7 @@ class ExperimentConfig:
                          ("train.optim.warmup_steps", t.optim.warmup_steps >= 0),
                          ("train.ema.max_decay", 0.0 <= t.ema.min_decay <= t.ema.max_decay <= 1.0),
                          ("router.knn.k", self.router.knn.k >= 1),
-                         ("router.knn.precision", self.router.knn.precision in ("auto", "bf16", "fp32")),
+                         ("router.knn.precision", self.router.knn.precision in ("auto", "bf16", "fp32", "faiss")),
                          ("router.targets", self.router.targets in ("future", "broadcast")),
                          ("router.steps", self.router.steps >= 1),
                          ("sampler.action_rot6d", self.sampler.action_rot6d in ACTION_ROT6D),

@@ -267,8 +267,8 @@ def knn_topk(
     ``symmetric``: the queries are the bank's own rows, each excluded as its own neighbour
     (``self_index`` is ignored): in fp32 half the matmuls (:func:`_scan_self`).
     """
-    if precision not in ("auto", "bf16", "fp32"):
-        raise ConfigError(f"knn precision must be 'auto', 'bf16' or 'fp32', got {precision!r}")
+    if precision not in ("auto", "bf16", "fp32", "faiss"):
+        raise ConfigError(f"knn precision must be 'auto', 'bf16', 'fp32' or 'faiss', got {precision!r}")
     q = queries if normalized else normalize_rows(queries)
     b = bank if normalized else normalize_rows(bank)
     q, b = torch.as_tensor(q).float(), torch.as_tensor(b).float()
@@ -281,9 +281,15 @@ def knn_topk(
         si = torch.arange(b.shape[0])
     if b.shape[0] == 0 or q.shape[0] == 0:
         return _summarise(torch.full((q.shape[0], 1), -math.inf), 1)
-    if precision == "auto" and b.shape[0] < AUTO_BF16_MIN_BANK:
+    auto = precision == "auto"
+    if auto and b.shape[0] < AUTO_BF16_MIN_BANK:
         precision = "fp32"  # bf16 pays off only once the matmul outweighs the fp32 re-scoring gather
-    precision = resolve_precision(precision, b.device, "kNN labelling")
+    if precision != "faiss":
+        precision = resolve_precision(precision, b.device, "kNN labelling")
+    if auto and precision == "fp32" and faiss_available():
+        precision = "faiss"  # exact too, and faster than our fp32 scan where measured (docs/training.md)
+    if precision == "faiss":
+        return _summarise(_faiss_topk(q, b, k, si), k)
     if precision == "fp32":
         v, _ = _scan_self(b, k, torch.float32, chunk_bytes) if symmetric else _scan(q, b, k, si, torch.float32,
                                                                                    chunk_bytes)
@@ -292,6 +298,37 @@ def knn_topk(
     # and the symmetric scan's transposed blocks cost more than the matmuls it saves there
     exact, upper = _bf16_rescored(q, b, k + margin, si, chunk_bytes)
     return _summarise(exact, k, upper)
+
+
+def faiss_available() -> bool:
+    try:
+        import faiss  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _faiss_topk(q: torch.Tensor, b: torch.Tensor, k: int, si: torch.Tensor | None) -> torch.Tensor:
+    """Top-k scores (fp32, descending; -inf where absent) by faiss's exact inner-product search, one
+    more neighbour asked for where a query's own row must be dropped."""
+    try:
+        import faiss
+    except ImportError:
+        raise ConfigError("knn precision 'faiss': faiss is not installed (pip install faiss-cpu, or the "
+                          "bridge-policy[faiss] extra)") from None
+    faiss.omp_set_num_threads(torch.get_num_threads())
+    index = faiss.IndexFlatIP(b.shape[1])
+    index.add(np.ascontiguousarray(b.numpy(), dtype=np.float32))
+    extra = 0 if si is None else 1
+    kk = min(k + extra, b.shape[0])
+    sims, ids = index.search(np.ascontiguousarray(q.numpy(), dtype=np.float32), kk)
+    sims, ids = torch.from_numpy(sims), torch.from_numpy(ids)
+    gone = ids < 0
+    if si is not None:
+        gone |= ids == si.unsqueeze(1)
+    sims = sims.masked_fill(gone, -math.inf).sort(dim=1, descending=True).values
+    return sims[:, :k] if sims.shape[1] >= k else torch.cat(
+        [sims, torch.full((sims.shape[0], k - sims.shape[1]), -math.inf)], 1)
 
 
 def _bf16_rescored(q, b, kk, si, chunk_bytes) -> tuple[torch.Tensor, torch.Tensor]:

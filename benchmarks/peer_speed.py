@@ -13,10 +13,12 @@ conditioning sizes:
 * 102: LeRobot's own low-dim conditioning for our inputs (3 frames of 16 state + 18 scene values);
 * 1536: ours (Z_latent, 4 tokens x 384), LeRobot's environment state padded to give the same.
 
-Ours is timed as its diffusion head alone (the part LeRobot's numbers cover) and as the whole
-low-dim policy step / stage-1 training step with the paper's heads (perceiver encoder and latent
-adapter included).  The rounds alternate (ours, LeRobot, ours, ...) so a shared machine's load
-falls on both; medians, the CPU, the load and the versions are printed.  Asserts nothing.
+Ours is timed as its diffusion head alone (the part LeRobot's numbers cover), once on our torch
+and once on LeRobot's (the same process kind as LeRobot's, so a kernel difference between the two
+torch builds shows apart from the model code), and as the whole low-dim policy step / stage-1
+training step with the paper's heads (perceiver encoder and latent adapter included).  The rounds
+alternate (ours, LeRobot, ours, ...) so a shared machine's load falls on both; medians, the CPU,
+the load and the versions are printed.  Asserts nothing.
 """
 
 from __future__ import annotations
@@ -54,12 +56,13 @@ def cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
-def lerobot(args, cond: int) -> dict:
+def lerobot(args, cond: int, ours: bool = False) -> dict:
+    """LeRobot's DiffusionPolicy timed in its environment (``ours``: our head, on that torch)."""
     env_dim = cond // N_OBS - STATE_DIM
     cmd = [str(lerobot_peer.venv_python(args)), str(lerobot_peer.WORKER), "speed", "--state-dim", str(STATE_DIM),
            "--env-dim", str(env_dim), "--action-dim", str(ACTION_DIM), "--n-obs", str(N_OBS), "--horizon", str(H),
            "--steps", str(args.steps), "--train-steps", str(args.train_steps), "--batch", str(args.batch),
-           "--threads", "1"]
+           "--threads", "1"] + (["--ours"] if ours else [])
     out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=lerobot_peer._env()).stdout
     return json.loads(out.strip().splitlines()[-1])
 
@@ -169,6 +172,7 @@ def main() -> None:
         for cond in CONDS:
             add(f"ours head, cond {cond}", ours_head(args, cond))
             add(f"LeRobot DP, cond {cond}", lerobot(args, cond))
+            add(f"ours head on LeRobot's torch, cond {cond}", lerobot(args, cond, ours=True))
         add("ours whole policy, cond 1536", ours_policy(args))
     print(f"load average {os.getloadavg()[0]:.1f} at the end; {time.time() - t0:.0f} s\n")
     print(f"| model | U-Net M params | action chunk (ms, batch 1) | training step (ms, batch {args.batch}) |")
@@ -177,9 +181,11 @@ def main() -> None:
         print(f"| {name} | {d['params_m']:.1f} | {med(d['chunk_ms']):.1f} | {med(d['train_ms']):.1f} |")
     print("\nratios (LeRobot / ours; > 1: ours faster)")
     for cond in CONDS:
-        o, p = runs[f"ours head, cond {cond}"], runs[f"LeRobot DP, cond {cond}"]
-        print(f"  cond {cond:5d}: chunk {med(p['chunk_ms']) / med(o['chunk_ms']):.2f}x, "
-              f"training step {med(p['train_ms']) / med(o['train_ms']):.2f}x")
+        p = runs[f"LeRobot DP, cond {cond}"]
+        for label, o in (("ours", runs[f"ours head, cond {cond}"]),
+                         ("ours on LeRobot's torch", runs[f"ours head on LeRobot's torch, cond {cond}"])):
+            print(f"  cond {cond:5d}, {label:24s}: chunk {med(p['chunk_ms']) / med(o['chunk_ms']):.2f}x, "
+                  f"training step {med(p['train_ms']) / med(o['train_ms']):.2f}x")
     o, p = runs["ours whole policy, cond 1536"], runs[f"LeRobot DP, cond {CONDS[0]}"]
     print(f"  ours whole policy (cond 1536) vs LeRobot at its own cond {CONDS[0]}: control step "
           f"{med(p['chunk_ms']) / med(o['chunk_ms']):.2f}x, "

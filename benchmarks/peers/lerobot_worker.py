@@ -280,6 +280,13 @@ def speed(args) -> None:
     backward + Adam) at ``--batch``; prints one JSON object."""
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
+    if args.ours:  # our diffusion head at the same size, timed on this environment's torch
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+        from peer_speed import ours_head
+
+        cond = args.n_obs * (args.state_dim + args.env_dim)
+        print(json.dumps({**ours_head(args, cond), "global_cond_dim": cond, "versions": {"torch": torch.__version__}}))
+        return
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
@@ -375,6 +382,7 @@ def main(argv=None) -> None:
     sp.add_argument("--train-steps", type=int, default=6, help="timed training steps")
     sp.add_argument("--batch", type=int, default=64)
     sp.add_argument("--threads", type=int, default=1)
+    sp.add_argument("--ours", action="store_true", help="time our diffusion head instead, on this torch")
     sp.set_defaults(func=speed)
     v = sub.add_parser("versions")
     v.set_defaults(func=lambda a: print(json.dumps(_versions())))

@@ -1,8 +1,8 @@
 """kNN pseudo-labels equal a brute-force fp64 reference: epsilon filter, self-exclusion, both precisions."""
 
 import numpy as np
-import torch
 import pytest
+import torch
 
 from bridge.errors import ConfigError
 from bridge.training import knn

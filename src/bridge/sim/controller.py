@@ -13,15 +13,39 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+import mujoco
 import numpy as np
 
 from bridge.control import rotations as R
 from bridge.control.gains import Gains
 from bridge.control.safety import clamp_to_box
+from bridge.sim import fastrot as F
 from bridge.sim.calibration import Calibration
 from bridge.sim.config import SimConfig
 from bridge.sim.fastrot import mat_to_pose6, mat_to_rotvec, quat_to_mat
 from bridge.sim.model import GripperIds
+
+
+def _all_finite(*arrays: np.ndarray) -> bool:
+    """Every entry of every array finite (``np.isfinite(a).all()`` for each), through one dot
+    product per array in the common case (a square sum that overflows falls through to the test)."""
+    flat = [a.ravel() for a in arrays]
+    if math.isfinite(sum(v.dot(v) for v in flat)):
+        return True
+    return all(bool(np.isfinite(v).all()) for v in flat)
+
+
+def _all(mask: np.ndarray) -> bool:
+    """``mask.all()`` (one C call instead of the method's Python wrapper; the chunk path does a dozen)."""
+    return np.count_nonzero(mask) == mask.size
+
+
+def _as_slice(idx: np.ndarray):
+    """``idx`` as a slice when it is a run of consecutive indices, else as it is."""
+    idx = np.asarray(idx)
+    if len(idx) and np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))):
+        return slice(int(idx[0]), int(idx[0]) + len(idx))
+    return idx
 
 
 class ImpedanceController:
@@ -38,6 +62,15 @@ class ImpedanceController:
         self.imp_act, self.finger_act, self.mocap_id = ids.imp_act, ids.finger_act, ids.mocap
         self.steps_per_tick = steps_per_tick
         self._event = event
+        # the actuators as slices where they are consecutive (a slice write costs a fraction of a
+        # fancy-index one, and ``apply`` runs every control tick)
+        self._imp = _as_slice(self.imp_act)
+        self._fingers = [int(a) for a in self.finger_act]
+        self._mat9 = np.zeros(9)  # the mocap target's rotation matrix, refilled each moving tick
+        self._ff = np.zeros(6)  # and the reference velocity in its frame
+        # views into ``data`` (its arrays keep their memory for its lifetime)
+        self._mocap_pos, self._mocap_quat = data.mocap_pos[self.mocap_id], data.mocap_quat[self.mocap_id]
+        self._ctrl = data.ctrl
         self.lag_steps = 0  # command latency in physics steps (the robot device only)
         self.pending: list = []  # (install at step, t, poses, widths) of chunks still in flight
 
@@ -99,22 +132,18 @@ class ImpedanceController:
             T[:3, :3] = self.mocap_mat()
             T[:3, 3] = d.mocap_pos[self.mocap_id]
             return mat_to_pose6(self.calib.believed_mat(T))
-        return np.concatenate([d.mocap_pos[self.mocap_id], mat_to_rotvec(self.mocap_mat())])
+        return np.concatenate([self._mocap_pos, mat_to_rotvec(quat_to_mat(self._mocap_quat))])
 
     def ref_index(self, step: int) -> int:
-        return min(max(0, (step - self._ref_t0) // self.steps_per_tick), len(self._ref_pose) - 1)
+        return min(max(0, (step - self._ref_t0) // self.steps_per_tick), self._ref_n - 1)
 
     def desired_gripper(self, step: int) -> float:
         return float(self._ref_grip[self.ref_index(step)])
 
-    def _current_ref(self, step: int) -> np.ndarray:
-        i = self.ref_index(step)
-        return np.concatenate([self._ref_pose[i], [self._ref_grip[i]]])
-
     def hold(self, step: int) -> None:
         """Reference stream = the current reference pose, held.
 
-        ``_ref_pose``/``_ref_quat`` are the stream in the robot's believed frame (what it was told),
+        ``_ref_pos``/``_ref_quat`` are the stream in the robot's believed frame (what it was told),
         ``_ref_mpos``/``_ref_mquat`` the same stream for the true TCP (what drives the physics).
         """
         d = self.data
@@ -127,9 +156,15 @@ class ImpedanceController:
         else:
             pose = np.r_[d.mocap_pos[self.mocap_id], mat_to_rotvec(self.mocap_mat())]
             self._ref_quat = self._ref_mquat.copy()
-        self._ref_pose = pose[None]
+        self._ref_pos = pose[None, :3]
         self._ref_grip = np.array([2 * d.ctrl[self.finger_act[0]]])
-        self._ref_vel = np.zeros((1, 6))
+        self._set_vel(np.zeros((1, 6)))
+
+    def _set_vel(self, vel: np.ndarray) -> None:
+        """The stream's velocity (feed-forward) and its length."""
+        self._ref_vel = vel
+        self._ref_moving = vel.any(axis=1).tolist()  # which ticks have a feed-forward at all
+        self._ref_n = len(vel)
 
     # --- chunks ------------------------------------------------------------------------------
     def set_chunk(self, timestamps, poses, gripper, step: int) -> bool:
@@ -140,20 +175,28 @@ class ImpedanceController:
         if p.ndim != 2 or p.shape[1] != 6 or len(t) != len(p) or len(g) != len(p) or len(t) == 0:
             self._event("rejected", reason=f"bad chunk shapes t{t.shape} poses{p.shape} gripper{g.shape}")
             return False
-        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(p)) and np.all(np.isfinite(g))):
+        if not _all_finite(t, p, g):
             self._event("rejected", reason="non-finite value in chunk")
             return False
-        if len(t) > 1 and np.any(np.diff(t) <= 0):
+        if len(t) > 1 and not _all(t[1:] > t[:-1]):  # np.any(np.diff(t) <= 0), NaN-free here
             self._event("rejected", reason="timestamps not increasing")
             return False
-        clipped, excess = clamp_to_box(p[:, :3], self.cfg.workspace_low, self.cfg.workspace_high)
-        if excess > 1e-9:
-            self._event("clamped", reason="target outside workspace", max_excess_m=excess)
-            p = p.copy()
-            p[:, :3] = clipped
-        gc = np.clip(g, 0.0, self.cfg.max_gripper_width)
-        if np.any(gc != g):
-            self._event("clamped", reason="gripper width out of range")
+        lo = np.asarray(self.cfg.workspace_low, dtype=np.float64)
+        hi = np.asarray(self.cfg.workspace_high, dtype=np.float64)
+        xyz = p[:, :3]
+        if not (_all(xyz >= lo) and _all(xyz <= hi)):  # inside the box the clamp changes nothing
+            clipped, excess = clamp_to_box(xyz, lo, hi)
+            if excess > 1e-9:
+                self._event("clamped", reason="target outside workspace", max_excess_m=excess)
+                p = p.copy()
+                p[:, :3] = clipped
+        gmax = self.cfg.max_gripper_width
+        if _all(g >= 0.0) and _all(g <= gmax):
+            gc = g.copy()  # as np.clip would give: not the caller's array, which a pending chunk outlives
+        else:
+            gc = np.clip(g, 0.0, gmax)
+            if np.any(gc != g):
+                self._event("clamped", reason="gripper width out of range")
         if self.lag_steps:
             self.pending.append((step + self.lag_steps, t + self.lag_steps * self.cfg.timestep, p, gc))
             return True
@@ -171,42 +214,43 @@ class ImpedanceController:
         now_tick = step // self.steps_per_tick
         tick_dt = 1.0 / self.cfg.control_hz
         t_now = now_tick * tick_dt
-        cur = self._current_ref(step)
-        q_now = self._ref_quat[self.ref_index(step)]
-        quat = R.rotvec_to_quat(p[:, 3:6])
+        i_now = self.ref_index(step)
+        p_now, g_now = self._ref_pos[i_now], self._ref_grip[i_now]
+        q_now = self._ref_quat[i_now]
+        quat = F.rotvec_to_quat_n(p[:, 3:6])
         pos = p[:, :3]
         if t[0] > t_now + 1e-9:  # start from where the reference is now
             t = np.concatenate([[t_now], t])
-            pos = np.vstack([cur[:3], pos])
-            quat = np.vstack([q_now, quat])
-            gc = np.concatenate([[cur[6]], gc])
+            pos = np.concatenate([p_now[None], pos])
+            quat = np.concatenate([q_now[None], quat])
+            gc = np.concatenate([[g_now], gc])
         n = max(1, int(math.ceil((t[-1] - t_now) / tick_dt - 1e-9)) + 1)
         q = t_now + tick_dt * np.arange(n)
-        rpos, rquat = R.interpolate(t, pos, quat, q)
+        rpos, rquat = F.interpolate_n(t, pos, quat, q)
         grip = np.interp(q, t, gc)
-        rpos, rquat = self._limit_speed(cur[:3], q_now, rpos, rquat)
+        rpos, rquat = self._limit_speed(p_now, q_now, rpos, rquat)
         mpos, mquat = self.calib.stream_to_true(rpos, rquat)  # the reference for the true TCP
         vel = np.zeros((n, 6))
         if n > 1:
-            vel[:-1, :3] = np.diff(mpos, axis=0) / tick_dt
-            dq = R.quat_mul(mquat[1:], R.quat_conj(mquat[:-1]))
-            vel[:-1, 3:] = R.quat_to_rotvec(dq) / tick_dt  # world-frame angular velocity
+            vel[:-1, :3] = (mpos[1:] - mpos[:-1]) / tick_dt  # np.diff
+            dq = F.quat_mul_n(mquat[1:], F.quat_conj_n(mquat[:-1]))
+            vel[:-1, 3:] = F.quat_to_rotvec_n(dq) / tick_dt  # world-frame angular velocity
         self._ref_t0 = now_tick * self.steps_per_tick
-        self._ref_pose = np.concatenate([rpos, R.quat_to_rotvec(rquat)], axis=1)
+        self._ref_pos = rpos
         self._ref_quat = rquat
         self._ref_mpos, self._ref_mquat = mpos, mquat
         self._ref_grip = grip
-        self._ref_vel = vel
+        self._set_vel(vel)
 
     def _limit_speed(self, p0: np.ndarray, q0: np.ndarray, pos: np.ndarray, quat: np.ndarray):
         """Slow down reference motion faster than the configured limits (a huge jump becomes a ramp)."""
         dt = 1.0 / self.cfg.control_hz
         vmax, wmax = self.cfg.max_speed * dt, self.cfg.max_angular_speed * dt
-        fp = np.vstack([p0[None], pos])
-        fq = np.vstack([q0[None], quat])
-        dp = np.linalg.norm(np.diff(fp, axis=0), axis=1)
-        dr = R.quat_angle(fq[1:], fq[:-1])
-        if np.all(dp <= vmax + 1e-12) and np.all(dr <= wmax + 1e-12):
+        fp = np.concatenate([p0[None], pos])
+        fq = np.concatenate([q0[None], quat])
+        dp = F.row_norm(fp[1:] - fp[:-1])[:, 0]  # norm of np.diff(fp, axis=0) along axis 1
+        dr = F.quat_angle_n(fq[1:], fq[:-1])
+        if _all(dp <= vmax + 1e-12) and _all(dr <= wmax + 1e-12):
             return pos, quat
         self._event("clamped", reason="reference too fast (jump)", max_step_m=float(dp.max()),
                     max_step_rad=float(dr.max()))
@@ -224,19 +268,24 @@ class ImpedanceController:
     # --- the control tick ----------------------------------------------------------------------
     def apply(self, step: int) -> None:
         """Write the reference at ``step`` into the mocap target, the feed-forward and the fingers."""
-        d = self.data
-        i = self.ref_index(step)
-        d.mocap_pos[self.mocap_id] = self._ref_mpos[i]
-        d.mocap_quat[self.mocap_id] = self._ref_mquat[i]
+        i = min(max(0, (step - self._ref_t0) // self.steps_per_tick), self._ref_n - 1)  # ref_index
+        q = self._ref_mquat[i]
+        self._mocap_pos[:] = self._ref_mpos[i]
+        self._mocap_quat[:] = q
         # velocity feed-forward through ctrl: K (ctrl - len) - D len' = K (x_d - x) + D (v_d - v)
-        vel = self._ref_vel[i]
-        if vel.any():
-            Rt = self.mocap_mat().T
-            v = np.concatenate([Rt @ vel[:3], Rt @ vel[3:]])
-            d.ctrl[self.imp_act] = v * self._ff_gain
+        ctrl = self._ctrl
+        if self._ref_moving[i]:
+            vel = self._ref_vel[i]
+            mujoco.mju_quat2Mat(self._mat9, q)  # = quat_to_mat(q): the mocap target's rotation
+            Rt, ff = self._mat9.reshape(3, 3).T, self._ff
+            np.matmul(Rt, vel[:3], out=ff[:3])  # the velocity in the target's frame
+            np.matmul(Rt, vel[3:], out=ff[3:])
+            ctrl[self._imp] = ff * self._ff_gain
         else:
-            d.ctrl[self.imp_act] = 0.0
+            ctrl[self._imp] = 0.0
         # finger targets move at <= finger_speed: a fast-closing jaw tunnels through thin parts
         step_w = self.cfg.finger_speed / self.cfg.control_hz
-        cur = d.ctrl[self.finger_act]
-        d.ctrl[self.finger_act] = cur + np.clip(self._ref_grip[i] / 2 - cur, -step_w, step_w)
+        target = float(self._ref_grip[i]) / 2
+        for a in self._fingers:
+            cur = float(ctrl[a])
+            ctrl[a] = cur + min(max(target - cur, -step_w), step_w)

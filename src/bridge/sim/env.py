@@ -67,6 +67,10 @@ class BridgeSimEnv(gym.Env):
                                    finger_kp=self.cfg.finger_kp, finger_force_limit=self.cfg.finger_force_limit)
         self.data = mujoco.MjData(self.model)
         self.ids = M.gripper_ids(self.model)
+        self._finger_qadr = tuple(int(a) for a in self.ids.finger_qadr)
+        # views of what every frame reads (``data``'s arrays keep their memory for its lifetime)
+        self._qpos = self.data.qpos
+        self._tcp_xmat, self._tcp_xpos = self.data.site_xmat[self.ids.tcp_site], self.data.site_xpos[self.ids.tcp_site]
         self.task.bind(self)
         self.steps_per_tick = int(round(1.0 / (self.cfg.control_hz * self.cfg.timestep)))
         self._events: list[dict] = []
@@ -236,18 +240,22 @@ class BridgeSimEnv(gym.Env):
             m, d = self.model, self.data
             self._frame += 1
             frame_end = int(round(self._frame / (self.fps * self.cfg.timestep)))
-            while self._step_count < frame_end and reflexes.terminal is None:
-                if self._step_count % self.steps_per_tick == 0:
+            spt, step = self.steps_per_tick, self._step_count
+            update, after_batch = self.task.update, reflexes.after_batch
+            robot = self.device == "robot"
+            # one batch per control tick (cut at the frame's end): the reference update, then MuJoCo's
+            # steps in one call, then the checks (physics; task bookkeeping; reflex), which must see
+            # every batch
+            while step < frame_end and reflexes.terminal is None:
+                if step % spt == 0:
                     if ctrl.pending:
-                        ctrl.install_pending(self._step_count)
-                    ctrl.apply(self._step_count)
-                n = min(self.steps_per_tick - self._step_count % self.steps_per_tick, frame_end - self._step_count)
+                        ctrl.install_pending(step)
+                    ctrl.apply(step)
+                n = min(spt - step % spt, frame_end - step)
                 mujoco.mj_step(m, d, nstep=n)
-                self._step_count += n
-                reflexes.check_physics()
-                if reflexes.terminal is None:
-                    self.task.update()
-                    reflexes.check_fault(robot=self.device == "robot")
+                step += n
+                self._step_count = step
+                after_batch(robot, update)
         obs = self.observation()
         info = self.info()
         terminated = reflexes.terminal is not None
@@ -271,13 +279,13 @@ class BridgeSimEnv(gym.Env):
         return self.reflexes.grasped
 
     def gripper_width(self) -> float:
-        return float(self.data.qpos[self.ids.finger_qadr].sum())
+        q, (a, b) = self._qpos, self._finger_qadr
+        return float(q[a] + q[b])  # = qpos[finger_qadr].sum() (two fingers: one addition)
 
     def tcp_mat(self) -> np.ndarray:
-        d = self.data
-        T = np.eye(4)
-        T[:3, :3] = d.site_xmat[self.ids.tcp_site].reshape(3, 3)
-        T[:3, 3] = d.site_xpos[self.ids.tcp_site]
+        T = R.eye4()
+        T[:3, :3] = self._tcp_xmat.reshape(3, 3)
+        T[:3, 3] = self._tcp_xpos
         return T
 
     def tcp_pose(self) -> np.ndarray:

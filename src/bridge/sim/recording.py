@@ -27,7 +27,7 @@ def record_frame(buf: dict, env, obs: dict, info: dict, cmd_width: float, rgb: b
     desired = np.array(info["desired_pose"], dtype=np.float64)
     if offset is not None:
         desired[:3] -= offset
-    buf.setdefault(ACTION, []).append(np.r_[desired, cmd_width])
+    buf.setdefault(ACTION, []).append(np.concatenate([desired, [cmd_width]]))  # np.r_[desired, cmd_width]
     buf.setdefault(CONTACT_FORCE, []).append(info["contact_force"])
     if rgb:
         buf.setdefault(RGB, []).append(obs[RGB] if RGB in obs else env.render_camera())

@@ -12,6 +12,7 @@ import numpy as np
 
 from bridge.control.gains import Gains
 from bridge.errors import ConfigError
+from bridge.sim.fastrot import eye4
 
 
 @dataclass(frozen=True)
@@ -114,7 +115,7 @@ class Task:
 
     def object_pose(self) -> np.ndarray:
         d = self.env.data
-        T = np.eye(4)
+        T = eye4()
         T[:3, :3] = d.xmat[self.obj_id].reshape(3, 3)
         T[:3, 3] = d.xpos[self.obj_id]
         return T

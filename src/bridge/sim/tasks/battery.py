@@ -10,10 +10,13 @@ Cartesian impedance controller a target *at* the seat stops short by Delta = k (
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 
 from bridge.control.gains import Gains
+from bridge.sim.fastrot import eye4
 from bridge.sim.tasks.base import Outcome, Task, TaskSpec
 from bridge.sim.tasks.geometry import ring_walls
 
@@ -31,6 +34,7 @@ SEAT_Z = PLUNGER_TOP - TRAVEL  # battery bottom when seated
 SEAT_TOL = 0.001  # latch when the bottom is within this of the seat
 TRAY = np.array([-0.14, 0.0, 0.0])  # battery tray in the rig frame
 RIG_NOMINAL = np.array([0.10, 0.0, 0.0])
+COS_UPRIGHT = float(np.cos(np.deg2rad(8.0)))  # seated only with the axis within 8 degrees of vertical
 
 # Insertion against a sprung seat: compliant across the insertion axis, so the chamfer can centre a
 # part that arrives off axis instead of the controller pressing it into the rim; stiff along it, so
@@ -118,6 +122,10 @@ class BatteryTask(Task):
         self.spring_qadr = m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "spring")]
         self.obj_qadr = m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, self.object_body)]
         self.obj_vadr = m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, self.object_body)]
+        # views of the rows read every control tick (``data``'s arrays keep their memory)
+        d = env.data
+        self._obj_xpos, self._obj_xmat, self._rig_xpos = d.xpos[self.obj_id], d.xmat[self.obj_id], d.xpos[self.rig_id]
+        self._spring_q = d.qpos[self.spring_qadr:self.spring_qadr + 1]
 
     # --- geometry read-outs --------------------------------------------------------------------
     def hole_pos(self) -> np.ndarray:
@@ -137,25 +145,47 @@ class BatteryTask(Task):
         part already in hand) and full episodes differed in that unobservable roll, which made
         their scene states separable for no physical reason.
         """
-        T = super().object_pose()
-        z = T[:3, 2]
-        ref = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.99 else np.array([0.0, 1.0, 0.0])
-        x = ref - np.dot(ref, z) * z
-        x /= np.linalg.norm(x)
-        T[:3, 0], T[:3, 1] = x, np.cross(z, x)
+        d = self.env.data
+        m = d.xmat[self.obj_id].tolist()
+        zx, zy, zz = m[2], m[5], m[8]
+        # x = ref - (ref . z) z, normalised, for ref the world x axis (or y when z is close to it)
+        if abs(zx) < 0.99:
+            x = (1.0 - zx * zx, -zx * zy, -zx * zz)
+        else:
+            x = (-zy * zx, 1.0 - zy * zy, -zy * zz)
+        n = _norm(x)
+        x0, x1, x2 = x[0] / n, x[1] / n, x[2] / n
+        T = eye4()
+        T[:3, 0] = x0, x1, x2
+        T[:3, 1] = zy * x2 - zz * x1, zz * x0 - zx * x2, zx * x1 - zy * x0  # z cross x
+        T[:3, 2] = zx, zy, zz
+        T[:3, 3] = d.xpos[self.obj_id]
         return T
 
     def battery_ends(self) -> tuple[np.ndarray, np.ndarray]:
-        c = self.env.data.xpos[self.obj_id]
-        a = self.battery_axis()
-        if a[2] < 0:
-            a = -a
-        return c - a * self.LENGTH / 2, c + a * self.LENGTH / 2  # bottom, top
+        bottom, top, _ = self._ends()
+        return np.array(bottom), np.array(top)
+
+    def _ends(self) -> tuple[tuple[float, float, float], tuple[float, float, float], float]:
+        """(bottom, top, the axis' z): the part's ends as plain floats (read every control tick).
+
+        The axis is the body's z, turned to point up; its z before the turn comes back too.
+        """
+        cx, cy, cz = self._obj_xpos.tolist()
+        m = self._obj_xmat.tolist()
+        ax, ay, az = raw = m[2], m[5], m[8]
+        if az < 0:
+            ax, ay, az = -ax, -ay, -az
+        L = self.LENGTH
+        hx, hy, hz = ax * L / 2, ay * L / 2, az * L / 2
+        return (cx - hx, cy - hy, cz - hz), (cx + hx, cy + hy, cz + hz), raw[2]
 
     def fixture_pose(self) -> np.ndarray:
-        T = np.eye(4)
-        T[:3, :3] = self.env.data.xmat[self.rig_id].reshape(3, 3)
-        T[:3, 3] = self.hole_pos()
+        d = self.env.data
+        T = eye4()
+        T[:3, :3] = d.xmat[self.rig_id].reshape(3, 3)
+        x, y, z = d.xpos[self.rig_id].tolist()
+        T[:3, 3] = x + 0.0, y + 0.0, z + self.RIM_Z  # hole_pos()
         return T
 
     # --- episode ---------------------------------------------------------------------------------
@@ -183,23 +213,30 @@ class BatteryTask(Task):
         d.qpos[self.obj_qadr + 3:self.obj_qadr + 7] = quat_wxyz
         d.qvel[self.obj_vadr:self.obj_vadr + 6] = 0
 
-    def _lateral(self, point: np.ndarray) -> float:
-        return float(np.linalg.norm(point[:2] - self.hole_pos()[:2]))
+    def _lateral(self, point) -> float:
+        """Horizontal distance of ``point`` from the hole's axis."""
+        rx, ry, _ = self._rig_xpos.tolist()
+        return _norm((float(point[0]) - rx, float(point[1]) - ry))
 
     def seated(self) -> bool:
-        bottom, _ = self.battery_ends()
-        upright = self.battery_axis()[2] > np.cos(np.deg2rad(8.0)) or self.battery_axis()[2] < -np.cos(np.deg2rad(8.0))
-        return bool(upright and self._lateral(bottom) < self.CLEARANCE + 0.001
-                    and bottom[2] - self.env.data.xpos[self.rig_id][2] <= self.SEAT_Z + self.SEAT_TOL)
+        bottom, _, az = self._ends()
+        return self._seated(bottom, az)
+
+    def _seated(self, bottom, az: float) -> bool:
+        """Upright, centred and down at the seat (the cheap tests first; the verdict is the same)."""
+        if not (az > COS_UPRIGHT or az < -COS_UPRIGHT):
+            return False
+        if not bottom[2] - float(self._rig_xpos[2]) <= self.SEAT_Z + self.SEAT_TOL:
+            return False
+        return self._lateral(bottom) < self.CLEARANCE + 0.001
 
     def update(self) -> None:
-        d = self.env.data
-        bottom, _ = self.battery_ends()
+        bottom, _, az = self._ends()
         if not self.lifted and bottom[2] > 0.02 and self.env.object_grasped():
             self.lifted = True
         if not self.latched:
-            self.pushes.update(self.env.time, -float(d.qpos[self.spring_qadr]))
-            if self.seated():
+            self.pushes.update(self.env.time, -float(self._spring_q[0]))
+            if self._seated(bottom, az):
                 self._latch()
 
     def _latch(self) -> None:
@@ -221,8 +258,8 @@ class BatteryTask(Task):
 
     def bottom_offset(self) -> tuple[float, float]:
         """The object's bottom: lateral distance from the hole's axis and height above the rig (m)."""
-        bottom, _ = self.battery_ends()
-        return self._lateral(bottom), float(bottom[2] - self.env.data.xpos[self.rig_id][2])
+        bottom, _, _ = self._ends()
+        return self._lateral(bottom), bottom[2] - float(self.env.data.xpos[self.rig_id][2])
 
     def evaluate(self) -> Outcome:
         r = self.spec.rubric
@@ -250,13 +287,15 @@ class BatteryTask(Task):
         return self.pushes.stats(self.latch_time, self.TRAVEL)
 
     def phase(self) -> int:
-        bottom, top = self.battery_ends()
-        z = bottom[2] - self.env.data.xpos[self.rig_id][2]
+        bottom, top, _ = self._ends()
+        z = bottom[2] - float(self.env.data.xpos[self.rig_id][2])
         near_hole = self._lateral(bottom) < 0.025 and z < self.RIM_Z + 0.02
-        tcp = self.env.data.site_xpos[self.env.ids.tcp_site]
-        hand_on_battery = np.linalg.norm(tcp - top) < 0.035
+        if not near_hole:
+            return 0
+        tx, ty, tz = self.env.data.site_xpos[self.env.ids.tcp_site].tolist()
+        hand_on_battery = _norm((tx - top[0], ty - top[1], tz - top[2])) < 0.035
         released = self.latched and self.env.gripper_width() > 2 * self.RADIUS + 0.004
-        return int(near_hole and hand_on_battery and not released)
+        return int(hand_on_battery and not released)
 
     # --- what the scripted demonstrators need ------------------------------------------------------
     def waypoints(self) -> dict:
@@ -328,6 +367,12 @@ class PushCounter:
                 "contact_to_seat_s": (None if t_seated is None or self.t_first is None
                                       else float(t_seated - self.t_first)),
                 "max_compression_mm": 1e3 * self.max_compression, "travel_mm": 1e3 * travel}
+
+
+def _norm(v) -> float:
+    """Euclidean norm of a few floats, equal to ``np.linalg.norm`` of them bit for bit (its dot kernel)."""
+    a = np.array(v)
+    return math.sqrt(a.dot(a))
 
 
 def down_rotvec(yaw: float) -> np.ndarray:

@@ -29,6 +29,7 @@ import mujoco
 import numpy as np
 from scipy.spatial import ConvexHull
 
+from bridge.sim.fastrot import eye4
 from bridge.sim.tasks.base import Outcome, Task, TaskSpec
 
 # --- geometry (rig frame, m) -------------------------------------------------------------------
@@ -186,11 +187,9 @@ class PulleyTask(Task):
         if n == 0:
             return False
         c = d.contact
-        fl = c.flex[:n]
-        g = c.geom[:n]
-        hit = ((fl[:, 0] == self.flex_id) & np.isin(g[:, 1], list(self.pad_geoms))) | \
-              ((fl[:, 1] == self.flex_id) & np.isin(g[:, 0], list(self.pad_geoms)))
-        return bool(hit.any())
+        fid, pads = self.flex_id, self.pad_geoms
+        return any((f0 == fid and g1 in pads) or (f1 == fid and g0 in pads)
+                   for (f0, f1), (g0, g1) in zip(c.flex.tolist(), c.geom.tolist()))
 
     # --- episode ---------------------------------------------------------------------------------
     def reset(self, rng: np.random.Generator, offset: np.ndarray, options: dict) -> None:
@@ -245,14 +244,14 @@ class PulleyTask(Task):
         end = self.ring_end()
         ex = end[:2] - (self.rig_xy() + A_POS)
         ex = ex / max(np.linalg.norm(ex), 1e-9)
-        T = np.eye(4)
+        T = eye4()
         T[:3, 0] = [ex[0], ex[1], 0.0]
         T[:3, 1] = [-ex[1], ex[0], 0.0]
         T[:3, 3] = end
         return T
 
     def fixture_pose(self) -> np.ndarray:
-        T = np.eye(4)
+        T = eye4()
         T[:3, :3] = self.env.data.xmat[self.rig_id].reshape(3, 3)
         T[:2, 3] = self.rig_xy() + B_POS
         T[2, 3] = self.rig_z() + GROOVE_Z

@@ -124,3 +124,16 @@ def test_router_rule_fires_at_the_switch_and_needs_a_router():
     with pytest.raises(ConfigError, match="no router"):
         handover_rule(policy, "router")
     assert handover_rule(policy, "auto") is phase_reached
+
+
+def test_cli_takeover_refuses_what_it_cannot_record(tmp_path, capsys):
+    from bridge.cli import main
+
+    out = tmp_path / "to.zarr"
+    assert main(["sim", "demos", "--task", "battery", "--kind", "teleop", "--takeover", str(tmp_path), "--n", "1",
+                 "--out", str(out)]) == 2
+    assert "use --kind support" in capsys.readouterr().err
+    assert main(["sim", "demos", "--task", "battery", "--kind", "support", "--takeover", str(tmp_path / "nope"),
+                 "--n", "1", "--out", str(out)]) == 2
+    assert "no such checkpoint" in capsys.readouterr().err
+    assert not out.exists()

@@ -47,12 +47,11 @@ def commit() -> str | None:
 
 
 def configure(policy, expert: str, kind: str, arg) -> int:
-    head = policy.experts[expert].head
     if kind == "ddim":
-        head.set_sampler(num_inference_steps=arg, kind="ddim")
+        policy.set_sampler(expert, num_inference_steps=arg, kind="ddim")
     else:
-        head.set_sampler(kind="consistency", consistency_timesteps=arg)
-    return head.evaluations
+        policy.set_sampler(expert, kind="consistency", consistency_timesteps=arg)
+    return policy.experts[expert].head.evaluations
 
 
 def main(argv=None) -> int:

@@ -292,6 +292,10 @@ def test_eval_cli_from_the_support_start(tiny_bench, tmp_path):
     assert all(t["sim_time_s"] <= 1.6 for t in trials)
     assert all("contact" in t["extra"] for t in trials if not t["faulted"])
     assert "pre_insert" in (dest / "report.md").read_text()
+    # a sampler the checkpoint does not have: one line, exit 2
+    rc = main(["eval", str(ckpt), "--task", "battery", "--trials", "1", "--sampler", "consistency",
+               "--out", str(tmp_path / "cd")])
+    assert rc == 2 and not (tmp_path / "cd" / "results.json").exists()
 
 
 def test_more_training_seeds_extend_a_finished_bench(tiny_bench, tmp_path):

@@ -92,6 +92,27 @@ def test_a_pinned_support_expert_runs_alone_without_a_router_and_survives_a_save
     assert BridgePolicy.from_pretrained(tmp_path / "pinned").cfg.switching.pin == "support"
 
 
+def test_set_sampler_and_set_gains_travel_in_the_checkpoint(kit, tmp_path):
+    """What an evaluation worker reloads (bench --study gains, bridge eval --ddim-steps): the sampler
+    and the gains set on a policy object are in the folder it saves, and the step uses them."""
+    from bridge.control.gains import profile
+
+    policy = BridgePolicy(kit.tiny_cfg(router=False))
+    counts = count_unet_calls(policy)
+    policy.set_sampler("base", num_inference_steps=2)
+    policy.set_gains("support", profile("low"))
+    policy.reset(seed=0)
+    policy.step(kit.make_window(np.random.default_rng(0)), 0.0)
+    assert counts["base"] == 2
+    back = BridgePolicy.from_pretrained(policy.save_pretrained(tmp_path / "ck"))
+    assert back.experts["base"].head.num_inference_steps == 2
+    assert back.experts["support"].gains.stiffness == profile("low").stiffness
+    with pytest.raises(ConfigError, match="support sampler: .*no distilled student"):
+        back.set_sampler("support", kind="consistency", consistency_timesteps=[45])
+    with pytest.raises(ConfigError, match="no expert 'router'"):
+        back.set_gains("router", profile("low"))
+
+
 def test_support_expert_window_starts_at_the_switch_pose(kit):
     policy = BridgePolicy(kit.tiny_cfg())
     seen = []

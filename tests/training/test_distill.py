@@ -92,7 +92,7 @@ def test_sampler_errors_name_the_problem():
     with pytest.raises(ValueError, match="no distilled student"):
         head.set_sampler(kind="consistency", consistency_timesteps=[45])
     with pytest.raises(ValueError, match="decreasing order"):
-        HeadConfig(consistency_timesteps=[10, 30]) and DiffusionHead(A, H, C, HeadConfig(
-            down_dims=[16, 32], step_embed_dim=8, n_groups=4, consistency_timesteps=[10, 30]))
+        DiffusionHead(A, H, C, HeadConfig(down_dims=[16, 32], step_embed_dim=8, n_groups=4,
+                                          consistency_timesteps=[10, 30]))
     with pytest.raises(ValueError, match="'ddim' or 'consistency'"):
         DiffusionHead(A, H, C, HeadConfig(down_dims=[16, 32], step_embed_dim=8, n_groups=4, sampler="lcm"))

@@ -35,6 +35,10 @@ def register(subparsers) -> None:
                    help="pre_insert: every trial starts where support demos do (part in hand near the opening), "
                         "to evaluate the contact phase alone")
     p.add_argument("--max-seconds", type=float, default=None, help="episode time limit (default: the task's)")
+    p.add_argument("--sampler", default=None, choices=("ddim", "consistency"),
+                   help="every expert's sampler (default: the checkpoint's; consistency needs `bridge train distill`)")
+    p.add_argument("--ddim-steps", type=int, default=None,
+                   help="DDIM steps of every expert (default: the checkpoint's)")
     p.set_defaults(func=_eval)
 
     p = subparsers.add_parser("report", help="re-render report.md, CSVs and figures from results.json or a run log")
@@ -154,13 +158,18 @@ def _eval(args: argparse.Namespace) -> int:
             raise ConfigError(f"bridge eval: {flag} must be positive, got {value}")
     if args.max_retries < 0:
         raise ConfigError(f"bridge eval: --max-retries must be >= 0, got {args.max_retries}")
-    BridgePolicy.from_pretrained(args.ckpt)  # a bad checkpoint fails here, before any worker starts
+    policy = BridgePolicy.from_pretrained(args.ckpt)  # a bad checkpoint fails here, before any worker starts
+    if args.sampler is not None or args.ddim_steps is not None:
+        for name in policy.experts:
+            policy.set_sampler(name, kind=args.sampler, num_inference_steps=args.ddim_steps)
+    else:
+        policy = args.ckpt  # the workers load it from its folder
     env = make_env(args.task)
     positions = args.positions.split(",") if args.positions else list(env.positions)
     rubric = dict(env.rubric)
     trials = args.trials or PAPER_TRIALS[args.task]
     out = Path(args.out)
-    res = evaluate(args.ckpt, args.task, trials_per_position=trials, seed=args.seed, positions=positions,
+    res = evaluate(policy, args.task, trials_per_position=trials, seed=args.seed, positions=positions,
                    method=args.method, max_retries=args.max_retries, progress=True,
                    log_dir=str(out / "logs") if args.logs else None, replan_period_s=args.replan_period,
                    max_episode_s=args.max_seconds, envs=args.envs, workers=args.workers,

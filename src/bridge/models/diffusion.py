@@ -281,8 +281,7 @@ class DiffusionHead(nn.Module):
             else:
                 ab = self.alpha_bar(tt).view(-1, 1, 1)
                 x = ab.sqrt() * x0 + (1 - ab).sqrt() * noise
-            steps = inference.unet.step_films(tt[:1], dtype)
-            film = [s_ if c is None else s_ + c for s_, c in zip(steps, cond_film)]
+            film = inference.unet.join_films(inference.unet.step_films(tt[:1], dtype), cond_film)
             x0, _ = self.predict_x0(inference.call, x.to(dtype), tt, film=film)
         return x0
 

@@ -213,6 +213,11 @@ class ConditionalUnet1D(nn.Module):
         emb = self.step_encoder[1:](self.step_encoder[0](timesteps.reshape(-1)).to(dtype))
         return [b.step_part(emb) for b in self._blocks()]
 
+    @staticmethod
+    def join_films(step_films: list[torch.Tensor], cond_films: list[torch.Tensor | None]) -> list[torch.Tensor]:
+        """Per-block FiLM vectors: the step part plus the conditioning part (where there is one)."""
+        return [s if c is None else s + c for s, c in zip(step_films, cond_films)]
+
     def forward(
         self,
         sample: torch.Tensor,
@@ -236,7 +241,7 @@ class ConditionalUnet1D(nn.Module):
             timestep = timestep.reshape(-1).to(sample.device).expand(B)
             if cond_film is None:
                 cond_film = self.prepare_cond(cond)
-            film = [s if c is None else s + c for s, c in zip(self.step_films(timestep, sample.dtype), cond_film)]
+            film = self.join_films(self.step_films(timestep, sample.dtype), cond_film)
         films = iter(film)
 
         x = sample.transpose(1, 2)

@@ -196,6 +196,19 @@ class BridgePolicy(nn.Module):
         self.experts[expert].gains = gains
         setattr(self.cfg, expert, replace(getattr(self.cfg, expert), gains=gains))
 
+    def set_sampler(self, expert: str, **kw) -> None:
+        """Sample ``expert``'s head with another sampler from now on (``DiffusionHead.set_sampler``'s
+        arguments: DDIM steps and eta, or ``kind="consistency"`` where a student was distilled),
+        and save the choice with it."""
+        if expert not in self.experts:
+            raise ConfigError(f"policy: no expert {expert!r} (have {sorted(self.experts)})")
+        head = self.experts[expert].head
+        try:
+            head.set_sampler(**kw)
+        except ValueError as e:
+            raise ConfigError(f"policy: {expert} sampler: {e}") from None
+        setattr(self.cfg, expert, replace(getattr(self.cfg, expert), head=head.cfg))
+
     def add_router(self, rcfg: RouterConfig | None = None) -> Router:
         """Stage 3: add a (fresh) router; needs a support expert."""
         if "support" not in self.experts:

@@ -97,7 +97,7 @@ def sim_takeover(backend, policy: Policy, rule: Callable[[Episode], str | None],
 
     The frames' timestamps start at 0 at the handover (as a support demo's do at its start); the
     meta's ``extra["handover_t"]`` keeps the rollout time it happened at."""
-    from bridge.sim.demos import gains_for
+    from bridge.sim.demos import episode_meta, gains_for
     from bridge.sim.recording import CONTACT_FORCE, record_scripted
 
     env = backend.env
@@ -109,13 +109,8 @@ def sim_takeover(backend, policy: Policy, rule: Callable[[Episode], str | None],
     frames, info, _ = record_scripted(env, np.random.default_rng(ep_seed), "support")
     frames = {k: v for k, v in frames.items() if k != CONTACT_FORCE}
     frames["timestamp"] = frames["timestamp"] - frames["timestamp"][0]
-    extra = {"seed": ep_seed, "outcome": info["outcome"], "score": info["score"], "faulted": info["faulted"],
-             "error": info["error"], "duration_s": float(frames["timestamp"][-1]), "kind": "support",
-             "robot": getattr(env, "robot", "A"), "takeover": True, "handover": h.reason,
-             "handover_t": float(h.t)}
-    meta = dict(source="teleop", role="support", task=env.task_name, fixture=env.fixture_label,
-                fixture_offset=[float(v) for v in env.fixture_offset_xyz], stiffness=list(gains.stiffness),
-                damping=list(gains.damping), fps=env.fps, extra=extra)
+    meta = episode_meta(env, env.task_name, "support", ep_seed, info, frames["timestamp"][-1], gains,
+                        takeover=True, handover=h.reason, handover_t=float(h.t))
     return frames, meta, h, info
 
 

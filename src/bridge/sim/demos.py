@@ -62,6 +62,19 @@ def gains_for(task_spec, kind: str) -> Gains | None:
     return profile("teleop")
 
 
+def episode_meta(env, task: str, kind: str, ep_seed: int, info: dict, duration_s: float, gains: Gains | None,
+                 **extra) -> dict:
+    """EpisodeMeta kwargs of one recorded scripted episode (``extra`` adds to its ``extra``)."""
+    source, role = ROLE[kind]
+    ex = {"seed": ep_seed, "outcome": info["outcome"], "score": info["score"], "faulted": info["faulted"],
+          "error": info["error"], "duration_s": float(duration_s), "kind": kind, "robot": getattr(env, "robot", "A"),
+          **extra}
+    return dict(source=source, role=role, task=task, fixture=env.fixture_label,
+                fixture_offset=[float(v) for v in env.fixture_offset_xyz],
+                stiffness=None if gains is None else list(gains.stiffness),
+                damping=None if gains is None else list(gains.damping), fps=env.fps, extra=ex)
+
+
 def record_episode(env, task: str, kind: str, ep_seed: int, fixture: str | None = None, rgb: bool = False,
                 slam: SlamErrorModel | None = None, start_options: dict | None = None, perturb: float = 0.0):
     """One scripted episode -> (frames dict in the replay-buffer schema, EpisodeMeta kwargs, final info).
@@ -72,7 +85,6 @@ def record_episode(env, task: str, kind: str, ep_seed: int, fixture: str | None 
     them back (``recording.Perturbation``, DART-style recovery data)."""
     if kind not in KINDS:
         raise ConfigError(f"unknown demo kind {kind!r}; choose one of {KINDS}")
-    source, role = ROLE[kind]
     rng = np.random.default_rng(ep_seed)
     options = {"device": "handheld" if kind == "handheld" else "robot"}
     if fixture is not None:
@@ -85,11 +97,9 @@ def record_episode(env, task: str, kind: str, ep_seed: int, fixture: str | None 
         env.set_gains(gains)
     env.reset(seed=ep_seed, options=options)
     frames, info, script = record_scripted(env, rng, kind, rgb=rgb, perturb=perturb)
-    extra = {"seed": ep_seed, "outcome": info["outcome"], "score": info["score"], "faulted": info["faulted"],
-             "error": info["error"], "duration_s": float(frames[TIMESTAMP][-1]), "kind": kind,
-             "robot": getattr(env, "robot", "A")}
-    if perturb > 0:
-        extra["perturb_m"] = float(perturb)
+    meta = episode_meta(env, task, kind, ep_seed, info, frames[TIMESTAMP][-1], gains,
+                        **({"perturb_m": float(perturb)} if perturb > 0 else {}))
+    extra = meta["extra"]
     out = {k: v for k, v in frames.items() if k != CONTACT_FORCE}
     if kind == "handheld":
         slam = slam or SlamErrorModel()
@@ -101,10 +111,6 @@ def record_episode(env, task: str, kind: str, ep_seed: int, fixture: str | None 
         extra["slam_offset"] = [float(v) for v in offset]
         extra["grip_force_n"] = float(script.style.grip_force)
         del out[ACTION]
-    meta = dict(source=source, role=role, task=task, fixture=env.fixture_label,
-                fixture_offset=[float(v) for v in env.fixture_offset_xyz],
-                stiffness=None if gains is None else list(gains.stiffness),
-                damping=None if gains is None else list(gains.damping), fps=env.fps, extra=extra)
     return out, meta, info
 
 

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import copy
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -51,16 +51,11 @@ def grid(head) -> torch.Tensor:
 
 @torch.no_grad()
 def teacher_step(head, x: torch.Tensor, t: torch.Tensor, s: torch.Tensor,
-                 cond_film) -> tuple[torch.Tensor, torch.Tensor]:
+                 cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(x_s, x0): the teacher's deterministic DDIM step from ``x`` at ``t`` to ``s`` (-1: the clean end)."""
-    x0, eps = head.predict_x0(head.unet, x, t, film=_films(head.unet, t, cond_film))
+    x0, eps = head.predict_x0(head.unet, x, t, cond=cond)
     ab_s = head.alpha_bar(s).view(-1, 1, 1)
     return ab_s.sqrt() * x0 + (1 - ab_s).sqrt() * eps, x0
-
-
-def _films(unet, t: torch.Tensor, cond_film) -> list[torch.Tensor]:
-    steps = unet.step_films(t)
-    return [s_ if c is None else s_ + c for s_, c in zip(steps, cond_film)]
 
 
 def consistency_loss(head, target_net, a0: torch.Tensor, cond: torch.Tensor, pad: torch.Tensor | None,
@@ -75,10 +70,8 @@ def consistency_loss(head, target_net, a0: torch.Tensor, cond: torch.Tensor, pad
     ab_t = head.alpha_bar(t).view(-1, 1, 1)
     x_t = ab_t.sqrt() * a0 + (1 - ab_t).sqrt() * noise
     with torch.no_grad():
-        teacher_film = head.unet.prepare_cond(cond)
-        x_s, x0_teacher = teacher_step(head, x_t, t, s, teacher_film)
-        target_x0, _ = head.predict_x0(target_net, x_s, s.clamp(min=0),
-                                       film=_films(target_net, s.clamp(min=0), target_net.prepare_cond(cond)))
+        x_s, x0_teacher = teacher_step(head, x_t, t, s, cond)
+        target_x0, _ = head.predict_x0(target_net, x_s, s.clamp(min=0), cond=cond)
         target = torch.where((s >= 0).view(-1, 1, 1), target_x0, x0_teacher)
     pred, _ = head.predict_x0(head.student, x_t, t, cond=cond)
     err = (pred - target) ** 2
@@ -150,7 +143,7 @@ def distill_expert(policy, expert: str, dataset, cfg: DistillConfig, log=print) 
                 yield batch["action"].float(), cond, batch.get("action_is_pad")
 
     report = train_student(ex.head, batches(), cfg, log, name=expert)
-    setattr(policy.cfg, expert, replace(getattr(policy.cfg, expert), head=ex.head.cfg))
+    policy.set_sampler(expert, kind="consistency")  # and into the config the checkpoint saves
     return {"expert": expert, **report}
 
 

@@ -157,6 +157,16 @@ def _blocks(n_bank: int, bc: int) -> list[tuple[int, int]]:
     return out
 
 
+def _merge(run_v: torch.Tensor, run_i: torch.Tensor, r0: int, r1: int, sims: torch.Tensor, c0: int, k: int) -> None:
+    """Fold a block of scores (rows r0:r1, columns from c0) into the running top-k of those rows."""
+    v, i = _grouped_topk(sims, min(k, sims.shape[1]))
+    v = v.float()
+    i = (i + c0).masked_fill(~torch.isfinite(v), -1)
+    vals, pos = torch.cat([run_v[r0:r1], v], 1).topk(k, dim=1)
+    run_i[r0:r1] = torch.cat([run_i[r0:r1], i], 1).gather(1, pos)
+    run_v[r0:r1] = vals
+
+
 def _scan_chunk(
     q: torch.Tensor, bank: torch.Tensor, k: int, self_index: torch.Tensor | None, bc: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -173,11 +183,7 @@ def _scan_chunk(
             rows = torch.nonzero((self_index >= b0) & (self_index < b1)).squeeze(1)
             if rows.numel():
                 sims[rows, self_index[rows] - b0] = -math.inf
-        v, i = _grouped_topk(sims, min(k, sims.shape[1]))
-        v = v.float()
-        i = (i + b0).masked_fill(~torch.isfinite(v), -1)
-        run_v, pos = torch.cat([run_v, v], 1).topk(k, dim=1)
-        run_i = torch.cat([run_i, i], 1).gather(1, pos)
+        _merge(run_v, run_i, 0, nq, sims, b0, k)
     return run_v, run_i
 
 
@@ -196,16 +202,6 @@ def _scan(
         si = None if self_index is None else self_index[q0:q1]
         out_v[q0:q1], out_i[q0:q1] = _scan_chunk(queries[q0:q1].to(dtype), bd, k, si, bc)
     return out_v, out_i
-
-
-def _merge(run_v: torch.Tensor, run_i: torch.Tensor, r0: int, r1: int, sims: torch.Tensor, c0: int, k: int) -> None:
-    """Fold a block of scores (rows r0:r1, columns from c0) into the running top-k of those rows."""
-    v, i = _grouped_topk(sims, min(k, sims.shape[1]))
-    v = v.float()
-    i = (i + c0).masked_fill(~torch.isfinite(v), -1)
-    vals, pos = torch.cat([run_v[r0:r1], v], 1).topk(k, dim=1)
-    run_i[r0:r1] = torch.cat([run_i[r0:r1], i], 1).gather(1, pos)
-    run_v[r0:r1] = vals
 
 
 def _scan_self(x: torch.Tensor, k: int, dtype: torch.dtype, chunk_bytes: int) -> tuple[torch.Tensor, torch.Tensor]:

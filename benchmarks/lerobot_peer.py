@@ -159,7 +159,8 @@ def suffix(args) -> str:
     """File and folder suffix of a variant ("" for LeRobot's normalisation and our optimiser settings)."""
     norm = "" if args.normalization == "lerobot" else "_ours_norm"
     sched = f"_{args.schedule}" if args.schedule else ""
-    return norm + ("" if args.optim == "ours" else "_lerobot_optim") + sched
+    seed = f"_seed{args.seed}" if args.seed else ""
+    return norm + ("" if args.optim == "ours" else "_lerobot_optim") + sched + seed
 
 
 def model_dir(args) -> Path:
@@ -241,7 +242,8 @@ def evaluate_ours(args) -> dict:
     if not args.reference:
         sys.exit("the ours stage needs --reference (our teleop checkpoint folder)")
     task_dir = Path(args.out) / args.task
-    results_file = task_dir / "eval_ours_teleop.json"
+    seed = f"_seed{args.seed}" if args.seed else ""
+    results_file = task_dir / f"eval_ours_teleop{seed}.json"
     done = [TrialResult.from_dict(r) for r in json.loads(results_file.read_text())] if results_file.is_file() else []
     t0 = time.perf_counter()
     trials = evaluate(str(args.reference), args.task, trials_per_position=args.trials, seed=0, method="ours_teleop",
@@ -252,7 +254,7 @@ def evaluate_ours(args) -> dict:
     summary = aggregate(trials, list(env.positions), dict(env.rubric))
     env.close()
     summary["eval_wall_s_this_run"] = time.perf_counter() - t0
-    write_json_atomic(task_dir / "summary_ours_teleop.json", {"reference": str(args.reference), "eval": summary})
+    write_json_atomic(task_dir / f"summary_ours_teleop{seed}.json", {"reference": str(args.reference), "eval": summary})
     print(f"{args.task}: our teleop base {summary['successes']}/{summary['trials']} success "
           f"(ci95 {summary['ci95']}), {summary['faults']} faulted attempts", flush=True)
     return summary
@@ -326,9 +328,69 @@ def report(args, ref: dict, versions: dict, train_summary: dict | None, eval_sum
               f"{train_summary['train_s']:.0f} s", flush=True)
 
 
+VARIANTS = {"": "LeRobot DP, LeRobot's min-max normalisation", "_ours_norm": "LeRobot DP, our normalisation",
+            "_ours_norm_cosine": "LeRobot DP, our normalisation, cosine schedule",
+            "_ours_norm_lerobot_optim": "LeRobot DP, our normalisation, LeRobot's optimiser preset"}
+
+
+def compare(args) -> dict:
+    """Our teleop base against every peer variant evaluated at ``--seeds``: per-seed and pooled
+    success (Wilson, and a bootstrap interval over training seeds) and an exact McNemar test on
+    the trials both ran (training seed s of ours paired with training seed s of the peer, on the
+    same reset seeds).  Writes ``<out>/<task>/compare.json`` and ``compare.md``."""
+    from bridge.eval.success_stats import TrialResult, paired_comparison, pooled
+    from bridge.sim import make_env
+
+    task_dir = Path(args.out) / args.task
+    seeds = [int(s) for s in args.seeds.split(",")]
+    env = make_env(args.task)
+    positions, rubric = list(env.positions), dict(env.rubric)
+    env.close()
+
+    def load(stem: str) -> dict:
+        per_seed = {}
+        for seed in seeds:
+            f = task_dir / f"{stem}{f'_seed{seed}' if seed else ''}.json"
+            if f.is_file():
+                per_seed[seed] = [TrialResult.from_dict(r) for r in json.loads(f.read_text())]
+        return per_seed
+
+    ours = load("eval_ours_teleop")
+    if not ours:
+        sys.exit(f"{task_dir}: no evaluation of our teleop base at seeds {seeds} (run the ours stage)")
+    rows = {"ours_teleop": {"label": "ours: teleop base", "pooled": pooled(ours, positions, rubric)}}
+    for variant, label in VARIANTS.items():
+        peer = load("eval" + variant)
+        if not peer:
+            continue
+        rows["lerobot" + (variant or "_norm")] = {
+            "label": label, "pooled": pooled(peer, positions, rubric),
+            "ours_vs_peer": paired_comparison(ours, peer)}
+    out = {"task": args.task, "seeds": seeds, "methods": rows,
+           "protocol": {"trials_per_position": args.trials, "seed": 0, "max_retries": 10, "replan_period_s": 0.4}}
+    write_json_atomic(task_dir / "compare.json", out)
+    lines = ["| policy | " + " | ".join(f"seed {s}" for s in seeds)
+             + " | pooled | Wilson 95 % | seed bootstrap 95 % | ours - peer (paired) | McNemar p |",
+             "|---|" + "---|" * len(seeds) + "---|---|---|---|---|"]
+    for row in rows.values():
+        pl = row["pooled"]
+        per = {s["seed"]: f"{s['successes']}/{s['trials']}" for s in pl["seeds"]}
+        si = pl["seed_interval"]["ci95"]
+        cmp_ = row.get("ours_vs_peer")
+        diff = f"{100 * cmp_['diff']:+.0f} pts on {cmp_['n_pairs']} pairs" if cmp_ and cmp_["diff"] is not None else ""
+        pv = f"{cmp_['p_value']:.2g}" if cmp_ and cmp_["p_value"] is not None else ""
+        lines.append(f"| {row['label']} | " + " | ".join(per.get(s, "-") for s in seeds)
+                     + f" | {pl['successes']}/{pl['trials']} | [{100 * pl['ci95'][0]:.0f}, {100 * pl['ci95'][1]:.0f}]"
+                     + (f" | [{100 * si[0]:.0f}, {100 * si[1]:.0f}]" if si else " | -") + f" | {diff} | {pv} |")
+    table = "\n".join(lines) + "\n"
+    (task_dir / "compare.md").write_text(table)
+    print(table, flush=True)
+    return out
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("stage", choices=("setup", "convert", "train", "eval", "offline", "ours", "all"))
+    p.add_argument("stage", choices=("setup", "convert", "train", "eval", "offline", "ours", "compare", "all"))
     p.add_argument("--task", default="battery")
     p.add_argument("--data", help="our full-teleop replay buffer (.zarr) of the task")
     p.add_argument("--reference", help="our teleop checkpoint folder: the configuration to match")
@@ -341,7 +403,9 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, help="training steps (default: the reference's)")
     p.add_argument("--trials", type=int, default=3, help="trials per fixture position")
     p.add_argument("--positions", nargs="+", help="fixture positions to evaluate (default: all the task's)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0,
+                   help="training seed of the peer (files of a seed other than 0 carry _seed<N>)")
+    p.add_argument("--seeds", default="0,1,2", help="compare: the training seeds to pair")
     p.add_argument("--optim", choices=("ours", "lerobot"), default="ours",
                    help="ours: the reference's lr, warmup, schedule and clip; lerobot: LeRobot DP's own preset")
     p.add_argument("--schedule", choices=("constant", "cosine"),
@@ -352,6 +416,9 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     if args.stage == "ours":
         evaluate_ours(args)
+        return
+    if args.stage == "compare":
+        compare(args)
         return
     versions = setup(args)
     if args.stage == "setup":

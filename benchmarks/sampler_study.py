@@ -32,8 +32,10 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-# name -> (sampler kind, DDIM steps or student timesteps)
+# name -> (sampler kind, DDIM steps or student timesteps[, DDIM eta]); without an eta the head's own.
+# The student learns the deterministic (eta 0) DDIM path, so the eta-0 teacher is the one it copies.
 VARIANTS = {"ddim16": ("ddim", 16), "ddim8": ("ddim", 8), "ddim4": ("ddim", 4), "ddim2": ("ddim", 2),
+            "ddim16_eta0": ("ddim", 16, 0.0), "ddim4_eta0": ("ddim", 4, 0.0),
             "consistency2": ("consistency", [45, 21]), "consistency1": ("consistency", [45])}
 REPLAN_S = 0.4
 
@@ -46,9 +48,9 @@ def commit() -> str | None:
         return None
 
 
-def configure(policy, expert: str, kind: str, arg) -> int:
+def configure(policy, expert: str, kind: str, arg, eta: float | None = None) -> int:
     if kind == "ddim":
-        policy.set_sampler(expert, num_inference_steps=arg, kind="ddim")
+        policy.set_sampler(expert, num_inference_steps=arg, eta=eta, kind="ddim")
     else:
         policy.set_sampler(expert, kind="consistency", consistency_timesteps=arg)
     return policy.experts[expert].head.evaluations
@@ -64,6 +66,9 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", type=int, default=10, help="trials per fixture position")
     ap.add_argument("--seed", type=int, default=0, help="trial seeds (the bench's --seed)")
     ap.add_argument("--distill-steps", type=int, default=2000)
+    ap.add_argument("--distill-method", choices=("direct", "consistency"), default="direct")
+    ap.add_argument("--student-prediction", choices=("sample", "epsilon"), default="sample")
+    ap.add_argument("--distill-lr", type=float, default=1e-4)
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--workers", type=int, default=1)
     args = ap.parse_args(argv)
@@ -81,7 +86,8 @@ def main(argv=None) -> int:
     if not (distilled / "config.json").is_file():
         t0 = time.time()
         distill(args.checkpoint, args.data, out / "distilled", expert=args.expert,
-                cfg=DistillConfig(steps=args.distill_steps))
+                cfg=DistillConfig(steps=args.distill_steps, method=args.distill_method,
+                                  student_prediction=args.student_prediction, lr=args.distill_lr))
         print(f"[sampler] distilled in {time.time() - t0:.0f} s", flush=True)
     names = [v for v in args.variants.split(",") if v]
     unknown = [v for v in names if v not in VARIANTS]

@@ -45,6 +45,11 @@ class HeadConfig:
     # timesteps it evaluates at, first the one pure noise starts from (None: no student)
     consistency_timesteps: list[int] | None = None
     sampler: str = "ddim"  # ddim (the noise model, num_inference_steps) | consistency (the student)
+    # what the student's output is: epsilon (the teacher's own parameterisation, which it starts
+    # from) or sample (the clean chunk itself).  At the first timestep (alpha_bar 0.016 at 45 of
+    # 50) an epsilon output reaches x0 through a factor sqrt((1 - ab) / ab) = 7.9, so a one-step
+    # student needs the sample form.
+    student_prediction: str = "epsilon"
 
 
 @dataclass
@@ -150,10 +155,12 @@ class DiffusionHead(nn.Module):
         self._inference = None
         self._student_inference = None
 
-    def add_student(self, timesteps: Sequence[int]) -> ConditionalUnet1D:
-        """A consistency student initialised from the noise model (distillation starts here)."""
+    def add_student(self, timesteps: Sequence[int], prediction: str = "epsilon") -> ConditionalUnet1D:
+        """A consistency student initialised from the noise model (distillation starts here);
+        ``prediction``: what its output means (``HeadConfig.student_prediction``)."""
         self.student = copy.deepcopy(self.unet).requires_grad_(True)
-        self.cfg = dataclasses.replace(self.cfg, consistency_timesteps=[int(t) for t in timesteps])
+        self.cfg = dataclasses.replace(self.cfg, consistency_timesteps=[int(t) for t in timesteps],
+                                       student_prediction=prediction)
         _check_sampler(self.cfg)
         self.refresh_inference()
         return self.student
@@ -188,14 +195,16 @@ class DiffusionHead(nn.Module):
         return torch.where(t >= 0, ab[t.clamp(min=0)], torch.ones((), device=t.device))
 
     def predict_x0(self, unet: nn.Module, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor | None = None,
-                   film: list[torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                   film: list[torch.Tensor] | None = None, prediction: str | None = None
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
         """(x0, eps) the network ``unet`` implies for noisy ``x`` at timesteps ``t`` (B,): its
-        prediction turned into the clean sample (clipped to [-1, 1] like the sampler's) and the
-        noise that goes with it."""
+        prediction (``prediction``: epsilon | sample; default the head's) turned into the clean
+        sample (clipped to [-1, 1] like the sampler's) and the noise that goes with it."""
         out = unet(x, t, cond=cond, film=film).float()
         ab = self.alpha_bar(t).view(-1, 1, 1)
         x = x.float()
-        x0 = (x - (1 - ab).sqrt() * out) / ab.sqrt() if self.prediction_type == "epsilon" else out
+        kind = prediction or self.prediction_type
+        x0 = (x - (1 - ab).sqrt() * out) / ab.sqrt() if kind == "epsilon" else out
         if self.cfg.clip_sample:
             x0 = x0.clamp(-1.0, 1.0)
         eps = (x - ab.sqrt() * x0) / (1 - ab).sqrt().clamp(min=1e-8)
@@ -282,7 +291,7 @@ class DiffusionHead(nn.Module):
                 ab = self.alpha_bar(tt).view(-1, 1, 1)
                 x = ab.sqrt() * x0 + (1 - ab).sqrt() * noise
             film = inference.unet.join_films(inference.unet.step_films(tt[:1], dtype), cond_film)
-            x0, _ = self.predict_x0(inference.call, x.to(dtype), tt, film=film)
+            x0, _ = self.predict_x0(inference.call, x.to(dtype), tt, film=film, prediction=self.cfg.student_prediction)
         return x0
 
     @staticmethod
@@ -304,6 +313,8 @@ class DiffusionHead(nn.Module):
 def _check_sampler(cfg: HeadConfig) -> None:
     if cfg.sampler not in ("ddim", "consistency"):
         raise ValueError(f"sampler must be 'ddim' or 'consistency', got {cfg.sampler!r}")
+    if cfg.student_prediction not in ("epsilon", "sample"):
+        raise ValueError(f"student_prediction must be 'epsilon' or 'sample', got {cfg.student_prediction!r}")
     ts = cfg.consistency_timesteps
     if ts is not None:
         if not ts or any(not 0 <= int(t) < cfg.num_train_timesteps for t in ts) or list(ts) != sorted(ts, reverse=True):

@@ -48,8 +48,8 @@ def register(subparsers) -> None:
         s.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None, help="overrides train.device")
         s.add_argument("--threads", type=int, default=None, help="torch CPU threads (overrides train.num_threads)")
         s.set_defaults(func=_handler)
-    d = sub.add_parser("distill", help="consistency-distil a trained expert's head: a few-step sampler beside DDIM",
-                       description="Consistency distillation (bridge.training.distill): the written checkpoint "
+    d = sub.add_parser("distill", help="distil a trained expert's head into a few-step student beside DDIM",
+                       description="Few-step distillation (bridge.training.distill): the written checkpoint "
                                    "carries the teacher (DDIM) and the student (sampler 'consistency').")
     d.add_argument("--checkpoint", required=True, help="stage output folder or policy checkpoint")
     d.add_argument("--data", nargs="+", required=True, metavar="ZARR", help="the data the expert was trained on")
@@ -60,6 +60,11 @@ def register(subparsers) -> None:
     d.add_argument("--lr", type=float, default=1e-4)
     d.add_argument("--timesteps", default=None, metavar="T1,T2",
                    help="training timesteps the student samples at, decreasing (default: two over the DDIM grid)")
+    d.add_argument("--method", choices=("direct", "consistency"), default="direct",
+                   help="direct: regress the teacher's whole DDIM path's endpoint at the student's timesteps; "
+                        "consistency: one teacher step, bootstrapped through the EMA student")
+    d.add_argument("--student-prediction", choices=("sample", "epsilon"), default="sample",
+                   help="what the student's output is (sample: the clean chunk)")
     d.add_argument("--config", default=None, help="experiment config for the data sampler (default: the "
                    "checkpoint's config.yaml)")
     d.add_argument("--threads", type=int, default=None)
@@ -112,7 +117,8 @@ def _distill(args: argparse.Namespace) -> int:
             raise ConfigError(f"--timesteps {args.timesteps!r}: expected integers like 45,21") from None
     if args.threads:
         torch.set_num_threads(args.threads)
-    cfg = DistillConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, timesteps=ts)
+    cfg = DistillConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, timesteps=ts, method=args.method,
+                        student_prediction=args.student_prediction)
     path = distill(args.checkpoint, args.data, args.out, expert=args.expert, cfg=cfg, config=args.config)
     print(f"bridge train distill: wrote {path}")
     return 0

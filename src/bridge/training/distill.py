@@ -1,17 +1,27 @@
-"""Consistency distillation of a trained expert's diffusion head (Consistency Policy, Prasad et al.,
-RSS 2024; the discrete form of Song et al. 2023 and of latent consistency models).
+"""Distillation of a trained expert's diffusion head into a few-step student (Consistency Policy,
+Prasad et al., RSS 2024; the discrete form of Song et al. 2023 and of latent consistency models).
 
-The student starts as a copy of the head's noise model and learns to map a noisy chunk at any
-timestep of the teacher's DDIM grid straight to the end of the teacher's deterministic DDIM path
-through it.  Per sample: a training chunk a0, noised to x_t at a grid timestep t; the teacher's
-DDIM step takes x_t to the next grid timestep s; the target is the EMA student's clean chunk from
-(x_s, s), or the teacher's own clean chunk when t is the grid's last step (the boundary: at the
-clean end the map is the identity).  The loss is the masked mean squared error between the
-student's clean chunk from (x_t, t) and that target.  At run time the student samples in one or a
-few evaluations (``HeadConfig.consistency_timesteps``) instead of the teacher's 16.
+The student starts as a copy of the head's noise model and learns to map a noisy chunk at a
+timestep of the teacher's DDIM grid straight to the end of the teacher's deterministic (eta 0)
+DDIM path through it.  Two ways to get that target (``DistillConfig.method``):
+
+* ``consistency``: per sample, a training chunk a0 noised to x_t at a grid timestep t; the
+  teacher's DDIM step takes x_t to the next grid timestep s; the target is the EMA student's clean
+  chunk from (x_s, s), or the teacher's own clean chunk when t is the grid's last step (at the
+  clean end the map is the identity).  One teacher evaluation per sample, but the target is
+  bootstrapped through up to 16 grid steps of the student's own error.
+* ``direct``: only at the timesteps the student samples at, the teacher runs its whole remaining
+  DDIM path from x_t (from pure noise at the first one, as at run time) and its endpoint is the
+  target (knowledge distillation, Luhman & Luhman 2021).  Up to 16 teacher evaluations per
+  sample, no bootstrapping.
+
+The loss is the masked mean squared error between the student's clean chunk from (x_t, t) and the
+target.  The student's output is the clean chunk itself by default (``student_prediction``
+sample; see ``HeadConfig.student_prediction``).  At run time the student samples in one or a few
+evaluations (``HeadConfig.consistency_timesteps``) instead of the teacher's 16.
 
     bridge train distill --checkpoint runs/base --data data/battery_base.zarr --out runs/base_cd \\
-        [--expert base] [--steps 2000] [--timesteps 45,21]
+        [--expert base] [--steps 2000] [--timesteps 45,21] [--method direct|consistency]
 
 The checkpoint written carries both samplers: the teacher's noise model (DDIM) and the student
 (``head.sampler`` consistency by default; ``set_sampler(kind="ddim")`` goes back).  The encoder, the
@@ -40,6 +50,8 @@ class DistillConfig:
     grad_clip: float = 1.0
     target_ema: float = 0.95  # the target network's EMA of the student (latent consistency models)
     timesteps: tuple[int, ...] | None = None  # where the student samples; None: the grid's first and middle
+    method: str = "direct"  # direct (the teacher's whole path) | consistency (one teacher step, bootstrapped)
+    student_prediction: str = "sample"  # sample | epsilon: what the student's output is
     seed: int = 0
     log_every: int = 100
 
@@ -71,14 +83,58 @@ def consistency_loss(head, target_net, a0: torch.Tensor, cond: torch.Tensor, pad
     x_t = ab_t.sqrt() * a0 + (1 - ab_t).sqrt() * noise
     with torch.no_grad():
         x_s, x0_teacher = teacher_step(head, x_t, t, s, cond)
-        target_x0, _ = head.predict_x0(target_net, x_s, s.clamp(min=0), cond=cond)
+        target_x0, _ = head.predict_x0(target_net, x_s, s.clamp(min=0), cond=cond,
+                                       prediction=head.cfg.student_prediction)
         target = torch.where((s >= 0).view(-1, 1, 1), target_x0, x0_teacher)
-    pred, _ = head.predict_x0(head.student, x_t, t, cond=cond)
+    pred, _ = head.predict_x0(head.student, x_t, t, cond=cond, prediction=head.cfg.student_prediction)
+    return _masked_mse(pred, target, pad)
+
+
+def _masked_mse(pred: torch.Tensor, target: torch.Tensor, pad: torch.Tensor | None) -> torch.Tensor:
     err = (pred - target) ** 2
     if pad is None:
         return err.mean()
     keep = (~pad.bool()).unsqueeze(-1).to(err.dtype)
     return (err * keep).sum() / (keep.sum() * err.shape[-1]).clamp(min=1.0)
+
+
+@torch.no_grad()
+def teacher_endpoint(head, x: torch.Tensor, start: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    """The clean end of the teacher's deterministic DDIM path from ``x`` (B, H, A), row i entering
+    the grid at index ``start[i]`` (its x is at timestep ``grid[start[i]]``); each grid step runs the
+    teacher on the rows already on the path only."""
+    g = grid(head).to(x.device)
+    x = x.float().clone()
+    for k in range(int(start.min()), len(g)):
+        rows = (start <= k).nonzero().squeeze(-1)
+        t = g[k].expand(len(rows))
+        s = g[k + 1].expand(len(rows)) if k + 1 < len(g) else torch.full_like(t, -1)
+        x_s, x0 = teacher_step(head, x[rows], t, s, cond[rows])
+        x[rows] = x0 if k + 1 == len(g) else x_s
+    return x
+
+
+def direct_loss(head, a0: torch.Tensor, cond: torch.Tensor, pad: torch.Tensor | None,
+                generator: torch.Generator | None = None) -> torch.Tensor:
+    """The ``direct`` method's loss of one batch: each row at one of the student's timesteps, the
+    first from pure noise (what the sampler starts from), the others from a0 noised to that level;
+    the target is the teacher's endpoint from there (see the module docstring)."""
+    g = grid(head).tolist()
+    ts = list(head.cfg.consistency_timesteps)
+    missing = [t for t in ts if t not in g]
+    if missing:
+        raise ConfigError(f"distill: timesteps {missing} are not on the teacher's DDIM grid {g} "
+                          "(the direct method runs the teacher from them)")
+    B = a0.shape[0]
+    k = torch.randint(0, len(ts), (B,), generator=generator, device=a0.device)
+    t = torch.tensor(ts, device=a0.device)[k]
+    start = torch.tensor([g.index(v) for v in ts], device=a0.device)[k]
+    noise = torch.randn(a0.shape, generator=generator, device=a0.device)
+    ab = head.alpha_bar(t).view(-1, 1, 1)
+    x_t = torch.where((k == 0).view(-1, 1, 1), noise, ab.sqrt() * a0 + (1 - ab).sqrt() * noise)
+    target = teacher_endpoint(head, x_t, start, cond)
+    pred, _ = head.predict_x0(head.student, x_t, t, cond=cond, prediction=head.cfg.student_prediction)
+    return _masked_mse(pred, target, pad)
 
 
 def default_timesteps(head, n: int = 2) -> list[int]:
@@ -93,8 +149,10 @@ def train_student(head, batches, cfg: DistillConfig, log=print, name: str = "hea
     (normalised action chunk, conditioning, pad mask or None), as long as the steps need);
     returns the loss log.  Only the student learns."""
     timesteps = list(cfg.timesteps) if cfg.timesteps else default_timesteps(head)
+    if cfg.method not in ("direct", "consistency"):
+        raise ConfigError(f"distill: method must be 'direct' or 'consistency', got {cfg.method!r}")
     try:
-        student = head.add_student(timesteps)
+        student = head.add_student(timesteps, prediction=cfg.student_prediction)
     except ValueError as e:
         raise ConfigError(f"distill: --timesteps: {e}") from None
     head.unet.requires_grad_(False)
@@ -104,7 +162,8 @@ def train_student(head, batches, cfg: DistillConfig, log=print, name: str = "hea
     gen = torch.Generator().manual_seed(cfg.seed)
     losses, t0 = [], time.time()
     for step, (a0, cond, pad) in enumerate(batches, start=1):
-        loss = consistency_loss(head, target_net, a0, cond, pad, gen)
+        loss = (direct_loss(head, a0, cond, pad, gen) if cfg.method == "direct"
+                else consistency_loss(head, target_net, a0, cond, pad, gen))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(student.parameters(), cfg.grad_clip)
@@ -120,7 +179,8 @@ def train_student(head, batches, cfg: DistillConfig, log=print, name: str = "hea
             break
     student.eval().requires_grad_(False)
     head.set_sampler(kind="consistency")
-    return {"steps": len(losses), "timesteps": timesteps, "loss": losses, "seconds": time.time() - t0}
+    return {"steps": len(losses), "timesteps": timesteps, "method": cfg.method,
+            "student_prediction": cfg.student_prediction, "loss": losses, "seconds": time.time() - t0}
 
 
 def distill_expert(policy, expert: str, dataset, cfg: DistillConfig, log=print) -> dict:

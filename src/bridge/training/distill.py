@@ -64,8 +64,19 @@ def grid(head) -> torch.Tensor:
 @torch.no_grad()
 def teacher_step(head, x: torch.Tensor, t: torch.Tensor, s: torch.Tensor,
                  cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(x_s, x0): the teacher's deterministic DDIM step from ``x`` at ``t`` to ``s`` (-1: the clean end)."""
-    x0, eps = head.predict_x0(head.unet, x, t, cond=cond)
+    """(x_s, x0): the teacher's deterministic DDIM step from ``x`` at ``t`` to ``s`` (-1: the clean
+    end), the step its own sampler takes at eta 0 (diffusers' DDIM: the clean chunk clipped, the
+    noise the network's own, not re-derived from the clipped chunk), so the path's end is the
+    teacher's eta-0 sample."""
+    out = head.unet(x, t, cond=cond).float()
+    x = x.float()
+    ab_t = head.alpha_bar(t).view(-1, 1, 1)
+    if head.prediction_type == "epsilon":
+        x0, eps = (x - (1 - ab_t).sqrt() * out) / ab_t.sqrt(), out
+    else:
+        x0, eps = out, (x - ab_t.sqrt() * out) / (1 - ab_t).sqrt().clamp(min=1e-8)
+    if head.cfg.clip_sample:
+        x0 = x0.clamp(-1.0, 1.0)
     ab_s = head.alpha_bar(s).view(-1, 1, 1)
     return ab_s.sqrt() * x0 + (1 - ab_s).sqrt() * eps, x0
 

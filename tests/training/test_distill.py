@@ -1,12 +1,16 @@
-"""Consistency distillation: a few-step student that reproduces its teacher's 16-step DDIM samples
-better than DDIM does with as few steps, and checkpoints that carry both samplers."""
+"""Few-step distillation: a student that reproduces its teacher's 16-step DDIM samples better than
+DDIM does with as few steps, the target that is the teacher's own eta-0 sample, and checkpoints that
+carry both samplers."""
+
+import copy
 
 import numpy as np
 import pytest
 import torch
 
+from bridge.errors import ConfigError
 from bridge.models.diffusion import DiffusionHead, HeadConfig
-from bridge.training.distill import DistillConfig, default_timesteps, train_student
+from bridge.training.distill import DistillConfig, default_timesteps, teacher_endpoint, train_student
 
 H, A, C = 8, 2, 4
 
@@ -40,8 +44,11 @@ def samples(head, cond, **sampler):
 
 
 @pytest.fixture(scope="module")
-def distilled():
-    head = teacher()
+def trained_teacher():
+    return teacher()
+
+
+def distil(head, method: str, steps: int):
     ref_cond = toy_batch(128, torch.Generator().manual_seed(7))[1]
     ddim16 = samples(head, ref_cond, num_inference_steps=16)
     ddim = {n: samples(head, ref_cond, num_inference_steps=n) for n in (1, 2)}
@@ -53,28 +60,76 @@ def distilled():
             a0, cond = toy_batch(64, gen)
             yield a0, cond, None
 
-    report = train_student(head, batches(), DistillConfig(steps=1500, lr=1e-3), log=None)
+    report = train_student(head, batches(), DistillConfig(steps=steps, lr=1e-3, method=method), log=None)
     return head, ref_cond, ddim16, ddim, report
 
 
+@pytest.fixture(scope="module")
+def distilled(trained_teacher):
+    return distil(copy.deepcopy(trained_teacher), "direct", 400)
+
+
+def err_to(ref):
+    return lambda x: float((x - ref).pow(2).mean())
+
+
 def test_few_student_steps_track_the_teacher_where_ddim_cannot(distilled):
-    """Same initial noise: the teacher's 16-step DDIM sample is the target.  One student step lands
-    within a tenth of one DDIM step's error (measured: 0.03 against 0.57), two at least as close
-    as two DDIM steps (0.007 against 0.009)."""
+    """Same initial noise: the teacher's 16-step (eta 0) DDIM sample is the target.  The direct
+    student's one step lands within a hundredth of one DDIM step's error (measured: 0.0008 against
+    0.57), its two steps closer than two DDIM steps (0.002 against 0.009)."""
     head, cond, ddim16, ddim, report = distilled
-    assert head.sampler == "consistency" and head.evaluations == 2
-    assert report["timesteps"] == default_timesteps(head) == [45, 21] and report["steps"] == 1500
-
-    def err(x):
-        return float((x - ddim16).pow(2).mean())
-
+    assert head.sampler == "consistency" and head.evaluations == 2 and head.cfg.student_prediction == "sample"
+    assert report["timesteps"] == default_timesteps(head) == [45, 21] and report["steps"] == 400
+    err = err_to(ddim16)
     cd1 = samples(head, cond, kind="consistency", consistency_timesteps=[45])
     cd2 = samples(head, cond, kind="consistency", consistency_timesteps=[45, 21])
-    assert err(cd1) < 0.1 * err(ddim[1]), (err(cd1), err(ddim[1]))
+    assert err(cd1) < 0.01 * err(ddim[1]), (err(cd1), err(ddim[1]))
     assert err(cd2) < err(ddim[2]), (err(cd2), err(ddim[2]))
-    assert np.mean(report["loss"][-100:]) < np.mean(report["loss"][:100])
+    assert np.mean(report["loss"][-50:]) < 0.1 * np.mean(report["loss"][:50])
     # the teacher is untouched: DDIM from the same noise gives the same samples as before
     torch.testing.assert_close(samples(head, cond, kind="ddim", num_inference_steps=16), ddim16)
+
+
+def test_the_bootstrapped_consistency_method_also_beats_one_ddim_step(trained_teacher):
+    """One teacher step per sample, the rest bootstrapped through the EMA student: less exact than
+    the direct method at equal steps (measured: 0.025 at 600 steps) but a tenth of one DDIM
+    step's error."""
+    head, cond, ddim16, ddim, report = distil(copy.deepcopy(trained_teacher), "consistency", 600)
+    assert report["method"] == "consistency"
+    err = err_to(ddim16)
+    cd1 = samples(head, cond, kind="consistency", consistency_timesteps=[45])
+    assert err(cd1) < 0.1 * err(ddim[1]), (err(cd1), err(ddim[1]))
+
+
+def test_the_direct_target_is_the_teachers_own_eta0_sample(trained_teacher):
+    """teacher_endpoint from pure noise is what the head's DDIM sampler (eta 0) returns from the
+    same noise; rows that enter the grid later continue the same path."""
+    head = copy.deepcopy(trained_teacher)
+    head.set_sampler(num_inference_steps=16, eta=0.0)
+    cond = toy_batch(16, torch.Generator().manual_seed(11))[1]
+    gens = [torch.Generator().manual_seed(500 + i) for i in range(16)]
+    ref = head.sample(cond, gens)
+    noise = torch.cat([torch.randn((1, H, A), generator=torch.Generator().manual_seed(500 + i)) for i in range(16)])
+    torch.testing.assert_close(teacher_endpoint(head, noise, torch.zeros(16, dtype=torch.long), cond), ref,
+                               atol=1e-4, rtol=0)
+    # half the rows enter at grid index 8 from the first half's own state there
+    g = head.sample_scheduler.timesteps
+    x = noise.clone()
+    for k in range(8):
+        x = head.sample_scheduler.step(head.unet(x, g[k], cond).float(), g[k], x, eta=0.0).prev_sample
+    mixed = torch.cat([noise[:8], x[8:]])
+    start = torch.tensor([0] * 8 + [8] * 8)
+    torch.testing.assert_close(teacher_endpoint(head, mixed, start, cond), ref, atol=1e-4, rtol=0)
+    # the teacher's sampler is unchanged by all this
+    torch.testing.assert_close(head.sample(cond, [torch.Generator().manual_seed(500 + i) for i in range(16)]), ref)
+
+
+def test_direct_distillation_needs_timesteps_on_the_teachers_grid(trained_teacher):
+    head = copy.deepcopy(trained_teacher)
+    batches = iter([(toy_batch(8, torch.Generator().manual_seed(0))[0],
+                     toy_batch(8, torch.Generator().manual_seed(0))[1], None)])
+    with pytest.raises(ConfigError, match="not on the teacher's DDIM grid"):
+        train_student(head, batches, DistillConfig(steps=1, timesteps=(44, 20)), log=None)
 
 
 def test_the_student_travels_in_the_state_dict_and_the_sampler_in_the_config(distilled):
@@ -96,3 +151,5 @@ def test_sampler_errors_name_the_problem():
                                           consistency_timesteps=[10, 30]))
     with pytest.raises(ValueError, match="'ddim' or 'consistency'"):
         DiffusionHead(A, H, C, HeadConfig(down_dims=[16, 32], step_embed_dim=8, n_groups=4, sampler="lcm"))
+    with pytest.raises(ValueError, match="student_prediction"):
+        DiffusionHead(A, H, C, HeadConfig(down_dims=[16, 32], step_embed_dim=8, n_groups=4, student_prediction="v"))

@@ -144,3 +144,55 @@ def test_config_validation():
         SafetyConfig(max_step_translation=-1)
     with pytest.raises(ConfigError, match="gripper"):
         SafetyConfig(gripper_min=0.1, gripper_max=0.05)
+
+
+def scipy_step_limits(a, ref, cfg):
+    """The step limits written with scipy's Rotation: the reference the float path must match."""
+    a = a.copy()
+    prev_p, prev_r = ref[:3].copy(), Rotation.from_rotvec(ref[3:6])
+    n_trans = n_rot = 0
+    for i in range(len(a)):
+        d = a[i, :3] - prev_p
+        n = float(np.linalg.norm(d))
+        if n > cfg.max_step_translation:
+            a[i, :3] = prev_p + d * (cfg.max_step_translation / n)
+            n_trans += 1
+        r = Rotation.from_rotvec(a[i, 3:6])
+        rel = (r * prev_r.inv()).as_rotvec()
+        ang = float(np.linalg.norm(rel))
+        if ang > cfg.max_step_rotation:
+            r = Rotation.from_rotvec(rel * (cfg.max_step_rotation / ang)) * prev_r
+            a[i, 3:6] = r.as_rotvec()
+            n_rot += 1
+        prev_p, prev_r = a[i, :3], r
+    return a, n_trans, n_rot
+
+
+def test_step_limits_match_a_scipy_reference_on_random_chunks():
+    rng = np.random.default_rng(0)
+    cfg = SafetyConfig(workspace_low=[-10] * 3, workspace_high=[10] * 3)
+    for trial in range(300):
+        H = int(rng.integers(1, 30))
+        ref = np.r_[rng.normal(0, 0.3, 3), rng.normal(0, 1.5, 3)]
+        scale = rng.choice([1e-4, 0.01, 0.1, 1.0, 3.0])
+        a = np.c_[ref[:3] + np.cumsum(rng.normal(0, scale * 0.05, (H, 3)), 0),
+                  ref[3:] + np.cumsum(rng.normal(0, scale * 0.2, (H, 3)), 0), rng.uniform(0, 0.08, H)]
+        if trial % 7 == 0:
+            a[:, 3:6] = ref[3:]
+        s = SafetyLayer(cfg)
+        got = s.filter_chunk(a, 0.0, ref)
+        want, n_trans, n_rot = scipy_step_limits(a, ref, cfg)
+        counts = {e.kind: e.data["n"] for e in s.events}
+        assert counts.get("step_translation_limit", 0) == n_trans and counts.get("step_rotation_limit", 0) == n_rot
+        np.testing.assert_allclose(got[:, :3], want[:, :3], atol=1e-12, rtol=0)
+        # compared as rotations: a rotation vector near pi has two spellings
+        dr = (Rotation.from_rotvec(got[:, 3:6]) * Rotation.from_rotvec(want[:, 3:6]).inv()).magnitude()
+        assert dr.max() < 1e-12, (trial, dr.max())
+
+
+def test_an_overflowing_rotation_vector_is_rejected_not_passed_on():
+    s = SafetyLayer()
+    a = chunk(n=3)
+    a[1, 3] = 1e160  # finite, but its norm overflows
+    assert s.filter_chunk(a, 0.0, REF) is None
+    assert s.events[-1].kind == "nonfinite_action"

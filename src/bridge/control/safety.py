@@ -10,16 +10,25 @@ says exactly when and why the command was altered.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
+from bridge.control.rotations import (
+    Quat,
+    Vec3,
+    quat_mul_conj_f,
+    quat_mul_f,
+    quat_normalize_f,
+    quat_to_rotvec_f,
+    rotvec_to_quat_f,
+)
 from bridge.errors import ConfigError
 
 EVENT_KINDS = (
-    "nonfinite_action",  # NaN/Inf anywhere in a chunk: the whole chunk is rejected
+    "nonfinite_action",  # NaN/Inf anywhere in a chunk (or a rotation past float range): rejected
     "bad_shape",  # chunk is not (H, 7): rejected
     "workspace_clamp",  # positions clamped into the workspace box
     "step_translation_limit",  # a waypoint moved too far from the previous one: shortened
@@ -87,12 +96,16 @@ def clamp_to_box(positions: np.ndarray, low, high) -> tuple[np.ndarray, float]:
     return clamped, float(np.max(np.abs(clamped - p))) if p.size else 0.0
 
 
-def _limit_rotation(rot_prev: Rotation, rot: Rotation, max_angle: float) -> tuple[Rotation, bool]:
-    rel = (rot * rot_prev.inv()).as_rotvec()
-    ang = float(np.linalg.norm(rel))
+def _limit_rotation(q_prev: Quat, q: Quat, max_angle: float) -> tuple[Quat, Vec3 | None]:
+    """``q`` if it is within ``max_angle`` of ``q_prev``; otherwise the rotation ``max_angle`` from
+    ``q_prev`` towards it along the geodesic, with its rotation vector (angle in [0, pi])."""
+    rx, ry, rz = quat_to_rotvec_f(*quat_mul_conj_f(q, q_prev))  # q * q_prev^-1, the shorter way
+    ang = math.sqrt(rx * rx + ry * ry + rz * rz)
     if ang <= max_angle:
-        return rot, False
-    return Rotation.from_rotvec(rel * (max_angle / ang)) * rot_prev, True
+        return q, None
+    k = max_angle / ang
+    r = quat_normalize_f(quat_mul_f(rotvec_to_quat_f(rx * k, ry * k, rz * k), q_prev))
+    return r, quat_to_rotvec_f(*r)
 
 
 class SafetyLayer:
@@ -154,20 +167,31 @@ class SafetyLayer:
                        n=n_box, max_correction_m=worst)
         a[:, :3] = clamped
 
-        ref = np.asarray(reference_pose, dtype=np.float64).reshape(6)
-        prev_p, prev_r = ref[:3].copy(), Rotation.from_rotvec(ref[3:6])
+        # waypoint by waypoint on plain floats (bridge.control.rotations' *_f): numpy's (or scipy's)
+        # per-call overhead would be most of the cost of a few 3-vectors and quaternions
+        ref = np.asarray(reference_pose, dtype=np.float64).reshape(6).tolist()
+        px, py, pz = ref[:3]
+        q_prev = rotvec_to_quat_f(*ref[3:6])
+        max_tr, max_rot = cfg.max_step_translation, cfg.max_step_rotation
         n_tr = n_rot = 0
-        for i in range(len(a)):
-            d = a[i, :3] - prev_p
-            n = float(np.linalg.norm(d))
-            if n > cfg.max_step_translation:
-                a[i, :3] = prev_p + d * (cfg.max_step_translation / n)
+        for i, (x, y, z, rx, ry, rz, _) in enumerate(a.tolist()):
+            dx, dy, dz = x - px, y - py, z - pz
+            n = math.sqrt(dx * dx + dy * dy + dz * dz)
+            if n > max_tr:
+                k = max_tr / n
+                x, y, z = px + dx * k, py + dy * k, pz + dz * k
+                a[i, :3] = (x, y, z)
                 n_tr += 1
-            r, limited = _limit_rotation(prev_r, Rotation.from_rotvec(a[i, 3:6]), cfg.max_step_rotation)
-            if limited:
-                a[i, 3:6] = r.as_rotvec()
+            if rx * rx + ry * ry + rz * rz == math.inf:  # finite, but its angle overflows: no rotation
+                self._emit(t, "nonfinite_action",
+                           f"waypoint {i}'s rotation vector is too long to be a rotation: chunk rejected",
+                           rows=[i])
+                return None
+            q, rv = _limit_rotation(q_prev, rotvec_to_quat_f(rx, ry, rz), max_rot)
+            if rv is not None:
+                a[i, 3:6] = rv
                 n_rot += 1
-            prev_p, prev_r = a[i, :3], r
+            px, py, pz, q_prev = x, y, z, q
         if n_tr:
             self._emit(t, "step_translation_limit",
                        f"{n_tr} waypoints shortened to {cfg.max_step_translation * 1000:.0f} mm per step", n=n_tr)

@@ -11,19 +11,19 @@ from __future__ import annotations
 
 import numpy as np
 
-from bridge.control import rotations as Q
+from bridge.control import rotations as R
 from bridge.data import poses as P
-from bridge.sim import fastrot as R
+from bridge.sim import fastrot as F
 
 
 class Calibration:
     """Tables for the believed <-> true TCP maps (true = believed @ E)."""
 
     def __init__(self, tcp_offset, tcp_rot_offset):
-        self.E = R.pose6_to_mat(np.r_[tcp_offset, tcp_rot_offset])
+        self.E = F.pose6_to_mat(np.r_[tcp_offset, tcp_rot_offset])
         self.E_inv = P.invert(self.E)
         self._E_t = np.asarray(tcp_offset, dtype=np.float64)
-        self._E_q = Q.single_rotvec_to_quat(np.asarray(tcp_rot_offset, dtype=np.float64))[None]
+        self._E_q = R.single_rotvec_to_quat(np.asarray(tcp_rot_offset, dtype=np.float64))[None]
         self.active = False  # the error in force now (the robot device of an uncalibrated robot)
 
     def believed_mat(self, T_true: np.ndarray) -> np.ndarray:
@@ -34,13 +34,13 @@ class Calibration:
         """Where the true TCP is when the robot believes it is at ``pose6``."""
         if not self.active:
             return np.asarray(pose6, dtype=np.float64)
-        return R.mat_to_pose6(R.pose6_to_mat(pose6) @ self.E)
+        return F.mat_to_pose6(F.pose6_to_mat(pose6) @ self.E)
 
     def true_to_believed(self, pose6: np.ndarray) -> np.ndarray:
         """The command that puts the true TCP at ``pose6``."""
         if not self.active:
             return np.asarray(pose6, dtype=np.float64)
-        return R.mat_to_pose6(R.pose6_to_mat(pose6) @ self.E_inv)
+        return F.mat_to_pose6(F.pose6_to_mat(pose6) @ self.E_inv)
 
     def view_to_command(self, T_true: np.ndarray, pose6: np.ndarray) -> np.ndarray:
         """The command an operator gives for a TCP goal they see at world pose ``pose6``.
@@ -52,16 +52,16 @@ class Calibration:
         """
         if not self.active:
             return np.asarray(pose6, dtype=np.float64)
-        return R.mat_to_pose6(self.believed_mat(T_true) @ P.invert(T_true) @ R.pose6_to_mat(pose6))
+        return F.mat_to_pose6(self.believed_mat(T_true) @ P.invert(T_true) @ F.pose6_to_mat(pose6))
 
     def command_to_view(self, T_true: np.ndarray, pose6: np.ndarray) -> np.ndarray:
         """Inverse of :meth:`view_to_command` at the true pose ``T_true``."""
         if not self.active:
             return np.asarray(pose6, dtype=np.float64)
-        return R.mat_to_pose6(T_true @ P.invert(self.believed_mat(T_true)) @ R.pose6_to_mat(pose6))
+        return F.mat_to_pose6(T_true @ P.invert(self.believed_mat(T_true)) @ F.pose6_to_mat(pose6))
 
     def stream_to_true(self, pos: np.ndarray, quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A believed-frame reference stream (N,3), (N,4) -> the stream for the true TCP."""
         if not self.active:
             return pos, quat
-        return pos + Q.quat_rotate(quat, self._E_t), Q.quat_mul(quat, self._E_q)
+        return pos + R.quat_rotate(quat, self._E_t), R.quat_mul(quat, self._E_q)

@@ -19,7 +19,6 @@ import numpy as np
 from bridge.control import rotations as R
 from bridge.control.gains import Gains
 from bridge.control.safety import clamp_to_box
-from bridge.sim import fastrot as F
 from bridge.sim.calibration import Calibration
 from bridge.sim.config import SimConfig
 from bridge.sim.fastrot import mat_to_pose6, mat_to_rotvec, quat_to_mat
@@ -217,7 +216,7 @@ class ImpedanceController:
         i_now = self.ref_index(step)
         p_now, g_now = self._ref_pos[i_now], self._ref_grip[i_now]
         q_now = self._ref_quat[i_now]
-        quat = F.rotvec_to_quat_n(p[:, 3:6])
+        quat = R.rotvec_to_quat(p[:, 3:6])
         pos = p[:, :3]
         if t[0] > t_now + 1e-9:  # start from where the reference is now
             t = np.concatenate([[t_now], t])
@@ -226,15 +225,15 @@ class ImpedanceController:
             gc = np.concatenate([[g_now], gc])
         n = max(1, int(math.ceil((t[-1] - t_now) / tick_dt - 1e-9)) + 1)
         q = t_now + tick_dt * np.arange(n)
-        rpos, rquat = F.interpolate_n(t, pos, quat, q)
+        rpos, rquat = R.interpolate(t, pos, quat, q)
         grip = np.interp(q, t, gc)
         rpos, rquat = self._limit_speed(p_now, q_now, rpos, rquat)
         mpos, mquat = self.calib.stream_to_true(rpos, rquat)  # the reference for the true TCP
         vel = np.zeros((n, 6))
         if n > 1:
             vel[:-1, :3] = (mpos[1:] - mpos[:-1]) / tick_dt  # np.diff
-            dq = F.quat_mul_n(mquat[1:], F.quat_conj_n(mquat[:-1]))
-            vel[:-1, 3:] = F.quat_to_rotvec_n(dq) / tick_dt  # world-frame angular velocity
+            dq = R.quat_mul(mquat[1:], R.quat_conj(mquat[:-1]))
+            vel[:-1, 3:] = R.quat_to_rotvec(dq) / tick_dt  # world-frame angular velocity
         self._ref_t0 = now_tick * self.steps_per_tick
         self._ref_pos = rpos
         self._ref_quat = rquat
@@ -248,8 +247,8 @@ class ImpedanceController:
         vmax, wmax = self.cfg.max_speed * dt, self.cfg.max_angular_speed * dt
         fp = np.concatenate([p0[None], pos])
         fq = np.concatenate([q0[None], quat])
-        dp = F.row_norm(fp[1:] - fp[:-1])[:, 0]  # norm of np.diff(fp, axis=0) along axis 1
-        dr = F.quat_angle_n(fq[1:], fq[:-1])
+        dp = R.row_norm(fp[1:] - fp[:-1])[:, 0]  # norm of np.diff(fp, axis=0) along axis 1
+        dr = R.quat_angle(fq[1:], fq[:-1])
         if _all(dp <= vmax + 1e-12) and _all(dr <= wmax + 1e-12):
             return pos, quat
         self._event("clamped", reason="reference too fast (jump)", max_step_m=float(dp.max()),

@@ -21,7 +21,7 @@ import numpy as np
 
 from bridge.control.gains import Gains, profile
 from bridge.errors import ConfigError
-from bridge.sim import fastrot as R
+from bridge.sim import fastrot as F
 from bridge.sim import model as M
 from bridge.sim import observations as O
 from bridge.sim.calibration import Calibration
@@ -283,14 +283,14 @@ class BridgeSimEnv(gym.Env):
         return float(q[a] + q[b])  # = qpos[finger_qadr].sum() (two fingers: one addition)
 
     def tcp_mat(self) -> np.ndarray:
-        T = R.eye4()
+        T = F.eye4()
         T[:3, :3] = self._tcp_xmat.reshape(3, 3)
         T[:3, 3] = self._tcp_xpos
         return T
 
     def tcp_pose(self) -> np.ndarray:
         """The true TCP pose (physics, what the wrist camera moves with)."""
-        return R.mat_to_pose6(self.tcp_mat())
+        return F.mat_to_pose6(self.tcp_mat())
 
     def eef_mat(self) -> np.ndarray:
         """The TCP pose the robot reports (4x4, believed frame): the true pose with the error removed."""

@@ -14,7 +14,7 @@ import gymnasium as gym
 import numpy as np
 
 from bridge.data.schema import FORCE, GRIPPER, POS, RGB, ROT, SCENE, TIMESTAMP
-from bridge.sim import fastrot as R
+from bridge.sim import fastrot as F
 
 # scene_state noise per component: positions (m) at obs_noise, rot6d entries at a tenth of it
 _SCENE_NOISE_SCALE = np.r_[[1] * 3, [0.1] * 6, [1] * 3, [0.1] * 6]
@@ -70,7 +70,7 @@ def observation(env) -> dict[str, Any]:
         rot_m, pos = env._tcp_xmat.reshape(3, 3), env._tcp_xpos
     w = env.reflexes.wrench
     force_ee = rot_m.T @ w[:3] if np.count_nonzero(w) else np.zeros(3)
-    obs = {POS: pos.astype(np.float32), ROT: R.mat_to_rotvec(rot_m).astype(np.float32),
+    obs = {POS: pos.astype(np.float32), ROT: F.mat_to_rotvec(rot_m).astype(np.float32),
            GRIPPER: np.array([env.gripper_width()], dtype=np.float32), FORCE: force_ee.astype(np.float32),
            SCENE: env.scene_state(), TIMESTAMP: env.time}
     if env.obs_mode == "rgb":

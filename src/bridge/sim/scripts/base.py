@@ -28,7 +28,6 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from bridge.control import rotations as R
-from bridge.sim import fastrot as F
 
 
 def min_jerk(tau: np.ndarray) -> np.ndarray:
@@ -66,8 +65,7 @@ class Segment:
             frac = np.clip((t - self.t0) / max(self.duration, 1e-6), 0, 1)
             pos = self.start[:3] + (self.goal[:3] - self.start[:3]) * frac[:, None]
             pos[:, 2] -= extra
-        # rotations.quat_to_rotvec(slerp(...)) through the sim's bit-identical twins (sent at 10 Hz)
-        rot = F.quat_to_rotvec_n(F.slerp_n(self._q[0], self._q[1], np.minimum(np.maximum(s, 0.0), 1.0)))
+        rot = R.quat_to_rotvec(R.slerp(self._q[0], self._q[1], np.minimum(np.maximum(s, 0.0), 1.0)))
         w = self.w0 + s * (self.w1 - self.w0)
         return np.concatenate([pos, rot], axis=1), w
 

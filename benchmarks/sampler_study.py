@@ -69,6 +69,7 @@ def main(argv=None) -> int:
     ap.add_argument("--distill-method", choices=("direct", "consistency"), default="direct")
     ap.add_argument("--student-prediction", choices=("sample", "epsilon"), default="sample")
     ap.add_argument("--distill-lr", type=float, default=1e-4)
+    ap.add_argument("--teacher-eta", type=float, default=0.0, help="direct method: the teacher's DDIM eta")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--workers", type=int, default=1)
     args = ap.parse_args(argv)
@@ -87,7 +88,8 @@ def main(argv=None) -> int:
         t0 = time.time()
         distill(args.checkpoint, args.data, out / "distilled", expert=args.expert,
                 cfg=DistillConfig(steps=args.distill_steps, method=args.distill_method,
-                                  student_prediction=args.student_prediction, lr=args.distill_lr))
+                                  student_prediction=args.student_prediction, lr=args.distill_lr,
+                                  teacher_eta=args.teacher_eta))
         print(f"[sampler] distilled in {time.time() - t0:.0f} s", flush=True)
     names = [v for v in args.variants.split(",") if v]
     unknown = [v for v in names if v not in VARIANTS]

@@ -124,12 +124,33 @@ def test_the_direct_target_is_the_teachers_own_eta0_sample(trained_teacher):
     torch.testing.assert_close(head.sample(cond, [torch.Generator().manual_seed(500 + i) for i in range(16)]), ref)
 
 
+def test_the_stochastic_teacher_step_is_its_samplers_eta1_step(trained_teacher):
+    """teacher_step at eta 1 with given noise is diffusers' DDIM step at eta 1 with that noise."""
+    from bridge.training.distill import teacher_step
+
+    head = copy.deepcopy(trained_teacher)
+    head.set_sampler(num_inference_steps=16)
+    cond = toy_batch(8, torch.Generator().manual_seed(2))[1]
+    gen = torch.Generator().manual_seed(4)
+    x, z = torch.randn((8, H, A), generator=gen), torch.randn((8, H, A), generator=gen)
+    g = head.sample_scheduler.timesteps
+    for k in (0, 7, 15):
+        t = g[k].expand(8)
+        s = g[k + 1].expand(8) if k + 1 < len(g) else torch.full_like(t, -1)
+        got, _ = teacher_step(head, x, t, s, cond, eta=1.0, noise=z)
+        want = head.sample_scheduler.step(head.unet(x, g[k], cond).float(), g[k], x, eta=1.0,
+                                          variance_noise=z).prev_sample
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
+
+
 def test_direct_distillation_needs_timesteps_on_the_teachers_grid(trained_teacher):
     head = copy.deepcopy(trained_teacher)
     batches = iter([(toy_batch(8, torch.Generator().manual_seed(0))[0],
                      toy_batch(8, torch.Generator().manual_seed(0))[1], None)])
     with pytest.raises(ConfigError, match="not on the teacher's DDIM grid"):
         train_student(head, batches, DistillConfig(steps=1, timesteps=(44, 20)), log=None)
+    with pytest.raises(ConfigError, match="teacher eta"):
+        train_student(copy.deepcopy(trained_teacher), batches, DistillConfig(steps=1, teacher_eta=2.0), log=None)
 
 
 def test_the_student_travels_in_the_state_dict_and_the_sampler_in_the_config(distilled):

@@ -13,7 +13,8 @@ DDIM path through it.  Two ways to get that target (``DistillConfig.method``):
 * ``direct``: only at the timesteps the student samples at, the teacher runs its whole remaining
   DDIM path from x_t (from pure noise at the first one, as at run time) and its endpoint is the
   target (knowledge distillation, Luhman & Luhman 2021).  Up to 16 teacher evaluations per
-  sample, no bootstrapping.
+  sample, no bootstrapping.  With ``teacher_eta`` 1 the teacher's path is its stochastic sampler
+  (the one the cpu heads run) and the student regresses the mean of its samples given x_t.
 
 The loss is the masked mean squared error between the student's clean chunk from (x_t, t) and the
 target.  The student's output is the clean chunk itself by default (``student_prediction``
@@ -52,6 +53,10 @@ class DistillConfig:
     timesteps: tuple[int, ...] | None = None  # where the student samples; None: the grid's first and middle
     method: str = "direct"  # direct (the teacher's whole path) | consistency (one teacher step, bootstrapped)
     student_prediction: str = "sample"  # sample | epsilon: what the student's output is
+    # direct method: the teacher's DDIM eta along its path.  0: the target is its deterministic
+    # sample from x_t; 1: a stochastic sample (the sampler the cpu heads run), so the student learns
+    # the mean of the teacher's samples given x_t
+    teacher_eta: float = 0.0
     seed: int = 0
     log_every: int = 100
 
@@ -62,12 +67,12 @@ def grid(head) -> torch.Tensor:
 
 
 @torch.no_grad()
-def teacher_step(head, x: torch.Tensor, t: torch.Tensor, s: torch.Tensor,
-                 cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(x_s, x0): the teacher's deterministic DDIM step from ``x`` at ``t`` to ``s`` (-1: the clean
-    end), the step its own sampler takes at eta 0 (diffusers' DDIM: the clean chunk clipped, the
-    noise the network's own, not re-derived from the clipped chunk), so the path's end is the
-    teacher's eta-0 sample."""
+def teacher_step(head, x: torch.Tensor, t: torch.Tensor, s: torch.Tensor, cond: torch.Tensor, eta: float = 0.0,
+                 noise: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(x_s, x0): the teacher's DDIM step from ``x`` at ``t`` to ``s`` (-1: the clean end), the step
+    its own sampler takes (diffusers' DDIM: the clean chunk clipped, the noise the network's own,
+    not re-derived from the clipped chunk), so a path of them ends at the teacher's sample.  At
+    ``eta`` > 0 the step adds ``noise`` (standard normal, like x) at DDIM's posterior scale."""
     out = head.unet(x, t, cond=cond).float()
     x = x.float()
     ab_t = head.alpha_bar(t).view(-1, 1, 1)
@@ -78,7 +83,10 @@ def teacher_step(head, x: torch.Tensor, t: torch.Tensor, s: torch.Tensor,
     if head.cfg.clip_sample:
         x0 = x0.clamp(-1.0, 1.0)
     ab_s = head.alpha_bar(s).view(-1, 1, 1)
-    return ab_s.sqrt() * x0 + (1 - ab_s).sqrt() * eps, x0
+    if not eta:
+        return ab_s.sqrt() * x0 + (1 - ab_s).sqrt() * eps, x0
+    std = eta * ((1 - ab_s) / (1 - ab_t) * (1 - ab_t / ab_s)).clamp(min=0).sqrt()
+    return ab_s.sqrt() * x0 + (1 - ab_s - std**2).clamp(min=0).sqrt() * eps + std * noise, x0
 
 
 def consistency_loss(head, target_net, a0: torch.Tensor, cond: torch.Tensor, pad: torch.Tensor | None,
@@ -110,8 +118,9 @@ def _masked_mse(pred: torch.Tensor, target: torch.Tensor, pad: torch.Tensor | No
 
 
 @torch.no_grad()
-def teacher_endpoint(head, x: torch.Tensor, start: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-    """The clean end of the teacher's deterministic DDIM path from ``x`` (B, H, A), row i entering
+def teacher_endpoint(head, x: torch.Tensor, start: torch.Tensor, cond: torch.Tensor, eta: float = 0.0,
+                     generator: torch.Generator | None = None) -> torch.Tensor:
+    """The clean end of the teacher's DDIM path (at ``eta``) from ``x`` (B, H, A), row i entering
     the grid at index ``start[i]`` (its x is at timestep ``grid[start[i]]``); each grid step runs the
     teacher on the rows already on the path only."""
     g = grid(head).to(x.device)
@@ -120,13 +129,14 @@ def teacher_endpoint(head, x: torch.Tensor, start: torch.Tensor, cond: torch.Ten
         rows = (start <= k).nonzero().squeeze(-1)
         t = g[k].expand(len(rows))
         s = g[k + 1].expand(len(rows)) if k + 1 < len(g) else torch.full_like(t, -1)
-        x_s, x0 = teacher_step(head, x[rows], t, s, cond[rows])
+        noise = torch.randn(x[rows].shape, generator=generator, device=x.device) if eta else None
+        x_s, x0 = teacher_step(head, x[rows], t, s, cond[rows], eta=eta, noise=noise)
         x[rows] = x0 if k + 1 == len(g) else x_s
     return x
 
 
 def direct_loss(head, a0: torch.Tensor, cond: torch.Tensor, pad: torch.Tensor | None,
-                generator: torch.Generator | None = None) -> torch.Tensor:
+                generator: torch.Generator | None = None, eta: float = 0.0) -> torch.Tensor:
     """The ``direct`` method's loss of one batch: each row at one of the student's timesteps, the
     first from pure noise (what the sampler starts from), the others from a0 noised to that level;
     the target is the teacher's endpoint from there (see the module docstring)."""
@@ -143,7 +153,7 @@ def direct_loss(head, a0: torch.Tensor, cond: torch.Tensor, pad: torch.Tensor | 
     noise = torch.randn(a0.shape, generator=generator, device=a0.device)
     ab = head.alpha_bar(t).view(-1, 1, 1)
     x_t = torch.where((k == 0).view(-1, 1, 1), noise, ab.sqrt() * a0 + (1 - ab).sqrt() * noise)
-    target = teacher_endpoint(head, x_t, start, cond)
+    target = teacher_endpoint(head, x_t, start, cond, eta=eta, generator=generator)
     pred, _ = head.predict_x0(head.student, x_t, t, cond=cond, prediction=head.cfg.student_prediction)
     return _masked_mse(pred, target, pad)
 
@@ -162,6 +172,8 @@ def train_student(head, batches, cfg: DistillConfig, log=print, name: str = "hea
     timesteps = list(cfg.timesteps) if cfg.timesteps else default_timesteps(head)
     if cfg.method not in ("direct", "consistency"):
         raise ConfigError(f"distill: method must be 'direct' or 'consistency', got {cfg.method!r}")
+    if not 0.0 <= cfg.teacher_eta <= 1.0:
+        raise ConfigError(f"distill: teacher eta must be in [0, 1], got {cfg.teacher_eta}")
     try:
         student = head.add_student(timesteps, prediction=cfg.student_prediction)
     except ValueError as e:
@@ -173,7 +185,7 @@ def train_student(head, batches, cfg: DistillConfig, log=print, name: str = "hea
     gen = torch.Generator().manual_seed(cfg.seed)
     losses, t0 = [], time.time()
     for step, (a0, cond, pad) in enumerate(batches, start=1):
-        loss = (direct_loss(head, a0, cond, pad, gen) if cfg.method == "direct"
+        loss = (direct_loss(head, a0, cond, pad, gen, eta=cfg.teacher_eta) if cfg.method == "direct"
                 else consistency_loss(head, target_net, a0, cond, pad, gen))
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -190,7 +202,7 @@ def train_student(head, batches, cfg: DistillConfig, log=print, name: str = "hea
             break
     student.eval().requires_grad_(False)
     head.set_sampler(kind="consistency")
-    return {"steps": len(losses), "timesteps": timesteps, "method": cfg.method,
+    return {"steps": len(losses), "timesteps": timesteps, "method": cfg.method, "teacher_eta": cfg.teacher_eta,
             "student_prediction": cfg.student_prediction, "loss": losses, "seconds": time.time() - t0}
 
 

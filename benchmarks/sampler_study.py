@@ -127,7 +127,7 @@ def main(argv=None) -> int:
         o = trial_outcomes(trials[name])
         k, n = sum(t.success for t in o), len(o)
         lo, hi = wilson(k, n)
-        kind, arg = VARIANTS[name]
+        kind, arg = VARIANTS[name][:2]
         evals = arg if kind == "ddim" else len(arg)
         row = {"variant": name, "evaluations": evals, "successes": k, "trials": n, "ci95": [lo, hi]}
         if ref in trials and name != ref:

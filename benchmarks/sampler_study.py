@@ -32,11 +32,12 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-# name -> (sampler kind, DDIM steps or student timesteps[, DDIM eta]); without an eta the head's own.
+# name -> (sampler kind, DDIM steps or how many of the student's timesteps[, DDIM eta]); without an
+# eta the head's own.
 # The student learns the deterministic (eta 0) DDIM path, so the eta-0 teacher is the one it copies.
 VARIANTS = {"ddim16": ("ddim", 16), "ddim8": ("ddim", 8), "ddim4": ("ddim", 4), "ddim2": ("ddim", 2),
             "ddim16_eta0": ("ddim", 16, 0.0), "ddim4_eta0": ("ddim", 4, 0.0),
-            "consistency2": ("consistency", [45, 21]), "consistency1": ("consistency", [45])}
+            "consistency2": ("consistency", 2), "consistency1": ("consistency", 1)}
 REPLAN_S = 0.4
 
 
@@ -51,8 +52,11 @@ def commit() -> str | None:
 def configure(policy, expert: str, kind: str, arg, eta: float | None = None) -> int:
     if kind == "ddim":
         policy.set_sampler(expert, num_inference_steps=arg, eta=eta, kind="ddim")
-    else:
-        policy.set_sampler(expert, kind="consistency", consistency_timesteps=arg)
+    else:  # the first ``arg`` of the timesteps the student was distilled at
+        ts = policy.experts[expert].head.cfg.consistency_timesteps
+        if len(ts) < arg:
+            sys.exit(f"variant consistency{arg}: the student was distilled at {ts} only")
+        policy.set_sampler(expert, kind="consistency", consistency_timesteps=ts[:arg])
     return policy.experts[expert].head.evaluations
 
 
@@ -70,6 +74,8 @@ def main(argv=None) -> int:
     ap.add_argument("--student-prediction", choices=("sample", "epsilon"), default="sample")
     ap.add_argument("--distill-lr", type=float, default=1e-4)
     ap.add_argument("--teacher-eta", type=float, default=0.0, help="direct method: the teacher's DDIM eta")
+    ap.add_argument("--distill-timesteps", default=None, metavar="T1,T2",
+                    help="the student's timesteps (default: distill's, 45,21)")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--workers", type=int, default=1)
     args = ap.parse_args(argv)
@@ -89,7 +95,9 @@ def main(argv=None) -> int:
         distill(args.checkpoint, args.data, out / "distilled", expert=args.expert,
                 cfg=DistillConfig(steps=args.distill_steps, method=args.distill_method,
                                   student_prediction=args.student_prediction, lr=args.distill_lr,
-                                  teacher_eta=args.teacher_eta))
+                                  teacher_eta=args.teacher_eta,
+                                  timesteps=tuple(int(t) for t in args.distill_timesteps.split(","))
+                                  if args.distill_timesteps else None))
         print(f"[sampler] distilled in {time.time() - t0:.0f} s", flush=True)
     names = [v for v in args.variants.split(",") if v]
     unknown = [v for v in names if v not in VARIANTS]
@@ -128,7 +136,7 @@ def main(argv=None) -> int:
         k, n = sum(t.success for t in o), len(o)
         lo, hi = wilson(k, n)
         kind, arg = VARIANTS[name][:2]
-        evals = arg if kind == "ddim" else len(arg)
+        evals = arg
         row = {"variant": name, "evaluations": evals, "successes": k, "trials": n, "ci95": [lo, hi]}
         if ref in trials and name != ref:
             row["vs_ddim16"] = paired_comparison({0: trials[name]}, {0: trials[ref]})

@@ -24,6 +24,10 @@ done, training resumes; ``ours`` runs only when asked):
   resumes.  Results: ``<out>/<task>/eval.json`` and ``<out>/<task>/summary.json``.
 * ``ours``: our teleop base (``--reference``) under the same protocol, for the side-by-side
   (``eval_ours_teleop.json``, ``summary_ours_teleop.json``).
+* ``compare``: our teleop base of training seed s against each peer variant of training seed s at
+  ``--seeds`` (``--seed N`` trains and evaluates seed N; its files carry ``_seed<N>``), paired on
+  the same trials (exact McNemar), with per-seed, pooled and seed-bootstrap success
+  (``<out>/<task>/compare.md``, ``compare.json``).
 * ``offline``: the open-loop chunk error against the recorded desired actions on 40
   demonstration windows, the peer beside our teleop base (``--reference``).
 

@@ -151,6 +151,9 @@ def test_direct_distillation_needs_timesteps_on_the_teachers_grid(trained_teache
         train_student(head, batches, DistillConfig(steps=1, timesteps=(44, 20)), log=None)
     with pytest.raises(ConfigError, match="teacher eta"):
         train_student(copy.deepcopy(trained_teacher), batches, DistillConfig(steps=1, teacher_eta=2.0), log=None)
+    with pytest.raises(ConfigError, match="direct method only"):
+        train_student(copy.deepcopy(trained_teacher), batches,
+                      DistillConfig(steps=1, method="consistency", teacher_eta=1.0), log=None)
 
 
 def test_the_student_travels_in_the_state_dict_and_the_sampler_in_the_config(distilled):

@@ -199,15 +199,18 @@ class DiffusionHead(nn.Module):
                    ) -> tuple[torch.Tensor, torch.Tensor]:
         """(x0, eps) the network ``unet`` implies for noisy ``x`` at timesteps ``t`` (B,): its
         prediction (``prediction``: epsilon | sample; default the head's) turned into the clean
-        sample (clipped to [-1, 1] like the sampler's) and the noise that goes with it."""
+        sample (clipped to [-1, 1] like the sampler's) and the noise a DDIM step moves along, as
+        diffusers' DDIM takes it: the network's own noise, or for a sample output the noise implied
+        by the unclipped output (so a path of such steps ends at the sampler's own sample)."""
         out = unet(x, t, cond=cond, film=film).float()
         ab = self.alpha_bar(t).view(-1, 1, 1)
         x = x.float()
-        kind = prediction or self.prediction_type
-        x0 = (x - (1 - ab).sqrt() * out) / ab.sqrt() if kind == "epsilon" else out
+        if (prediction or self.prediction_type) == "epsilon":
+            x0, eps = (x - (1 - ab).sqrt() * out) / ab.sqrt(), out
+        else:
+            x0, eps = out, (x - ab.sqrt() * out) / (1 - ab).sqrt().clamp(min=1e-8)
         if self.cfg.clip_sample:
             x0 = x0.clamp(-1.0, 1.0)
-        eps = (x - ab.sqrt() * x0) / (1 - ab).sqrt().clamp(min=1e-8)
         return x0, eps
 
     def loss(

@@ -73,18 +73,11 @@ def teacher_step(head, x: torch.Tensor, t: torch.Tensor, s: torch.Tensor, cond: 
     its own sampler takes (diffusers' DDIM: the clean chunk clipped, the noise the network's own,
     not re-derived from the clipped chunk), so a path of them ends at the teacher's sample.  At
     ``eta`` > 0 the step adds ``noise`` (standard normal, like x) at DDIM's posterior scale."""
-    out = head.unet(x, t, cond=cond).float()
-    x = x.float()
-    ab_t = head.alpha_bar(t).view(-1, 1, 1)
-    if head.prediction_type == "epsilon":
-        x0, eps = (x - (1 - ab_t).sqrt() * out) / ab_t.sqrt(), out
-    else:
-        x0, eps = out, (x - ab_t.sqrt() * out) / (1 - ab_t).sqrt().clamp(min=1e-8)
-    if head.cfg.clip_sample:
-        x0 = x0.clamp(-1.0, 1.0)
+    x0, eps = head.predict_x0(head.unet, x, t, cond=cond)
     ab_s = head.alpha_bar(s).view(-1, 1, 1)
     if not eta:
         return ab_s.sqrt() * x0 + (1 - ab_s).sqrt() * eps, x0
+    ab_t = head.alpha_bar(t).view(-1, 1, 1)
     std = eta * ((1 - ab_s) / (1 - ab_t) * (1 - ab_t / ab_s)).clamp(min=0).sqrt()
     return ab_s.sqrt() * x0 + (1 - ab_s - std**2).clamp(min=0).sqrt() * eps + std * noise, x0
 
@@ -142,10 +135,6 @@ def direct_loss(head, a0: torch.Tensor, cond: torch.Tensor, pad: torch.Tensor | 
     the target is the teacher's endpoint from there (see the module docstring)."""
     g = grid(head).tolist()
     ts = list(head.cfg.consistency_timesteps)
-    missing = [t for t in ts if t not in g]
-    if missing:
-        raise ConfigError(f"distill: timesteps {missing} are not on the teacher's DDIM grid {g} "
-                          "(the direct method runs the teacher from them)")
     B = a0.shape[0]
     k = torch.randint(0, len(ts), (B,), generator=generator, device=a0.device)
     t = torch.tensor(ts, device=a0.device)[k]
@@ -174,13 +163,23 @@ def train_student(head, batches, cfg: DistillConfig, log=print, name: str = "hea
         raise ConfigError(f"distill: method must be 'direct' or 'consistency', got {cfg.method!r}")
     if not 0.0 <= cfg.teacher_eta <= 1.0:
         raise ConfigError(f"distill: teacher eta must be in [0, 1], got {cfg.teacher_eta}")
+    if cfg.teacher_eta and cfg.method != "direct":
+        raise ConfigError("distill: a teacher eta applies to the direct method only "
+                          "(the consistency method follows the deterministic path)")
     try:
         student = head.add_student(timesteps, prediction=cfg.student_prediction)
     except ValueError as e:
         raise ConfigError(f"distill: --timesteps: {e}") from None
+    if cfg.method == "direct":
+        g = grid(head).tolist()
+        missing = [t for t in timesteps if t not in g]
+        if missing:
+            raise ConfigError(f"distill: timesteps {missing} are not on the teacher's DDIM grid {g} "
+                              "(the direct method runs the teacher from them)")
     head.unet.requires_grad_(False)
     student.train()
-    target_net = copy.deepcopy(student).requires_grad_(False)
+    # the consistency method's bootstrap target: an EMA of the student (the direct one needs none)
+    target_net = copy.deepcopy(student).requires_grad_(False) if cfg.method == "consistency" else None
     opt = torch.optim.AdamW(student.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     losses, t0 = [], time.time()
@@ -191,9 +190,10 @@ def train_student(head, batches, cfg: DistillConfig, log=print, name: str = "hea
         loss.backward()
         torch.nn.utils.clip_grad_norm_(student.parameters(), cfg.grad_clip)
         opt.step()
-        with torch.no_grad():
-            for pt, ps in zip(target_net.parameters(), student.parameters()):
-                pt.lerp_(ps, 1.0 - cfg.target_ema)
+        if target_net is not None:
+            with torch.no_grad():
+                for pt, ps in zip(target_net.parameters(), student.parameters()):
+                    pt.lerp_(ps, 1.0 - cfg.target_ema)
         losses.append(loss.item())
         if log is not None and (step % cfg.log_every == 0 or step == cfg.steps):
             log(f"distill {name}: step {step}/{cfg.steps} loss {np.mean(losses[-cfg.log_every:]):.5f} "

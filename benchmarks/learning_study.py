@@ -10,7 +10,7 @@ Processes given overlapping ``--levers`` share the work: a job another process r
 
 Datasets are the ``cpu`` bench's without perturbations (``bridge.eval.bench.Bench.datasets``: the
 scripted demos a ``bridge bench --preset cpu --preset-set perturb=0`` run trains on, as in
-results/cpu); ``--data-from DIR`` reuses a bench directory's. A
+results/cpu_unperturbed); ``--data-from DIR`` reuses a bench directory's. A
 *training lever* trains the teleop baseline (``configs/cpu/teleop.yaml`` plus its overrides) on the
 full-teleop demos, in stages to each of ``--steps`` (a run resumed to more steps is the same run:
 the learning rate is constant after warm-up), and evaluates the policy after each stage with the

@@ -31,6 +31,8 @@ TINY = {
     "train": {"batch_size": 8, "logging": {"progress_bar": False}},
 }
 TINY_SINGLE = {**TINY, "policy": {k: v for k, v in TINY["policy"].items() if k in ("encoder", "base")}}
+# the support expert reading the frozen base adapter's Z_latent (the paper's Stage 2; the cpu preset reads raw)
+TINY_LATENT = {**TINY, "policy": {**TINY["policy"], "support": {**TINY["policy"]["support"], "reads": "latent"}}}
 # moving a tensor is how code gets it onto the device (diffusers' scheduler moves its table on use)
 MOVES = {torch.Tensor.to, torch.Tensor.cpu, torch.Tensor.cuda}
 
@@ -92,6 +94,8 @@ def _stopped_trainer(monkeypatch, run) -> Trainer:
 STAGES = {
     "base": lambda d, c, o: stages.train_base(load_config("cpu/base", TINY), [d["base"]], o),
     "support": lambda d, c, o: stages.train_support(load_config("cpu/support", TINY), c["base"], [d["support"]], o),
+    "support_latent": lambda d, c, o: stages.train_support(load_config("cpu/support", TINY_LATENT), c["base"],
+                                                           [d["support"]], o),
     "router": lambda d, c, o: stages.train_router(load_config("cpu/router", TINY), None, c["support"], [d["base"]],
                                                   [d["support"]], o),
     "teleop": lambda d, c, o: stages.train_teleop(load_config("cpu/teleop", TINY_SINGLE), [d["teleop"]], o),
@@ -115,7 +119,7 @@ def test_the_prepared_module_holds_everything_the_loss_reads(stage, data, checkp
 def test_stage2_optimises_and_averages_only_the_support_expert(data, checkpoints, tmp_path, monkeypatch):
     """The frozen encoder and base adapter travel with the objective but get no optimiser state, are
     copied (not averaged) by the EMA, and stay in eval mode while the support expert trains."""
-    trainer = _stopped_trainer(monkeypatch, lambda: STAGES["support"](data, checkpoints, tmp_path / "s"))
+    trainer = _stopped_trainer(monkeypatch, lambda: STAGES["support_latent"](data, checkpoints, tmp_path / "s"))
     objective = trainer.accelerator.unwrap_model(trainer.objective).module
     assert set(dict(objective.named_children())) == {"expert", "encoder", "base_adapter"}
     own = {id(p) for p in objective.expert.parameters()}
@@ -133,7 +137,7 @@ def test_stage2_resumes_a_checkpoint_without_the_frozen_modules(data, checkpoint
     encoder and base adapter travelled with it) resumes: the frozen tensors come from --base."""
     from safetensors.torch import load_file, save_file
 
-    cfg = load_config("cpu/support", TINY)
+    cfg = load_config("cpu/support", TINY_LATENT)
     first = stages.train_support(cfg, checkpoints["base"], [data["support"]], tmp_path / "s", steps=2)
     weights = load_file(str(first / "expert_support.safetensors"))
     last = sorted((tmp_path / "s" / "train" / "checkpoints").glob("step_*"))[-1]

@@ -129,8 +129,8 @@ PRESETS: dict[str, Preset] = {
     # heads never picked, docs/experiments.md) and the paper's evaluation protocol: 10 trials per
     # position for pipe and battery, 5 for pulley, a faulted trial re-run up to 10 times.  The
     # teleoperated sets carry 3 mm DART-style perturbations: on battery they take the full-teleop
-    # base from 8/30 to 20/30 on the same trials (docs/experiments.md, "Learning").  results/cpu was
-    # made before, with perturb 0 (`--preset-set perturb=0` reproduces it)
+    # base from 8/30 to 20/30 on the same trials (docs/experiments.md, "Learning").  results/cpu_unperturbed
+    # was made with perturb 0 (`--preset-set perturb=0` reproduces it)
     "cpu": Preset("cpu", scale=0.2, min_demos=10, eval_demos=6, max_teleop=40,
                   steps={"base": 5000, "support": 2500, "router": 400, "teleop": 5000, "mix": 5000},
                   trials_per_position=dict(PAPER_TRIALS), max_fault_retries=10, replan_period_s=0.4,

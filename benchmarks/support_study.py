@@ -75,7 +75,8 @@ def run_one(args, task: str, variant: str, tseed: int) -> None:
     if result.exists():
         return
     preset = get_preset("cpu")
-    steps = preset.steps["support"]
+    steps = args.steps or preset.steps["support"]
+    trials_per_position = args.trials or preset.trials(task)
     over = {"policy": {"support": VARIANTS[variant]},
             "train": {"seed": tseed, "max_steps": steps, "logging": {"progress_bar": False}}}
     cfg = load_config("cpu/support", overrides=over)
@@ -90,7 +91,7 @@ def run_one(args, task: str, variant: str, tseed: int) -> None:
     policy.cfg.validate()
     _say(f"{task} {variant} seed {tseed}: evaluate alone from pre_insert")
     t0 = time.perf_counter()
-    trials = evaluate(policy, task, trials_per_position=preset.trials(task), seed=args.seed, method=variant,
+    trials = evaluate(policy, task, trials_per_position=trials_per_position, seed=args.seed, method=variant,
                       max_retries=preset.max_fault_retries, max_episode_s=preset.max_episode_s,
                       replan_period_s=preset.replan_period_s, threads=1, workers=1,
                       reset_options={"start": "pre_insert"})
@@ -167,6 +168,8 @@ def main(argv=None) -> int:
     ap.add_argument("--first-seed", type=int, default=0, help="the bench's first training seed (its top-level ckpt/)")
     ap.add_argument("--seed", type=int, default=0, help="trial seeds (the bench's --seed)")
     ap.add_argument("--reference", default="narrow_latent")
+    ap.add_argument("--steps", type=int, default=None, help="support training steps (default: the cpu preset's)")
+    ap.add_argument("--trials", type=int, default=None, help="trials per position (default: the cpu preset's)")
     ap.add_argument("--shard", default="0/1", help="i/n: run every n-th job from the i-th")
     ap.add_argument("--report", action="store_true", help="only collect what is done")
     args = ap.parse_args(argv)

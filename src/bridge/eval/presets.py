@@ -130,9 +130,11 @@ PRESETS: dict[str, Preset] = {
     # position for pipe and battery, 5 for pulley, a faulted trial re-run up to 10 times.  The
     # teleoperated sets carry 3 mm DART-style perturbations: on battery they take the full-teleop
     # base from 8/30 to 20/30 on the same trials (docs/experiments.md, "Learning").  results/cpu_unperturbed
-    # was made with perturb 0 (`--preset-set perturb=0` reproduces it)
+    # was made with perturb 0 (`--preset-set perturb=0` reproduces it).  The support expert trains as
+    # long as the others: at 2500 steps it routed the pulley alone in 34/50 and inserted the pipe in
+    # 5/30 at one seed, at 5000 25/25 and 25/30 (results/support_5000, docs/experiments.md)
     "cpu": Preset("cpu", scale=0.2, min_demos=10, eval_demos=6, max_teleop=40,
-                  steps={"base": 5000, "support": 2500, "router": 400, "teleop": 5000, "mix": 5000},
+                  steps={"base": 5000, "support": 5000, "router": 400, "teleop": 5000, "mix": 5000},
                   trials_per_position=dict(PAPER_TRIALS), max_fault_retries=10, replan_period_s=0.4,
                   perturb=0.003),
     # the cpu data and trials with 2x the training steps: what the experts need to be precise enough

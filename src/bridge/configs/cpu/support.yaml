@@ -10,7 +10,7 @@ policy:
     gains: {profile: teleop}
   # The support expert as wide as the base's head and reading (Z_vision, Z_state) through its own adapter
   # (the paper's inference equation) rather than the frozen base adapter's Z_latent: alone from its
-  # start on pulley, [24, 48, 96] reading Z_latent routed 0 of 50 trials (2 training seeds), [32, 64, 128]
+  # start on pulley at 2500 steps, [24, 48, 96] reading Z_latent routed 0 of 50 trials (2 training seeds), [32, 64, 128]
   # reading Z_latent 20 of 50, [32, 64, 128] reading raw 34 of 50; on pipe it is less steady between
   # training seeds (5 and 26 of 30) (`benchmarks/support_study.py`, docs/experiments.md, "The support expert").
   support:

@@ -72,11 +72,15 @@ def run_one(args, task: str, variant: str, tseed: int) -> None:
 
     where = args.out / task / variant / f"seed{tseed}"
     result = where / "eval.json"
-    if result.exists():
-        return
     preset = get_preset("cpu")
     steps = args.steps or preset.steps["support"]
     trials_per_position = args.trials or preset.trials(task)
+    if result.exists():
+        done = json.loads(result.read_text())
+        if done.get("steps") != steps:
+            raise SystemExit(f"{result}: trained {done.get('steps')} steps, not {steps}; "
+                             "give another --out for another step count")
+        return
     over = {"policy": {"support": VARIANTS[variant]},
             "train": {"seed": tseed, "max_steps": steps, "logging": {"progress_bar": False}}}
     cfg = load_config("cpu/support", overrides=over)

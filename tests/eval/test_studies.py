@@ -28,3 +28,10 @@ def test_a_study_on_a_task_it_does_not_run_on_is_skipped_with_a_message(tmp_path
     b = Bench(BenchOptions(out=tmp_path, tasks=("pulley",), preset=get_preset("tiny"), studies=("cross_robot",)))
     assert b.studies(TaskRun("pulley", {}, {}, {}, ["C"], {"full": 1.0})) == {}
     assert "pulley: cross_robot study skipped (runs on pipe, battery)" in capsys.readouterr().err
+
+
+def test_the_gains_study_runs_exactly_where_the_contact_phase_has_gains_of_its_own():
+    from bridge.sim.tasks import TASKS as SIM_TASKS
+
+    own = {t for t in TASKS if SIM_TASKS[t].spec.support_gains is not None}
+    assert set(REGISTRY["gains"].tasks) == own == {"pipe", "battery"}

@@ -237,7 +237,10 @@ REGISTRY: dict[str, Study] = {s.name: s for s in (
           _takeover, evaluates=("bridge_takeover",), trains=("support_takeover", "router_takeover"),
           datasets={"support_takeover": 8}),
     Study("gains", "the support expert at its recorded gains vs at the base's, alone and within BRIDGE", _gains,
-          evaluates=("support_alone_base_gains", "bridge_base_gains")),
+          evaluates=("support_alone_base_gains", "bridge_base_gains"),
+          # where the contact phase has gains of its own (TaskSpec.support_gains); the pulley's support
+          # runs at the base's teleop profile (docs/sim.md, "Gains of the contact phase"): nothing to compare
+          tasks=("pipe", "battery")),
     Study("auto_labels", "BRIDGE on support segments labelled by the desired-observed gap vs by the clutch",
           _auto_labels, evaluates=("bridge_clutch_labels", "bridge_gap_labels"),
           trains=("support_clutch", "router_clutch", "support_gap", "router_gap")),

@@ -121,8 +121,9 @@ def main() -> None:
                 print(f"trial {pos}{i} (seed {s}): {r['outcome']}; lifted {fmt(r['lifted_s'], unit=' s')}, "
                       f"support phase from {fmt(r['phase_s'], unit=' s')}")
                 for sw in r["switches"]:
-                    print(f"    to {sw['to']:7s} at {sw['t']:5.1f} s  phase {sw['phase']}  lateral "
-                          f"{fmt(sw['lateral_m'], 1000, ' mm'):>8s}  above the hole {fmt(sw['height_m'], 1000, ' mm'):>8s}")
+                    lateral, height = fmt(sw["lateral_m"], 1000, " mm"), fmt(sw["height_m"], 1000, " mm")
+                    print(f"    to {sw['to']:7s} at {sw['t']:5.1f} s  phase {sw['phase']}  lateral {lateral:>8s}  "
+                          f"above the hole {height:>8s}")
                 first = next((sw for sw in r["switches"] if sw["to"] == "support"), None)
                 if first is not None:
                     handovers.append((first, r["outcome"]))
@@ -137,7 +138,8 @@ def main() -> None:
         print(f"  at the first switch: lateral median {1000 * np.median(lat):.1f} mm "
               f"[{1000 * lat.min():.1f}, {1000 * lat.max():.1f}], above the hole median {1000 * np.median(hgt):.1f} mm "
               f"[{1000 * hgt.min():.1f}, {1000 * hgt.max():.1f}]")
-        print(f"  inside the support demos' start region (lateral <= {1000 * SUPPORT_START_LATERAL_M * np.sqrt(2):.1f} mm, "
+        reach = 1000 * SUPPORT_START_LATERAL_M * np.sqrt(2)
+        print(f"  inside the support demos' start region (lateral <= {reach:.1f} mm, "
               f"{1000 * lo:.0f}-{1000 * hi:.0f} mm above the hole): {int(inside.sum())} of {len(handovers)}")
 
 

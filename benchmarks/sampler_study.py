@@ -74,6 +74,8 @@ def main(argv=None) -> int:
     ap.add_argument("--student-prediction", choices=("sample", "epsilon"), default="sample")
     ap.add_argument("--distill-lr", type=float, default=1e-4)
     ap.add_argument("--teacher-eta", type=float, default=0.0, help="direct method: the teacher's DDIM eta")
+    ap.add_argument("--distill-pairs", type=int, default=0,
+                    help="direct method: teacher paths made once and trained on (0: fresh paths)")
     ap.add_argument("--distill-timesteps", default=None, metavar="T1,T2",
                     help="the student's timesteps (default: distill's, 45,21)")
     ap.add_argument("--variants", default=",".join(VARIANTS))
@@ -95,7 +97,7 @@ def main(argv=None) -> int:
         distill(args.checkpoint, args.data, out / "distilled", expert=args.expert,
                 cfg=DistillConfig(steps=args.distill_steps, method=args.distill_method,
                                   student_prediction=args.student_prediction, lr=args.distill_lr,
-                                  teacher_eta=args.teacher_eta,
+                                  teacher_eta=args.teacher_eta, pairs=args.distill_pairs,
                                   timesteps=tuple(int(t) for t in args.distill_timesteps.split(","))
                                   if args.distill_timesteps else None))
         print(f"[sampler] distilled in {time.time() - t0:.0f} s", flush=True)

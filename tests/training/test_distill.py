@@ -143,6 +143,44 @@ def test_the_stochastic_teacher_step_is_its_samplers_eta1_step(trained_teacher):
         torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
 
 
+def test_a_fixed_set_of_teacher_pairs_trains_the_student_without_running_the_teacher_again(trained_teacher,
+                                                                                           monkeypatch):
+    """With ``pairs`` the teacher runs only while the set is made (16 evaluations per path from
+    noise, fewer from timestep 21); the student then trains on those pairs alone and tracks the
+    teacher about as well as on fresh paths (one step's error from the 16-step DDIM sample,
+    measured: 0.0010 on 2048 pairs, 0.0008 on fresh paths, 0.57 for one DDIM step)."""
+    head = copy.deepcopy(trained_teacher)
+    ref_cond = toy_batch(128, torch.Generator().manual_seed(7))[1]
+    ddim16 = samples(head, ref_cond, num_inference_steps=16)
+    ddim1 = samples(head, ref_cond, num_inference_steps=1)
+    head.set_sampler(num_inference_steps=16)
+    from bridge.training import distill as D
+
+    calls, step = [], D.teacher_step
+    monkeypatch.setattr(D, "teacher_step", lambda *a, **kw: calls.append(1) or step(*a, **kw))
+    gen = torch.Generator().manual_seed(3)
+    drawn = []
+
+    def batches():
+        while True:
+            a0, cond = toy_batch(64, gen)
+            drawn.append(1)
+            yield a0, cond, None
+
+    log = []
+    report = train_student(head, batches(), DistillConfig(steps=400, lr=1e-3, pairs=2048), log=log.append)
+    assert len(drawn) == 2048 // 64 and report["pairs"] == 2048 and report["steps"] == 400
+    # every teacher step was taken while making the pairs: at most the grid's 16 per batch drawn
+    assert len(drawn) < len(calls) <= 16 * len(drawn)
+    assert any("2048/2048 teacher pairs" in m for m in log)
+    err = err_to(ddim16)
+    cd1 = samples(head, ref_cond, kind="consistency", consistency_timesteps=[45])
+    assert err(cd1) < 0.01 * err(ddim1), (err(cd1), err(ddim1))
+    with pytest.raises(ConfigError, match="direct method only"):
+        train_student(copy.deepcopy(trained_teacher), batches(), DistillConfig(steps=1, method="consistency",
+                                                                               pairs=64), log=None)
+
+
 def test_direct_distillation_needs_timesteps_on_the_teachers_grid(trained_teacher):
     head = copy.deepcopy(trained_teacher)
     batches = iter([(toy_batch(8, torch.Generator().manual_seed(0))[0],

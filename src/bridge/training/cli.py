@@ -66,6 +66,9 @@ def register(subparsers) -> None:
     d.add_argument("--teacher-eta", type=float, default=0.0,
                    help="direct method: the teacher's DDIM eta along its path (1: its stochastic sampler; the "
                         "student then learns the mean of its samples)")
+    d.add_argument("--pairs", type=int, default=0, metavar="N",
+                   help="direct method: make N teacher paths once and train on them (0: a fresh path per "
+                        "sample); the teacher's cost stops growing with --steps")
     d.add_argument("--student-prediction", choices=("sample", "epsilon"), default="sample",
                    help="what the student's output is (sample: the clean chunk)")
     d.add_argument("--config", default=None, help="experiment config for the data sampler (default: the "
@@ -121,7 +124,8 @@ def _distill(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     cfg = DistillConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, timesteps=ts, method=args.method,
-                        student_prediction=args.student_prediction, teacher_eta=args.teacher_eta)
+                        student_prediction=args.student_prediction, teacher_eta=args.teacher_eta,
+                        pairs=args.pairs)
     path = distill(args.checkpoint, args.data, args.out, expert=args.expert, cfg=cfg, config=args.config)
     print(f"bridge train distill: wrote {path}")
     return 0

@@ -15,6 +15,9 @@ DDIM path through it.  Two ways to get that target (``DistillConfig.method``):
   target (knowledge distillation, Luhman & Luhman 2021).  Up to 16 teacher evaluations per
   sample, no bootstrapping.  With ``teacher_eta`` 1 the teacher's path is its stochastic sampler
   (the one the cpu heads run) and the student regresses the mean of its samples given x_t.
+  With ``pairs`` > 0 the teacher's paths are made once, that many, and the student trains on
+  them pass after pass (Luhman & Luhman's dataset of teacher samples): the teacher's cost is
+  fixed instead of growing with the steps.
 
 The loss is the masked mean squared error between the student's clean chunk from (x_t, t) and the
 target.  The student's output is the clean chunk itself by default (``student_prediction``
@@ -22,7 +25,7 @@ sample; see ``HeadConfig.student_prediction``).  At run time the student samples
 evaluations (``HeadConfig.consistency_timesteps``) instead of the teacher's 16.
 
     bridge train distill --checkpoint runs/base --data data/battery_base.zarr --out runs/base_cd \\
-        [--expert base] [--steps 2000] [--timesteps 45,21] [--method direct|consistency]
+        [--expert base] [--steps 2000] [--timesteps 45,21] [--method direct|consistency] [--pairs N]
 
 The checkpoint written carries both samplers: the teacher's noise model (DDIM) and the student
 (``head.sampler`` consistency by default; ``set_sampler(kind="ddim")`` goes back).  The encoder, the
@@ -57,6 +60,10 @@ class DistillConfig:
     # sample from x_t; 1: a stochastic sample (the sampler the cpu heads run), so the student learns
     # the mean of the teacher's samples given x_t
     teacher_eta: float = 0.0
+    # direct method: make this many teacher paths once and train on them (0: a fresh path for
+    # every sample).  The teacher's cost then no longer grows with the steps; each path is seen
+    # steps * batch_size / pairs times
+    pairs: int = 0
     seed: int = 0
     log_every: int = 100
 
@@ -128,11 +135,11 @@ def teacher_endpoint(head, x: torch.Tensor, start: torch.Tensor, cond: torch.Ten
     return x
 
 
-def direct_loss(head, a0: torch.Tensor, cond: torch.Tensor, pad: torch.Tensor | None,
-                generator: torch.Generator | None = None, eta: float = 0.0) -> torch.Tensor:
-    """The ``direct`` method's loss of one batch: each row at one of the student's timesteps, the
-    first from pure noise (what the sampler starts from), the others from a0 noised to that level;
-    the target is the teacher's endpoint from there (see the module docstring)."""
+def direct_pairs(head, a0: torch.Tensor, cond: torch.Tensor, generator: torch.Generator | None = None,
+                 eta: float = 0.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(x_t, t, target) of one batch for the ``direct`` method: each row at one of the student's
+    timesteps, the first from pure noise (what the sampler starts from), the others from a0 noised
+    to that level; the target is the teacher's endpoint from there (see the module docstring)."""
     g = grid(head).tolist()
     ts = list(head.cfg.consistency_timesteps)
     B = a0.shape[0]
@@ -142,9 +149,55 @@ def direct_loss(head, a0: torch.Tensor, cond: torch.Tensor, pad: torch.Tensor | 
     noise = torch.randn(a0.shape, generator=generator, device=a0.device)
     ab = head.alpha_bar(t).view(-1, 1, 1)
     x_t = torch.where((k == 0).view(-1, 1, 1), noise, ab.sqrt() * a0 + (1 - ab).sqrt() * noise)
-    target = teacher_endpoint(head, x_t, start, cond, eta=eta, generator=generator)
+    return x_t, t, teacher_endpoint(head, x_t, start, cond, eta=eta, generator=generator)
+
+
+def student_loss(head, x_t: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, target: torch.Tensor,
+                 pad: torch.Tensor | None) -> torch.Tensor:
     pred, _ = head.predict_x0(head.student, x_t, t, cond=cond, prediction=head.cfg.student_prediction)
     return _masked_mse(pred, target, pad)
+
+
+def direct_loss(head, a0: torch.Tensor, cond: torch.Tensor, pad: torch.Tensor | None,
+                generator: torch.Generator | None = None, eta: float = 0.0) -> torch.Tensor:
+    """The ``direct`` method's loss of one batch, on fresh teacher paths."""
+    x_t, t, target = direct_pairs(head, a0, cond, generator, eta)
+    return student_loss(head, x_t, t, cond, target, pad)
+
+
+class PairSet:
+    """A fixed set of (x_t, t, conditioning, teacher endpoint, pad mask) rows, made once by the
+    teacher: Luhman & Luhman's dataset of teacher samples.  Each teacher path costs up to 16
+    network evaluations and a student step one forward and backward, so when a path is reused r
+    times the distillation's teacher cost falls r-fold."""
+
+    def __init__(self, head, batches, n: int, generator: torch.Generator, eta: float = 0.0, log=None):
+        parts: dict[str, list[torch.Tensor]] = {k: [] for k in ("x", "t", "cond", "target", "pad")}
+        have, t0 = 0, time.time()
+        for a0, cond, pad in batches:
+            x_t, t, target = direct_pairs(head, a0, cond, generator, eta)
+            keep = min(len(a0), n - have)
+            for k, v in zip(("x", "t", "cond", "target"), (x_t, t, cond, target)):
+                parts[k].append(v[:keep].detach())
+            parts["pad"].append((torch.zeros(a0.shape[:2], dtype=torch.bool) if pad is None else pad.bool())[:keep])
+            have += keep
+            if log is not None and (len(parts["x"]) % 50 == 0 or have >= n):
+                log(f"distill: {have}/{n} teacher pairs ({time.time() - t0:.0f} s)")
+            if have >= n:
+                break
+        if have < n:
+            raise ConfigError(f"distill: the data gave {have} teacher pairs, not the {n} asked for")
+        self.rows = {k: torch.cat(v) for k, v in parts.items()}
+        self.n, self.seconds = n, time.time() - t0
+
+    def batches(self, batch_size: int, generator: torch.Generator):
+        """Minibatches drawn without replacement, pass after pass, as (x_t, t, cond, target, pad)."""
+        while True:
+            order = torch.randperm(self.n, generator=generator)
+            for i in range(0, self.n - batch_size + 1 if self.n >= batch_size else 1, batch_size):
+                idx = order[i:i + batch_size]
+                r = self.rows
+                yield r["x"][idx], r["t"][idx], r["cond"][idx], r["target"][idx], r["pad"][idx]
 
 
 def default_timesteps(head, n: int = 2) -> list[int]:
@@ -166,6 +219,11 @@ def train_student(head, batches, cfg: DistillConfig, log=print, name: str = "hea
     if cfg.teacher_eta and cfg.method != "direct":
         raise ConfigError("distill: a teacher eta applies to the direct method only "
                           "(the consistency method follows the deterministic path)")
+    if cfg.pairs and cfg.method != "direct":
+        raise ConfigError("distill: precomputed teacher pairs apply to the direct method only "
+                          "(the consistency method's target moves with the student)")
+    if cfg.pairs < 0:
+        raise ConfigError(f"distill: pairs must be >= 0, got {cfg.pairs}")
     try:
         student = head.add_student(timesteps, prediction=cfg.student_prediction)
     except ValueError as e:
@@ -182,10 +240,19 @@ def train_student(head, batches, cfg: DistillConfig, log=print, name: str = "hea
     target_net = copy.deepcopy(student).requires_grad_(False) if cfg.method == "consistency" else None
     opt = torch.optim.AdamW(student.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
+    pair_set = PairSet(head, batches, cfg.pairs, gen, eta=cfg.teacher_eta, log=log) if cfg.pairs else None
     losses, t0 = [], time.time()
-    for step, (a0, cond, pad) in enumerate(batches, start=1):
-        loss = (direct_loss(head, a0, cond, pad, gen, eta=cfg.teacher_eta) if cfg.method == "direct"
-                else consistency_loss(head, target_net, a0, cond, pad, gen))
+
+    def losses_of_steps():
+        if pair_set is not None:
+            for x_t, t, cond, target, pad in pair_set.batches(cfg.batch_size, gen):
+                yield student_loss(head, x_t, t, cond, target, pad)
+            return
+        for a0, cond, pad in batches:
+            yield (direct_loss(head, a0, cond, pad, gen, eta=cfg.teacher_eta) if cfg.method == "direct"
+                   else consistency_loss(head, target_net, a0, cond, pad, gen))
+
+    for step, loss in enumerate(losses_of_steps(), start=1):
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(student.parameters(), cfg.grad_clip)
@@ -203,7 +270,8 @@ def train_student(head, batches, cfg: DistillConfig, log=print, name: str = "hea
     student.eval().requires_grad_(False)
     head.set_sampler(kind="consistency")
     return {"steps": len(losses), "timesteps": timesteps, "method": cfg.method, "teacher_eta": cfg.teacher_eta,
-            "student_prediction": cfg.student_prediction, "loss": losses, "seconds": time.time() - t0}
+            "student_prediction": cfg.student_prediction, "pairs": cfg.pairs, "loss": losses,
+            "seconds": time.time() - t0, "pair_seconds": pair_set.seconds if pair_set is not None else 0.0}
 
 
 def distill_expert(policy, expert: str, dataset, cfg: DistillConfig, log=print) -> dict:

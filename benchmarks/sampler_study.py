@@ -76,6 +76,9 @@ def main(argv=None) -> int:
     ap.add_argument("--teacher-eta", type=float, default=0.0, help="direct method: the teacher's DDIM eta")
     ap.add_argument("--distill-pairs", type=int, default=0,
                     help="direct method: teacher paths made once and trained on (0: fresh paths)")
+    ap.add_argument("--distill-prefix-steps", type=int, default=0,
+                    help="the loss on the chunk's first N steps at full weight, the rest at --distill-tail-weight")
+    ap.add_argument("--distill-tail-weight", type=float, default=0.1)
     ap.add_argument("--distill-timesteps", default=None, metavar="T1,T2",
                     help="the student's timesteps (default: distill's, 45,21)")
     ap.add_argument("--variants", default=",".join(VARIANTS))
@@ -98,6 +101,7 @@ def main(argv=None) -> int:
                 cfg=DistillConfig(steps=args.distill_steps, method=args.distill_method,
                                   student_prediction=args.student_prediction, lr=args.distill_lr,
                                   teacher_eta=args.teacher_eta, pairs=args.distill_pairs,
+                                  prefix_steps=args.distill_prefix_steps, tail_weight=args.distill_tail_weight,
                                   timesteps=tuple(int(t) for t in args.distill_timesteps.split(","))
                                   if args.distill_timesteps else None))
         print(f"[sampler] distilled in {time.time() - t0:.0f} s", flush=True)

@@ -69,6 +69,10 @@ def register(subparsers) -> None:
     d.add_argument("--pairs", type=int, default=0, metavar="N",
                    help="direct method: make N teacher paths once and train on them (0: a fresh path per "
                         "sample); the teacher's cost stops growing with --steps")
+    d.add_argument("--prefix-steps", type=int, default=0, metavar="N",
+                   help="weight the loss on the chunk's first N steps (those executed before the next call) "
+                        "fully and the rest by --tail-weight (0: every step alike)")
+    d.add_argument("--tail-weight", type=float, default=0.1)
     d.add_argument("--student-prediction", choices=("sample", "epsilon"), default="sample",
                    help="what the student's output is (sample: the clean chunk)")
     d.add_argument("--config", default=None, help="experiment config for the data sampler (default: the "
@@ -125,7 +129,7 @@ def _distill(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     cfg = DistillConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, timesteps=ts, method=args.method,
                         student_prediction=args.student_prediction, teacher_eta=args.teacher_eta,
-                        pairs=args.pairs)
+                        pairs=args.pairs, prefix_steps=args.prefix_steps, tail_weight=args.tail_weight)
     path = distill(args.checkpoint, args.data, args.out, expert=args.expert, cfg=cfg, config=args.config)
     print(f"bridge train distill: wrote {path}")
     return 0

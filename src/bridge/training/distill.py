@@ -64,6 +64,11 @@ class DistillConfig:
     # every sample).  The teacher's cost then no longer grows with the steps; each path is seen
     # steps * batch_size / pairs times
     pairs: int = 0
+    # the loss on the chunk's first prefix_steps at full weight and on the rest at tail_weight: a
+    # policy call executes only the chunk's first actions before the next one (at replanning every
+    # 0.4 s, 4 of the 24), so the student's capacity goes where its output is used.  0: every step alike
+    prefix_steps: int = 0
+    tail_weight: float = 0.1
     seed: int = 0
     log_every: int = 100
 
@@ -90,7 +95,7 @@ def teacher_step(head, x: torch.Tensor, t: torch.Tensor, s: torch.Tensor, cond: 
 
 
 def consistency_loss(head, target_net, a0: torch.Tensor, cond: torch.Tensor, pad: torch.Tensor | None,
-                     generator: torch.Generator | None = None) -> torch.Tensor:
+                     generator: torch.Generator | None = None, weights: torch.Tensor | None = None) -> torch.Tensor:
     """The distillation loss of one batch (see the module docstring)."""
     g = grid(head).to(a0.device)
     B = a0.shape[0]
@@ -106,15 +111,31 @@ def consistency_loss(head, target_net, a0: torch.Tensor, cond: torch.Tensor, pad
                                        prediction=head.cfg.student_prediction)
         target = torch.where((s >= 0).view(-1, 1, 1), target_x0, x0_teacher)
     pred, _ = head.predict_x0(head.student, x_t, t, cond=cond, prediction=head.cfg.student_prediction)
-    return _masked_mse(pred, target, pad)
+    return _masked_mse(pred, target, pad, weights)
 
 
-def _masked_mse(pred: torch.Tensor, target: torch.Tensor, pad: torch.Tensor | None) -> torch.Tensor:
+def _masked_mse(pred: torch.Tensor, target: torch.Tensor, pad: torch.Tensor | None,
+                weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean squared error over the chunk's unpadded steps, each step weighted by ``weights`` (H,)."""
     err = (pred - target) ** 2
-    if pad is None:
+    if pad is None and weights is None:
         return err.mean()
-    keep = (~pad.bool()).unsqueeze(-1).to(err.dtype)
-    return (err * keep).sum() / (keep.sum() * err.shape[-1]).clamp(min=1.0)
+    keep = torch.ones(err.shape[:2], dtype=err.dtype, device=err.device) if pad is None else \
+        (~pad.bool()).to(err.dtype)
+    if weights is not None:
+        keep = keep * weights.to(err.dtype)[None, :]
+    keep = keep.unsqueeze(-1)
+    return (err * keep).sum() / (keep.sum() * err.shape[-1]).clamp(min=1e-8)
+
+
+def step_weights(horizon: int, prefix_steps: int, tail_weight: float) -> torch.Tensor | None:
+    """(H,) loss weights over a chunk: 1 on its first ``prefix_steps`` (the actions executed before
+    the next policy call), ``tail_weight`` after; None (every step alike) when prefix_steps is 0."""
+    if not prefix_steps:
+        return None
+    w = torch.full((horizon,), float(tail_weight))
+    w[:prefix_steps] = 1.0
+    return w
 
 
 @torch.no_grad()
@@ -153,16 +174,17 @@ def direct_pairs(head, a0: torch.Tensor, cond: torch.Tensor, generator: torch.Ge
 
 
 def student_loss(head, x_t: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, target: torch.Tensor,
-                 pad: torch.Tensor | None) -> torch.Tensor:
+                 pad: torch.Tensor | None, weights: torch.Tensor | None = None) -> torch.Tensor:
     pred, _ = head.predict_x0(head.student, x_t, t, cond=cond, prediction=head.cfg.student_prediction)
-    return _masked_mse(pred, target, pad)
+    return _masked_mse(pred, target, pad, weights)
 
 
 def direct_loss(head, a0: torch.Tensor, cond: torch.Tensor, pad: torch.Tensor | None,
-                generator: torch.Generator | None = None, eta: float = 0.0) -> torch.Tensor:
+                generator: torch.Generator | None = None, eta: float = 0.0,
+                weights: torch.Tensor | None = None) -> torch.Tensor:
     """The ``direct`` method's loss of one batch, on fresh teacher paths."""
     x_t, t, target = direct_pairs(head, a0, cond, generator, eta)
-    return student_loss(head, x_t, t, cond, target, pad)
+    return student_loss(head, x_t, t, cond, target, pad, weights)
 
 
 class PairSet:
@@ -224,6 +246,9 @@ def train_student(head, batches, cfg: DistillConfig, log=print, name: str = "hea
                           "(the consistency method's target moves with the student)")
     if cfg.pairs < 0:
         raise ConfigError(f"distill: pairs must be >= 0, got {cfg.pairs}")
+    if not 0 <= cfg.prefix_steps <= head.horizon or not 0 <= cfg.tail_weight <= 1:
+        raise ConfigError(f"distill: prefix steps must be in [0, {head.horizon}] and the tail weight in [0, 1], "
+                          f"got {cfg.prefix_steps} and {cfg.tail_weight}")
     try:
         student = head.add_student(timesteps, prediction=cfg.student_prediction)
     except ValueError as e:
@@ -240,17 +265,18 @@ def train_student(head, batches, cfg: DistillConfig, log=print, name: str = "hea
     target_net = copy.deepcopy(student).requires_grad_(False) if cfg.method == "consistency" else None
     opt = torch.optim.AdamW(student.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
+    weights = step_weights(head.horizon, cfg.prefix_steps, cfg.tail_weight)
     pair_set = PairSet(head, batches, cfg.pairs, gen, eta=cfg.teacher_eta, log=log) if cfg.pairs else None
     losses, t0 = [], time.time()
 
     def losses_of_steps():
         if pair_set is not None:
             for x_t, t, cond, target, pad in pair_set.batches(cfg.batch_size, gen):
-                yield student_loss(head, x_t, t, cond, target, pad)
+                yield student_loss(head, x_t, t, cond, target, pad, weights)
             return
         for a0, cond, pad in batches:
-            yield (direct_loss(head, a0, cond, pad, gen, eta=cfg.teacher_eta) if cfg.method == "direct"
-                   else consistency_loss(head, target_net, a0, cond, pad, gen))
+            yield (direct_loss(head, a0, cond, pad, gen, eta=cfg.teacher_eta, weights=weights)
+                   if cfg.method == "direct" else consistency_loss(head, target_net, a0, cond, pad, gen, weights))
 
     for step, loss in enumerate(losses_of_steps(), start=1):
         opt.zero_grad(set_to_none=True)
@@ -270,7 +296,8 @@ def train_student(head, batches, cfg: DistillConfig, log=print, name: str = "hea
     student.eval().requires_grad_(False)
     head.set_sampler(kind="consistency")
     return {"steps": len(losses), "timesteps": timesteps, "method": cfg.method, "teacher_eta": cfg.teacher_eta,
-            "student_prediction": cfg.student_prediction, "pairs": cfg.pairs, "loss": losses,
+            "student_prediction": cfg.student_prediction, "pairs": cfg.pairs, "prefix_steps": cfg.prefix_steps,
+            "tail_weight": cfg.tail_weight, "loss": losses,
             "seconds": time.time() - t0, "pair_seconds": pair_set.seconds if pair_set is not None else 0.0}
 
 

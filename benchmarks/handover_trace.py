@@ -24,10 +24,6 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
 import numpy as np  # noqa: E402
 
-# the scripted support demos' start (bridge.sim.tasks.battery.BatteryTask.intermediate_start)
-SUPPORT_START_LATERAL_M = 0.003  # per axis, the default start_lateral
-SUPPORT_START_HEIGHT_M = (0.008, 0.020)  # part's bottom above the hole
-
 
 def part_offset(task) -> tuple[float, float]:
     """(lateral m, height above the hole m) of the part's bottom; NaN where the task has no opening."""
@@ -81,8 +77,7 @@ def trace_trial(policy, backend, cfg, seed: int, fixture: str) -> dict:
             switches.append({"t": t, "to": expert, "phase": int(f[j, 2]), "lateral_m": float(f[j, 3]),
                              "height_m": float(f[j, 4])})
     return {"outcome": str(summary.outcome.get("outcome")), "lifted_s": first(f[:, 1] > 0),
-            "phase_s": first(f[:, 2] > 0), "switches": switches,
-            "first_call_support": bool(calls and calls[0][1] == "support")}
+            "phase_s": first(f[:, 2] > 0), "switches": switches}
 
 
 def fmt(v, scale: float = 1.0, unit: str = "") -> str:
@@ -102,6 +97,7 @@ def main() -> None:
     from bridge.eval import trials as T
     from bridge.policy import BridgePolicy
     from bridge.precision import cpu_model
+    from bridge.sim.tasks.battery import SUPPORT_START_HEIGHT, SUPPORT_START_LATERAL
 
     torch.set_num_threads(1)
     print(f"cpu: {cpu_model()}; load average {os.getloadavg()[0]:.1f}")
@@ -133,12 +129,12 @@ def main() -> None:
     hgt = np.array([h["height_m"] for h, _ in handovers])
     print(f"\n{len(handovers)} trials switched to support")
     if len(handovers) and np.isfinite(lat).all():
-        lo, hi = SUPPORT_START_HEIGHT_M
-        inside = (lat <= SUPPORT_START_LATERAL_M * np.sqrt(2)) & (hgt >= lo) & (hgt <= hi)
+        lo, hi = SUPPORT_START_HEIGHT
+        inside = (lat <= SUPPORT_START_LATERAL * np.sqrt(2)) & (hgt >= lo) & (hgt <= hi)
         print(f"  at the first switch: lateral median {1000 * np.median(lat):.1f} mm "
               f"[{1000 * lat.min():.1f}, {1000 * lat.max():.1f}], above the hole median {1000 * np.median(hgt):.1f} mm "
               f"[{1000 * hgt.min():.1f}, {1000 * hgt.max():.1f}]")
-        reach = 1000 * SUPPORT_START_LATERAL_M * np.sqrt(2)
+        reach = 1000 * SUPPORT_START_LATERAL * np.sqrt(2)
         print(f"  inside the support demos' start region (lateral <= {reach:.1f} mm, "
               f"{1000 * lo:.0f}-{1000 * hi:.0f} mm above the hole): {int(inside.sum())} of {len(handovers)}")
 

@@ -189,7 +189,7 @@ def test_a_fixed_set_of_teacher_pairs_trains_the_student_without_running_the_tea
                                                                                pairs=64), log=None)
 
 
-def test_prefix_weighting_spends_the_students_fit_on_the_executed_steps(trained_teacher):
+def test_prefix_weighting_spends_the_students_fit_on_the_executed_steps(trained_teacher, monkeypatch):
     """At equal steps, the loss weighted towards the chunk's first steps brings them closer to the
     teacher than the uniform loss does (measured: 0.0017 against 0.0042 on the first two steps),
     and the weights enter the loss as stated."""
@@ -219,6 +219,14 @@ def test_prefix_weighting_spends_the_students_fit_on_the_executed_steps(trained_
     with pytest.raises(ConfigError, match="prefix steps"):
         train_student(copy.deepcopy(trained_teacher), toy_stream(3), DistillConfig(steps=1, prefix_steps=H + 1),
                       log=None)
+    # the weights reach the loss on precomputed pairs too
+    from bridge.training import distill as D
+
+    seen, mse = [], D._masked_mse
+    monkeypatch.setattr(D, "_masked_mse", lambda p, t, pad, w=None: seen.append(w) or mse(p, t, pad, w))
+    train_student(copy.deepcopy(trained_teacher), toy_stream(4),
+                  DistillConfig(steps=2, pairs=64, prefix_steps=2, tail_weight=0.25, timesteps=(45,)), log=None)
+    assert len(seen) == 2 and all(torch.equal(w, step_weights(H, 2, 0.25)) for w in seen)
 
 
 def test_direct_distillation_needs_timesteps_on_the_teachers_grid(trained_teacher):

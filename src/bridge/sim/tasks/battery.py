@@ -41,6 +41,10 @@ COS_UPRIGHT = float(np.cos(np.deg2rad(8.0)))  # seated only with the axis within
 # the seat's spring force k (T + p) needs a small overshoot of the command.  Measured with
 # `python benchmarks/contact_gains.py --task battery --lateral-mm 6` (docs/sim.md).
 INSERTION_GAINS = Gains(stiffness=[300.0, 300.0, 2000.0, 30.0, 30.0, 30.0])
+# where the scripted support demos start (intermediate_start): the part's bottom within this
+# half-width (m, per axis) of the opening's axis, and this high (m) above the rim
+SUPPORT_START_LATERAL = 0.003
+SUPPORT_START_HEIGHT = (0.008, 0.020)
 
 SPEC = TaskSpec(
     name="battery",
@@ -320,9 +324,9 @@ class BatteryTask(Task):
         """
         env, m, d = self.env, self.env.model, self.env.data
         hole = self.hole_pos()
-        half = float(options.get("start_lateral", 0.003))
+        half = float(options.get("start_lateral", SUPPORT_START_LATERAL))
         lat = rng.uniform(-half, half, size=2)
-        height = rng.uniform(0.008, 0.020)
+        height = rng.uniform(*SUPPORT_START_HEIGHT)
         g = rng.uniform(0.015, 0.018)
         bottom = np.array([hole[0] + lat[0], hole[1] + lat[1], hole[2] + height])
         tcp = bottom + np.array([0, 0, self.LENGTH - g])

@@ -69,6 +69,9 @@ LEVERS = {lv.name: lv for lv in [
     Lever("demos_x2", "twice the full-teleop demonstrations", demos_scale=2.0),
     Lever("perturbed", "the same full-teleop demos recorded with 3 mm command perturbations (DART-style recoveries)",
           perturb=0.003),
+    Lever("perturbed_force", "the perturbed demos, with the EE-frame force in the state (policy.use_force): "
+          "a push ramps its command while the pose stands still, so only the force says how far it has gone",
+          {"policy": {"use_force": True}}, perturb=0.003),
     Lever("per_step", "the action chunk normalised per step (sampler.action_norm: per_step)",
           {"sampler": {"action_norm": "per_step"}}),
     Lever("per_step_b32", "per-step action normalisation at batch 32 (half the cost of a step)",

@@ -69,9 +69,11 @@ LEVERS = {lv.name: lv for lv in [
     Lever("demos_x2", "twice the full-teleop demonstrations", demos_scale=2.0),
     Lever("perturbed", "the same full-teleop demos recorded with 3 mm command perturbations (DART-style recoveries)",
           perturb=0.003),
-    Lever("perturbed_force", "the perturbed demos, with the EE-frame force in the state (policy.use_force): "
-          "a push ramps its command while the pose stands still, so only the force says how far it has gone",
+    Lever("perturbed_force", "the perturbed demos, with the EE-frame force in the state (policy.use_force): in "
+          "a push the command runs up to ~13 mm ahead of the pose, and the force says by how much",
           {"policy": {"use_force": True}}, perturb=0.003),
+    Lever("perturbed_force_x2", "perturbed_force on twice the full-teleop demos (the extra ones perturbed too)",
+          {"policy": {"use_force": True}}, perturb=0.003, demos_scale=2.0),
     Lever("per_step", "the action chunk normalised per step (sampler.action_norm: per_step)",
           {"sampler": {"action_norm": "per_step"}}),
     Lever("per_step_b32", "per-step action normalisation at batch 32 (half the cost of a step)",
@@ -151,18 +153,19 @@ class Study:
         data = self.datasets(task)
         paths = [str(data["full_teleop"])]
         if lever.perturb > 0:
-            return [str(self.perturbed_teleop(task, lever.perturb, paths[0]))]
+            paths = [str(self.perturbed_teleop(task, lever.perturb, paths[0]))]
         if lever.demos_scale > 1.0:
             n = ReplayBuffer.open(str(data["full_teleop"])).n_episodes
             extra = int(round(n * (lever.demos_scale - 1.0)))
-            final = self.out / task / "data" / f"full_teleop_extra{extra}.zarr"
+            tag = f"_perturb{lever.perturb * 1000:g}mm" if lever.perturb > 0 else ""
+            final = self.out / task / "data" / f"full_teleop_extra{extra}{tag}.zarr"
             with self._data_lock():
                 if not final.exists():
-                    _say(f"{task}: generate {extra} extra teleop demos")
+                    _say(f"{task}: generate {extra} extra teleop demos{tag.replace('_', ' ')}")
                     final.parent.mkdir(parents=True, exist_ok=True)
-                    with atomic_dir(final) as tmp:
+                    with atomic_dir(final) as tmp:  # atomic_dir made the empty temp folder
                         demos.generate(task, "teleop", extra, seed=SEED_STRIDE * (1 + self.seed), out=str(tmp),
-                                       progress=False, overwrite=True)  # atomic_dir made the empty temp folder
+                                       progress=False, overwrite=True, perturb=lever.perturb)
             paths.append(str(final))
         return paths
 

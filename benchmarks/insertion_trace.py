@@ -1,14 +1,16 @@
-"""Where a battery rollout loses the insertion: a policy beside the teleop demonstrator, from the same
-evaluation resets.
+"""Where a battery or pipe rollout loses the insertion: a policy beside the teleop demonstrator, from
+the same evaluation resets.
 
-    python benchmarks/insertion_trace.py CKPT [--positions L,C,R] [--trials 0,1,2] [--ddim-steps N]
+    python benchmarks/insertion_trace.py CKPT [--task battery|pipe] [--positions L,C,R] [--trials 0,1,2]
+                                              [--ddim-steps N]
 
 For each trial (the evaluation's trial seed at attempt 0) it rolls the policy out through the
 runtime exactly as ``bridge eval`` does (replan 0.4 s, the task's time limit) and then runs the
-scripted teleop demonstrator from the same reset, and prints for both: the outcome; when the
-battery was lifted, reached the support phase and latched; and the lateral offset of the battery's
-bottom from the hole's axis when it first came down through 60 mm and through 35 mm above the rig
-(the rim is at 27 mm, the radial clearance 0.75 mm).  Prints what it measures; asserts nothing.
+scripted teleop demonstrator from the same reset, and prints for both: the outcome; when the part
+was lifted, reached the support phase and latched; the lateral offset of its bottom from the
+opening's axis when it first came down through 33 mm and through 8 mm above the rim (battery: 60 and
+35 mm above the rig, radial clearance 0.75 mm; pipe: 78 and 53 mm, 0.4 mm); and the pushes and the
+deepest compression of the sprung seat.  Prints what it measures; asserts nothing.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
 import numpy as np  # noqa: E402
 
-HEIGHTS_MM = (60, 35)  # battery bottom above the rig: coming down over the opening, just above the rim
+ABOVE_RIM_MM = (33, 8)  # the part's bottom above the rim: coming down over the opening, about to enter
 
 
 def sample(env) -> tuple:
@@ -32,7 +34,7 @@ def sample(env) -> tuple:
     return env.time, int(task.lifted), task.phase(), int(task.latched), lateral, height
 
 
-def milestones(rows: list[tuple]) -> dict:
+def milestones(rows: list[tuple], heights_mm: tuple[int, ...]) -> dict:
     r = np.asarray(rows, dtype=np.float64)
     t = r[:, 0]
 
@@ -42,7 +44,7 @@ def milestones(rows: list[tuple]) -> dict:
 
     out = {"lifted_s": first(r[:, 1] > 0), "phase_s": first(r[:, 2] > 0), "latched_s": first(r[:, 3] > 0)}
     lifted = r[:, 1] > 0
-    for h in HEIGHTS_MM:  # first time the lifted battery comes down through h, after having been above it
+    for h in heights_mm:  # first time the lifted part comes down through h, after having been above it
         above = lifted & (r[:, 5] > h / 1000)
         below = np.flatnonzero(lifted & (r[:, 5] <= h / 1000) & (np.cumsum(above) > 0))
         out[f"lateral_mm_at_{h}mm"] = float(1000 * r[below[0], 4]) if len(below) else None
@@ -62,15 +64,19 @@ def fmt(v, unit: str = "") -> str:
     return "-" if v is None else f"{v:.1f}{unit}"
 
 
-def line(name: str, outcome: str, m: dict) -> str:
-    lat = "  ".join(f"lateral at {h} mm {fmt(m[f'lateral_mm_at_{h}mm'], ' mm'):>8s}" for h in HEIGHTS_MM)
+def line(name: str, outcome: str, m: dict, contact: dict) -> str:
+    lat = "  ".join(f"lateral at {k.split('_at_')[1][:-2]} mm {fmt(v, ' mm'):>8s}"
+                    for k, v in m.items() if k.startswith("lateral"))
+    push = (f"pushes {contact['pushes']:2d}, compressed {contact['max_compression_mm']:.1f} "
+            f"of {contact['travel_mm']:.0f} mm")
     return (f"  {name:6s} {outcome:18s} lifted {fmt(m['lifted_s'], ' s'):>7s}  phase {fmt(m['phase_s'], ' s'):>7s}  "
-            f"latched {fmt(m['latched_s'], ' s'):>7s}  {lat}")
+            f"latched {fmt(m['latched_s'], ' s'):>7s}  {lat}  {push}")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("ckpt", help="a policy checkpoint folder (teleop base, BRIDGE, ...)")
+    ap.add_argument("--task", default="battery", choices=("battery", "pipe"))
     ap.add_argument("--positions", default="L,C,R")
     ap.add_argument("--trials", default="0,1,2", help="trial indices per position")
     ap.add_argument("--ddim-steps", type=int, default=None, help="sample with this many DDIM steps")
@@ -92,9 +98,11 @@ def main() -> None:
         for expert in policy.experts.values():
             expert.head.set_sampler(a.ddim_steps)
     opts = T.EvalOptions(trials_per_position=1, seed=a.seed, method="trace", replan_period_s=0.4)
-    backend = T._make_backend("battery", opts)
+    backend = T._make_backend(a.task, opts)
     cfg = T._loop_config(backend.env, opts)
-    demo_env = make_env("battery", obs_mode="lowdim", seed=a.seed)
+    demo_env = make_env(a.task, obs_mode="lowdim", seed=a.seed)
+    rim_mm = 1000 * backend.env.task.RIM_Z
+    heights = tuple(round(rim_mm + h) for h in ABOVE_RIM_MM)
     positions = list(backend.env.positions)
     step_sim, step_demo = backend.advance, demo_env.step_frame
     try:
@@ -108,11 +116,12 @@ def main() -> None:
                 policy.reset(seed=s)
                 summary = run_episode(policy, backend, cfg, reset_policy=False)
                 print(f"trial {pos}{i} (seed {s})")
-                print(line("policy", str(summary.outcome.get("outcome")), milestones(rows)))
+                print(line("policy", str(summary.outcome.get("outcome")), milestones(rows, heights),
+                           backend.env.task.contact_stats()))
                 demo_rows: list[tuple] = []
                 demo_env.step_frame = recorder(step_demo, demo_env, demo_rows)
-                _, _, info = record_episode(demo_env, "battery", "teleop", s, fixture=pos)
-                print(line("demo", str(info["outcome"]), milestones(demo_rows)))
+                _, _, info = record_episode(demo_env, a.task, "teleop", s, fixture=pos)
+                print(line("demo", str(info["outcome"]), milestones(demo_rows, heights), demo_env.task.contact_stats()))
     finally:
         backend.close()
         demo_env.close()

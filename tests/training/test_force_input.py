@@ -1,0 +1,60 @@
+"""An expert that reads the EE-frame force (``policy.use_force``): trained, saved, and stepped through
+the runtime, the wrench reaches the network and a window without it is refused by name."""
+
+import numpy as np
+import pytest
+
+from bridge.data.schema import FORCE, SCENE, START_POSE
+from bridge.data.synthetic import make_buffer
+from bridge.errors import DataError
+from bridge.training import stages
+from bridge.training.config import load_config
+
+SCENE_DIM = 4
+TINY_FORCE = {
+    "policy": {"use_force": True, "encoder": {"dim": 32, "n_heads": 2},
+               "base": {"adapter": {"n_heads": 2}, "head": {"down_dims": [16, 32], "num_inference_steps": 4}}},
+    "train": {"batch_size": 32, "logging": {"progress_bar": False}},
+}
+
+
+@pytest.fixture(scope="module")
+def force_policy(tmp_path_factory):
+    from bridge.policy import BridgePolicy
+
+    d = tmp_path_factory.mktemp("force")
+    teleop = make_buffer(d / "teleop.zarr", 4, [80] * 4, source="teleop", role="full_teleop", scene_dim=SCENE_DIM,
+                         seed=50, with_force=True)
+    ckpt = stages.train_teleop(load_config("cpu/teleop", TINY_FORCE), [teleop], d / "teleop", steps=20)
+    return BridgePolicy.from_pretrained(ckpt)
+
+
+def _window(force_z: float | None):
+    w = {"robot0_eef_pos": np.array([[0.0, 0, 0.2]] * 3, np.float32),
+         "robot0_eef_rot_axis_angle": np.array([[np.pi, 0, 0]] * 3, np.float32),
+         "robot0_gripper_width": np.full((3, 1), 0.02, np.float32),
+         START_POSE: np.array([0.0, 0, 0.3, np.pi, 0, 0], np.float32),
+         SCENE: np.zeros((3, SCENE_DIM), np.float32)}
+    if force_z is not None:
+        w[FORCE] = np.tile(np.array([0.0, 0.0, force_z], np.float32), (3, 1))
+    return w
+
+
+def test_the_force_is_an_input_of_the_saved_expert(force_policy):
+    assert force_policy.cfg.use_force
+    assert force_policy.metadata["use_force"] is True
+    assert FORCE in force_policy.cfg.observation_keys()
+    chunks = {}
+    for fz in (0.0, 10.0):
+        force_policy.reset(seed=3)
+        chunks[fz] = force_policy.step(_window(fz), 0.0).actions
+    force_policy.reset(seed=3)
+    again = force_policy.step(_window(0.0), 0.0).actions
+    np.testing.assert_allclose(again, chunks[0.0], atol=1e-6)  # same seed, same window: same chunk
+    assert np.abs(chunks[10.0] - chunks[0.0]).max() > 1e-5  # only the force differs
+
+
+def test_a_window_without_the_force_is_refused_by_key(force_policy):
+    force_policy.reset(seed=0)
+    with pytest.raises(DataError, match=FORCE):
+        force_policy.step(_window(None), 0.0)

@@ -35,7 +35,7 @@ def data(tmp_path_factory):
     base = make_buffer(d / "base.zarr", 6, [80] * 6, source="handheld", role="base", scene_dim=4, seed=0)
     support = write_support_segments(d / "support.zarr", 6)
     teleop = make_buffer(d / "teleop.zarr", 4, [80] * 4, source="teleop", role="full_teleop", scene_dim=4, seed=50,
-                         stiffness=[800.0] * 3 + [25.0] * 3)
+                         with_force=True, stiffness=[800.0] * 3 + [25.0] * 3)
     return {"base": base, "support": support, "teleop": teleop}
 
 

@@ -3,6 +3,13 @@ stage: teleop
 policy:
   mode: lowdim
   name: teleop
+  # The EE-frame force in the state: a teleoperated expert runs on the robot, which measures it, and
+  # in a push the command leads the pose by up to ~13 mm, which only the force tells it.  On the
+  # bench's data and trials (learning study, training seed 0): battery 26/30 with it against 20/30
+  # without at 5000 steps (8 won, 2 lost), pipe 10/15 against 4/15 at 10000, every push seated in one
+  # (docs/experiments.md, "What limits the pipe teleop base").  The paper's state has no force; the
+  # handheld base and the naive mix (trained on handheld data, which has none) keep it that way.
+  use_force: true
   encoder: {dim: 64, n_heads: 4, n_queries: 4, perceiver_blocks: 1, weights: null, scene_dim: 0}
   base:
     adapter: {n_tokens: 4, n_blocks: 1, n_heads: 4}

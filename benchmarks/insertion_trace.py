@@ -2,7 +2,7 @@
 the same evaluation resets.
 
     python benchmarks/insertion_trace.py CKPT [--task battery|pipe] [--positions L,C,R] [--trials 0,1,2]
-                                              [--ddim-steps N]
+                                              [--ddim-steps N] [--path]
 
 For each trial (the evaluation's trial seed at attempt 0) it rolls the policy out through the
 runtime exactly as ``bridge eval`` does (replan 0.4 s, the task's time limit) and then runs the
@@ -28,10 +28,26 @@ ABOVE_RIM_MM = (33, 8)  # the part's bottom above the rim: coming down over the 
 
 
 def sample(env) -> tuple:
-    """(t, lifted, phase, latched, lateral m, height m) of the battery's bottom now."""
+    """(t, lifted, phase, latched, lateral m, height m) of the part's bottom now, then its bottom's
+    offset from the opening's centre (x, y, z m)."""
     task = env.task
     lateral, height = task.bottom_offset()
-    return env.time, int(task.lifted), task.phase(), int(task.latched), lateral, height
+    bottom = task.battery_ends()[0] - task.hole_pos()
+    return (env.time, int(task.lifted), task.phase(), int(task.latched), lateral, height, *bottom)
+
+
+def path(rows: list[tuple], every_s: float = 1.0) -> list[str]:
+    """The part's bottom against the opening, once per ``every_s`` from the lift on (``--path``)."""
+    r = np.asarray(rows, dtype=np.float64)
+    lifted = np.flatnonzero(r[:, 1] > 0)
+    if not len(lifted):
+        return ["    (never lifted)"]
+    out = []
+    for t in np.arange(r[lifted[0], 0], r[-1, 0] + 1e-9, every_s):
+        x = r[min(np.searchsorted(r[:, 0], t), len(r) - 1)]
+        out.append(f"    t {x[0]:5.1f} s  bottom - opening x {1000 * x[6]:7.1f}  y {1000 * x[7]:7.1f}  "
+                   f"z {1000 * x[8]:7.1f} mm  phase {int(x[2])}")
+    return out
 
 
 def milestones(rows: list[tuple], heights_mm: tuple[int, ...]) -> dict:
@@ -81,6 +97,7 @@ def main() -> None:
     ap.add_argument("--trials", default="0,1,2", help="trial indices per position")
     ap.add_argument("--ddim-steps", type=int, default=None, help="sample with this many DDIM steps")
     ap.add_argument("--seed", type=int, default=0, help="the evaluation's seed (bench --seed)")
+    ap.add_argument("--path", action="store_true", help="also print the part's path against the opening, each second")
     a = ap.parse_args()
     import torch
 
@@ -118,10 +135,14 @@ def main() -> None:
                 print(f"trial {pos}{i} (seed {s})")
                 print(line("policy", str(summary.outcome.get("outcome")), milestones(rows, heights),
                            backend.env.task.contact_stats()))
+                if a.path:
+                    print("\n".join(path(rows)))
                 demo_rows: list[tuple] = []
                 demo_env.step_frame = recorder(step_demo, demo_env, demo_rows)
                 _, _, info = record_episode(demo_env, a.task, "teleop", s, fixture=pos)
                 print(line("demo", str(info["outcome"]), milestones(demo_rows, heights), demo_env.task.contact_stats()))
+                if a.path:
+                    print("\n".join(path(demo_rows)))
     finally:
         backend.close()
         demo_env.close()

@@ -52,7 +52,8 @@ def _commands(d: Path) -> list[list[str]]:
     images = make_buffer(d / "images.zarr", 2, [20, 20], image_size=32, seed=0)
     base = make_buffer(d / "base.zarr", 3, [40] * 3, source="handheld", role="base", scene_dim=4, seed=0)
     support = write_support_segments(d / "support.zarr", 3, T=40)
-    teleop = make_buffer(d / "teleop.zarr", 2, [40] * 2, source="teleop", role="full_teleop", scene_dim=4, seed=50)
+    teleop = make_buffer(d / "teleop.zarr", 2, [40] * 2, source="teleop", role="full_teleop", scene_dim=4, seed=50,
+                         with_force=True)
     out = d / "out"
     common = ["--steps", str(STAGE_STEPS), "--device", "cpu"]
 

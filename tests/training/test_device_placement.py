@@ -65,7 +65,8 @@ def data(tmp_path_factory):
     d = tmp_path_factory.mktemp("data")
     base = make_buffer(d / "base.zarr", 3, [40] * 3, source="handheld", role="base", scene_dim=4, seed=0)
     support = write_support_segments(d / "support.zarr", 3, T=40)
-    teleop = make_buffer(d / "teleop.zarr", 2, [40] * 2, source="teleop", role="full_teleop", scene_dim=4, seed=50)
+    teleop = make_buffer(d / "teleop.zarr", 2, [40] * 2, source="teleop", role="full_teleop", scene_dim=4, seed=50,
+                         with_force=True)
     return {"base": base, "support": support, "teleop": teleop}
 
 

@@ -58,3 +58,11 @@ def test_a_window_without_the_force_is_refused_by_key(force_policy):
     force_policy.reset(seed=0)
     with pytest.raises(DataError, match=FORCE):
         force_policy.step(_window(None), 0.0)
+
+
+def test_teleop_data_without_force_stops_naming_the_buffer_and_key(tmp_path):
+    bare = make_buffer(tmp_path / "no_force.zarr", 2, [40] * 2, source="teleop", role="full_teleop",
+                       scene_dim=SCENE_DIM, seed=5)
+    with pytest.raises(DataError, match=rf"no_force\.zarr: key={FORCE}: .*policy.use_force: false"):
+        stages.train_teleop(load_config("cpu/teleop", TINY_FORCE), [bare], tmp_path / "out", steps=1)
+    assert not (tmp_path / "out" / "policy").exists()

@@ -138,7 +138,8 @@ def _load(paths_or_buffers, cfg: SamplerConfig, target: str) -> _Source:
     if cfg.use_force:
         for rb in buffers:
             if schema.FORCE not in rb:
-                raise DataError(f"{rb.path}: key={schema.FORCE}: use_force=True but the dataset has no force")
+                raise DataError(f"{rb.path}: key={schema.FORCE}: use_force=True but the dataset has no force "
+                                "(a config with policy.use_force: false trains without it)")
 
     cols = {k: [] for k in ("pos", "rot", "grip", "tmats", "tgrip", "label", "force", "scene")}
     ep_buf, ep_local, lengths, buf_start, metas = [], [], [], [], []

@@ -33,15 +33,13 @@ import numpy as np  # noqa: E402
 BUCKETS = ((">30 mm", 0.030, np.inf), ("5-30 mm", 0.005, 0.030), ("<5 mm", 0.0, 0.005))
 
 
-def frame_indices(ds, frames: int) -> tuple[np.ndarray, np.ndarray]:
-    """Dataset sample indices of ``frames`` frames evenly spread over each episode, and their episodes."""
-    idx, eps = [], []
-    for e in np.unique(ds._anchor_episode):
-        rows = np.flatnonzero(ds._anchor_episode == e)
-        pick = rows[np.linspace(0, len(rows) - 1, min(frames, len(rows))).round().astype(int)]
-        idx.append(pick)
-        eps.append(np.full(len(pick), e))
-    return np.concatenate(idx), np.concatenate(eps)
+def frame_indices(ds, frames: int) -> np.ndarray:
+    """Dataset sample indices of ``frames`` frames evenly spread over each episode."""
+    idx = []
+    for e in ds.episodes:
+        rows = ds.episode_samples(int(e))
+        idx.append(rows[np.linspace(0, len(rows) - 1, min(frames, len(rows))).round().astype(int)])
+    return np.concatenate(idx)
 
 
 def measure(policy, expert: str, path: str, frames: int, samples: int, step: int, seed: int) -> dict:
@@ -56,11 +54,11 @@ def measure(policy, expert: str, path: str, frames: int, samples: int, step: int
     ds = SequenceDataset([path], cfg, target=exp.cfg.target, normalizer=norm, train=False)
     if not ds.has_scene:
         raise SystemExit(f"chunk_precision: {path}: no scene_state (the buckets need it)")
-    idx, _ = frame_indices(ds, frames)
+    idx = frame_indices(ds, frames)
     gen = torch.Generator().manual_seed(seed)
     lateral, bias, spread, err, dz = [], [], [], [], []
     for i in idx:
-        raw, _, _ = ds._raw(int(i))
+        raw = ds.raw_sample(int(i))
         item = ds[int(i)]
         batch = {k: v[None].repeat_interleave(samples, 0) for k, v in item.items()
                  if k in ("state", "scene", "image")}

@@ -47,6 +47,16 @@ def ramps(tmp_path):
     return path
 
 
+def test_episode_samples_are_the_episode_frames_in_order(tmp_path):
+    path = make_buffer(tmp_path / "d.zarr", n_episodes=3, lengths=[12, 7, 9])
+    ds = SequenceDataset(path, episodes=[0, 2])
+    for e, n in ((0, 12), (2, 9)):
+        idx = ds.episode_samples(e)
+        assert [int(ds[int(i)]["episode_index"]) for i in idx] == [e] * n
+        assert [int(ds[int(i)]["frame_index"]) for i in idx] == list(range(n))
+    assert len(ds.episode_samples(1)) == 0  # not selected
+
+
 def test_sample_keys_shapes_and_collate(tmp_path):
     path = make_buffer(tmp_path / "d.zarr", n_episodes=3, lengths=[50, 40, 30], scene_dim=6, with_force=True)
     ds = SequenceDataset(path, SamplerConfig(use_force=True))

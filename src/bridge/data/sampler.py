@@ -274,6 +274,10 @@ class SequenceDataset(Dataset):
     def episode_meta(self, e: int) -> schema.EpisodeMeta:
         return self.source.metas[e]
 
+    def episode_samples(self, e: int) -> np.ndarray:
+        """The indices of the samples anchored in episode ``e`` (one of ``self.episodes``), in frame order."""
+        return np.flatnonzero(self._anchor_episode == e)
+
     def _indices(self, e, t):
         """Global frame indices for state, images, actions (+ pad masks) of anchors (e, t); broadcasts."""
         s = self.source

@@ -60,11 +60,9 @@ def measure(policy, expert: str, path: str, frames: int, samples: int, step: int
     for i in idx:
         raw = ds.raw_sample(int(i))
         item = ds[int(i)]
-        batch = {k: v[None].repeat_interleave(samples, 0) for k, v in item.items()
-                 if k in ("state", "scene", "image")}
-        with torch.no_grad():
-            cond = exp.batch_condition(batch)
-            chunk = exp.sample(cond, gen)
+        batch = {k: v[None] for k, v in item.items() if k in ("state", "scene", "image")}
+        with torch.no_grad():  # one conditioning, `samples` draws from it
+            chunk = exp.sample(exp.batch_condition(batch).repeat_interleave(samples, 0), gen)
         pred = norm.unnormalize("action", chunk.numpy())[:, step, :3]
         target = raw["action"][step, :3]
         sc = raw["scene"][-1]
@@ -98,6 +96,9 @@ def main(argv=None) -> int:
     policy = BridgePolicy.from_pretrained(a.ckpt)
     if a.expert not in policy.experts:
         raise SystemExit(f"chunk_precision: {a.ckpt}: no expert {a.expert!r} (has {', '.join(policy.experts)})")
+    horizon = policy.cfg.window.action_horizon
+    if not 0 <= a.step < horizon:
+        raise SystemExit(f"chunk_precision: --step {a.step} is outside the chunk (0 to {horizon - 1})")
     print(f"{a.ckpt}, expert {a.expert}: chunk step {a.step}, {a.samples} samples per frame, lateral (EE xy) mm; "
           f"z: mean |error| mm")
     print(f"{'data':40s} {'where':8s} {'frames':>6s} {'bias':>6s} {'spread':>6s} {'error':>6s} {'z':>6s}")

@@ -60,10 +60,11 @@ def milestones(rows: list[tuple], heights_mm: tuple[int, ...]) -> dict:
 
     out = {"lifted_s": first(r[:, 1] > 0), "phase_s": first(r[:, 2] > 0), "latched_s": first(r[:, 3] > 0)}
     lifted = r[:, 1] > 0
+    out["lateral_mm"] = {}  # per height (mm above the rig): the lateral offset when first coming down through it
     for h in heights_mm:  # first time the lifted part comes down through h, after having been above it
         above = lifted & (r[:, 5] > h / 1000)
         below = np.flatnonzero(lifted & (r[:, 5] <= h / 1000) & (np.cumsum(above) > 0))
-        out[f"lateral_mm_at_{h}mm"] = float(1000 * r[below[0], 4]) if len(below) else None
+        out["lateral_mm"][h] = float(1000 * r[below[0], 4]) if len(below) else None
     return out
 
 
@@ -81,8 +82,7 @@ def fmt(v, unit: str = "") -> str:
 
 
 def line(name: str, outcome: str, m: dict, contact: dict) -> str:
-    lat = "  ".join(f"lateral at {k.split('_at_')[1][:-2]} mm {fmt(v, ' mm'):>8s}"
-                    for k, v in m.items() if k.startswith("lateral"))
+    lat = "  ".join(f"lateral at {h} mm {fmt(v, ' mm'):>8s}" for h, v in m["lateral_mm"].items())
     push = (f"pushes {contact['pushes']:2d}, compressed {contact['max_compression_mm']:.1f} "
             f"of {contact['travel_mm']:.0f} mm")
     return (f"  {name:6s} {outcome:18s} lifted {fmt(m['lifted_s'], ' s'):>7s}  phase {fmt(m['phase_s'], ' s'):>7s}  "

@@ -7,8 +7,9 @@ policy:
   # in a push the command leads the pose by up to ~13 mm, which only the force tells it.  On the
   # bench's data and trials (learning study): battery 26/30 with it against 20/30 without at 5000
   # steps (seed 0; 8 won, 2 lost), pipe 16/30 against 7/30 at 10000 (seeds 0, 1; 13 won, 4 lost,
-  # p = 0.049), pushes that stop short 2 against 9 (docs/experiments.md, "What limits the pipe teleop base").  The paper's state has no force; the
-  # handheld base and the naive mix (trained on handheld data, which has none) keep it that way.
+  # p = 0.049), pushes that stop short 2 against 9 (docs/experiments.md, "What limits the pipe
+  # teleop base").  The paper's state has no force; the handheld base and the naive mix (trained on
+  # handheld data, which has none) keep it that way.
   use_force: true
   encoder: {dim: 64, n_heads: 4, n_queries: 4, perceiver_blocks: 1, weights: null, scene_dim: 0}
   base:

@@ -343,3 +343,54 @@ def test_more_training_seeds_extend_a_finished_bench(tiny_bench, tmp_path):
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["train_seeds"] == [0, 1] and manifest["commits"][0]["parts"]
     assert "Training seeds 0, 1, pooled" in (out / "report.md").read_text()
+
+
+def test_redo_changed_retrains_only_the_changed_stage_and_what_it_built(tiny_bench, tmp_path, monkeypatch):
+    """A resumed bench whose teleop config changed retrains the teleop base and re-evaluates it (and
+    the study parts built on teleop checkpoints are dropped); every other part is kept as it was."""
+    import shutil
+
+    src, _ = tiny_bench
+    out = tmp_path / "bench"
+    shutil.copytree(src, out)
+    before = dict(Ledger(out).entries)
+    real = bench.training_config
+
+    def lr_changed(preset, stage, *a, **kw):
+        cfg = real(preset, stage, *a, **kw)
+        if stage == "teleop":
+            cfg.train.optim.lr = 3.3e-4
+        return cfg
+
+    monkeypatch.setattr(bench, "training_config", lr_changed)
+    from bridge.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"teleop\.train\.optim\.lr.*--redo-changed"):
+        bench.run(task="battery", preset="tiny", out=out, seed=0, command="pytest", progress=False)
+    assert Ledger(out).entries == before  # the refusal touched nothing
+
+    bench.run(task="battery", preset="tiny", out=out, seed=0, command="pytest", progress=False, redo_changed=True)
+    after = Ledger(out).entries
+    redone = {"battery/train/teleop", "battery/eval/base_teleop"}
+    built_on_teleop = {"battery/eval/base_teleop_robotB", "battery/train/teleop_rgb_cls",
+                       "battery/train/teleop_rgb_spatial", "battery/eval/base_teleop_cls",
+                       "battery/eval/base_teleop_spatial"}  # the studies (not asked for now): dropped
+    assert built_on_teleop <= set(before)
+    assert not built_on_teleop & set(after), built_on_teleop & set(after)
+    assert not (out / "battery" / "ckpt" / "teleop_rgb_cls").exists()
+    kept = set(before) - redone - built_on_teleop
+    assert {k: after[k]["finished"] for k in kept} == {k: before[k]["finished"] for k in kept}
+    for k in redone:
+        assert after[k]["finished"] > before[k]["finished"], k
+    from bridge.training.config import load_config
+
+    cfg = load_config(out / "battery" / "ckpt" / "teleop" / "config.yaml")
+    assert cfg.train.optim.lr == pytest.approx(3.3e-4)  # the new config trained it, from scratch
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["redone"][-1]["stages"] == ["teleop"] and "teleop.train.optim.lr" in m["redone"][-1]["changed"]
+    assert set(m["redone"][-1]["parts"]) == redone | built_on_teleop
+    assert m["training_config"]["teleop"]["train"]["optim"]["lr"] == pytest.approx(3.3e-4)
+    assert not list(out.rglob("*.redone"))
+    # resumed again with the same configs: nothing more is redone
+    bench.run(task="battery", preset="tiny", out=out, seed=0, command="pytest", progress=False, redo_changed=True)
+    assert Ledger(out).entries == after

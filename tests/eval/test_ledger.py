@@ -108,3 +108,30 @@ def _record_many(root: str, prefix: str) -> None:
     led = Ledger(root)
     for k in range(20):
         led.record(f"{prefix}/unit{k}", None, 0.0)
+
+
+def test_stage_parts_follow_what_each_stage_built():
+    """A changed base config reaches the support experts and routers trained on it and everything
+    evaluated or recorded with them; a baseline's reaches only its own training and evaluations."""
+    from bridge.eval.bench_manifest import stage_parts
+
+    entries = {k: {} for k in (
+        "pipe/data/base", "pipe/data/support_takeover", "pipe/data/support_gap", "pipe/time_match",
+        "pipe/demonstrator", "pipe/analysis",
+        "pipe/train/base", "pipe/train/support", "pipe/train/router", "pipe/train/teleop", "pipe/train/mix",
+        "pipe/train/support_takeover", "pipe/train/router_takeover", "pipe/seed1/train/teleop",
+        "pipe/eval/base_handheld", "pipe/eval/bridge", "pipe/eval/bridge_takeover", "pipe/eval/support_alone",
+        "pipe/eval/base_teleop", "pipe/seed1/eval/base_teleop", "pipe/eval/naive_mix")}
+    entries["pipe/train/teleop_rgb_cls"] = {"stage": "teleop"}
+    entries["pipe/train/base_more"] = {"stage": "base"}
+    assert stage_parts(entries, ["teleop"]) == ["pipe/eval/base_teleop", "pipe/seed1/eval/base_teleop",
+                                                "pipe/seed1/train/teleop", "pipe/train/teleop",
+                                                "pipe/train/teleop_rgb_cls"]
+    assert stage_parts(entries, ["router"]) == ["pipe/analysis", "pipe/data/support_takeover", "pipe/eval/bridge",
+                                                "pipe/eval/bridge_takeover", "pipe/train/router",
+                                                "pipe/train/router_takeover", "pipe/train/support_takeover"]
+    base = set(stage_parts(entries, ["base"]))
+    assert base == {"pipe/analysis", "pipe/data/support_takeover", "pipe/train/base", "pipe/train/base_more",
+                    "pipe/train/support", "pipe/train/router", "pipe/train/support_takeover",
+                    "pipe/train/router_takeover", "pipe/eval/base_handheld", "pipe/eval/bridge",
+                    "pipe/eval/bridge_takeover", "pipe/eval/support_alone"}

@@ -77,6 +77,7 @@ class BenchOptions:
     jobs: int = 1  # 2: the baselines' trainings and evaluations run in a second process beside BRIDGE's
     train_seeds: tuple[int, ...] = ()  # every method is trained once per training seed; () = (seed,)
     allow_code_change: bool = False  # resume parts that another code version produced (bench_manifest)
+    redo_changed: bool = False  # redo the parts made with a stage config that changed (bench_manifest)
     envs: int | None = None  # evaluate's batched environments (None: evaluate's default; not passed)
     workers: int | None = None  # evaluate's worker processes (None: its default, or 1 with jobs=2)
 
@@ -532,6 +533,7 @@ class Bench:
             except Exception as e:  # recorded; the training step raises it properly
                 cfg[stage] = {"error": str(e)}
         manifest = check_or_write_manifest(self.opts, cfg, self.code)
+        self.ledger = Ledger(self.out)  # as the check left it (--redo-changed forgets parts)
         mine: dict = {}
         for task in self.opts.tasks:
             mine[task] = self.run_task(task)
@@ -597,14 +599,17 @@ def episode_durations(path) -> np.ndarray:
 
 def run(task: str = "all", preset: str = "cpu", out: str | os.PathLike = "runs/bench", seed: int = 0,
         studies=(), command: str = "", progress: bool = True, threads: int | None = 1, jobs: int = 1,
-        seeds=(), allow_code_change: bool = False, envs: int | None = None, workers: int | None = None,
+        seeds=(), allow_code_change: bool = False, redo_changed: bool = False, envs: int | None = None,
+        workers: int | None = None,
         preset_overrides: dict | None = None, **overrides) -> dict:
     """Run (or resume) a bench; returns the results dict also written to ``out/results.json``.
 
     ``seed`` fixes the datasets and the trial seeds; ``seeds`` are the training seeds (default: ``seed``
     alone), each of which trains and evaluates every method on those same datasets and trials.
     ``preset_overrides`` replace fields of the preset (:meth:`Preset.override`; recorded in the
-    manifest like the preset itself, so a resume with other ones is refused)."""
+    manifest like the preset itself, so a resume with other ones is refused).  ``redo_changed``: a stage
+    whose training config changed since the bench started is retrained, with everything built on it
+    (:data:`bench_manifest.STAGE_PARTS`), instead of the resume being refused."""
     tasks = TASKS if task == "all" else (task,)
     bad = [x for x in studies if x not in STUDIES]
     if bad:
@@ -615,7 +620,8 @@ def run(task: str = "all", preset: str = "cpu", out: str | os.PathLike = "runs/b
     opts = BenchOptions(out=Path(out), tasks=tuple(tasks), preset=get_preset(preset).override(preset_overrides),
                         seed=seed, command=command, studies=tuple(studies), progress=progress, threads=threads,
                         overrides=overrides, jobs=int(jobs), train_seeds=tuple(int(x) for x in seeds),
-                        allow_code_change=bool(allow_code_change), envs=envs, workers=workers)
+                        allow_code_change=bool(allow_code_change), redo_changed=bool(redo_changed),
+                        envs=envs, workers=workers)
     if len(set(opts.seeds)) != len(opts.seeds):
         raise ConfigError(f"--seeds lists a training seed twice: {list(opts.seeds)}")
     if opts.jobs < 1:

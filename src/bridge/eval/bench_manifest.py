@@ -6,8 +6,10 @@ tracked files had uncommitted changes.  A resume with another preset or seed, a 
 changed, or training configs that changed is refused: the finished units on disk were made with the
 old ones.  So is a resume whose code differs from the code that produced the finished parts (every
 ledger entry carries the commit it was made with), unless ``allow_code_change``; ``commits`` then lists
-every commit that contributed.  Code is compared by the package directory's git tree, so committing
-results (or anything outside the package) between resumes is not a code change.
+every commit that contributed.  With ``redo_changed`` a changed stage config is not refused: the
+parts made with the old one, and those built on them (:data:`STAGE_PARTS`), are removed and redone,
+and the manifest's ``redone`` says what, why and when.  Code is compared by the package directory's
+git tree, so committing results (or anything outside the package) between resumes is not a code change.
 """
 
 from __future__ import annotations
@@ -28,6 +30,20 @@ if TYPE_CHECKING:
     from bridge.eval.bench import BenchOptions
 
 MANIFEST = "manifest.json"
+
+# What a stage's training config reaches in a bench: the trainings of these stages (a support expert
+# is trained on the frozen base, a router on both) ...
+STAGE_REACHES: dict[str, tuple[str, ...]] = {
+    "base": ("base", "support", "router"), "support": ("support", "router"), "router": ("router",),
+    "teleop": ("teleop",), "mix": ("mix",)}
+# ... and every part built on a checkpoint of those stages, as ledger keys below ``<task>/`` and an
+# optional ``seed<k>/`` (shell patterns; the studies' variants share the prefix): evaluations, and
+# for the router also its analysis, the takeover segments its switch hands over and the support
+# expert trained on them.
+STAGE_PARTS: dict[str, tuple[str, ...]] = {
+    "base": ("eval/base_handheld*",), "support": ("eval/support_alone*",),
+    "router": ("eval/bridge*", "analysis", "data/support_takeover", "train/support_takeover"),
+    "teleop": ("eval/base_teleop*",), "mix": ("eval/naive_mix*",)}
 
 
 def package_versions() -> dict:
@@ -162,12 +178,20 @@ def check_or_write_manifest(opts: BenchOptions, training_config: dict | None, co
 
     default, now = as_json(ExperimentConfig().to_dict()), as_json(new["training_config"] or {})
     drift = changed_leaves(old.get("training_config") or {}, now, {stage: default for stage in now})
-    if drift:
+    if drift and not getattr(opts, "redo_changed", False):
         more = f" and {len(drift) - 3} more" if len(drift) > 3 else ""
         raise ConfigError(f"{path}: the training configs changed since this bench started "
                           f"({', '.join(drift[:3])}{more}); its finished trainings used the old ones, "
-                          f"so use another --out")
+                          f"so use another --out, or --redo-changed to redo what they made")
     check_code(path, Ledger(opts.out).entries, code, getattr(opts, "allow_code_change", False))
+    if drift:
+        stages = sorted({d.split(".", 1)[0] for d in drift})
+        dropped = forget_stage_parts(opts.out, stages)
+        was = old.get("training_config") or {}
+        old.setdefault("redone", []).append({"at": new["created"], "stages": stages, "changed": drift,
+                                             "parts": dropped, "commit": code.get("commit"),
+                                             "old_training_config": {st: was.get(st) for st in stages}})
+        old["training_config"] = new["training_config"]
     old["preset"] = {**new_p, **old_p}
     old["tasks"] = sorted(set(old.get("tasks", [])) | set(opts.tasks), key=TASKS.index)
     seen = list(old.get("train_seeds", [old.get("seed")]))
@@ -179,6 +203,59 @@ def check_or_write_manifest(opts: BenchOptions, training_config: dict | None, co
                                           "commit": code.get("commit"), "dirty": code.get("dirty")})
     write_json_atomic(path, old)
     return old
+
+
+def stage_parts(entries: dict, stages) -> list[str]:
+    """The ledger keys in ``entries`` made with one of ``stages``' configs or built on what was: the
+    trainings of every stage they reach (by the stage each training recorded, else by its name's
+    first word) and the parts of :data:`STAGE_PARTS` of those stages."""
+    import fnmatch
+    import re
+
+    reached = {r for st in stages for r in STAGE_REACHES.get(st, (st,))}
+    pats = [p for st in reached for p in STAGE_PARTS.get(st, ())]
+    out = []
+    for key, e in entries.items():
+        m = re.fullmatch(r"[^/]+/(?:seed\d+/)?(.+)", key)
+        if not m:
+            continue
+        part = m.group(1)
+        trained = part.startswith("train/") and (e.get("stage") or part[6:].split("_", 1)[0]) in reached
+        if trained or any(fnmatch.fnmatchcase(part, p) for p in pats):
+            out.append(key)
+    return sorted(out)
+
+
+def forget_stage_parts(out: Path, stages) -> list[str]:
+    """Remove the parts made with ``stages``' configs (:func:`stage_parts`) so the bench redoes them.
+
+    Each output (a training's whole checkpoint folder, whose saved state a retraining would otherwise
+    resume; an evaluation with its per-trial progress) is first renamed aside, which is atomic, then
+    the ledger forgets the keys, then the renamed copies are deleted: a crash at any point leaves
+    either the old part, still counted, or nothing at its path."""
+    from bridge.eval.ledger import Ledger, remove_path
+
+    out = Path(out)
+    ledger = Ledger(out)
+    keys = stage_parts(ledger.entries, stages)
+    aside = []
+    for key in keys:
+        rel = ledger.entries[key].get("output")
+        if rel is None:
+            continue
+        p = out / rel
+        if "/train/" in f"/{key}" and p.parent.name == key.rsplit("/", 1)[-1]:
+            p = p.parent  # ckpt/<name>/policy -> ckpt/<name>, with train/ (the resume state)
+        for q in (p, p.with_name(f"{p.stem}.trials.json")) if p.suffix == ".json" else (p,):
+            trash = q.with_name(f".{q.name}.redone")
+            remove_path(trash)
+            if q.exists():
+                q.rename(trash)
+                aside.append(trash)
+    ledger.forget(keys)
+    for trash in aside:
+        remove_path(trash)
+    return keys
 
 
 def changed_leaves(old: dict, new: dict, default: dict | None = None, prefix: str = "") -> list[str]:

@@ -56,6 +56,10 @@ def register(subparsers) -> None:
                         "seed on the same datasets and trial seeds (default: --seed)")
     p.add_argument("--allow-code-change", action="store_true",
                    help="resume parts made by another code commit (the manifest lists every commit that contributed)")
+    p.add_argument("--redo-changed", action="store_true",
+                   help="a stage whose training config changed since the bench started: retrain it and redo "
+                        "what was built on it (e.g. teleop: its training and evaluation), keep the rest "
+                        "(manifest.json's 'redone' lists what was redone and why)")
     p.add_argument("--envs", type=int, default=None, help="sim environments run together per evaluation worker "
                                                           "(default: the evaluator's)")
     p.add_argument("--workers", type=int, default=None, help="evaluation worker processes (default: the evaluator's)")
@@ -225,7 +229,8 @@ def _bench(args: argparse.Namespace) -> int:
     results = bench.run(task=args.task, preset=args.preset, out=args.out, seed=args.seed, studies=args.study,
                         command=_command(), progress=not args.no_progress, threads=args.threads or None,
                         jobs=args.jobs, seeds=args.seeds, allow_code_change=args.allow_code_change,
-                        envs=args.envs, workers=args.workers, preset_overrides=preset_changes(args))
+                        redo_changed=args.redo_changed, envs=args.envs, workers=args.workers,
+                        preset_overrides=preset_changes(args))
     print(report.results_table_text(results))
     print(f"report: {args.out}/report.md")
     return 0

@@ -65,6 +65,15 @@ class Ledger:
             self.entries[key] = entry
             self._save()
 
+    def forget(self, keys) -> None:
+        """Drop ``keys``, so the bench redoes them."""
+        with _locked(self.root / f".{LEDGER}.lock"):  # as record: keep what another process wrote
+            if self.path.exists():
+                self.entries = {**self.entries, **json.loads(self.path.read_text())["entries"]}
+            for k in keys:
+                self.entries.pop(k, None)
+            self._save()
+
     def _save(self) -> None:
         write_json_atomic(self.path, {"entries": self.entries}, indent=1, sort_keys=True)
 
@@ -101,6 +110,11 @@ def staged_output(final: str | os.PathLike):
     if not tmp.exists():
         raise BridgeError(f"{final}: the stage finished without writing its output")
     replace_path(tmp, final)
+
+
+def remove_path(p: Path) -> None:
+    """Remove a file, link or directory tree; nothing when absent."""
+    _remove(Path(p))
 
 
 def _remove(p: Path) -> None:

@@ -369,7 +369,12 @@ def test_redo_changed_retrains_only_the_changed_stage_and_what_it_built(tiny_ben
         bench.run(task="battery", preset="tiny", out=out, seed=0, command="pytest", progress=False)
     assert Ledger(out).entries == before  # the refusal touched nothing
 
+    for name, stage in (("teleop_unfinished", "teleop"), ("base_unfinished", "base")):  # trainings cut short
+        (out / "battery" / "ckpt" / name / "train").mkdir(parents=True)
+        (out / "battery" / "ckpt" / name / "config.yaml").write_text(f"stage: {stage}\n")
     bench.run(task="battery", preset="tiny", out=out, seed=0, command="pytest", progress=False, redo_changed=True)
+    assert not (out / "battery" / "ckpt" / "teleop_unfinished").exists()  # a resume would continue it
+    assert (out / "battery" / "ckpt" / "base_unfinished").exists()
     after = Ledger(out).entries
     redone = {"battery/train/teleop", "battery/eval/base_teleop"}
     built_on_teleop = {"battery/eval/base_teleop_robotB", "battery/train/teleop_rgb_cls",

@@ -149,3 +149,18 @@ def test_stage2_resumes_a_checkpoint_without_the_frozen_modules(data, checkpoint
     again = stages.train_support(cfg, checkpoints["base"], [data["support"]], tmp_path / "s", resume=True, steps=2)
     for k, v in load_file(str(again / "expert_support.safetensors")).items():
         assert torch.equal(v, weights[k]), k
+
+
+def test_a_resume_refuses_checkpoints_of_a_training_with_another_config(data, checkpoints, tmp_path):
+    """Continuing another config's checkpoints would train a model neither config describes: the
+    resume stops naming the folder and the fields; the same config resumes."""
+    from bridge.errors import ConfigError
+
+    cfg = load_config("cpu/support", TINY_LATENT)
+    stages.train_support(cfg, checkpoints["base"], [data["support"]], tmp_path / "s", steps=2)
+    stages.train_support(cfg, checkpoints["base"], [data["support"]], tmp_path / "s", resume=True, steps=3)
+    other = load_config("cpu/support", {**TINY_LATENT, "train": {**TINY_LATENT.get("train", {}), "seed": 5}})
+    other.train.optim.lr = 2 * cfg.train.optim.lr
+    with pytest.raises(ConfigError, match=r"s/config\.yaml: .* another config \(train\.seed, train\.optim differ\)"):
+        stages.train_support(other, checkpoints["base"], [data["support"]], tmp_path / "s", resume=True, steps=4)
+    assert load_config(tmp_path / "s" / "config.yaml").train.seed == cfg.train.seed  # not overwritten

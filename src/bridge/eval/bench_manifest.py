@@ -232,12 +232,16 @@ def forget_stage_parts(out: Path, stages) -> list[str]:
     Each output (a training's whole checkpoint folder, whose saved state a retraining would otherwise
     resume; an evaluation with its per-trial progress) is first renamed aside, which is atomic, then
     the ledger forgets the keys, then the renamed copies are deleted: a crash at any point leaves
-    either the old part, still counted, or nothing at its path."""
+    either the old part, still counted, or nothing at its path.  Unfinished trainings of the stages
+    reached (a checkpoint folder without its policy) go too: a resume would continue them."""
+    import yaml
+
     from bridge.eval.ledger import Ledger, remove_path
 
     out = Path(out)
     ledger = Ledger(out)
     keys = stage_parts(ledger.entries, stages)
+    reached = {r for st in stages for r in STAGE_REACHES.get(st, (st,))}
     aside = []
     for key in keys:
         rel = ledger.entries[key].get("output")
@@ -252,6 +256,17 @@ def forget_stage_parts(out: Path, stages) -> list[str]:
             if q.exists():
                 q.rename(trash)
                 aside.append(trash)
+    # an unfinished training of a reached stage (not in the ledger) would be resumed with the new config
+    for cfg in [*out.glob("*/ckpt/*/config.yaml"), *out.glob("*/seed*/ckpt/*/config.yaml")]:
+        try:
+            stage = (yaml.safe_load(cfg.read_text()) or {}).get("stage")
+        except yaml.YAMLError:
+            continue
+        if stage in reached and not (cfg.parent / "policy").exists():
+            trash = cfg.parent.with_name(f".{cfg.parent.name}.redone")
+            remove_path(trash)
+            cfg.parent.rename(trash)
+            aside.append(trash)
     ledger.forget(keys)
     for trash in aside:
         remove_path(trash)

@@ -33,7 +33,7 @@ from torch import nn
 from bridge.atomic_io import write_json_atomic
 from bridge.control.gains import Gains
 from bridge.errors import ConfigError, DataError
-from bridge.training.config import ExperimentConfig, TrainConfig, save_config
+from bridge.training.config import ExperimentConfig, TrainConfig, load_config, save_config
 
 Paths = Sequence[str | os.PathLike]
 Hook = Callable[[int, float], None]
@@ -180,10 +180,34 @@ def _train_cfg(cfg: ExperimentConfig, steps: int | None) -> TrainConfig:
     return t
 
 
+# what a resumed training must share with the one whose checkpoints it continues (progress bars,
+# threads, device, logging and the step budget may change between runs)
+RESUME_FIXED = ("stage", "policy", "sampler", "router", "support_stiffness", "train.seed", "train.batch_size",
+                "train.optim", "train.ema", "train.precision")
+
+
 def _prepare_out(out_dir, cfg: ExperimentConfig) -> Path:
+    """The training's folder with its ``config.yaml``; refused when it holds checkpoints of a training
+    with another config, which a resume would otherwise continue as if it were this one."""
     from bridge.training.processes import is_main_process
+    from bridge.training.trainer import latest_checkpoint
 
     out = Path(out_dir)
+    saved = out / "config.yaml"
+    if saved.is_file() and latest_checkpoint(out / "train" / "checkpoints") is not None:
+        import json
+
+        old, new = (json.loads(json.dumps(c.to_dict())) for c in (load_config(saved), cfg))
+
+        def at(d, dotted):
+            for k in dotted.split("."):
+                d = d.get(k) if isinstance(d, dict) else None
+            return d
+
+        differ = [k for k in RESUME_FIXED if at(old, k) != at(new, k)]
+        if differ:
+            raise ConfigError(f"{saved}: {out} holds checkpoints of a training with another config "
+                              f"({', '.join(differ)} differ); remove it to start afresh, or choose another --out")
     if is_main_process():  # under torchrun / accelerate launch only rank 0 writes
         out.mkdir(parents=True, exist_ok=True)
         save_config(cfg, out / "config.yaml")

@@ -50,7 +50,7 @@ def measure(policy, expert: str, path: str, frames: int, samples: int, step: int
     exp = policy.experts[expert]
     norm = exp.normalizer
     # the checkpoint's normaliser carries the fitted ranges (rot6d, per-step): only the window matters here
-    cfg = SamplerConfig.from_policy(policy.cfg, jitter=None, validate=False)
+    cfg = SamplerConfig.from_policy(policy.cfg, jitter=None, validate=False, use_force=policy.cfg.expert_force(expert))
     ds = SequenceDataset([path], cfg, target=exp.cfg.target, normalizer=norm, train=False)
     if not ds.has_scene:
         raise SystemExit(f"chunk_precision: {path}: no scene_state (the buckets need it)")

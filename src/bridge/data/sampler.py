@@ -64,7 +64,7 @@ class SamplerConfig:
         """The window and inputs of a policy config (``bridge.policy.PolicyConfig``): the windows a
         checkpoint was trained on; ``rest`` sets the others."""
         c = policy_cfg
-        return cls(window=c.window, use_force=c.use_force, use_images=c.mode == "rgb", **rest)
+        return cls(window=c.window, use_force=rest.pop("use_force", c.use_force), use_images=c.mode == "rgb", **rest)
 
     @property
     def latency_frames(self) -> int:

@@ -101,12 +101,12 @@ class DiffusionExpert(nn.Module):
                                   f"({base_tokens}) when support reads Z_latent")
             self.adapter = LatentRefiner(D, a.n_tokens, a.n_blocks, a.n_heads, a.mlp_ratio)
         else:
-            self.adapter = LatentAdapter(policy_cfg.state_dim, policy_cfg.window.state_horizon, D, a.n_tokens,
-                                         a.n_blocks, a.n_heads, a.mlp_ratio)
+            self.adapter = LatentAdapter(policy_cfg.expert_state_dim(name), policy_cfg.window.state_horizon, D,
+                                         a.n_tokens, a.n_blocks, a.n_heads, a.mlp_ratio)
         self.head = DiffusionHead(policy_cfg.action_dim, policy_cfg.window.action_horizon, self.adapter.out_dim,
                                   cfg.head)
         self.gains = cfg.gains
-        self.processor = processor or ExpertProcessor.for_policy(policy_cfg)
+        self.processor = processor or ExpertProcessor.for_policy(policy_cfg, expert=name)
         self._refs: dict = {"encoder": None, "base_adapter": None}  # references, not submodules: set by BridgePolicy
 
     @property
@@ -157,7 +157,7 @@ class BridgePolicy(nn.Module):
         super().__init__()
         cfg.validate()
         self.cfg = cfg
-        given = {name: ExpertProcessor.for_policy(cfg, n) for name, n in (normalizers or {}).items()}
+        given = {name: ExpertProcessor.for_policy(cfg, n, expert=name) for name, n in (normalizers or {}).items()}
         given.update(processors or {})
         self.encoder = ObservationEncoder(cfg)
         self.experts = nn.ModuleDict()
@@ -186,7 +186,7 @@ class BridgePolicy(nn.Module):
         scfg = scfg or support_expert_config()
         self.cfg.support = scfg
         self.cfg.validate()
-        self._build_support(scfg, ExpertProcessor.for_policy(self.cfg, normalizer))
+        self._build_support(scfg, ExpertProcessor.for_policy(self.cfg, normalizer, expert="support"))
         return self.experts["support"]
 
     def set_gains(self, expert: str, gains: Gains) -> None:

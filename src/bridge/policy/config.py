@@ -66,6 +66,10 @@ class ExpertConfig:
     # support only: what phi_s reads. "latent": the frozen base Z_latent (Stage 2, pi_s(phi_s(Z_latent)));
     # "raw": (Z_vision, Z_state) like phi_b (the inference equation's reading).
     reads: str = "latent"
+    # the EE-frame force in this expert's state (null: the policy's use_force).  A support expert
+    # reading the raw state may read it where the base cannot: teleoperated segments are recorded
+    # on the robot, which measures the wrench, while handheld demos have none.
+    use_force: bool | None = None
 
 
 def support_expert_config() -> ExpertConfig:
@@ -125,10 +129,24 @@ class PolicyConfig:
     def state_dim(self) -> int:
         return 16 + (3 if self.use_force else 0)
 
+    def expert_force(self, expert: str) -> bool:
+        """Whether expert ``expert`` ("base" or "support") reads the force in its state."""
+        ex = self.support if expert == "support" else self.base
+        own = None if ex is None else ex.use_force
+        return self.use_force if own is None else bool(own)
+
+    def expert_state_dim(self, expert: str) -> int:
+        return 16 + (3 if self.expert_force(expert) else 0)
+
+    @property
+    def reads_force(self) -> bool:
+        """Some expert reads the force, so every window must carry it."""
+        return self.use_force or any(self.expert_force(e) for e in ("base", "support"))
+
     def observation_keys(self) -> dict[str, list]:
         """Every key (and its shape, -1: any size) a window for this policy must carry."""
         scene = self.encoder.scene_dim if self.mode == "lowdim" else 0
-        return self.window.observation_keys(self.use_force, scene, images=self.mode == "rgb")
+        return self.window.observation_keys(self.reads_force, scene, images=self.mode == "rgb")
 
     def validate(self) -> PolicyConfig:
         def bad(field_name: str, msg: str):
@@ -151,6 +169,12 @@ class PolicyConfig:
                 bad(f"{name}.head.down_dims", f"{ex.head.down_dims} not divisible by n_groups={ex.head.n_groups}")
             if ex.reads not in ("latent", "raw"):
                 bad(f"{name}.reads", f"{ex.reads!r} is not 'latent' or 'raw'")
+            if name == "base" and ex.use_force is not None and bool(ex.use_force) != self.use_force:
+                bad("base.use_force", "the base reads the policy's state: set policy.use_force instead")
+            if (name == "support" and ex.reads == "latent" and ex.use_force is not None
+                    and bool(ex.use_force) != self.expert_force("base")):
+                bad("support.use_force", "a support expert reading Z_latent reads the base's state; "
+                                         "its own force input needs support.reads: raw")
             if self.encoder.dim % ex.adapter.n_heads:
                 bad(f"{name}.adapter.n_heads", f"encoder.dim {self.encoder.dim} not divisible by {ex.adapter.n_heads}")
         if self.router is not None and self.support is None:

@@ -209,13 +209,14 @@ class Timestamps:
 
 STEPS = {cls.name: cls for cls in (CheckWindow, StateFeatures, SceneInput, ImageInput, Normalize, ToBatch,
                                    Unnormalize, RelativeToAbsolute, Timestamps)}
-# Step fields the policy config defines: bound from it on load, never written to the processor file.
+# Step fields the policy config defines (for expert e): bound from it on load, never written to the
+# processor file.
 FROM_POLICY = {
-    "check_window": lambda c: {"keys": c.observation_keys()},
-    "state_features": lambda c: {"use_force": c.use_force},
-    "scene": lambda c: {"scene_dim": c.encoder.scene_dim},
-    "image": lambda c: {"horizon": c.window.image_horizon},
-    "timestamps": lambda c: {"window": c.window},
+    "check_window": lambda c, e: {"keys": c.observation_keys()},
+    "state_features": lambda c, e: {"use_force": c.expert_force(e)},
+    "scene": lambda c, e: {"scene_dim": c.encoder.scene_dim},
+    "image": lambda c, e: {"horizon": c.window.image_horizon},
+    "timestamps": lambda c, e: {"window": c.window},
 }
 FROM_STATE = ("normalizer",)  # the fitted statistics: normalizer_<expert>.json
 
@@ -224,7 +225,7 @@ def _step_config(step, policy_cfg, folder: Path, expert: str) -> dict:
     """A step's saved settings: what neither the policy config nor the normaliser holds."""
     if hasattr(step, "saved_config"):
         return step.saved_config(folder, expert)
-    bound = set(FROM_POLICY[step.name](policy_cfg)) if step.name in FROM_POLICY else set()
+    bound = set(FROM_POLICY[step.name](policy_cfg, expert)) if step.name in FROM_POLICY else set()
     cfg = {"step": step.name}
     for k, v in vars(step).items():
         if not (k.startswith("_") or k in FROM_STATE or k in bound):
@@ -232,7 +233,8 @@ def _step_config(step, policy_cfg, folder: Path, expert: str) -> dict:
     return cfg
 
 
-def _build_step(saved: Mapping[str, Any], normalizer: Normalizer, policy_cfg, where: str, folder: Path):
+def _build_step(saved: Mapping[str, Any], normalizer: Normalizer, policy_cfg, where: str, folder: Path,
+                expert: str):
     kw = dict(saved)
     name = kw.pop("step", None)
     if name not in STEPS:
@@ -241,7 +243,7 @@ def _build_step(saved: Mapping[str, Any], normalizer: Normalizer, policy_cfg, wh
         kw["normalizer"] = normalizer
     if name == "normalize" and "keys" in kw:
         kw["keys"] = tuple(kw["keys"])
-    kw.update(FROM_POLICY[name](policy_cfg) if name in FROM_POLICY else {})
+    kw.update(FROM_POLICY[name](policy_cfg, expert) if name in FROM_POLICY else {})
     cls = STEPS[name]
     try:
         return cls.from_saved(kw, folder) if hasattr(cls, "from_saved") else cls(**kw)
@@ -262,12 +264,12 @@ class ExpertProcessor:
     @classmethod
     def for_policy(cls, cfg, normalizer: Normalizer | None = None, image_size: int | None = None,
                    mask_path: str | os.PathLike | None = None, *,
-                   transform: images.ImageTransform | None = None) -> ExpertProcessor:
-        """The steps a :class:`~bridge.policy.config.PolicyConfig` implies (what format-1 checkpoints
-        did).  ``transform``, the training sampler's ``ImageTransform``, gives the image step its
-        resize and mask (not its jitter); ``image_size`` and ``mask_path`` give them one by one."""
-        normalizer = normalizer or identity_normalizer(cfg)
-        pre: list = [CheckWindow(cfg.observation_keys()), StateFeatures(cfg.use_force)]
+                   transform: images.ImageTransform | None = None, expert: str = "base") -> ExpertProcessor:
+        """The steps a :class:`~bridge.policy.config.PolicyConfig` implies for ``expert`` (what format-1
+        checkpoints did).  ``transform``, the training sampler's ``ImageTransform``, gives the image
+        step its resize and mask (not its jitter); ``image_size`` and ``mask_path`` give them one by one."""
+        normalizer = normalizer or identity_normalizer(cfg, expert)
+        pre: list = [CheckWindow(cfg.observation_keys()), StateFeatures(cfg.expert_force(expert))]
         if cfg.mode == "lowdim" and cfg.encoder.scene_dim > 0:
             pre.append(SceneInput(cfg.encoder.scene_dim))
         if cfg.mode == "rgb":
@@ -327,7 +329,7 @@ class ExpertProcessor:
             norm = folder / f"normalizer_{expert}.json"
             if not norm.is_file():
                 raise DataError(f"{folder}: missing {norm.name}")
-            return cls.for_policy(cfg, Normalizer.load(norm))
+            return cls.for_policy(cfg, Normalizer.load(norm), expert=expert)
         try:
             d = json.loads(f.read_text())
         except json.JSONDecodeError as exc:
@@ -335,9 +337,9 @@ class ExpertProcessor:
         if d.get("format") != FORMAT:
             raise ConfigError(f"{f}: format {d.get('format')!r}, expected {FORMAT!r}")
         normalizer = Normalizer.load(folder / d.get("normalizer", f"normalizer_{expert}.json"))
-        pre = [_build_step(s, normalizer, cfg, f"{f}: preprocess[{i}]", folder)
+        pre = [_build_step(s, normalizer, cfg, f"{f}: preprocess[{i}]", folder, expert)
                for i, s in enumerate(d.get("preprocess", []))]
-        post = [_build_step(s, normalizer, cfg, f"{f}: postprocess[{i}]", folder)
+        post = [_build_step(s, normalizer, cfg, f"{f}: postprocess[{i}]", folder, expert)
                 for i, s in enumerate(d.get("postprocess", []))]
         return cls(normalizer, cfg, pre, post)
 
@@ -345,16 +347,22 @@ class ExpertProcessor:
 def merge_normalizers(inputs: Normalizer, actions: Normalizer) -> Normalizer:
     """A support expert's normaliser: the base's input statistics (state, scene) with its own
     action statistics, because the support expert reads inputs through the shared (base-fitted)
-    encoder and adapter."""
+    encoder and adapter.  A state with more dimensions than the base's (the force, which the base
+    does not read) takes those extra dimensions' statistics from ``actions``' own state."""
     params = {k: v for k, v in inputs.params.items() if k != "action"}
     if "action" not in actions:
         raise DataError("merge_normalizers: the action normaliser has no 'action' key")
     params["action"] = actions.params["action"]
+    own, base = actions.params.get("state"), params.get("state")
+    if own is not None and base is not None and np.shape(own["scale"])[-1] > np.shape(base["scale"])[-1]:
+        n = np.shape(base["scale"])[-1]
+        params["state"] = {f: np.concatenate([np.asarray(v), np.asarray(own[f])[..., n:]], axis=-1)
+                           for f, v in base.items() if f in own}
     return Normalizer(params)
 
 
-def identity_normalizer(cfg) -> Normalizer:
-    dims = {"state": cfg.state_dim, "action": cfg.action_dim}
+def identity_normalizer(cfg, expert: str = "base") -> Normalizer:
+    dims = {"state": cfg.expert_state_dim(expert), "action": cfg.action_dim}
     if cfg.encoder.scene_dim > 0:
         dims["scene"] = cfg.encoder.scene_dim
     return Normalizer.identity(dims)

@@ -345,7 +345,8 @@ def distill(checkpoint: str | Path, data, out: str | Path, expert: str = "base",
     exp.policy = policy.cfg
     ex = policy.experts[expert]
     paths = validate_datasets(data, expert, need_desired=ex.cfg.target == "desired")
-    ds = _dataset(exp, paths, "auto" if ex.cfg.target == "mixed" else ex.cfg.target, normalizer=ex.normalizer)
+    ds = _dataset(exp, paths, "auto" if ex.cfg.target == "mixed" else ex.cfg.target, normalizer=ex.normalizer,
+                  expert=expert)
     torch.manual_seed(cfg.seed)
     report = distill_expert(policy, expert, ds, cfg)
     out = Path(out)

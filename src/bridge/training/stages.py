@@ -40,8 +40,9 @@ Hook = Callable[[int, float], None]
 
 
 # ---------------------------------------------------------------------- data
-def sampler_config(cfg: ExperimentConfig):
-    """The data layer's SamplerConfig: horizons from the policy config, the rest from ``sampler``."""
+def sampler_config(cfg: ExperimentConfig, expert: str = "base"):
+    """The data layer's SamplerConfig: horizons (and whether ``expert``'s state has the force) from
+    the policy config, the rest from ``sampler``."""
     from bridge.data.images import JitterConfig
     from bridge.data.sampler import SamplerConfig
 
@@ -50,7 +51,7 @@ def sampler_config(cfg: ExperimentConfig):
     return SamplerConfig.from_policy(
         p, extra_latency_steps=s.latency_steps, image_size=(s.image_size or p.encoder.image_size) if rgb else None,
         jitter=JitterConfig() if s.jitter else None, mask_path=s.mask_path, validate=s.validate,
-        action_rot6d=s.action_rot6d, action_norm=s.action_norm,
+        action_rot6d=s.action_rot6d, action_norm=s.action_norm, use_force=p.expert_force(expert),
     )
 
 
@@ -76,22 +77,23 @@ def validate_datasets(paths: Paths, role: str, need_desired: bool = False) -> li
     return paths
 
 
-def _dataset(cfg: ExperimentConfig, paths: Paths, target: str, normalizer=None, train: bool = True):
+def _dataset(cfg: ExperimentConfig, paths: Paths, target: str, normalizer=None, train: bool = True,
+             expert: str = "base"):
     from bridge.data.sampler import SequenceDataset
 
-    ds = SequenceDataset([str(p) for p in paths], sampler_config(cfg), target=target, normalizer=normalizer,
+    ds = SequenceDataset([str(p) for p in paths], sampler_config(cfg, expert), target=target, normalizer=normalizer,
                          train=train)
     if len(ds) == 0:
         raise DataError(f"{paths[0]}: no training samples")
     return ds
 
 
-def _processor(pcfg, normalizer, ds):
+def _processor(pcfg, normalizer, ds, expert: str = "base"):
     """The expert's run-time processor with the image preprocessing ``ds`` trains it on (resize,
     gripper mask; no jitter): saved with the checkpoint and applied in ``policy.step``."""
     from bridge.policy.processor import ExpertProcessor
 
-    return ExpertProcessor.for_policy(pcfg, normalizer, transform=ds.image_transform)
+    return ExpertProcessor.for_policy(pcfg, normalizer, transform=ds.image_transform, expert=expert)
 
 
 def _fit_policy_to_data(pcfg, ds) -> None:
@@ -312,7 +314,7 @@ def train_support(cfg: ExperimentConfig, base_ckpt, paths: Paths, out_dir, resum
     frozen_before = _state_snapshot(policy)
     # the support expert reads inputs through the base-fitted encoder/adapter: base input statistics,
     # its own (support data) action statistics
-    ds = _dataset(cfg, paths, "desired")
+    ds = _dataset(cfg, paths, "desired", expert="support")
     normalizer = merge_normalizers(policy.experts["base"].normalizer, ds.normalizer)
     ds.normalizer = normalizer  # before the split, which shares it
     train_set, val_set = ds.split(cfg.train.val_fraction, seed=cfg.train.seed)
@@ -330,7 +332,7 @@ def train_support(cfg: ExperimentConfig, base_ckpt, paths: Paths, out_dir, resum
     out = _prepare_out(out_dir, cfg)
     torch.manual_seed(cfg.train.seed)
     support = policy.add_support(scfg, normalizer)
-    support.processor = _processor(policy.cfg, normalizer, ds)
+    support.processor = _processor(policy.cfg, normalizer, ds, expert="support")
     base_images = policy.experts["base"].processor.image_step
     if base_images is not None and not base_images.same_settings(support.processor.image_step):
         # at run time the shared encoder reads the images the base processor makes

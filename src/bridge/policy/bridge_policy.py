@@ -231,7 +231,7 @@ class BridgePolicy(nn.Module):
         the experts' gains and the switching rule."""
         cfg = self.cfg
         sw = cfg.switching
-        return {"name": cfg.name, "mode": cfg.mode, "use_force": cfg.use_force, **cfg.window.to_dict(),
+        return {"name": cfg.name, "mode": cfg.mode, "use_force": cfg.reads_force, **cfg.window.to_dict(),
                 "action_dt": cfg.window.action_dt, "observation": cfg.observation_keys(),
                 "history": {"window": cfg.window.to_dict(), "use_images": cfg.mode != "lowdim"},
                 "experts": {name: ex.gains.to_dict() for name, ex in self.experts.items()},

@@ -6,6 +6,8 @@ datasets and frozen base experts.
     python benchmarks/support_study.py --bench DIR --out runs/support --shard 0/2 &             # one per core
     python benchmarks/support_study.py --bench DIR --out runs/support --shard 1/2 &
     python benchmarks/support_study.py --out runs/support --report                              # tables only
+    python benchmarks/support_study.py --bench DIR --out runs/support_takeover --tasks pipe --seeds 0 \
+        --data support_takeover --variants wide_raw,wide_raw_force --reference wide_raw --bridge
 
 A *variant* is ``configs/cpu/support.yaml`` with overrides of the support expert's head width and
 ``reads`` ("latent": the frozen base adapter's Z_latent, Stage 2's pi_s(phi_s(Z_latent)); "raw": its own
@@ -13,10 +15,13 @@ adapter on (Z_vision, Z_state), the paper's inference equation).  Each variant i
 bench's support step budget on the bench's support demos against the bench's base expert of the same
 training seed (``<task>/ckpt/base`` for the bench's first seed, ``<task>/seed<k>/ckpt/base`` otherwise),
 then run alone under the bench's protocol: its trials per position and trial seeds, faulted attempts
-re-run up to 10 times, replanning every 0.4 s.  Every finished evaluation is a file; a killed run
-resumes.  ``results.json`` / ``report.md`` hold per variant the pooled success over training seeds
-(Wilson 95 %), the per-seed figures, and an exact McNemar test against ``--reference`` on the same
-trials, with the CPU, the load and the git commit.
+re-run up to 10 times, replanning every 0.4 s.  ``--data ROLE`` trains on another of the bench's
+support datasets (e.g. ``support_takeover``, the takeover study's segments); ``--bridge`` also trains
+a router on the base and that support expert (``configs/cpu/router.yaml``, the bench's router steps)
+and runs the whole BRIDGE on the full task, paired with the reference variant's BRIDGE likewise.
+Every finished evaluation is a file; a killed run resumes.  ``results.json`` / ``report.md`` hold per
+variant the pooled success over training seeds (Wilson 95 %), the per-seed figures, and an exact
+McNemar test against ``--reference`` on the same trials, with the CPU, the load and the git commit.
 """
 
 from __future__ import annotations
@@ -38,6 +43,8 @@ VARIANTS: dict[str, dict] = {
     "narrow_raw": {"head": {"down_dims": [24, 48, 96]}, "reads": "raw"},
     "wide_latent": {"head": {"down_dims": [32, 64, 128]}, "reads": "latent"},
     "wide_raw": {"head": {"down_dims": [32, 64, 128]}, "reads": "raw"},
+    # the EE-frame force in the support expert's own state (the base, trained on handheld data, has none)
+    "wide_raw_force": {"head": {"down_dims": [32, 64, 128]}, "reads": "raw", "use_force": True},
 }
 
 
@@ -72,19 +79,24 @@ def run_one(args, task: str, variant: str, tseed: int) -> None:
 
     where = args.out / task / variant / f"seed{tseed}"
     result = where / "eval.json"
+    whole = where / "bridge.json"
     preset = get_preset("cpu")
     steps = args.steps or preset.steps["support"]
     trials_per_position = args.trials or preset.trials(task)
     if result.exists():
         done = json.loads(result.read_text())
-        if done.get("steps") != steps:
-            raise SystemExit(f"{result}: trained {done.get('steps')} steps, not {steps}; "
-                             "give another --out for another step count")
+        if done.get("steps") != steps or done.get("data", "support") != args.data:
+            raise SystemExit(f"{result}: trained {done.get('steps')} steps on {done.get('data', 'support')}, not "
+                             f"{steps} on {args.data}; give another --out")
+        if args.bridge and not whole.exists():
+            run_bridge(args, task, variant, tseed, where / "ckpt" / "policy", whole)
         return
     over = {"policy": {"support": VARIANTS[variant]},
             "train": {"seed": tseed, "max_steps": steps, "logging": {"progress_bar": False}}}
     cfg = load_config("cpu/support", overrides=over)
-    data = args.bench / task / "data" / "support.zarr"
+    data = args.bench / task / "data" / f"{args.data}.zarr"
+    if not data.is_dir():
+        raise SystemExit(f"{data}: no {args.data} dataset in the bench (the takeover study records support_takeover)")
     base = base_checkpoint(args.bench, task, tseed, args.first_seed)
     _say(f"{task} {variant} seed {tseed}: train {steps} steps")
     t0 = time.perf_counter()
@@ -100,11 +112,47 @@ def run_one(args, task: str, variant: str, tseed: int) -> None:
                       replan_period_s=preset.replan_period_s, threads=1, workers=1,
                       reset_options={"start": "pre_insert"})
     write_json_atomic(result, {"task": task, "variant": variant, "overrides": VARIANTS[variant], "train_seed": tseed,
-                               "steps": steps, "train_wall_s": train_s, "eval_wall_s": time.perf_counter() - t0,
+                               "steps": steps, "data": args.data, "train_wall_s": train_s,
+                               "eval_wall_s": time.perf_counter() - t0,
                                "cpu": cpu_model(), "load": os.getloadavg(), "code": code_version(),
                                "trials": [t.to_dict() for t in trials]})
     outcomes = trial_outcomes(trials)
     _say(f"{task} {variant} seed {tseed}: {sum(o.success for o in outcomes)} of {len(outcomes)}")
+    if args.bridge:
+        run_bridge(args, task, variant, tseed, ckpt, whole)
+
+
+def run_bridge(args, task: str, variant: str, tseed: int, support_ckpt: Path, result: Path) -> None:
+    """A router on the base and ``support_ckpt`` (the bench's router config and steps), then the whole
+    BRIDGE on the full task under the bench's protocol."""
+    from bridge.atomic_io import write_json_atomic
+    from bridge.eval.bench_manifest import code_version
+    from bridge.eval.presets import get_preset
+    from bridge.eval.success_stats import trial_outcomes
+    from bridge.eval.trials import evaluate
+    from bridge.policy import BridgePolicy
+    from bridge.training import stages
+    from bridge.training.config import load_config
+
+    preset = get_preset("cpu")
+    cfg = load_config("cpu/router", overrides={"train": {"seed": tseed, "logging": {"progress_bar": False}},
+                                                "router": {"steps": preset.steps["router"]}})
+    base = base_checkpoint(args.bench, task, tseed, args.first_seed)
+    data = [str(args.bench / task / "data" / f"{r}.zarr") for r in ("base", args.data)]
+    _say(f"{task} {variant} seed {tseed}: train the router, evaluate BRIDGE on the full task")
+    ckpt = stages.train_router(cfg, str(base), str(support_ckpt), data[:1], data[1:], str(result.parent / "router"),
+                               resume=True)
+    t0 = time.perf_counter()
+    trials = evaluate(BridgePolicy.from_pretrained(str(ckpt)), task,
+                      trials_per_position=args.trials or preset.trials(task), seed=args.seed,
+                      method=f"bridge_{variant}", max_retries=preset.max_fault_retries,
+                      max_episode_s=preset.max_episode_s, replan_period_s=preset.replan_period_s, threads=1,
+                      workers=1)
+    write_json_atomic(result, {"task": task, "variant": variant, "train_seed": tseed, "data": args.data,
+                               "eval_wall_s": time.perf_counter() - t0, "cpu": cpu_model(), "load": os.getloadavg(),
+                               "code": code_version(), "trials": [t.to_dict() for t in trials]})
+    outcomes = trial_outcomes(trials)
+    _say(f"{task} BRIDGE with {variant} seed {tseed}: {sum(o.success for o in outcomes)} of {len(outcomes)}")
 
 
 def collect(out: Path, reference: str) -> dict:

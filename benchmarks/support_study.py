@@ -159,9 +159,10 @@ def collect(out: Path, reference: str) -> dict:
     from bridge.eval.success_stats import TrialResult, paired_comparison, trial_outcomes, wilson
 
     runs: dict = {}
-    for f in sorted(out.glob("*/*/seed*/eval.json")):
+    for f in sorted(out.glob("*/*/seed*/eval.json")) + sorted(out.glob("*/*/seed*/bridge.json")):
         d = json.loads(f.read_text())
-        runs.setdefault(d["task"], {}).setdefault(d["variant"], {})[d["train_seed"]] = d
+        name = d["variant"] if f.name == "eval.json" else f"bridge_{d['variant']}"  # the whole BRIDGE, full task
+        runs.setdefault(d["task"], {}).setdefault(name, {})[d["train_seed"]] = d
     table: dict = {}
     for task, variants in runs.items():
         trials = {v: {s: [TrialResult.from_dict(t) for t in d["trials"]] for s, d in seeds.items()}
@@ -172,14 +173,17 @@ def collect(out: Path, reference: str) -> dict:
             k, n = sum(o.success for o in outs), len(outs)
             row = {"successes": k, "trials": n, "ci95": wilson(k, n),
                    "seeds": {s: sum(o.success for o in trial_outcomes(t)) for s, t in sorted(per_seed.items())},
-                   "overrides": VARIANTS.get(v),
-                   "train_wall_s": {s: variants[v][s]["train_wall_s"] for s in sorted(variants[v])},
+                   "overrides": VARIANTS.get(v.removeprefix("bridge_")),
+                   "measure": "BRIDGE, full task" if v.startswith("bridge_") else "alone, from pre_insert",
+                   "data": sorted({variants[v][s].get("data", "support") for s in variants[v]}),
+                   "train_wall_s": {s: variants[v][s].get("train_wall_s") for s in sorted(variants[v])},
                    "code": sorted({json.dumps(variants[v][s]["code"]) for s in variants[v]})}
-            if v != reference and reference in trials:
-                common = sorted(set(per_seed) & set(trials[reference]))
+            ref = f"bridge_{reference}" if v.startswith("bridge_") else reference
+            if v != ref and ref in trials:
+                common = sorted(set(per_seed) & set(trials[ref]))
                 if common:
                     row["vs_reference"] = paired_comparison({s: per_seed[s] for s in common},
-                                                            {s: trials[reference][s] for s in common})
+                                                            {s: trials[ref][s] for s in common})
             rows[v] = row
         table[task] = rows
     return table
@@ -191,11 +195,11 @@ def report(out: Path, reference: str) -> None:
     table = collect(out, reference)
     write_json_atomic(out / "results.json", {"reference": reference, "tasks": table, "cpu": cpu_model()})
     lines = ["# The support expert alone from its start (`benchmarks/support_study.py`)", "",
-             f"Reference for the paired test: `{reference}`. CPU: {cpu_model()}.", ""]
+             f"Reference for the paired test: `{reference}` (BRIDGE rows: BRIDGE with it). CPU: {cpu_model()}.", ""]
     for task, rows in table.items():
         lines += [f"## {task}", "",
-                  "| variant | head | reads | per seed | pooled | Wilson 95 % | vs reference | McNemar p |",
-                  "|---|---|---|---|---|---|---|---|"]
+                  "| variant | measure | data | head | reads | force | per seed | pooled | Wilson 95 % | vs reference "
+                  "| McNemar p |", "|---|---|---|---|---|---|---|---|---|---|---|"]
         for v, r in rows.items():
             o = r["overrides"] or {}
             seeds = " / ".join(f"{k}" for k in r["seeds"].values())
@@ -203,7 +207,8 @@ def report(out: Path, reference: str) -> None:
             c = r.get("vs_reference")
             vs = f"+{c['b']} / -{c['c']} of {c['n_pairs']}" if c else ""
             p = f"{c['p_value']:.2g}" if c else ""
-            lines.append(f"| {v} | {o.get('head', {}).get('down_dims')} | {o.get('reads')} | {seeds} | "
+            lines.append(f"| {v} | {r['measure']} | {', '.join(r['data'])} | {o.get('head', {}).get('down_dims')} | "
+                         f"{o.get('reads')} | {'yes' if o.get('use_force') else 'no'} | {seeds} | "
                          f"{r['successes']}/{r['trials']} | [{100 * lo:.0f}, {100 * hi:.0f}] | {vs} | {p} |")
         lines.append("")
     write_text_atomic(out / "report.md", "\n".join(lines))
@@ -223,6 +228,10 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="support training steps (default: the cpu preset's)")
     ap.add_argument("--trials", type=int, default=None, help="trials per position (default: the cpu preset's)")
     ap.add_argument("--shard", default="0/1", help="i/n: run every n-th job from the i-th")
+    ap.add_argument("--data", default="support", help="the bench's support dataset to train on (<task>/data/ROLE.zarr; "
+                                                      "e.g. support_takeover)")
+    ap.add_argument("--bridge", action="store_true", help="also train a router and evaluate the whole BRIDGE on the "
+                                                          "full task")
     ap.add_argument("--report", action="store_true", help="only collect what is done")
     args = ap.parse_args(argv)
     if not args.report:

@@ -4,12 +4,12 @@ policy:
   mode: lowdim
   name: teleop
   # The EE-frame force in the state: a teleoperated expert runs on the robot, which measures it, and
-  # in a push the command leads the pose by up to ~13 mm, which only the force tells it.  On the
-  # bench's data and trials (learning study): battery 26/30 with it against 20/30 without at 5000
-  # steps (seed 0; 8 won, 2 lost), pipe 16/30 against 7/30 at 10000 (seeds 0, 1; 13 won, 4 lost,
-  # p = 0.049), pushes that stop short 2 against 9 (docs/experiments.md, "What limits the pipe
-  # teleop base").  The paper's state has no force; the handheld base and the naive mix (trained on
-  # handheld data, which has none) keep it that way.
+  # in a push the command leads the pose by up to ~13 mm, which only the force tells it.  Pipe, on
+  # the bench's data and trials (learning study, seeds 0, 1): 16/30 with it against 7/30 without at
+  # 10000 steps (13 won, 4 lost, p = 0.049), pushes that stop short 2 against 9.  Battery, the `cpu`
+  # bench at three training seeds: 67/90 against 70/90 (15 won, 18 lost, p = 0.73), no difference
+  # (docs/experiments.md, "What limits the pipe teleop base").  The paper's state has no force; the
+  # handheld base and the naive mix (trained on handheld data, which has none) keep it that way.
   use_force: true
   encoder: {dim: 64, n_heads: 4, n_queries: 4, perceiver_blocks: 1, weights: null, scene_dim: 0}
   base:

@@ -161,6 +161,7 @@ def test_a_resume_refuses_checkpoints_of_a_training_with_another_config(data, ch
     stages.train_support(cfg, checkpoints["base"], [data["support"]], tmp_path / "s", resume=True, steps=3)
     other = load_config("cpu/support", {**TINY_LATENT, "train": {**TINY_LATENT.get("train", {}), "seed": 5}})
     other.train.optim.lr = 2 * cfg.train.optim.lr
-    with pytest.raises(ConfigError, match=r"s/config\.yaml: .* another config \(train\.seed, train\.optim differ\)"):
+    differ = r"another config \(train\.seed, train\.optim\.lr differ\)"
+    with pytest.raises(ConfigError, match=r"s/config\.yaml: .* " + differ):
         stages.train_support(other, checkpoints["base"], [data["support"]], tmp_path / "s", resume=True, steps=4)
     assert load_config(tmp_path / "s" / "config.yaml").train.seed == cfg.train.seed  # not overwritten

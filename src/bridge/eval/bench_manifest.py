@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 from bridge.atomic_io import write_json_atomic
 from bridge.errors import ConfigError
 from bridge.eval.presets import TASKS
+from bridge.training.config import changed_leaves
 
 if TYPE_CHECKING:
     from bridge.eval.bench import BenchOptions
@@ -271,24 +272,3 @@ def forget_stage_parts(out: Path, stages) -> list[str]:
     for trash in aside:
         remove_path(trash)
     return keys
-
-
-def changed_leaves(old: dict, new: dict, default: dict | None = None, prefix: str = "") -> list[str]:
-    """Dotted keys whose values differ between two nested config dicts.  A key the old run did not
-    record (a field added to the code since) counts as its code default there."""
-    out = []
-    default = default if isinstance(default, dict) else {}
-    for k in new:
-        name = f"{prefix}{k}"
-        if k in old:
-            a = old[k]
-        elif k in default:
-            a = default[k]
-        else:
-            continue
-        b = new[k]
-        if isinstance(a, dict) and isinstance(b, dict):
-            out += changed_leaves(a, b, default.get(k), name + ".")
-        elif a != b:
-            out.append(name)
-    return out

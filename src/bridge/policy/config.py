@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from bridge.control.gains import Gains, profile
+from bridge.data.features import state_dim as _state_dim
 from bridge.data.schema import WindowSpec
 from bridge.dataclass_build import build_dataclass
 from bridge.errors import ConfigError, DataError
@@ -127,7 +128,7 @@ class PolicyConfig:
 
     @property
     def state_dim(self) -> int:
-        return 16 + (3 if self.use_force else 0)
+        return _state_dim(self.use_force)
 
     def expert_force(self, expert: str) -> bool:
         """Whether expert ``expert`` ("base" or "support") reads the force in its state."""
@@ -136,7 +137,7 @@ class PolicyConfig:
         return self.use_force if own is None else bool(own)
 
     def expert_state_dim(self, expert: str) -> int:
-        return 16 + (3 if self.expert_force(expert) else 0)
+        return _state_dim(self.expert_force(expert))
 
     @property
     def reads_force(self) -> bool:

@@ -271,3 +271,24 @@ def _plain(x):
     if isinstance(x, (list, tuple)):
         return [_plain(v) for v in x]
     return x
+
+
+def changed_leaves(old: dict, new: dict, default: dict | None = None, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two nested config dicts.  A key the old run did not
+    record (a field added to the code since) counts as its code default there."""
+    out = []
+    default = default if isinstance(default, dict) else {}
+    for k in new:
+        name = f"{prefix}{k}"
+        if k in old:
+            a = old[k]
+        elif k in default:
+            a = default[k]
+        else:
+            continue
+        b = new[k]
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += changed_leaves(a, b, default.get(k), name + ".")
+        elif a != b:
+            out.append(name)
+    return out

@@ -33,7 +33,7 @@ from torch import nn
 from bridge.atomic_io import write_json_atomic
 from bridge.control.gains import Gains
 from bridge.errors import ConfigError, DataError
-from bridge.training.config import ExperimentConfig, TrainConfig, load_config, save_config
+from bridge.training.config import ExperimentConfig, TrainConfig, changed_leaves, load_config, save_config
 
 Paths = Sequence[str | os.PathLike]
 Hook = Callable[[int, float], None]
@@ -200,13 +200,7 @@ def _prepare_out(out_dir, cfg: ExperimentConfig) -> Path:
         import json
 
         old, new = (json.loads(json.dumps(c.to_dict())) for c in (load_config(saved), cfg))
-
-        def at(d, dotted):
-            for k in dotted.split("."):
-                d = d.get(k) if isinstance(d, dict) else None
-            return d
-
-        differ = [k for k in RESUME_FIXED if at(old, k) != at(new, k)]
+        differ = [k for k in changed_leaves(old, new) if any(k == f or k.startswith(f"{f}.") for f in RESUME_FIXED)]
         if differ:
             raise ConfigError(f"{saved}: {out} holds checkpoints of a training with another config "
                               f"({', '.join(differ)} differ); remove it to start afresh, or choose another --out")

@@ -62,6 +62,12 @@ def coerce(tp: Any, value: Any, where: str, *, hooks: Hooks | None = None) -> An
         if not isinstance(value, bool):
             raise ConfigError(f"{where}: expected true/false, got {value!r}")
         return value
+    if tp is float and isinstance(value, str):
+        # YAML 1.1 (PyYAML) reads ``1e-4`` (no dot) as text; a float field takes it as the number it spells
+        try:
+            value = float(value)
+        except ValueError:
+            pass
     if tp in (int, float):
         not_number = isinstance(value, bool) or not isinstance(value, (int, float))
         if not_number or (tp is int and not float(value).is_integer()):

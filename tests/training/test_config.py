@@ -72,3 +72,16 @@ def test_gains_in_a_file_replace_the_default_whole():
     assert k == [2000.0] * 3 + [60.0] * 3
     # damping derived from the new stiffness (critical), not the teleop profile's
     assert c.policy.base.gains.damping[0] == pytest.approx(2.0 * (2000.0 * 1.0) ** 0.5)
+
+
+def test_exponent_without_a_dot_is_a_float():
+    # PyYAML reads `2e-3` as text (YAML 1.1); `--set train.optim.lr=2e-3` must still mean 0.002
+    import yaml
+
+    assert yaml.safe_load("2e-3") == "2e-3"
+    c = load_config("cpu/teleop", {"train": {"optim": {"lr": yaml.safe_load("2e-3")}}})
+    assert c.train.optim.lr == pytest.approx(2e-3)
+    with pytest.raises(ConfigError, match=r"train\.optim\.lr"):
+        load_config("cpu/teleop", {"train": {"optim": {"lr": "fast"}}})
+    with pytest.raises(ConfigError, match=r"train\.batch_size"):
+        load_config("cpu/teleop", {"train": {"batch_size": "6e1"}})

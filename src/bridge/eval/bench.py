@@ -462,13 +462,18 @@ class Bench:
             # BRIDGE and the base policy; the baselines come after (jobs=1) or run beside (jobs=2)
             done = {m: self.evaluation(task, m, ck[CKPT_OF[m]], tseed=tseed) for m in METHODS
                     if m not in BESIDE_METHODS}
+            # what needs only BRIDGE's stages runs here too, while the baselines (the longer side with
+            # jobs=2) still train beside; each is a ledger part, so run_task reads them back
+            if self.preset.demonstrator:  # each expert against its demonstrator: the support expert alone
+                done[SUPPORT_ALONE] = self.evaluation(task, SUPPORT_ALONE, ck["support"], tseed=tseed,
+                                                      pin="support", start="pre_insert")
+                self.demonstrator(task)
+            if tseed == self.opts.seeds[0]:
+                self.analysis(task, data, ck[CKPT_OF["bridge"]])
         ck.update(self.baseline_trainings(task, data, tseed))  # with jobs=2 done beside: the ledger skips them
         for m in METHODS:
             if m not in done:  # jobs=2: read back
                 done[m] = self.evaluation(task, m, ck[CKPT_OF[m]], tseed=tseed)
-        if self.preset.demonstrator:  # each expert against its demonstrator: the support expert alone
-            done[SUPPORT_ALONE] = self.evaluation(task, SUPPORT_ALONE, ck["support"], tseed=tseed, pin="support",
-                                                  start="pre_insert")
         return ck, done
 
     def run_task(self, task: str) -> dict:

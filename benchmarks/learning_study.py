@@ -74,6 +74,8 @@ LEVERS = {lv.name: lv for lv in [
           {"policy": {"use_force": True}}, perturb=0.003),
     Lever("perturbed_force_x2", "perturbed_force on twice the full-teleop demos (the extra ones perturbed too)",
           {"policy": {"use_force": True}}, perturb=0.003, demos_scale=2.0),
+    Lever("perturbed_force_lr2e-3", "perturbed_force at learning rate 2e-3 (the preset's 5e-4; same batch, so the "
+          "same cost per step)", {"policy": {"use_force": True}, "train": {"optim": {"lr": 2e-3}}}, perturb=0.003),
     Lever("perturbed8_force", "perturbed_force with 8 mm perturbations: the ~10 mm a pipe policy drifts past the "
           "opening in closed loop (3 mm: the bench's)", {"policy": {"use_force": True}}, perturb=0.008),
     Lever("per_step", "the action chunk normalised per step (sampler.action_norm: per_step)",

@@ -121,10 +121,14 @@ PRESETS: dict[str, Preset] = {
     # baselines' 2 x 2000 steps on the second core, BRIDGE's 2000 + 1000 + router on the first; with
     # both cores training a batch-64 step takes ~0.09-0.13 s each).  4 trials per position (12 per
     # method, batched), the demonstrators from the same resets and each expert against its own (the
-    # support expert alone from pre_insert).  Timings and outcomes: docs/experiments.md, results/demo.
+    # support expert alone from pre_insert).  Learning rate 2e-3 (the configs' 5e-4): at 2000 steps on
+    # the same trials it takes the teleop base from 0/12 to 6/12 and the handheld base's reach from
+    # 2/12 to 6/12 and removes the faults; 4e-3 breaks the support expert (5/12).  Timings and
+    # outcomes: docs/experiments.md ("The demo"), results/demo.
     "demo": Preset("demo", scale=0.1, min_demos=6, eval_demos=4, max_teleop=12,
                    steps={"base": 2000, "support": 1000, "router": 200, "teleop": 2000, "mix": 2000},
-                   trials_per_position=4, max_fault_retries=2, replan_period_s=0.4, perturb=0.003),
+                   trials_per_position=4, max_fault_retries=2, replan_period_s=0.4, perturb=0.003,
+                   config_overrides={"train": {"optim": {"lr": 2e-3}}}),
     # `bridge bench --task all --preset cpu --jobs 2`: half of cpu_long's steps (at 2000 steps the
     # heads never picked, docs/experiments.md) and the paper's evaluation protocol: 10 trials per
     # position for pipe and battery, 5 for pulley, a faulted trial re-run up to 10 times.  The

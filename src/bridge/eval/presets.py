@@ -117,14 +117,15 @@ PRESETS: dict[str, Preset] = {
     "tiny": Preset("tiny", scale=0.0, min_demos=3, eval_demos=2, max_teleop=3,
                    steps={"base": 3, "support": 3, "router": 3, "teleop": 3, "mix": 3}, batch_size=8,
                    trials_per_position=1, max_fault_retries=1, max_episode_s=3.0, demonstrator=False),
-    # `bridge demo`: battery only, within 15 minutes on 2 cores with its default --jobs 2 (the
-    # baselines' 2 x 2000 steps on the second core, BRIDGE's 2000 + 1000 + router on the first; with
-    # both cores training a batch-64 step takes ~0.09-0.13 s each).  4 trials per position (12 per
-    # method, batched), the demonstrators from the same resets and each expert against its own (the
-    # support expert alone from pre_insert).  Learning rate 2e-3 (the configs' 5e-4): at 2000 steps on
-    # the same trials it takes the teleop base from 0/12 to 6/12 and the handheld base's reach from
-    # 2/12 to 6/12 and removes the faults; 4e-3 breaks the support expert (5/12).  Timings and
-    # outcomes: docs/experiments.md ("The demo"), results/demo.
+    # `bridge demo`: battery only, on 2 cores with its default --jobs 2 (the baselines' 2 x 2000 steps
+    # on the second core, BRIDGE's 2000 + 1000 + router on the first; with both cores training a
+    # batch-64 step takes ~0.09-0.13 s each on a Xeon with AMX, ~0.17 s on an AVX2 EPYC: 8.2 min and
+    # 14.3-16.0 min in all).  4 trials per position (12 per method, batched), the demonstrators from
+    # the same resets and each expert against its own (the support expert alone from pre_insert).
+    # The experts at learning rate 2e-3 (the configs' 5e-4; the router keeps its router.lr): at 2000
+    # steps on the same trials it takes the teleop base from 0/12 to 6/12 and the handheld base's
+    # reach from 2/12 to 6/12 and removes the faults; 4e-3 breaks the support expert (5/12).
+    # Timings and outcomes: docs/experiments.md ("The demo"), results/demo, results/demo_lr.
     "demo": Preset("demo", scale=0.1, min_demos=6, eval_demos=4, max_teleop=12,
                    steps={"base": 2000, "support": 1000, "router": 200, "teleop": 2000, "mix": 2000},
                    trials_per_position=4, max_fault_retries=2, replan_period_s=0.4, perturb=0.003,

@@ -3,7 +3,10 @@
 The fixture pins the sim's behaviour (physics, controller, calibration, reflexes, scripts): a
 change to any of them changes an outcome, a frame count, a phase label or a trajectory summary
 here.  Discrete values are compared exactly; float summaries with tolerances, because MuJoCo's and
-numpy's vectorised kernels round differently on other CPUs.
+numpy's vectorised kernels round differently on other CPUs (an Intel Xeon with AMX and an AVX2-only
+AMD EPYC agree on every discrete value; in contact, forces and the pulley ring's state drift apart
+by up to ~3e-3 N and ~5e-5 per frame).  Rotations are summarised as matrices: a rotation vector
+flips sign at pi, where a gripper pointing down sits, so rounding can flip a frame's.
 
 Regenerate the fixture only when a behaviour change is intended:
 
@@ -19,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bridge.data.poses import rotvec_to_mat
 from bridge.sim import make_env
 from bridge.sim.demos import record_episode
 
@@ -29,7 +33,10 @@ SEEDS = (0, 1)
 # robot B: the calibration error (believed vs true frame), gain scaling and command latency
 CASES = ([(task, "A", kind, s) for task in ("battery", "pipe", "pulley") for kind in KINDS for s in SEEDS]
          + [("battery", "B", "teleop", 0), ("pulley", "B", "support", 0)])
-RTOL, ATOL = 1e-5, 1e-5  # floats: final poses; sums over frames get ATOL scaled by the frame count
+RTOL, ATOL = 1e-5, 1e-5  # floats: final poses
+FORCE_RTOL = 1e-3  # peak and max contact force
+PER_FRAME = {"robot0_eef_force": 1e-2}  # sums over frames: this much per frame (N), else PER_FRAME_ATOL
+PER_FRAME_ATOL = 2e-4
 
 
 def _runs(labels: np.ndarray) -> list[list[int]]:
@@ -47,13 +54,23 @@ def _summary(frames: dict, info: dict) -> dict:
     s = {"outcome": info["outcome"], "success": bool(info["success"]), "faulted": bool(info["faulted"]),
          "error": info["error"], "frames": int(len(frames["timestamp"])), "keys": sorted(frames),
          "phases": _runs(frames["support_label"]), "score": float(info["score"]),
-         "peak_force": float(info["peak_force"]), "final_desired_pose": [float(v) for v in info["desired_pose"]],
+         "peak_force": float(info["peak_force"]),
+         "final_desired_pose": _continuous("pose", [info["desired_pose"]])[0].tolist(),
          "final_pos": frames["robot0_eef_pos"][-1].astype(float).tolist(),
-         "final_rot": frames["robot0_eef_rot_axis_angle"][-1].astype(float).tolist(),
+         "final_rot": _continuous("robot0_eef_rot_axis_angle", frames["robot0_eef_rot_axis_angle"][-1:])[0].tolist(),
          "max_force": float(np.linalg.norm(frames["robot0_eef_force"], axis=1).max()),
-         "sums": {k: np.asarray(v, dtype=np.float64).reshape(len(v), -1).sum(0).tolist()
-                  for k, v in sorted(frames.items()) if k != "support_label"}}
+         "sums": {k: _continuous(k, v).sum(0).tolist() for k, v in sorted(frames.items()) if k != "support_label"}}
     return s
+
+
+def _continuous(key: str, values) -> np.ndarray:
+    """Per-frame values, rotation vectors as matrices (action: [pos, rotvec, width]; pose: [pos, rotvec])."""
+    v = np.asarray(values, dtype=np.float64).reshape(len(values), -1)
+    if key == "robot0_eef_rot_axis_angle":
+        return rotvec_to_mat(v).reshape(len(v), 9)
+    if key in ("action", "pose"):  # [pos, rotvec(, width)]
+        return np.concatenate([v[:, :3], rotvec_to_mat(v[:, 3:6]).reshape(len(v), 9), v[:, 6:]], axis=1)
+    return v
 
 
 def _run_case(task: str, robot: str, kind: str, seed: int) -> dict:
@@ -107,12 +124,14 @@ def test_scripted_episode_matches_golden(golden, case):
     got = _run_case(*case)
     for k in ("outcome", "success", "faulted", "error", "frames", "keys", "phases"):
         assert got[k] == want[k], f"{_case_id(case)}: {k} {got[k]!r} != golden {want[k]!r}"
-    for k in ("score", "peak_force", "max_force", "final_desired_pose", "final_pos", "final_rot"):
-        assert _close(got[k], want[k], atol=1e-4 if "force" in k else ATOL), \
+    for k in ("score", "final_desired_pose", "final_pos", "final_rot"):
+        assert _close(got[k], want[k]), f"{_case_id(case)}: {k} {got[k]} != golden {want[k]}"
+    for k in ("peak_force", "max_force"):
+        assert np.isclose(got[k], want[k], rtol=FORCE_RTOL, atol=1e-4), \
             f"{_case_id(case)}: {k} {got[k]} != golden {want[k]}"
     n = want["frames"]
     for k, v in want["sums"].items():
-        assert _close(got["sums"][k], v, atol=ATOL * n * (10 if "force" in k else 1)), \
+        assert _close(got["sums"][k], v, atol=PER_FRAME.get(k, PER_FRAME_ATOL) * n), \
             f"{_case_id(case)}: sum of {k} {got['sums'][k]} != golden {v}"
 
 

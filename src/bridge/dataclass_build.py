@@ -45,6 +45,17 @@ def build_dataclass(cls: type, data: Any, where: str, *, hooks: Hooks | None = N
         raise ConfigError(f"{where}: {exc}") from None
 
 
+def float_text(value: Any) -> Any:
+    """YAML 1.1 (PyYAML) reads ``1e-4`` (no dot) as text: for a float field, the number it spells;
+    anything else unchanged (the caller's type check names it)."""
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            pass
+    return value
+
+
 def coerce(tp: Any, value: Any, where: str, *, hooks: Hooks | None = None) -> Any:
     """``value`` checked (and converted where lossless) to the type hint ``tp``."""
     if hooks and isinstance(tp, type) and tp in hooks:
@@ -62,12 +73,8 @@ def coerce(tp: Any, value: Any, where: str, *, hooks: Hooks | None = None) -> An
         if not isinstance(value, bool):
             raise ConfigError(f"{where}: expected true/false, got {value!r}")
         return value
-    if tp is float and isinstance(value, str):
-        # YAML 1.1 (PyYAML) reads ``1e-4`` (no dot) as text; a float field takes it as the number it spells
-        try:
-            value = float(value)
-        except ValueError:
-            pass
+    if tp is float:
+        value = float_text(value)
     if tp in (int, float):
         not_number = isinstance(value, bool) or not isinstance(value, (int, float))
         if not_number or (tp is int and not float(value).is_integer()):

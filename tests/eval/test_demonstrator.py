@@ -105,3 +105,7 @@ def test_a_perturbed_preset_records_its_teleoperated_sets_with_recoveries(tmp_pa
     assert "perturb" not in b.ledger.entries["battery/data/base"]
     with pytest.raises(ConfigError, match="perturb: invalid value 0.5"):
         get_preset("tiny").override({"perturb": 0.5})
+    # `--preset-set perturb=3e-3`: PyYAML reads the exponent without a dot as text
+    assert get_preset("tiny").override({"perturb": "3e-3"}).perturb == pytest.approx(0.003)
+    with pytest.raises(ConfigError, match="perturb: invalid value 'some'"):
+        get_preset("tiny").override({"perturb": "some"})

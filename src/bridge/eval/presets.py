@@ -9,8 +9,10 @@ battery 10 x L-C-R) unless a preset says fewer trials.
 from __future__ import annotations
 
 import dataclasses
+import typing
 from dataclasses import asdict, dataclass, field
 
+from bridge.dataclass_build import float_text
 from bridge.errors import ConfigError
 
 TASKS = ("pipe", "battery", "pulley")
@@ -83,6 +85,8 @@ class Preset:
             raise ConfigError(f"bench preset {self.name!r}: no field {bad[0]!r} to override; "
                               f"fields: {', '.join(sorted(names))}")
         new = dict(changes)
+        floats = {n for n, tp in typing.get_type_hints(Preset).items() if tp in (float, float | None)}
+        new.update({k: float_text(v) for k, v in new.items() if k in floats})
         if "steps" in new:
             steps = new["steps"]
             if isinstance(steps, dict):
@@ -102,12 +106,16 @@ class Preset:
         bad = sorted(set(self.steps) - set(STAGES))
         if bad:
             raise ConfigError(f"{where}: steps: unknown stage {bad[0]!r}; stages: {', '.join(STAGES)}")
-        for name, ok in (("scale", self.scale >= 0), ("min_demos", self.min_demos >= 1),
-                         ("eval_demos", self.eval_demos >= 1), ("image_size", self.image_size >= 1),
-                         ("perturb", 0 <= self.perturb <= 0.02),
-                         ("max_fault_retries", self.max_fault_retries >= 0),
-                         ("steps", all(int(v) >= 1 for v in self.steps.values()))):
-            if not ok:
+        for name, ok in (("scale", lambda: self.scale >= 0), ("min_demos", lambda: self.min_demos >= 1),
+                         ("eval_demos", lambda: self.eval_demos >= 1), ("image_size", lambda: self.image_size >= 1),
+                         ("perturb", lambda: 0 <= self.perturb <= 0.02),
+                         ("max_fault_retries", lambda: self.max_fault_retries >= 0),
+                         ("steps", lambda: all(int(v) >= 1 for v in self.steps.values()))):
+            try:
+                valid = ok()
+            except (TypeError, ValueError):  # e.g. text where a number belongs
+                valid = False
+            if not valid:
                 raise ConfigError(f"{where}: {name}: invalid value {getattr(self, name)!r}")
         return self
 

@@ -4,11 +4,13 @@
 
 Generates a few battery handheld demos, builds the `configs/cpu` base expert exactly as stage 1 does
 and times, per step at batch 64: fetching + collating the batch, forward + backward, gradient
-clipping, the AdamW step and the EMA update.  Each overhead is timed two ways in the same run:
-the per-parameter reference (torch's default AdamW loop, clipping over ``module.parameters()``,
-an EMA that walks ``state_dict()`` every step: what the trainer did before) against what the
-trainer now does (fused AdamW, foreach clipping over a cached list, foreach EMA lerp).  Prints
-figures and ratios; asserts nothing.  Run it on a quiet machine: other processes skew both columns.
+clipping, the AdamW step and the EMA update.  Each is timed two ways in the same run: the
+reference (samples fetched one by one and stacked, aten's mish in the U-Net, torch's default
+per-parameter AdamW loop, clipping over ``module.parameters()``, an EMA that walks ``state_dict()``
+every step) against what the trainer now does (the dataset's vectorised ``get_batch``,
+``unet1d.mish``'s one-exp CPU pass, fused AdamW, foreach clipping over a cached list, foreach EMA
+lerp).  Prints figures and ratios; asserts nothing.  Run it on a quiet machine: other processes
+skew both columns.
 """
 
 from __future__ import annotations
@@ -18,8 +20,10 @@ import os
 import statistics
 import tempfile
 import time
+from unittest import mock
 
 import torch
+import torch.nn.functional as F
 
 
 def _time(fn, steps: int) -> float:
@@ -42,6 +46,7 @@ def main() -> None:
 
     from bridge.eval.bench import training_config
     from bridge.eval.presets import get_preset
+    from bridge.models import unet1d
     from bridge.policy import BridgePolicy
     from bridge.sim import demos
     from bridge.training import stages
@@ -73,9 +78,14 @@ def main() -> None:
             p.grad = None
         module.compute_loss(batch).backward()
 
+    def fwd_bwd_aten_mish():  # the same pass with aten's mish (what the U-Net used before unet1d.mish)
+        with mock.patch.object(unet1d, "mish", F.mish):
+            fwd_bwd()
+
     fwd_bwd()
-    rows = [("batch fetch + collate", _time(lambda: default_collate([ds[i] for i in idx()]), args.steps), None),
-            ("forward + backward", _time(fwd_bwd, args.steps), None)]
+    rows = [("batch fetch + collate", _time(lambda: default_collate([ds[i] for i in idx()]), args.steps),
+             _time(lambda: ds.get_batch(idx()), args.steps)),
+            ("forward + backward", _time(fwd_bwd_aten_mish, args.steps), _time(fwd_bwd, args.steps))]
 
     o = cfg.train.optim
     plain = torch.optim.AdamW(params, lr=o.lr, betas=tuple(o.betas), eps=o.eps, weight_decay=o.weight_decay)

@@ -293,3 +293,29 @@ def test_action_rot6d_range_normalisation_round_trips(tmp_path):
     np.testing.assert_allclose(back[..., 3:9].numpy(), r6.numpy(), atol=1e-5)
     with pytest.raises(DataError, match="action_rot6d: 'minmax'"):
         SamplerConfig(action_rot6d="minmax")
+
+
+def test_get_batch_equals_the_stacked_samples_and_serves_the_trainer(tmp_path):
+    """The trainer's vectorised fetch gives exactly what stacking the samples one by one gives (low-dim
+    with scene and force, and with images, eval-mode so that no augmentation draws); bad indices fail."""
+    from bridge.training.trainer import _BatchFetch, batch_loader, default_collate
+
+    path = make_buffer(tmp_path / "d.zarr", n_episodes=3, lengths=[50, 40, 30], scene_dim=6, with_force=True)
+    ds = SequenceDataset(path, SamplerConfig(use_force=True))
+    idx = [0, 7, 49, 50, 119, -1, 60, 60]
+    want = default_collate([ds[i] for i in idx])
+    got = ds.get_batch(idx)
+    assert set(got) == set(want)
+    for k in want:
+        assert got[k].dtype == want[k].dtype and torch.equal(got[k], want[k]), k
+    with pytest.raises(IndexError):
+        ds.get_batch([0, 120])
+    img = make_buffer(tmp_path / "img.zarr", n_episodes=2, lengths=[12, 10], image_size=16)
+    ids = SequenceDataset(img, SamplerConfig(window=WindowSpec(image_horizon=2), image_size=8), train=False)
+    assert torch.equal(ids.get_batch([3, 15, 0])["image"], torch.stack([ids[i]["image"] for i in (3, 15, 0)]))
+    # the trainer's loader fetches whole batches through get_batch, in the batch sampler's order
+    batches = [[5, 1, 9], [30, 2]]
+    loader = batch_loader(ds, batches)
+    assert isinstance(loader.dataset, _BatchFetch)
+    for got, b in zip(loader, batches):
+        assert torch.equal(got["action"], torch.stack([ds[i]["action"] for i in b]))

@@ -15,7 +15,7 @@ from bridge.models import (
     SceneTokenizer,
 )
 from bridge.models.diffusion import HeadConfig
-from bridge.models.unet1d import MatmulConv1d, MatmulConvTranspose1d
+from bridge.models.unet1d import MatmulConv1d, MatmulConvTranspose1d, mish
 
 torch.set_num_threads(1)
 
@@ -262,3 +262,22 @@ def test_set_sampler_samples_as_a_head_built_with_those_settings():
     assert (a - before).abs().max() > 1e-3  # the 16-step stochastic sample of the same noise differs
     with pytest.raises(ValueError, match="num_inference_steps"):
         head.set_sampler(num_inference_steps=0)
+
+
+def test_cpu_training_mish_equals_aten_mish_and_its_gradient():
+    """unet1d.mish's one-exp training pass: aten's values and gradients, from far below zero to past
+    the exp clamp; inference (no gradient) takes aten's kernel itself."""
+    import torch.nn.functional as F
+
+    x = torch.cat([torch.linspace(-40, 40, 4001), torch.tensor([-88.0, 19.99, 20.0, 20.01, 60.0, 1e4])])
+    a, b = x.clone().requires_grad_(), x.clone().requires_grad_()
+    g = torch.randn(x.shape, generator=torch.Generator().manual_seed(0))
+    ya, yb = mish(a), F.mish(b)
+    assert ya.grad_fn is not None and type(ya.grad_fn).__name__ != type(yb.grad_fn).__name__  # the CPU pass ran
+    torch.testing.assert_close(ya, yb, rtol=1e-5, atol=1e-6)
+    ya.backward(g)
+    yb.backward(g)
+    torch.testing.assert_close(a.grad, b.grad, rtol=1e-4, atol=1e-5)
+    assert torch.isfinite(a.grad).all()
+    with torch.no_grad():
+        assert torch.equal(mish(x), F.mish(x))

@@ -308,6 +308,10 @@ class SequenceDataset(Dataset):
 
     def _raw(self, idx: int) -> tuple[dict[str, np.ndarray], int, int]:
         e, t = int(self._anchor_episode[idx]), int(self._anchor_t[idx])
+        return self._raw_at(e, t), e, t
+
+    def _raw_at(self, e, t) -> dict[str, np.ndarray]:
+        """Unnormalised low-dim features of anchors (e, t): scalars for one sample, arrays for a batch."""
         s = self.source
         sidx, spad, _, aidx, apad = self._indices(e, t)
         cur = s.starts[e] + t
@@ -320,7 +324,23 @@ class SequenceDataset(Dataset):
         }
         if s.scene is not None:
             out["scene"] = s.scene[sidx]
-        return out, e, t
+        return out
+
+    def _tensors(self, raw: dict[str, np.ndarray], e, t) -> dict[str, torch.Tensor]:
+        norm = self.normalizer
+        out = {
+            "state": torch.from_numpy(_n(norm, "state", raw["state"])),
+            "action": torch.from_numpy(_n(norm, "action", raw["action"])),
+            "action_is_pad": torch.from_numpy(np.ascontiguousarray(raw["action_is_pad"])),
+            "state_is_pad": torch.from_numpy(np.ascontiguousarray(raw["state_is_pad"])),
+            "support_label": torch.from_numpy(np.ascontiguousarray(raw["support_label"])),
+            "privileged": torch.from_numpy(raw["privileged"]),
+            "episode_index": torch.as_tensor(e, dtype=torch.int64),
+            "frame_index": torch.as_tensor(t, dtype=torch.int64),
+        }
+        if "scene" in raw:
+            out["scene"] = torch.from_numpy(_n(norm, "scene", raw["scene"]))
+        return out
 
     def __getitem__(self, idx: int) -> dict[str, torch.Tensor]:
         if not 0 <= idx < len(self):
@@ -329,21 +349,27 @@ class SequenceDataset(Dataset):
             else:
                 raise IndexError(idx)
         raw, e, t = self._raw(idx)
-        norm = self.normalizer
-        out = {
-            "state": torch.from_numpy(_n(norm, "state", raw["state"])),
-            "action": torch.from_numpy(_n(norm, "action", raw["action"])),
-            "action_is_pad": torch.from_numpy(raw["action_is_pad"]),
-            "state_is_pad": torch.from_numpy(raw["state_is_pad"]),
-            "support_label": torch.from_numpy(raw["support_label"]),
-            "privileged": torch.from_numpy(raw["privileged"]),
-            "episode_index": torch.tensor(e, dtype=torch.int64),
-            "frame_index": torch.tensor(t, dtype=torch.int64),
-        }
-        if "scene" in raw:
-            out["scene"] = torch.from_numpy(_n(norm, "scene", raw["scene"]))
+        out = self._tensors(raw, e, t)
         if self.source.has_images:
             out["image"] = self._image(e, t)
+        return out
+
+    def get_batch(self, indices: Sequence[int]) -> dict[str, torch.Tensor]:
+        """A whole batch, already collated: the values of stacking ``self[i]`` for each index, in
+        one vectorised pass over the pose matrices (the trainer fetches its batches this way; a
+        batch-64 fetch took ~12 of a ~135 ms CPU train step sample by sample,
+        ``benchmarks/train_step_overheads.py``).  Images are still decoded per sample, in order."""
+        n = len(self)
+        idx = np.asarray(list(indices), dtype=np.int64).reshape(-1)
+        bad = (idx < -n) | (idx >= n)
+        if bad.any():
+            raise IndexError(int(idx[bad][0]))
+        idx = np.where(idx < 0, idx + n, idx)
+        e, t = self._anchor_episode[idx], self._anchor_t[idx]
+        out = self._tensors(self._raw_at(e, t), e, t)
+        if self.source.has_images:
+            out["image"] = torch.stack([self._image(int(a), int(b)) for a, b in zip(e, t)]) if len(idx) else \
+                torch.empty((0,))
         return out
 
     def _image(self, e: int, t: int) -> torch.Tensor:

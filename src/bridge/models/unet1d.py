@@ -100,6 +100,43 @@ def _packed_matmul(cols: torch.Tensor, packed: torch.Tensor, bias: torch.Tensor 
     return torch.addmm(bias, cols, packed) if bias is not None else cols @ packed
 
 
+class _MishCPU(torch.autograd.Function):
+    """Mish, x * tanh(softplus(x)), as x * n / (n + 2) with n = e^x (e^x + 2) (the same function:
+    tanh(log(1 + e^x)) = ((1 + e^x)^2 - 1) / ((1 + e^x)^2 + 1)), and its derivative
+    tanh(sp) + x * (1 - tanh(sp)^2) * sigmoid(x) from the saved e^x.  One exp instead of
+    aten's exp, log1p and tanh per element: a training step's mish forward + backward ran 2.3x
+    faster on an AVX2 CPU (``benchmarks/train_step_overheads.py``).  e^x is taken at min(x, 20),
+    where tanh(softplus(x)) is 1 in fp32."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        e = torch.exp(x.clamp(max=20.0))
+        n = e * (e + 2.0)
+        t = n / (n + 2.0)
+        ctx.save_for_backward(x, t, e)
+        return x * t
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        x, t, e = ctx.saved_tensors
+        return grad * (t + x * (1.0 - t * t) * (e / (1.0 + e)))
+
+
+def mish(x: torch.Tensor) -> torch.Tensor:
+    """Mish; a CPU training pass (fp32, a gradient to take) uses :class:`_MishCPU`, inference and
+    GPUs keep aten's single kernel (at batch 1 one kernel beats several)."""
+    if x.requires_grad and x.device.type == "cpu" and x.dtype == torch.float32:
+        return _MishCPU.apply(x)
+    return F.mish(x)
+
+
+class Mish(nn.Module):
+    """``nn.Mish`` through :func:`mish` (no parameters: state dicts are unchanged)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return mish(x)
+
+
 class Conv1dBlock(nn.Sequential):
     """Conv1d -> GroupNorm -> Mish."""
 
@@ -107,7 +144,7 @@ class Conv1dBlock(nn.Sequential):
         super().__init__(
             MatmulConv1d(in_ch, out_ch, kernel_size, padding=kernel_size // 2),
             nn.GroupNorm(n_groups, out_ch),
-            nn.Mish(),
+            Mish(),
         )
 
 
@@ -128,10 +165,10 @@ class FiLMResidualBlock(nn.Module):
     def cond_part(self, cond: torch.Tensor | None) -> torch.Tensor | None:
         if self.film_cond is None or cond is None:
             return None
-        return self.film_cond(F.mish(cond))
+        return self.film_cond(mish(cond))
 
     def step_part(self, step_emb: torch.Tensor) -> torch.Tensor:
-        return self.film_step(F.mish(step_emb))
+        return self.film_step(mish(step_emb))
 
     def forward(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
         """``film`` (B, 2 * out_ch): the summed step and conditioning FiLM vector of this block."""
@@ -166,7 +203,7 @@ class ConditionalUnet1D(nn.Module):
         self.step_encoder = nn.Sequential(
             SinusoidalStepEmbedding(step_embed_dim),
             nn.Linear(step_embed_dim, 4 * step_embed_dim),
-            nn.Mish(),
+            Mish(),
             nn.Linear(4 * step_embed_dim, step_embed_dim),
         )
         block = lambda i, o: FiLMResidualBlock(i, o, step_embed_dim, cond_dim, kernel_size, n_groups)  # noqa: E731

@@ -422,6 +422,10 @@ class _TensorSet(torch.utils.data.Dataset):
     def __getitem__(self, i):
         return {k: v[i] for k, v in self.t.items()}
 
+    def get_batch(self, indices):  # a collated batch in one gather (the trainer's batched fetch)
+        i = torch.as_tensor(list(indices), dtype=torch.int64)
+        return {k: v[i] for k, v in self.t.items()}
+
 
 def _binary_stats(pred: np.ndarray, truth: np.ndarray) -> dict:
     pred, truth = np.asarray(pred, bool), np.asarray(truth, bool)

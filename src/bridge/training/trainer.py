@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
-from torch.utils.data import DataLoader, Dataset, Sampler
+from torch.utils.data import BatchSampler, DataLoader, Dataset, Sampler, SequentialSampler
 
 from bridge import precision
 from bridge.atomic_io import atomic_dir, atomic_open
@@ -110,6 +110,29 @@ class _Objective(nn.Module):
 
 def default_collate(samples: list[dict]) -> dict:
     return torch.utils.data.default_collate(samples)
+
+
+class _BatchFetch(Dataset):
+    """A dataset indexed by a whole batch of indices, through its ``get_batch`` (a vectorised fetch
+    of what ``default_collate`` would stack from its samples one by one)."""
+
+    def __init__(self, dataset):
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, indices: list[int]):
+        return self.dataset.get_batch(indices)
+
+
+def batch_loader(dataset: Dataset, batch_sampler: Iterable[list[int]], collate_fn: Callable = default_collate,
+                 **kw) -> DataLoader:
+    """A DataLoader over ``batch_sampler``'s batches; a dataset with ``get_batch`` (and the default
+    collate) serves each batch in one call, any other one sample by sample."""
+    if collate_fn is default_collate and callable(getattr(dataset, "get_batch", None)):
+        return DataLoader(_BatchFetch(dataset), sampler=batch_sampler, batch_size=None, **kw)
+    return DataLoader(dataset, batch_sampler=batch_sampler, collate_fn=collate_fn, **kw)
 
 
 @dataclass
@@ -204,8 +227,8 @@ class Trainer:
         # and worker seeds depend only on where in the data order the iterator starts
         g = torch.Generator().manual_seed(self.cfg.seed * 7919 + self.sampler.epoch * 100_003 + self.sampler.position
                                           + 1_000_000_007 * self.accelerator.process_index)
-        return DataLoader(self.train_set, batch_sampler=self.sampler, collate_fn=self.collate_fn, generator=g,
-                          num_workers=self.cfg.num_workers, pin_memory=self.accelerator.device.type == "cuda")
+        return batch_loader(self.train_set, self.sampler, self.collate_fn, generator=g,
+                            num_workers=self.cfg.num_workers, pin_memory=self.accelerator.device.type == "cuda")
 
     def _to_device(self, batch):
         dev = self.accelerator.device
@@ -313,7 +336,8 @@ class Trainer:
         """Mean loss over the first ``val_batches`` batches in a fixed order and a fixed noise seed,
         without touching the training RNG stream."""
         losses = []
-        loader = DataLoader(self.val_set, batch_size=self.cfg.batch_size, shuffle=False, collate_fn=self.collate_fn)
+        order = BatchSampler(SequentialSampler(range(len(self.val_set))), self.cfg.batch_size, drop_last=False)
+        loader = batch_loader(self.val_set, order, self.collate_fn)
         self.objective.eval()
         cuda = [torch.cuda.current_device()] if self.accelerator.device.type == "cuda" else []
         with torch.random.fork_rng(devices=cuda):  # leaves the training stream (CPU and this GPU) as it was

@@ -53,6 +53,9 @@ class Lever:
     of: str | None = None  # an inference lever: re-evaluate this training lever's final policy ...
     sampler: dict = field(default_factory=dict)  # ... with DDIM {"steps": n, "eta": e}
     replan_period_s: float | None = None  # ... or this replanning period (None: the bench's 0.4 s)
+    # False: every step count is its own run from scratch (a schedule that depends on the run's
+    # length, e.g. a cosine to zero, is not the same run resumed); True: one run resumed to each
+    staged: bool = True
 
 
 def _head(**kw) -> dict:
@@ -76,6 +79,10 @@ LEVERS = {lv.name: lv for lv in [
           {"policy": {"use_force": True}}, perturb=0.003, demos_scale=2.0),
     Lever("perturbed_force_lr2e-3", "perturbed_force at learning rate 2e-3 (the preset's 5e-4; same batch, so the "
           "same cost per step)", {"policy": {"use_force": True}, "train": {"optim": {"lr": 2e-3}}}, perturb=0.003),
+    Lever("cosine", "the learning rate decays along a cosine to zero at the last step (the configs': constant "
+          "after warm-up); each step count its own run", {"train": {"optim": {"schedule": "cosine"}}}, staged=False),
+    Lever("batch128", "batch 128 at the same learning rate (a step costs ~1.65x batch 64's on one core)",
+          {"train": {"batch_size": 128}}),
     Lever("perturbed8_force", "perturbed_force with 8 mm perturbations: the ~10 mm a pipe policy drifts past the "
           "opening in closed loop (3 mm: the bench's)", {"policy": {"use_force": True}}, perturb=0.008),
     Lever("per_step", "the action chunk normalised per step (sampler.action_norm: per_step)",
@@ -99,12 +106,14 @@ LEVERS = {lv.name: lv for lv in [
 REPLAN_S = 0.4  # the cpu preset's replanning period
 
 
-def data_preset():
-    """The study's datasets: the cpu preset's, recorded as the operators move (no perturbation: the
-    ``perturbed`` lever is the comparison)."""
+def data_preset(name: str = "cpu"):
+    """The study's datasets and training settings.  ``cpu``: the cpu preset's datasets recorded as
+    the operators move (no perturbation: the ``perturbed`` lever is the comparison).  ``demo``:
+    `bridge demo`'s as it makes them (12 time-matched teleop demos with its 3 mm perturbations; its
+    learning rate and fault re-runs), so that a lever is measured at the demo's size."""
     from bridge.eval.presets import get_preset
 
-    return get_preset("cpu").override({"perturb": 0.0})
+    return get_preset("cpu").override({"perturb": 0.0}) if name == "cpu" else get_preset(name)
 SEED_STRIDE = 7919  # extra demos: seeds far from the bench's
 
 
@@ -125,9 +134,10 @@ def _git_commit() -> dict:
 
 
 class Study:
-    def __init__(self, out: Path, data_from: Path | None, trials: int, seed: int):
+    def __init__(self, out: Path, data_from: Path | None, trials: int, seed: int, preset: str = "cpu"):
         self.out, self.trials, self.seed = out, trials, seed
         self.bench_dir = data_from or out / "bench"
+        self.preset = data_preset(preset)
 
     @contextlib.contextmanager
     def _data_lock(self):
@@ -145,7 +155,7 @@ class Study:
         from bridge.eval.bench import Bench, BenchOptions
 
         with self._data_lock():
-            b = Bench(BenchOptions(out=self.bench_dir, tasks=(task,), preset=data_preset(), seed=self.seed,
+            b = Bench(BenchOptions(out=self.bench_dir, tasks=(task,), preset=self.preset, seed=self.seed,
                                    progress=False))
             return b.datasets(task)
 
@@ -184,7 +194,7 @@ class Study:
         final = self.out / task / "data" / f"full_teleop_perturb{perturb * 1000:g}mm.zarr"
         with self._data_lock():
             if not final.exists():
-                bench = Bench(BenchOptions(out=self.bench_dir, tasks=(task,), preset=data_preset(),
+                bench = Bench(BenchOptions(out=self.bench_dir, tasks=(task,), preset=self.preset,
                                            seed=self.seed, progress=False))
                 _say(f"{task}: record the {n} full-teleop demos again with {perturb * 1000:g} mm perturbations")
                 final.parent.mkdir(parents=True, exist_ok=True)
@@ -204,12 +214,13 @@ class Study:
             result = where / f"eval_step{n}.json"
             if result.exists():
                 continue
-            over = merge_overrides({"train": {"seed": tseed, "max_steps": n, "logging": {"progress_bar": False}}},
-                                   lever.train)
-            cfg = load_config("cpu/teleop", overrides=over)
+            over = merge_overrides(dict(self.preset.config_overrides),
+                                   {"train": {"seed": tseed, "max_steps": n, "logging": {"progress_bar": False}}})
+            cfg = load_config("cpu/teleop", overrides=merge_overrides(over, lever.train))
             _say(f"{task} {lever.name} seed {tseed}: train to {n} steps")
             t0 = time.perf_counter()
-            ckpt = stages.train_teleop(cfg, paths, str(where / "ckpt"), resume=True, steps=n)
+            ckpt_dir = where / ("ckpt" if lever.staged else f"ckpt_step{n}")
+            ckpt = stages.train_teleop(cfg, paths, str(ckpt_dir), resume=True, steps=n)
             train_s = time.perf_counter() - t0
             self.evaluate(task, lever, tseed, n, ckpt, result, train_s)
 
@@ -222,7 +233,8 @@ class Study:
         if not (src / f"eval_step{n}.json").exists():
             _say(f"{task} {lever.name} seed {tseed}: waits for {lever.of} at {n} steps (run it first)")
             return
-        self.evaluate(task, lever, tseed, n, src / "ckpt" / "policy", result, None)
+        ckpt = src / ("ckpt" if LEVERS[lever.of].staged else f"ckpt_step{n}")
+        self.evaluate(task, lever, tseed, n, ckpt / "policy", result, None)
 
     def evaluate(self, task: str, lever: Lever, tseed: int, n: int, ckpt, result: Path, train_s) -> None:
         from bridge.atomic_io import write_json_atomic
@@ -236,7 +248,8 @@ class Study:
         _say(f"{task} {lever.name} seed {tseed}: evaluate at {n} steps")
         t0 = time.perf_counter()
         trials = evaluate(policy, task, trials_per_position=self.trials, seed=self.seed, method=lever.name,
-                          max_retries=10, replan_period_s=lever.replan_period_s or REPLAN_S, threads=1, workers=1)
+                          max_retries=self.preset.max_fault_retries, replan_period_s=lever.replan_period_s or REPLAN_S,
+                          threads=1, workers=1)
         write_json_atomic(result, {"task": task, "lever": lever.name, "train_seed": tseed, "steps": n,
                                    "train_wall_s": train_s, "eval_wall_s": time.perf_counter() - t0,
                                    "code": _git_commit(), "trials": [t.to_dict() for t in trials]})
@@ -359,6 +372,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=Path("runs/learning"))
     ap.add_argument("--data-from", type=Path, default=None, help="a `bridge bench --preset cpu` directory")
+    ap.add_argument("--preset", default="cpu", choices=("cpu", "demo"),
+                    help="whose datasets, learning rate and fault re-runs (default cpu; demo: `bridge demo`'s)")
     ap.add_argument("--tasks", default="battery,pipe")
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--steps", default="1000,2500,5000")
@@ -383,7 +398,7 @@ def main(argv=None) -> int:
         print(f"learning_study: unknown lever {bad[0]!r}; choose from {', '.join(LEVERS)}", file=sys.stderr)
         return 2
     i, n = (int(x) for x in a.shard.split("/"))
-    study = Study(a.out, a.data_from, a.trials, a.seed)
+    study = Study(a.out, a.data_from, a.trials, a.seed, a.preset)
     steps = sorted(int(s) for s in a.steps.split(","))
     levers = a.levers.split(",")
     missing = sorted({LEVERS[x].of for x in levers if LEVERS[x].of and LEVERS[x].of not in levers})

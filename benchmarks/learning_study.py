@@ -106,14 +106,15 @@ LEVERS = {lv.name: lv for lv in [
 REPLAN_S = 0.4  # the cpu preset's replanning period
 
 
-def data_preset(name: str = "cpu"):
+def data_preset(name: str = "cpu", changes: dict | None = None):
     """The study's datasets and training settings.  ``cpu``: the cpu preset's datasets recorded as
     the operators move (no perturbation: the ``perturbed`` lever is the comparison).  ``demo``:
     `bridge demo`'s as it makes them (12 time-matched teleop demos with its 3 mm perturbations; its
     learning rate and fault re-runs), so that a lever is measured at the demo's size."""
     from bridge.eval.presets import get_preset
 
-    return get_preset("cpu").override({"perturb": 0.0}) if name == "cpu" else get_preset(name)
+    preset = get_preset("cpu").override({"perturb": 0.0}) if name == "cpu" else get_preset(name)
+    return preset.override(changes)
 SEED_STRIDE = 7919  # extra demos: seeds far from the bench's
 
 
@@ -134,10 +135,11 @@ def _git_commit() -> dict:
 
 
 class Study:
-    def __init__(self, out: Path, data_from: Path | None, trials: int, seed: int, preset: str = "cpu"):
+    def __init__(self, out: Path, data_from: Path | None, trials: int, seed: int, preset: str = "cpu",
+                 preset_changes: dict | None = None):
         self.out, self.trials, self.seed = out, trials, seed
         self.bench_dir = data_from or out / "bench"
-        self.preset = data_preset(preset)
+        self.preset = data_preset(preset, preset_changes)
 
     @contextlib.contextmanager
     def _data_lock(self):
@@ -369,11 +371,15 @@ def _figure(out: Path, table: dict) -> None:
 
 
 def main(argv=None) -> int:
+    from bridge.eval.cli import _assignment
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=Path("runs/learning"))
     ap.add_argument("--data-from", type=Path, default=None, help="a `bridge bench --preset cpu` directory")
     ap.add_argument("--preset", default="cpu", choices=("cpu", "demo"),
                     help="whose datasets, learning rate and fault re-runs (default cpu; demo: `bridge demo`'s)")
+    ap.add_argument("--preset-set", action="append", default=[], metavar="FIELD=VALUE", type=_assignment,
+                    help="replace a field of the preset, as `bridge bench --preset-set` does (e.g. scale=0.2)")
     ap.add_argument("--tasks", default="battery,pipe")
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--steps", default="1000,2500,5000")
@@ -398,7 +404,7 @@ def main(argv=None) -> int:
         print(f"learning_study: unknown lever {bad[0]!r}; choose from {', '.join(LEVERS)}", file=sys.stderr)
         return 2
     i, n = (int(x) for x in a.shard.split("/"))
-    study = Study(a.out, a.data_from, a.trials, a.seed, a.preset)
+    study = Study(a.out, a.data_from, a.trials, a.seed, a.preset, dict(a.preset_set))
     steps = sorted(int(s) for s in a.steps.split(","))
     levers = a.levers.split(",")
     missing = sorted({LEVERS[x].of for x in levers if LEVERS[x].of and LEVERS[x].of not in levers})

@@ -125,17 +125,18 @@ PRESETS: dict[str, Preset] = {
     "tiny": Preset("tiny", scale=0.0, min_demos=3, eval_demos=2, max_teleop=3,
                    steps={"base": 3, "support": 3, "router": 3, "teleop": 3, "mix": 3}, batch_size=8,
                    trials_per_position=1, max_fault_retries=1, max_episode_s=3.0, demonstrator=False),
-    # `bridge demo`: battery only, on 2 cores with its default --jobs 2 (the baselines' 2 x 2000 steps
-    # on the second core, BRIDGE's 2000 + 1000 + router on the first; with both cores training a
-    # batch-64 step takes ~0.09-0.13 s each on a Xeon with AMX, ~0.17 s on an AVX2 EPYC: 8.2 min and
-    # 14.3-16.0 min in all).  4 trials per position (12 per method, batched), the demonstrators from
+    # `bridge demo`: battery only, on 2 cores with its default --jobs 2 (the baselines' 2 x 3000 steps
+    # on the second core, BRIDGE's 3000 + 1000 + router on the first).  The cpu preset's datasets
+    # (scale 0.2: 58 handheld and 12 support demos, 28 time-matched teleop demos; perturbed 3 mm)
+    # at 3000 steps and learning rate 2e-3 (the configs' 5e-4; the router keeps its router.lr).
+    # On the same 30 trials (benchmarks/learning_study.py --preset demo, training seed 0) the teleop
+    # base seats 16/30 on 12 demos at 2000 and at 3000 steps, 19/30 on 28 demos at 2000 and 26/30
+    # at 3000 (against 12 demos at 3000: 13 won, 3 lost, p = 0.021): with 12 demos it plateaus, with
+    # 28 the extra steps pay.  4 trials per position (12 per method, batched), the demonstrators from
     # the same resets and each expert against its own (the support expert alone from pre_insert).
-    # The experts at learning rate 2e-3 (the configs' 5e-4; the router keeps its router.lr): at 2000
-    # steps on the same trials it takes the teleop base from 0/12 to 6/12 and the handheld base's
-    # reach from 2/12 to 6/12 and removes the faults; 4e-3 breaks the support expert (5/12).
-    # Timings and outcomes: docs/experiments.md ("The demo"), results/demo, results/demo_lr.
-    "demo": Preset("demo", scale=0.1, min_demos=6, eval_demos=4, max_teleop=12,
-                   steps={"base": 2000, "support": 1000, "router": 200, "teleop": 2000, "mix": 2000},
+    # Timings and outcomes: docs/experiments.md ("The demo"), results/demo, results/learning/demo_size.
+    "demo": Preset("demo", scale=0.2, min_demos=6, eval_demos=4, max_teleop=40,
+                   steps={"base": 3000, "support": 1000, "router": 200, "teleop": 3000, "mix": 3000},
                    trials_per_position=4, max_fault_retries=2, replan_period_s=0.4, perturb=0.003,
                    config_overrides={"train": {"optim": {"lr": 2e-3}}}),
     # `bridge bench --task all --preset cpu --jobs 2`: half of cpu_long's steps (at 2000 steps the

@@ -129,12 +129,13 @@ PRESETS: dict[str, Preset] = {
     # on the second core, BRIDGE's 3000 + 1000 + router on the first).  The cpu preset's datasets
     # (scale 0.2: 58 handheld and 12 support demos, 28 time-matched teleop demos; perturbed 3 mm)
     # at 3000 steps and learning rate 2e-3 (the configs' 5e-4; the router keeps its router.lr).
-    # On the same 30 trials (benchmarks/learning_study.py --preset demo, training seed 0) the teleop
-    # base seats 16/30 on 12 demos at 2000 and at 3000 steps, 19/30 on 28 demos at 2000 and 26/30
-    # at 3000 (against 12 demos at 3000: 13 won, 3 lost, p = 0.021): with 12 demos it plateaus, with
-    # 28 the extra steps pay.  4 trials per position (12 per method, batched), the demonstrators from
-    # the same resets and each expert against its own (the support expert alone from pre_insert).
-    # Timings and outcomes: docs/experiments.md ("The demo"), results/demo, results/learning/demo_size.
+    # On the same 30 trials (benchmarks/learning_study.py --preset demo) the teleop base seats 16/30
+    # on 12 demos at 2000 and at 3000 steps, 35/60 on 28 demos at 2000 and 41/60 at 3000 (training
+    # seeds 0, 1: 26 and 15 of 30), 18/30 on 42 demos at 3000; one training run to the next differs
+    # by up to a third of the trials (results/learning/demo_size).  4 trials per position (12 per
+    # method, batched), the demonstrators from the same resets and each expert against its own (the
+    # support expert alone from pre_insert).  Timings and outcomes: docs/experiments.md ("The demo"),
+    # results/demo.
     "demo": Preset("demo", scale=0.2, min_demos=6, eval_demos=4, max_teleop=40,
                    steps={"base": 3000, "support": 1000, "router": 200, "teleop": 3000, "mix": 3000},
                    trials_per_position=4, max_fault_retries=2, replan_period_s=0.4, perturb=0.003,

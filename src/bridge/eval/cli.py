@@ -86,7 +86,7 @@ def register(subparsers) -> None:
                         "(one core each; about halves the wall time on 2 cores)")
     p.set_defaults(func=_bench)
 
-    p = subparsers.add_parser("demo", help="the main job: a reduced bench on the battery task (~10 min on 2 cores)")
+    p = subparsers.add_parser("demo", help="the main job: a reduced bench on the battery task (~15 min on 2 cores)")
     p.add_argument("--out", default="runs/demo", help="output directory (default runs/demo; resumed if present)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=None, choices=(1, 2),

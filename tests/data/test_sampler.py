@@ -308,8 +308,9 @@ def test_get_batch_equals_the_stacked_samples_and_serves_the_trainer(tmp_path):
     assert set(got) == set(want)
     for k in want:
         assert got[k].dtype == want[k].dtype and torch.equal(got[k], want[k]), k
-    with pytest.raises(IndexError):
-        ds.get_batch([0, 120])
+    for bad in ([0, 120], [-121], []):
+        with pytest.raises(IndexError):
+            ds.get_batch(bad)
     img = make_buffer(tmp_path / "img.zarr", n_episodes=2, lengths=[12, 10], image_size=16)
     ids = SequenceDataset(img, SamplerConfig(window=WindowSpec(image_horizon=2), image_size=8), train=False)
     assert torch.equal(ids.get_batch([3, 15, 0])["image"], torch.stack([ids[i]["image"] for i in (3, 15, 0)]))

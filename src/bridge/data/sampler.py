@@ -356,11 +356,13 @@ class SequenceDataset(Dataset):
 
     def get_batch(self, indices: Sequence[int]) -> dict[str, torch.Tensor]:
         """A whole batch, already collated: the values of stacking ``self[i]`` for each index, in
-        one vectorised pass over the pose matrices (the trainer fetches its batches this way; a
-        batch-64 fetch took ~12 of a ~135 ms CPU train step sample by sample,
+        one vectorised pass over the pose matrices (the trainer fetches its batches this way; sample
+        by sample a batch-64 fetch took ~10 ms of a ~125 ms CPU train step, this way 0.6 ms,
         ``benchmarks/train_step_overheads.py``).  Images are still decoded per sample, in order."""
         n = len(self)
         idx = np.asarray(list(indices), dtype=np.int64).reshape(-1)
+        if not len(idx):
+            raise IndexError("get_batch: no indices (a batch holds at least one sample)")
         bad = (idx < -n) | (idx >= n)
         if bad.any():
             raise IndexError(int(idx[bad][0]))
@@ -368,8 +370,7 @@ class SequenceDataset(Dataset):
         e, t = self._anchor_episode[idx], self._anchor_t[idx]
         out = self._tensors(self._raw_at(e, t), e, t)
         if self.source.has_images:
-            out["image"] = torch.stack([self._image(int(a), int(b)) for a, b in zip(e, t)]) if len(idx) else \
-                torch.empty((0,))
+            out["image"] = torch.stack([self._image(int(a), int(b)) for a, b in zip(e, t)])
         return out
 
     def _image(self, e: int, t: int) -> torch.Tensor:

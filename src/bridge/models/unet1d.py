@@ -104,9 +104,10 @@ class _MishCPU(torch.autograd.Function):
     """Mish, x * tanh(softplus(x)), as x * n / (n + 2) with n = e^x (e^x + 2) (the same function:
     tanh(log(1 + e^x)) = ((1 + e^x)^2 - 1) / ((1 + e^x)^2 + 1)), and its derivative
     tanh(sp) + x * (1 - tanh(sp)^2) * sigmoid(x) from the saved e^x.  One exp instead of
-    aten's exp, log1p and tanh per element: a training step's mish forward + backward ran 2.3x
-    faster on an AVX2 CPU (``benchmarks/train_step_overheads.py``).  e^x is taken at min(x, 20),
-    where tanh(softplus(x)) is 1 in fp32."""
+    aten's exp, log1p and tanh per element: forward + backward of a (64, 32, 24) activation ran
+    2.3x faster on an AVX2 EPYC, the cpu base expert's whole forward + backward 1.06x
+    (``benchmarks/train_step_overheads.py``).  e^x is taken at min(x, 20), where tanh(softplus(x))
+    is 1 in fp32."""
 
     @staticmethod
     def forward(ctx, x: torch.Tensor) -> torch.Tensor:

@@ -3,7 +3,9 @@
     python benchmarks/data_sampler.py [--seconds 3] [--codec blosc|jpegxl]
 
 Targets (issue 2): >= 2000 low-dim and >= 200 image samples/s per core, so that loading never
-limits training.  Prints what it measures next to the targets; asserts nothing.
+limits training.  Three ways side by side: samples one at a time, a DataLoader collating batches
+of 64, and ``SequenceDataset.get_batch`` (the trainer's: one vectorised call per batch of 64).
+Prints what it measures next to the targets; asserts nothing.
 """
 
 from __future__ import annotations
@@ -20,11 +22,16 @@ from bridge.data.sampler import SamplerConfig, SequenceDataset
 from bridge.data.synthetic import make_buffer
 
 
-def rate(ds, seconds: float, batch_size: int | None = None) -> float:
-    """Samples/s of random access (or of a DataLoader with default collate when batch_size is set)."""
+def rate(ds, seconds: float, batch_size: int | None = None, batched: bool = False) -> float:
+    """Samples/s of random access (or of a DataLoader with default collate when batch_size is set,
+    or of ``get_batch`` on batches of 64 when batched)."""
     g = torch.Generator().manual_seed(0)
     n, t0 = 0, time.perf_counter()
-    if batch_size is None:
+    if batched:
+        while time.perf_counter() - t0 < seconds:
+            ds.get_batch(torch.randint(len(ds), (64,), generator=g).tolist())
+            n += 64
+    elif batch_size is None:
         while time.perf_counter() - t0 < seconds:
             for i in torch.randint(len(ds), (64,), generator=g).tolist():
                 ds[i]
@@ -60,12 +67,14 @@ def main() -> None:
             ds[0]
             r = rate(ds, args.seconds)
             rb = rate(ds, args.seconds, batch_size=64)
+            rg = rate(ds, args.seconds, batched=True)
             target_rate = 200 if "image" in name else 2000
-            rows.append((name, r, rb, target_rate))
+            rows.append((name, r, rb, rg, target_rate))
     print(f"sampler throughput, 1 thread, image codec {args.codec}")
-    print(f"{'case':<34} {'samples/s':>10} {'collated':>10} {'target':>8} {'ratio':>7}")
-    for name, r, rb, tr in rows:
-        print(f"{name:<34} {r:>10.0f} {rb:>10.0f} {tr:>8d} {r / tr:>6.1f}x")
+    print(f"{'case':<34} {'samples/s':>10} {'collated':>10} {'get_batch':>10} {'vs coll.':>8} {'target':>8} "
+          f"{'ratio':>7}")
+    for name, r, rb, rg, tr in rows:
+        print(f"{name:<34} {r:>10.0f} {rb:>10.0f} {rg:>10.0f} {rg / rb:>7.1f}x {tr:>8d} {rg / tr:>6.1f}x")
 
 
 if __name__ == "__main__":

@@ -5,7 +5,8 @@
 Targets (issue 2): >= 2000 low-dim and >= 200 image samples/s per core, so that loading never
 limits training.  Three ways side by side: samples one at a time, a DataLoader collating batches
 of 64, and ``SequenceDataset.get_batch`` (the trainer's: one vectorised call per batch of 64).
-Prints what it measures next to the targets; asserts nothing.
+Prints what it measures next to the targets (the last column: the trainer's path against its
+target); asserts nothing.
 """
 
 from __future__ import annotations
@@ -72,9 +73,9 @@ def main() -> None:
             rows.append((name, r, rb, rg, target_rate))
     print(f"sampler throughput, 1 thread, image codec {args.codec}")
     print(f"{'case':<34} {'samples/s':>10} {'collated':>10} {'get_batch':>10} {'vs coll.':>8} {'target':>8} "
-          f"{'ratio':>7}")
+          f"{'get_batch / target':>19}")
     for name, r, rb, rg, tr in rows:
-        print(f"{name:<34} {r:>10.0f} {rb:>10.0f} {rg:>10.0f} {rg / rb:>7.1f}x {tr:>8d} {rg / tr:>6.1f}x")
+        print(f"{name:<34} {r:>10.0f} {rb:>10.0f} {rg:>10.0f} {rg / rb:>7.1f}x {tr:>8d} {rg / tr:>18.1f}x")
 
 
 if __name__ == "__main__":

@@ -188,3 +188,50 @@ def test_a_preset_field_added_since_counts_as_its_default_on_resume(tmp_path):
     with pytest.raises(ConfigError, match=r"preset 'tiny' changed since this bench started \(perturb\)"):
         check_or_write_manifest(replace(opts, preset=opts.preset.override({"perturb": 0.003})), None,
                                 {"commit": None})
+
+
+# ------------------------------------------------------------------ a task's own preset fields
+
+
+def test_a_task_runs_with_its_own_preset_fields_and_the_command_line_reaches_every_task():
+    cpu = get_preset("cpu")
+    pipe, battery = cpu.for_task("pipe"), cpu.for_task("battery")
+    assert pipe.steps["teleop"] == 10000 and pipe.steps["router"] == cpu.steps["router"] and pipe.perturb == 0.008
+    assert battery == cpu and battery.steps["teleop"] == 5000 and battery.perturb == 0.003
+    # a field changed on the command line replaces the task's (a stage's steps: only that stage's)
+    assert cpu.override({"perturb": 0.0}).for_task("pipe").perturb == 0.0
+    one = cpu.override({"steps": {"teleop": 7}}).for_task("pipe").steps
+    assert one["teleop"] == 7 and one["base"] == 10000
+    assert set(cpu.override({"steps": 3}).for_task("pipe").steps.values()) == {3}
+    more = cpu.override({"tasks": {"pulley": {"perturb": 0.001}}})
+    assert more.for_task("pulley").perturb == 0.001 and more.for_task("pipe").perturb == 0.008
+    with pytest.raises(ConfigError, match=r"tasks: unknown task 'pip'"):
+        cpu.override({"tasks": {"pip": {"perturb": 0.0}}})
+    with pytest.raises(ConfigError, match=r"^bench preset 'cpu': tasks: pipe: no field 'nope'"):
+        cpu.override({"tasks": {"pipe": {"nope": 1}}})
+    with pytest.raises(ConfigError, match=r"tasks: pipe: perturb: invalid value 0.5"):
+        cpu.override({"tasks": {"pipe": {"perturb": 0.5}}})
+
+
+def test_the_bench_gives_each_task_its_own_preset(tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    monkeypatch.setattr(bench_manifest, "code_version", lambda: dict(A))
+    seen = {}
+
+    class Seen(FakeBench):
+        def datasets(self, task):
+            seen[task] = (self.preset.steps["teleop"], self.preset.steps["base"], self.preset.perturb)
+            return super().datasets(task)
+
+        def evaluation(self, task, method, ckpt, **kw):  # pipe's rubric names its failures otherwise
+            return [replace(t, label="failed") if task == "pipe" and t.label == "missed_pick" else t
+                    for t in super().evaluation(task, method, ckpt, **kw)]
+
+    preset = get_preset("tiny").override({"tasks": {"pipe": {"steps": {"teleop": 7}, "perturb": 0.008}}})
+    res = Seen(replace(_opts(tmp_path), tasks=("battery", "pipe"), preset=preset)).run()
+    assert seen == {"battery": (3, 3, 0.0), "pipe": (7, 3, 0.008)}
+    sizes = res["_meta"]["sizes"]
+    assert sizes["pipe"]["steps"]["teleop"] == 7 and sizes["pipe"]["perturb"] == 0.008
+    assert "steps" not in sizes["battery"] and sizes["battery"]["perturb"] == 0.0
+    assert json.loads((tmp_path / "manifest.json").read_text())["preset"]["tasks"]["pipe"]["perturb"] == 0.008

@@ -541,6 +541,7 @@ class Bench:
         self.ledger = Ledger(self.out)  # as the check left it (--redo-changed forgets parts)
         mine: dict = {}
         for task in self.opts.tasks:
+            self.preset = self.opts.preset.for_task(task)  # a task's own steps, perturbation, ...
             mine[task] = self.run_task(task)
             # re-read before writing: another process on this directory may have reported other tasks
             results = {**_load_existing_results(self.out), **mine}
@@ -553,12 +554,14 @@ class Bench:
         return results
 
     def _meta(self, manifest: dict, results: dict) -> dict:
-        p = self.preset
+        p = self.opts.preset
         ledger = Ledger(self.out)  # as on disk: includes what another process on this directory recorded
         tasks = [t for t in TASKS if t in results or t in self.opts.tasks]
         sizes = {t: {"base": p.counts(t)[0], "support": p.counts(t)[1], "eval": p.eval_demos,
                      "full_teleop": ledger.entries.get(f"{t}/time_match", {}).get("n_teleop"),
-                     "trials_per_position": p.trials(t)} for t in tasks}
+                     "trials_per_position": p.trials(t), "perturb": p.for_task(t).perturb,
+                     **({"steps": dict(p.for_task(t).steps)} if p.for_task(t).steps != p.steps else {})}
+                 for t in tasks}
         return {"preset": p.name, "seed": self.opts.seed, "train_seeds": list(self.opts.seeds),
                 "datasets": "one dataset per task, shared by every training seed",
                 "trial_seeds": "the same for every training seed (from --seed); pairs for McNemar within a seed",
@@ -566,7 +569,8 @@ class Bench:
                          "parts_by_commit": bench_manifest.parts_by_commit(ledger.entries)},
                 "command": self.opts.command,
                 "version": manifest.get("versions", {}).get("bridge-policy"), "steps": dict(p.steps), "sizes": sizes,
-                "note": (f"Sizes: {json.dumps(sizes)}; training steps per stage: {json.dumps(p.steps)}. "
+                "note": (f"Sizes: {json.dumps(sizes)}; training steps per stage: {json.dumps(p.steps)} "
+                         "(a task with its own: its sizes). "
                          "Simulated benchmark (bridge.sim), "
                          + (f"{p.image_size}-px wrist-camera images." if p.obs_mode == "rgb"
                             else "low-dim observations."))}

@@ -58,6 +58,16 @@ class Preset:
     # perturbed by about this much outside the support phase and the operator's recovering actions
     # (DART-style; `bridge sim demos --perturb`); 0: as the operator moves
     perturb: float = 0.0
+    # a task's own values of the fields above, e.g. {"pipe": {"steps": {"teleop": 10000}, "perturb": 0.008}}:
+    # the bench runs each task with :meth:`for_task`'s preset
+    tasks: dict = field(default_factory=dict)
+
+    def for_task(self, task: str) -> Preset:
+        """This preset as ``task`` runs it: the task's entry of ``tasks`` replaces those fields."""
+        own = self.tasks.get(task)
+        if not own:
+            return self
+        return dataclasses.replace(self, tasks={}).override(own)
 
     def counts(self, task: str) -> tuple[int, int]:
         base, support, _ = PAPER_COUNTS[task]
@@ -76,7 +86,9 @@ class Preset:
         """This preset with some fields replaced (``bridge bench --steps/--scale/--trials/--preset-set``).
 
         ``steps`` may be one number for every stage or a dict merged onto the preset's;
-        ``config_overrides`` merges onto the preset's.  Unknown fields are a ConfigError."""
+        ``config_overrides`` merges onto the preset's.  A field changed here also replaces what
+        ``tasks`` says of it (a stage's steps, per stage), so a command-line change reaches every
+        task; ``tasks`` itself merges per task.  Unknown fields are a ConfigError."""
         if not changes:
             return self
         names = {f.name for f in dataclasses.fields(self)} - {"name"}
@@ -97,6 +109,19 @@ class Preset:
             from bridge.training.config import merge_overrides
 
             new["config_overrides"] = merge_overrides(dict(self.config_overrides), dict(new["config_overrides"]))
+        tasks = {t: dict(v) for t, v in self.tasks.items()}
+        for t, v in dict(new.pop("tasks", None) or {}).items():
+            if t not in TASKS:
+                raise ConfigError(f"bench preset {self.name!r}: tasks: unknown task {t!r}; tasks: {', '.join(TASKS)}")
+            tasks[t] = {**tasks.get(t, {}), **dict(v)}
+        for own in tasks.values():
+            for k in set(own) & set(changes) - {"tasks"}:
+                if k == "steps" and isinstance(changes["steps"], dict) and isinstance(own["steps"], dict):
+                    own["steps"] = {st: n for st, n in own["steps"].items() if st not in changes["steps"]}
+                    if own["steps"]:
+                        continue
+                del own[k]
+        new["tasks"] = {t: v for t, v in tasks.items() if v}
         return dataclasses.replace(self, **new).validate()
 
     def validate(self) -> Preset:
@@ -106,6 +131,11 @@ class Preset:
         bad = sorted(set(self.steps) - set(STAGES))
         if bad:
             raise ConfigError(f"{where}: steps: unknown stage {bad[0]!r}; stages: {', '.join(STAGES)}")
+        for task, own in self.tasks.items():
+            try:
+                dataclasses.replace(self, tasks={}).override(own)
+            except ConfigError as e:
+                raise ConfigError(f"{where}: tasks: {task}: {str(e).removeprefix(where + ': ')}") from None
         for name, ok in (("scale", lambda: self.scale >= 0), ("min_demos", lambda: self.min_demos >= 1),
                          ("eval_demos", lambda: self.eval_demos >= 1), ("image_size", lambda: self.image_size >= 1),
                          ("perturb", lambda: 0 <= self.perturb <= 0.02),
@@ -147,11 +177,18 @@ PRESETS: dict[str, Preset] = {
     # base from 8/30 to 20/30 on the same trials (docs/experiments.md, "Learning").  results/cpu_unperturbed
     # was made with perturb 0 (`--preset-set perturb=0` reproduces it).  The support expert trains as
     # long as the others: at 2500 steps it routed the pulley alone in 34/50 and inserted the pipe in
-    # 5/30 at one seed, at 5000 25/25 and 25/30 (results/support_5000, docs/experiments.md)
+    # 5/30 at one seed, at 5000 25/25 and 25/30 (results/support_5000, docs/experiments.md).
+    # Pipe trains every expert 10000 steps and perturbs its full-teleop demos by 8 mm (its support
+    # demos start inside the support phase, where no perturbation is added): the pipe teleop base
+    # reading the force seated 8/30 at 5000 steps and 16/30 at 10000 (two training seeds), and 12/15
+    # with 8 mm perturbations at 10000 (seed 0; results/learning/pipe_trials5).  Its policy drifts
+    # ~8 mm past the opening, beyond what 3 mm perturbations show.
     "cpu": Preset("cpu", scale=0.2, min_demos=10, eval_demos=6, max_teleop=40,
                   steps={"base": 5000, "support": 5000, "router": 400, "teleop": 5000, "mix": 5000},
                   trials_per_position=dict(PAPER_TRIALS), max_fault_retries=10, replan_period_s=0.4,
-                  perturb=0.003),
+                  perturb=0.003,
+                  tasks={"pipe": {"steps": {"base": 10000, "support": 10000, "teleop": 10000, "mix": 10000},
+                                  "perturb": 0.008}}),
     # the cpu data and trials with 2x the training steps: what the experts need to be precise enough
     # to succeed on this machine (battery teleop head, 2 x L-C-R: 2000 steps no pick, 4000 steps
     # 3 picks, docs/experiments.md); ~1 h of training per task on one core, so run tasks side by side

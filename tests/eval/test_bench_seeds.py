@@ -235,3 +235,17 @@ def test_the_bench_gives_each_task_its_own_preset(tmp_path, monkeypatch):
     assert sizes["pipe"]["steps"]["teleop"] == 7 and sizes["pipe"]["perturb"] == 0.008
     assert "steps" not in sizes["battery"] and sizes["battery"]["perturb"] == 0.0
     assert json.loads((tmp_path / "manifest.json").read_text())["preset"]["tasks"]["pipe"]["perturb"] == 0.008
+
+
+def test_the_second_process_trains_with_the_tasks_preset(tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    from bridge.eval import bench as bench_mod
+    from bridge.eval.bench_parallel import run_beside
+
+    seen = {}
+    monkeypatch.setattr(bench_mod.Bench, "baselines",
+                        lambda self, task, *a: seen.update({task: (self.preset.steps["teleop"], self.preset.perturb)}))
+    preset = get_preset("tiny").override({"tasks": {"pipe": {"steps": {"teleop": 7}, "perturb": 0.008}}})
+    run_beside(replace(_opts(tmp_path), preset=preset), "baselines", "pipe", ())
+    assert seen == {"pipe": (7, 0.008)}

@@ -167,6 +167,11 @@ class Bench:
         self.timings: dict[str, float] = {}
         self.code = bench_manifest.code_version()  # recorded with every finished part (ledger)
 
+    def for_task(self, task: str) -> Bench:
+        """Run what follows with ``task``'s own preset (:meth:`Preset.for_task`): its steps, perturbation, ..."""
+        self.preset = self.opts.preset.for_task(task)
+        return self
+
     # -- helpers
     def _step(self, key: str, fn: Callable[[], tuple[Path | None, dict]], label: str):
         """Run ``fn`` unless the ledger says ``key`` is done; returns the recorded entry."""
@@ -541,8 +546,7 @@ class Bench:
         self.ledger = Ledger(self.out)  # as the check left it (--redo-changed forgets parts)
         mine: dict = {}
         for task in self.opts.tasks:
-            self.preset = self.opts.preset.for_task(task)  # a task's own steps, perturbation, ...
-            mine[task] = self.run_task(task)
+            mine[task] = self.for_task(task).run_task(task)
             # re-read before writing: another process on this directory may have reported other tasks
             results = {**_load_existing_results(self.out), **mine}
             results["_meta"] = self._meta(manifest, results)

@@ -72,4 +72,4 @@ def run_beside(opts: BenchOptions, method: str, task: str, args: tuple, parent: 
         torch.set_num_threads(int(opts.threads))
     # no bars here: two processes' bars on one terminal garble each other; its stages still say
     # when they start and finish
-    getattr(Bench(replace(opts, progress=False)), method)(task, *args)
+    getattr(Bench(replace(opts, progress=False)).for_task(task), method)(task, *args)

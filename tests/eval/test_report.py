@@ -152,3 +152,45 @@ def test_epsilon_sweep_with_the_training_knn():
     assert by[-1.0]["bank_size"] == 0 and by[-1.0]["accuracy"] is None
     assert by[0.75]["bank_size"] == 180 and by[0.75]["accuracy"] == 1.0
     assert by[1.0]["bank_size"] == 200  # the overlap band stays in the negative bank
+
+
+def test_several_directories_merge_into_one_report(tmp_path):
+    """Benches of one preset run task by task report together; overlapping tasks, another preset or
+    an --out that is a source are refused before anything is written."""
+    import pytest
+
+    from bridge.cli import main
+    from bridge.errors import BridgeError
+
+    battery = constructed_results()
+    battery["_meta"].update(train_seeds=[0, 1], sizes={"battery": {"base": 58}},
+                            code={"parts_by_commit": {"a" * 40: ["battery/train/base"]}})
+    pipe = {"_meta": {**battery["_meta"], "train_seeds": [0, 2], "command": "bench pipe",
+                      "sizes": {"pipe": {"base": 20}}, "code": {"parts_by_commit": {"b" * 40: ["pipe/train/base"]}}},
+            "pipe": {**battery["battery"]}}
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    report.write(battery, tmp_path / "a")
+    report.write(pipe, tmp_path / "b")
+    (tmp_path / "a" / "manifest.json").write_text(json.dumps({"code": {"commit": "a" * 40}}))
+    assert main(["report", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "m")]) == 0
+    merged = report.load_results(tmp_path / "m")
+    assert report.tasks_of(merged) == ["pipe", "battery"]
+    meta = merged["_meta"]
+    assert meta["train_seeds"] == [0, 1, 2] and set(meta["sizes"]) == {"battery", "pipe"}
+    assert meta["code"]["commits"] == ["a" * 40, "b" * 40]
+    assert [s["tasks"] for s in meta["sources"]] == [["battery"], ["pipe"]]
+    md = (tmp_path / "m" / "report.md").read_text()
+    assert "## Pipe Insertion" in md and "## Battery Insertion" in md
+    man = json.loads((tmp_path / "m" / "manifest.json").read_text())["merged_from"]
+    assert man[0]["manifest"]["code"]["commit"] == "a" * 40 and man[1]["manifest"] is None
+
+    with pytest.raises(BridgeError, match=r"task 'battery' is also in"):
+        report.merge_results([tmp_path / "a", tmp_path / "m"])
+    other = {**pipe, "_meta": {**pipe["_meta"], "preset": "cpu_long"}}
+    report.write(other, tmp_path / "c")
+    with pytest.raises(BridgeError, match=r"_meta.preset is 'cpu_long'"):
+        report.merge_results([tmp_path / "a", tmp_path / "c"])
+    before = (tmp_path / "a" / "results.json").read_text()
+    assert main(["report", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "a")]) != 0
+    assert (tmp_path / "a" / "results.json").read_text() == before

@@ -42,7 +42,9 @@ def register(subparsers) -> None:
     p.set_defaults(func=_eval)
 
     p = subparsers.add_parser("report", help="re-render report.md, CSVs and figures from results.json or a run log")
-    p.add_argument("path", metavar="DIR|LOG", help="a bench/eval directory (results.json) or a `bridge run` .npz log")
+    p.add_argument("path", metavar="DIR|LOG", nargs="+",
+                   help="a bench/eval directory (results.json) or a `bridge run` .npz log; several directories "
+                        "(each with its own tasks, one preset) merge into one report (needs --out)")
     p.add_argument("--out", default=None, help="output directory (default: beside the input)")
     p.set_defaults(func=_report)
 
@@ -192,12 +194,42 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _report_merged(paths, out) -> int:
+    """Several result directories' tasks in one report, with every source's manifest beside it."""
+    import json
+    from pathlib import Path
+
+    from bridge.atomic_io import write_json_atomic
+    from bridge.errors import BridgeError
+    from bridge.eval import report
+
+    if out is None:
+        raise BridgeError("bridge report: merging several directories needs --out")
+    for p in paths:
+        if not p.is_dir():
+            raise BridgeError(f"{p}: not a directory (merging takes bench or eval directories)")
+    out = Path(out)
+    if any(p.resolve() == out.resolve() for p in paths):
+        raise BridgeError(f"{out}: --out is one of the merged directories; its results.json would be replaced")
+    results = report.merge_results(paths)
+    md = report.write(results, out)
+    manifests = [{"dir": s["dir"], "tasks": s["tasks"],
+                  "manifest": json.loads((Path(s["dir"]) / "manifest.json").read_text())
+                  if (Path(s["dir"]) / "manifest.json").is_file() else None} for s in results["_meta"]["sources"]]
+    write_json_atomic(out / "manifest.json", {"merged_from": manifests})
+    print(report.results_table_text(results))
+    print(f"report: {md}")
+    return 0
+
+
 def _report(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from bridge.errors import BridgeError
 
-    path = Path(args.path)
+    if len(args.path) > 1:
+        return _report_merged([Path(p) for p in args.path], args.out)
+    path = Path(args.path[0])
     if path.suffix == ".npz":
         from bridge.eval.runlog import plot_run_log
 

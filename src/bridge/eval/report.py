@@ -86,6 +86,49 @@ def load_results(path: str | os.PathLike) -> dict:
     return results
 
 
+def merge_results(paths) -> dict:
+    """The tasks of several result directories in one ``results.json`` (e.g. benches of one preset
+    run task by task, on several machines or sessions).
+
+    Each task must come from one directory only, and every directory from the same preset and trial
+    seed (``_meta``), since the report pairs trials and reads sizes from there.  ``_meta.sources``
+    keeps each directory's own meta (its commit, command, seeds); ``code.parts_by_commit`` and
+    ``sizes`` are their union."""
+    merged: dict = {}
+    metas: list[tuple[Path, dict]] = []
+    where: dict[str, Path] = {}
+    for p in map(Path, paths):
+        res = load_results(p)
+        for task in tasks_of(res):
+            if task in where:
+                raise BridgeError(f"{p}: task {task!r} is also in {where[task]}; merge each task from one directory")
+            where[task] = p
+            merged[task] = res[task]
+        metas.append((p, res.get("_meta") or {}))
+    first_path, first = metas[0]
+    for p, meta in metas[1:]:
+        for key in ("preset", "seed"):
+            if meta.get(key) != first.get(key):
+                raise BridgeError(f"{p}: _meta.{key} is {meta.get(key)!r} but {first_path} has {first.get(key)!r}; "
+                                  "merge results of one preset and trial seed")
+    by_commit: dict[str, list] = {}
+    for _, meta in metas:
+        for commit, parts in ((meta.get("code") or {}).get("parts_by_commit") or {}).items():
+            by_commit[commit] = sorted(set(by_commit.get(commit, [])) | set(parts))
+    seeds = sorted({s for _, m in metas for s in (m.get("train_seeds") or [])})
+    merged["_meta"] = {
+        "preset": first.get("preset"), "seed": first.get("seed"), "train_seeds": seeds,
+        "version": first.get("version"),
+        "command": " ; ".join(m.get("command", "") for _, m in metas if m.get("command")),
+        "code": {"commits": sorted(by_commit), "parts_by_commit": by_commit},
+        "sizes": {t: s for _, m in metas for t, s in (m.get("sizes") or {}).items() if t in merged},
+        "note": " ".join(m["note"] for _, m in metas if m.get("note")),
+        "sources": [{"dir": str(p), "tasks": [t for t in tasks_of(merged) if where[t] == p], "meta": m}
+                    for p, m in metas],
+    }
+    return merged
+
+
 def tasks_of(results: dict) -> list[str]:
     names = [k for k in results if not k.startswith("_")]
     return sorted(names, key=lambda t: (TASK_ORDER.index(t) if t in TASK_ORDER else 99, t))

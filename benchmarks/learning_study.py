@@ -50,6 +50,7 @@ class Lever:
     # full-teleop demos recorded again, same count and episode seeds, with the commands perturbed by
     # this much (m) and the recorded actions recovering (bridge.sim.recording.Perturbation): instead of the bench's
     perturb: float = 0.0
+    perturb_until: str = "phase"  # ... until (bridge.sim.recording.PERTURB_UNTIL)
     of: str | None = None  # an inference lever: re-evaluate this training lever's final policy ...
     sampler: dict = field(default_factory=dict)  # ... with DDIM {"steps": n, "eta": e}
     replan_period_s: float | None = None  # ... or this replanning period (None: the bench's 0.4 s)
@@ -85,6 +86,11 @@ LEVERS = {lv.name: lv for lv in [
           {"train": {"batch_size": 128}}),
     Lever("perturbed8_force", "perturbed_force with 8 mm perturbations: the ~10 mm a pipe policy drifts past the "
           "opening in closed loop (3 mm: the bench's)", {"policy": {"use_force": True}}, perturb=0.008),
+    Lever("perturbed8_force_contact", "perturbed8_force with the perturbations on over the opening until the part is "
+          "about to touch (perturb_until=contact; the bench's stop at the support phase, 20 mm above the rim)",
+          {"policy": {"use_force": True}}, perturb=0.008, perturb_until="contact"),
+    Lever("perturbed_force_contact", "perturbed_force (3 mm) with perturb_until=contact",
+          {"policy": {"use_force": True}}, perturb=0.003, perturb_until="contact"),
     Lever("per_step", "the action chunk normalised per step (sampler.action_norm: per_step)",
           {"sampler": {"action_norm": "per_step"}}),
     Lever("per_step_b32", "per-step action normalisation at batch 32 (half the cost of a step)",
@@ -169,11 +175,12 @@ class Study:
         data = self.datasets(task)
         paths = [str(data["full_teleop"])]
         if lever.perturb > 0:
-            paths = [str(self.perturbed_teleop(task, lever.perturb, paths[0]))]
+            paths = [str(self.perturbed_teleop(task, lever.perturb, paths[0], lever.perturb_until))]
         if lever.demos_scale > 1.0:
             n = ReplayBuffer.open(str(data["full_teleop"])).n_episodes
             extra = int(round(n * (lever.demos_scale - 1.0)))
             tag = f"_perturb{lever.perturb * 1000:g}mm" if lever.perturb > 0 else ""
+            tag += "" if lever.perturb_until == "phase" else f"_until_{lever.perturb_until}"
             final = self.out / task / "data" / f"full_teleop_extra{extra}{tag}.zarr"
             with self._data_lock():
                 if not final.exists():
@@ -181,11 +188,12 @@ class Study:
                     final.parent.mkdir(parents=True, exist_ok=True)
                     with atomic_dir(final) as tmp:  # atomic_dir made the empty temp folder
                         demos.generate(task, "teleop", extra, seed=SEED_STRIDE * (1 + self.seed), out=str(tmp),
-                                       progress=False, overwrite=True, perturb=lever.perturb)
+                                       progress=False, overwrite=True, perturb=lever.perturb,
+                                       perturb_until=lever.perturb_until)
             paths.append(str(final))
         return paths
 
-    def perturbed_teleop(self, task: str, perturb: float, like: str) -> Path:
+    def perturbed_teleop(self, task: str, perturb: float, like: str, until: str = "phase") -> Path:
         """The bench's full-teleop set recorded again from the same episode seeds with perturbed commands."""
         from bridge.atomic_io import atomic_dir
         from bridge.data.replay_buffer import ReplayBuffer
@@ -193,7 +201,8 @@ class Study:
         from bridge.sim import demos
 
         n = ReplayBuffer.open(like).n_episodes
-        final = self.out / task / "data" / f"full_teleop_perturb{perturb * 1000:g}mm.zarr"
+        tag = "" if until == "phase" else f"_until_{until}"
+        final = self.out / task / "data" / f"full_teleop_perturb{perturb * 1000:g}mm{tag}.zarr"
         with self._data_lock():
             if not final.exists():
                 bench = Bench(BenchOptions(out=self.bench_dir, tasks=(task,), preset=self.preset,
@@ -202,7 +211,7 @@ class Study:
                 final.parent.mkdir(parents=True, exist_ok=True)
                 with atomic_dir(final) as tmp:
                     demos.generate(task, "teleop", n, seed=bench.seed_for(task, "full_teleop"), out=str(tmp),
-                                   progress=False, overwrite=True, perturb=perturb)
+                                   progress=False, overwrite=True, perturb=perturb, perturb_until=until)
         return final
 
     # -- one job: a training lever on one task and training seed, to every step count

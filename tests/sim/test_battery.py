@@ -241,9 +241,47 @@ def test_perturbed_teleop_demos_wander_off_the_path_and_record_the_recovery(env)
         assert ("perturb_m" in meta["extra"]) == (perturb > 0)
     assert gaps[0.0] < 0.0005 and gaps[0.003] > 0.0015, gaps
     noise = Perturbation(0.003, np.random.default_rng(0))
-    walk = np.array([noise.step(False) for _ in range(2000)])
+    walk = np.array([noise.step(1.0) for _ in range(2000)])
     assert walk[:, 0].std() == pytest.approx(0.003, rel=0.2) and walk[:, 2].std() == pytest.approx(0.001, rel=0.2)
     assert np.abs(np.diff(walk[:, 0])).mean() < 0.003  # correlated over chunks, not white
-    assert not noise.step(True).any()
+    assert not noise.step(0.0).any()
+    half = Perturbation(0.003, np.random.default_rng(1))
+    full = Perturbation(0.003, np.random.default_rng(1))
+    assert np.allclose(half.step(0.5), 0.5 * full.step(1.0))  # a fade scales the same walk
     with pytest.raises(ConfigError, match="only robot demos"):
         generate("battery", "handheld", 1, out="unused.zarr", perturb=0.003)
+
+
+def test_perturbations_until_contact_fade_out_over_the_opening_before_the_rim(env, parked_pose):
+    """``perturb_until="contact"``: the perturbation is whole away from the opening and over it down
+    to PERTURB_FLOOR + PERTURB_RAMP above the rim (the approach inside the support phase, where a
+    policy arrives off axis), fades linearly, and is off from PERTURB_FLOOR down (the contact as
+    demonstrated); a perturbed demo recorded that way still seats the battery."""
+    from bridge.sim.recording import perturbation_scale
+
+    env.reset(seed=0, options={"fixture": "C"})
+    env.place_gripper(parked_pose, 0.08)
+    hole, rig_z = env.task.hole_pos(), float(env.data.xpos[env.task.rig_id][2])
+
+    def scale_at(dx, above_rim):  # the battery's bottom dx off the axis, this far above the rim
+        env.task.place_object(np.r_[hole[0] + dx, hole[1], rig_z + B.RIM_Z + above_rim + B.LENGTH / 2])
+        mujoco.mj_forward(env.model, env.data)
+        return env.task.perturbation_scale()
+
+    top = B.PERTURB_FLOOR + B.PERTURB_RAMP
+    assert scale_at(0.0, top + 0.005) == 1.0 and scale_at(0.006, top + 0.001) == 1.0
+    assert scale_at(0.0, B.PERTURB_FLOOR + B.PERTURB_RAMP / 2) == pytest.approx(0.5, abs=0.02)
+    assert scale_at(0.0, B.PERTURB_FLOOR - 0.001) == 0.0 and scale_at(0.008, 0.0) == 0.0
+    assert scale_at(0.05, 0.0) == 1.0  # beside the rig, not over the opening
+    info = {"phase": 1}  # the phase begins 20 mm above the rim: "phase" stops there, "contact" does not
+    assert perturbation_scale(env, info, "phase") == 0.0 and perturbation_scale(env, info, "contact") == 1.0
+    frames, meta, out = record_episode(env, "battery", "teleop", 3, fixture="C", perturb=0.003, perturb_until="contact")
+    assert out["success"] and not out["faulted"], out["outcome"]
+    assert meta["extra"]["perturb_until"] == "contact" and meta["extra"]["perturb_m"] == 0.003
+    gap = np.linalg.norm(frames["action"][:, :2] - frames["robot0_eef_pos"][:, :2], axis=1)
+    settled = np.flatnonzero(frames["support_label"] == 1)[10:]  # from 1 s into the support phase
+    assert gap[settled].max() > 0.002  # recoveries over the opening, which "phase" never shows
+    frames, _, out = record_episode(env, "battery", "teleop", 3, fixture="C", perturb=0.003)
+    gap = np.linalg.norm(frames["action"][:, :2] - frames["robot0_eef_pos"][:, :2], axis=1)
+    settled = np.flatnonzero(frames["support_label"] == 1)[10:]  # 1 s into the phase: the offset is gone
+    assert out["success"] and gap[settled].max() < 0.001

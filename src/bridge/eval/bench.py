@@ -222,6 +222,8 @@ class Bench:
             gen_kw["start_options"] = dict(start_options)
         if self.preset.perturb > 0 and role in PERTURBED_ROLES:
             gen_kw["perturb"] = float(self.preset.perturb)
+            if self.preset.perturb_until != "phase":
+                gen_kw["perturb_until"] = self.preset.perturb_until
 
         def make():
             with staged_output(final) as tmp:
@@ -233,6 +235,7 @@ class Bench:
             return final, {"n": int(n), "kind": kind, "seed": self.seed_for(task, role), "robot": robot,
                            "attempts": rep.attempts, "wall_s": rep.wall_s,
                            **({"perturb": gen_kw["perturb"]} if "perturb" in gen_kw else {}),
+                           **({"perturb_until": gen_kw["perturb_until"]} if "perturb_until" in gen_kw else {}),
                            **({"start_options": dict(start_options)} if start_options else {})}
 
         where = "" if robot == "A" else f" on robot {robot}"

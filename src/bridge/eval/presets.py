@@ -58,6 +58,9 @@ class Preset:
     # perturbed by about this much outside the support phase and the operator's recovering actions
     # (DART-style; `bridge sim demos --perturb`); 0: as the operator moves
     perturb: float = 0.0
+    # where the perturbation stops (bridge.sim.recording.PERTURB_UNTIL): "phase" (the whole support
+    # phase) or "contact" (until the part is about to touch the fixture)
+    perturb_until: str = "phase"
     # a task's own values of the fields above, e.g. {"pipe": {"steps": {"teleop": 10000}, "perturb": 0.008}}:
     # the bench runs each task with :meth:`for_task`'s preset
     tasks: dict = field(default_factory=dict)
@@ -128,6 +131,8 @@ class Preset:
         where = f"bench preset {self.name!r}"
         if self.obs_mode not in ("lowdim", "rgb"):
             raise ConfigError(f"{where}: obs_mode: {self.obs_mode!r} is not 'lowdim' or 'rgb'")
+        if self.perturb_until not in ("phase", "contact"):
+            raise ConfigError(f"{where}: perturb_until: {self.perturb_until!r} is not 'phase' or 'contact'")
         bad = sorted(set(self.steps) - set(STAGES))
         if bad:
             raise ConfigError(f"{where}: steps: unknown stage {bad[0]!r}; stages: {', '.join(STAGES)}")

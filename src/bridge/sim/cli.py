@@ -23,6 +23,9 @@ def register(subparsers) -> None:
                    help="robot demos: the executed commands wander off the demonstrator's path by about M metres "
                         "outside the contact phase and the recorded actions bring them back (DART-style "
                         "recovery data; docs/sim.md)")
+    d.add_argument("--perturb-until", default="phase", choices=["phase", "contact"],
+                   help="with --perturb: off in the whole support phase (phase), or on until the part is "
+                        "about to touch the fixture (contact: the approach over the opening with recoveries)")
     d.add_argument("--takeover", default=None, metavar="CKPT",
                    help="--kind support: a trained policy drives and the scripted operator takes over at the "
                         "handover; the segments from there are the support demos (bridge.runtime.takeover)")
@@ -57,7 +60,7 @@ def _demos(args: argparse.Namespace) -> int:
     from bridge.sim.demos import generate
 
     r = generate(args.task, args.kind, args.n, seed=args.seed, out=args.out, image_size=args.image_size,
-                 overwrite=args.overwrite, robot=args.robot, perturb=args.perturb)
+                 overwrite=args.overwrite, robot=args.robot, perturb=args.perturb, perturb_until=args.perturb_until)
     on = "" if r.robot == "A" else f" on robot {r.robot}"
     print(f"{r.task}/{r.kind}{on}: kept {r.kept}/{r.attempts} (yield {r.yield_rate:.2f}); outcomes {r.outcomes}; "
           f"episode {r.mean_duration_s:.1f} +- {r.std_duration_s:.1f} s; wall {r.wall_s:.1f} s -> {r.path}")

@@ -76,13 +76,15 @@ def episode_meta(env, task: str, kind: str, ep_seed: int, info: dict, duration_s
 
 
 def record_episode(env, task: str, kind: str, ep_seed: int, fixture: str | None = None, rgb: bool = False,
-                slam: SlamErrorModel | None = None, start_options: dict | None = None, perturb: float = 0.0):
+                slam: SlamErrorModel | None = None, start_options: dict | None = None, perturb: float = 0.0,
+                perturb_until: str = "phase"):
     """One scripted episode -> (frames dict in the replay-buffer schema, EpisodeMeta kwargs, final info).
 
     ``start_options`` go to the env's reset for a support demo's intermediate start (e.g.
     ``{"start_lateral": 0.01}``); ``perturb`` (m): the executed commands wander off the
-    demonstrator's path by about that much outside the support phase and the recorded actions bring
-    them back (``recording.Perturbation``, DART-style recovery data)."""
+    demonstrator's path by about that much outside the support phase (``perturb_until="contact"``:
+    until the part is about to touch the fixture) and the recorded actions bring them back
+    (``recording.Perturbation``, DART-style recovery data)."""
     if kind not in KINDS:
         raise ConfigError(f"unknown demo kind {kind!r}; choose one of {KINDS}")
     rng = np.random.default_rng(ep_seed)
@@ -96,9 +98,11 @@ def record_episode(env, task: str, kind: str, ep_seed: int, fixture: str | None 
     if gains is not None:
         env.set_gains(gains)
     env.reset(seed=ep_seed, options=options)
-    frames, info, script = record_scripted(env, rng, kind, rgb=rgb, perturb=perturb)
-    meta = episode_meta(env, task, kind, ep_seed, info, frames[TIMESTAMP][-1], gains,
-                        **({"perturb_m": float(perturb)} if perturb > 0 else {}))
+    frames, info, script = record_scripted(env, rng, kind, rgb=rgb, perturb=perturb, perturb_until=perturb_until)
+    ex = {"perturb_m": float(perturb)} if perturb > 0 else {}
+    if perturb > 0 and perturb_until != "phase":
+        ex["perturb_until"] = perturb_until
+    meta = episode_meta(env, task, kind, ep_seed, info, frames[TIMESTAMP][-1], gains, **ex)
     extra = meta["extra"]
     out = {k: v for k, v in frames.items() if k != CONTACT_FORCE}
     if kind == "handheld":
@@ -164,11 +168,11 @@ def collect(out: str | Path, n: int, max_attempts: int, attempt, report, *, over
 def generate(task: str, kind: str, n: int, seed: int = 0, out: str | Path = "demos.zarr", *,
              image_size: int | None = None, overwrite: bool = False, progress: bool = True,
              max_attempts: int | None = None, robot: str = "A", start_options: dict | None = None,
-             perturb: float = 0.0) -> GenerationReport:
+             perturb: float = 0.0, perturb_until: str = "phase") -> GenerationReport:
     """Write ``n`` successful scripted episodes to a replay buffer at ``out``; returns the report.
 
     ``start_options``: reset options of support demos' intermediate starts; ``perturb``: command
-    perturbation with recovering actions (both: see ``record_episode``)."""
+    perturbation with recovering actions, until ``perturb_until`` (see ``record_episode``)."""
     from bridge.sim import make_env
 
     if n <= 0:
@@ -176,6 +180,10 @@ def generate(task: str, kind: str, n: int, seed: int = 0, out: str | Path = "dem
     if perturb < 0 or (perturb > 0 and kind == "handheld"):
         raise ConfigError(f"--perturb {perturb}: must be >= 0, and only robot demos (teleop, support, eval) "
                           "record the actions that recover (a handheld demo records no commands)")
+    from bridge.sim.recording import PERTURB_UNTIL
+
+    if perturb_until not in PERTURB_UNTIL:
+        raise ConfigError(f"--perturb-until {perturb_until!r}: choose one of {', '.join(PERTURB_UNTIL)}")
     env = make_env(task, obs_mode="lowdim", image_size=image_size or 96, seed=seed, robot=robot)
     rgb = image_size is not None
     report = GenerationReport(path=str(out), task=task, kind=kind, kept=0, attempts=0, robot=env.robot)
@@ -183,7 +191,7 @@ def generate(task: str, kind: str, n: int, seed: int = 0, out: str | Path = "dem
     def attempt(i: int):
         fixture = env.positions[i % len(env.positions)] if kind == "eval" else None
         return record_episode(env, task, kind, episode_seed(seed, i), fixture=fixture, rgb=rgb,
-                              start_options=start_options, perturb=perturb)
+                              start_options=start_options, perturb=perturb, perturb_until=perturb_until)
 
     try:
         collect(out, n, max_attempts or 3 * n + 5, attempt, report, overwrite=overwrite, progress=progress,

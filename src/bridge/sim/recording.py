@@ -51,28 +51,41 @@ class Perturbation:
     et al. 2017): the robot drifts off the demonstrator's path and the recorded actions, which are
     the demonstrator's own (offset removed), bring it back, so the demos show recoveries from the
     off-path states a learned policy reaches.  Ornstein-Uhlenbeck per axis with stationary standard
-    deviation ``std`` (m, x/y; z at a third) and correlation time ``tau`` (s); off (zero) while the
-    task is in its support phase, so contact itself is demonstrated as is."""
+    deviation ``std`` (m, x/y; z at a third) and correlation time ``tau`` (s), scaled by what
+    :meth:`step` is given: 0 (off, and the walk restarts from zero) where contact must be
+    demonstrated as is (:data:`PERTURB_UNTIL`)."""
 
     def __init__(self, std: float, rng: np.random.Generator, tau: float = 0.5, dt: float = 0.1):
         self.sigma = std * np.array([1.0, 1.0, 1.0 / 3.0])
         self.rng, self.a = rng, float(np.exp(-dt / tau))
         self.value = self.rng.normal(0.0, 1.0, 3) * self.sigma
 
-    def step(self, in_phase: bool) -> np.ndarray:
-        if in_phase:
+    def step(self, scale: float) -> np.ndarray:
+        if scale <= 0.0:
             self.value = np.zeros(3)
-        else:
-            self.value = self.a * self.value + np.sqrt(1 - self.a ** 2) * self.rng.normal(0.0, 1.0, 3) * self.sigma
-        return self.value
+            return self.value
+        self.value = self.a * self.value + np.sqrt(1 - self.a ** 2) * self.rng.normal(0.0, 1.0, 3) * self.sigma
+        return self.value if scale >= 1.0 else self.value * float(scale)
+
+
+# where a perturbation stops: "phase" - off in the whole support phase (a battery or pipe from 20 mm
+# above the rim and within 25 mm of the axis); "contact" - on until the part is about to touch the
+# fixture (``Task.perturbation_scale``), so the demos also show the way back to the axis from the
+# off-axis states over the opening where a policy stalls (docs/experiments.md)
+PERTURB_UNTIL = ("phase", "contact")
+
+
+def perturbation_scale(env, info: dict, until: str) -> float:
+    return (0.0 if info["phase"] else 1.0) if until == "phase" else float(env.task.perturbation_scale())
 
 
 def record_scripted(env, rng: np.random.Generator, kind: str, rgb: bool = False, max_time: float | None = None,
-                    perturb: float = 0.0):
+                    perturb: float = 0.0, perturb_until: str = "phase"):
     """One scripted episode from the env's current (just reset) state; returns (frames, final info, script).
 
     ``perturb`` > 0: the executed commands wander off the demonstrator's path by about that much
-    (m, :class:`Perturbation`); the recorded actions are the demonstrator's."""
+    (m, :class:`Perturbation`) until ``perturb_until`` (:data:`PERTURB_UNTIL`); the recorded
+    actions are the demonstrator's."""
     script = make_script(env, rng, kind)
     if env.device == "handheld":
         env.set_grip_force(script.style.grip_force)
@@ -90,7 +103,7 @@ def record_scripted(env, rng: np.random.Generator, kind: str, rgb: bool = False,
                 break
             if noise is not None:
                 times, poses, widths = c
-                offset = noise.step(bool(info["phase"]))
+                offset = noise.step(perturbation_scale(env, info, perturb_until))
                 poses = poses.copy()
                 poses[:, :3] += offset
                 c = (times, poses, widths)

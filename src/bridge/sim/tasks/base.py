@@ -109,6 +109,12 @@ class Task:
     def phase(self) -> int:
         raise NotImplementedError
 
+    def perturbation_scale(self) -> float:
+        """How much of a demo's command perturbation to apply now (``recording.Perturbation``, with
+        ``perturb_until="contact"``): 1 away from the contact, 0 where contact is demonstrated as is.
+        By default the support phase is the contact."""
+        return 0.0 if self.phase() else 1.0
+
     def fixture_pose(self) -> np.ndarray:
         """4x4 pose of the fixture feature the camera sees (hole / pulley)."""
         raise NotImplementedError

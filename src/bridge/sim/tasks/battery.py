@@ -26,6 +26,8 @@ MASS = 0.025  # kg (AA ~ 23 g)
 CLEARANCE = 0.00075  # radial, square hole
 HOLE = RADIUS + CLEARANCE  # apothem of the square hole
 RIM_Z = 0.027  # top of the compartment walls (rig frame)
+NEAR_HOLE = 0.025  # the part's bottom this close to the hole's axis (m): over the opening
+PERTURB_FLOOR, PERTURB_RAMP = 0.003, 0.010  # m above the rim: see BatteryTask.perturbation_scale
 PLUNGER_TOP = 0.015  # spring terminal top at rest
 TRAVEL = 0.005  # T: spring travel to the seat
 PRELOAD = 0.0025  # p: preload compression
@@ -293,13 +295,22 @@ class BatteryTask(Task):
     def phase(self) -> int:
         bottom, top, _ = self._ends()
         z = bottom[2] - float(self.env.data.xpos[self.rig_id][2])
-        near_hole = self._lateral(bottom) < 0.025 and z < self.RIM_Z + 0.02
+        near_hole = self._lateral(bottom) < NEAR_HOLE and z < self.RIM_Z + 0.02
         if not near_hole:
             return 0
         tx, ty, tz = self.env.data.site_xpos[self.env.ids.tcp_site].tolist()
         hand_on_battery = _norm((tx - top[0], ty - top[1], tz - top[2])) < 0.035
         released = self.latched and self.env.gripper_width() > 2 * self.RADIUS + 0.004
         return int(hand_on_battery and not released)
+
+    def perturbation_scale(self) -> float:
+        """Demo command perturbations (``perturb_until="contact"``) fade out as the part's bottom comes
+        down over the opening from PERTURB_FLOOR + PERTURB_RAMP to PERTURB_FLOOR above the rim, so the
+        approach inside the support phase is shown with recoveries and the contact as it is."""
+        lateral, z = self.bottom_offset()
+        if lateral >= NEAR_HOLE:
+            return 1.0
+        return min(1.0, max(0.0, (z - self.RIM_Z - PERTURB_FLOOR) / PERTURB_RAMP))
 
     # --- what the scripted demonstrators need ------------------------------------------------------
     def waypoints(self) -> dict:

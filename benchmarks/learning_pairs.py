@@ -3,7 +3,8 @@
     python benchmarks/learning_pairs.py BEFORE.json[,BEFORE2.json] AFTER.json[,AFTER2.json]
 
 Each side is one or more ``eval_step<N>.json`` files of ``benchmarks/learning_study.py`` (one per
-training seed, matched by their ``train_seed``); the trials pair by trial seed within a training
+training seed, matched by their ``train_seed``) or bench evaluations
+(``DIR/<task>/[seed<k>/]eval/<method>.json@<k>``); the trials pair by trial seed within a training
 seed, as ``bridge bench`` pairs methods.  Prints both success counts, the trials won and lost by
 AFTER and the exact McNemar p-value.
 """
@@ -21,8 +22,15 @@ def _load(arg: str) -> dict:
 
     out = {}
     for f in arg.split(","):
+        f, _, seed = f.partition("@")
         d = json.loads(Path(f).read_text())
-        out[int(d["train_seed"])] = [TrialResult.from_dict(t) for t in d["trials"]]
+        if isinstance(d, list):  # a bench evaluation (DIR/<task>/[seed<k>/]eval/<method>.json): FILE@SEED
+            if not seed:
+                raise SystemExit(f"{f}: a bench evaluation has no training seed; name it as {f}@SEED")
+            trials, tseed = d, int(seed)
+        else:
+            trials, tseed = d["trials"], int(seed or d["train_seed"])
+        out[tseed] = [TrialResult.from_dict(t) for t in trials]
     return out
 
 

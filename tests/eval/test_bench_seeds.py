@@ -249,3 +249,20 @@ def test_the_second_process_trains_with_the_tasks_preset(tmp_path, monkeypatch):
     preset = get_preset("tiny").override({"tasks": {"pipe": {"steps": {"teleop": 7}, "perturb": 0.008}}})
     run_beside(replace(_opts(tmp_path), preset=preset), "baselines", "pipe", ())
     assert seen == {"pipe": (7, 0.008)}
+
+
+def test_a_bench_records_its_teleoperated_demos_with_the_presets_perturbation(tmp_path):
+    """The preset's perturbation and where it stops reach the recorded episodes (a real support demo)."""
+    from dataclasses import replace
+
+    from bridge.data.replay_buffer import ReplayBuffer
+
+    preset = get_preset("tiny").override({"perturb": 0.003, "perturb_until": "contact"})
+    b = Bench(replace(_opts(tmp_path), preset=preset))
+    path = b.dataset("battery", "support", 1)
+    extra = ReplayBuffer.open(str(path)).episode_meta(0).extra
+    assert extra["perturb_m"] == 0.003 and extra["perturb_until"] == "contact"
+    entry = Ledger(tmp_path).get("battery/data/support")
+    assert entry["perturb"] == 0.003 and entry["perturb_until"] == "contact"
+    with pytest.raises(ConfigError, match="perturb_until: 'touch'"):
+        preset.override({"perturb_until": "touch"})

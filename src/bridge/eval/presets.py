@@ -187,11 +187,14 @@ PRESETS: dict[str, Preset] = {
     # demos start inside the support phase, where no perturbation is added): the pipe teleop base
     # reading the force seated 8/30 at 5000 steps and 16/30 at 10000 (two training seeds), and 12/15
     # with 8 mm perturbations at 10000 (seed 0; results/learning/pipe_trials5).  Its policy drifts
-    # ~8 mm past the opening, beyond what 3 mm perturbations show.
+    # ~8 mm past the opening, beyond what 3 mm perturbations show.  The perturbations stay on over
+    # the opening until the part is about to touch (perturb_until="contact"): the pipe teleop base
+    # then seats 21/30 against 14/30 on the same trials (seed 0; 17/30 at seed 1), where it had
+    # stalled 8 mm off the axis above the rim; battery 26/30 either way (results/learning/contact)
     "cpu": Preset("cpu", scale=0.2, min_demos=10, eval_demos=6, max_teleop=40,
                   steps={"base": 5000, "support": 5000, "router": 400, "teleop": 5000, "mix": 5000},
                   trials_per_position=dict(PAPER_TRIALS), max_fault_retries=10, replan_period_s=0.4,
-                  perturb=0.003,
+                  perturb=0.003, perturb_until="contact",
                   tasks={"pipe": {"steps": {"base": 10000, "support": 10000, "teleop": 10000, "mix": 10000},
                                   "perturb": 0.008}}),
     # the cpu data and trials with 2x the training steps: what the experts need to be precise enough

@@ -567,6 +567,7 @@ class Bench:
         sizes = {t: {"base": p.counts(t)[0], "support": p.counts(t)[1], "eval": p.eval_demos,
                      "full_teleop": ledger.entries.get(f"{t}/time_match", {}).get("n_teleop"),
                      "trials_per_position": p.trials(t), "perturb": p.for_task(t).perturb,
+                     "perturb_until": p.for_task(t).perturb_until,
                      **({"steps": dict(p.for_task(t).steps)} if p.for_task(t).steps != p.steps else {})}
                  for t in tasks}
         return {"preset": p.name, "seed": self.opts.seed, "train_seeds": list(self.opts.seeds),

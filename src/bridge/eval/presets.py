@@ -183,14 +183,15 @@ PRESETS: dict[str, Preset] = {
     # was made with perturb 0 (`--preset-set perturb=0` reproduces it).  The support expert trains as
     # long as the others: at 2500 steps it routed the pulley alone in 34/50 and inserted the pipe in
     # 5/30 at one seed, at 5000 25/25 and 25/30 (results/support_5000, docs/experiments.md).
-    # Pipe trains every expert 10000 steps and perturbs its full-teleop demos by 8 mm (its support
-    # demos start inside the support phase, where no perturbation is added): the pipe teleop base
-    # reading the force seated 8/30 at 5000 steps and 16/30 at 10000 (two training seeds), and 12/15
-    # with 8 mm perturbations at 10000 (seed 0; results/learning/pipe_trials5).  Its policy drifts
-    # ~8 mm past the opening, beyond what 3 mm perturbations show.  The perturbations stay on over
-    # the opening until the part is about to touch (perturb_until="contact"): the pipe teleop base
-    # then seats 21/30 against 14/30 on the same trials (seed 0; 17/30 at seed 1), where it had
-    # stalled 8 mm off the axis above the rim; battery 26/30 either way (results/learning/contact)
+    # Pipe trains every expert 10000 steps and perturbs its teleoperated demos by 8 mm: the pipe
+    # teleop base reading the force seated 8/30 at 5000 steps and 16/30 at 10000 (two training
+    # seeds), and 12/15 with 8 mm perturbations at 10000 (seed 0; results/learning/pipe_trials5).
+    # Its policy drifts ~8 mm past the opening, beyond what 3 mm perturbations show.  The
+    # perturbations stay on over the opening until the part is about to touch
+    # (perturb_until="contact", so the support demos, which start over the opening, carry them
+    # too): the pipe teleop base then seats 21/30 against 14/30 on the same trials (seed 0; 17/30 at
+    # seed 1), where it had stalled 8 mm off the axis above the rim; battery 26/30 either way
+    # (results/learning/contact)
     "cpu": Preset("cpu", scale=0.2, min_demos=10, eval_demos=6, max_teleop=40,
                   steps={"base": 5000, "support": 5000, "router": 400, "teleop": 5000, "mix": 5000},
                   trials_per_position=dict(PAPER_TRIALS), max_fault_retries=10, replan_period_s=0.4,

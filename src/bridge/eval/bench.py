@@ -564,12 +564,13 @@ class Bench:
         p = self.opts.preset
         ledger = Ledger(self.out)  # as on disk: includes what another process on this directory recorded
         tasks = [t for t in TASKS if t in results or t in self.opts.tasks]
-        sizes = {t: {"base": p.counts(t)[0], "support": p.counts(t)[1], "eval": p.eval_demos,
-                     "full_teleop": ledger.entries.get(f"{t}/time_match", {}).get("n_teleop"),
-                     "trials_per_position": p.trials(t), "perturb": p.for_task(t).perturb,
-                     "perturb_until": p.for_task(t).perturb_until,
-                     **({"steps": dict(p.for_task(t).steps)} if p.for_task(t).steps != p.steps else {})}
-                 for t in tasks}
+        sizes = {}
+        for t in tasks:
+            own = p.for_task(t)
+            sizes[t] = {"base": p.counts(t)[0], "support": p.counts(t)[1], "eval": p.eval_demos,
+                        "full_teleop": ledger.entries.get(f"{t}/time_match", {}).get("n_teleop"),
+                        "trials_per_position": p.trials(t), "perturb": own.perturb, "perturb_until": own.perturb_until,
+                        **({"steps": dict(own.steps)} if own.steps != p.steps else {})}
         return {"preset": p.name, "seed": self.opts.seed, "train_seeds": list(self.opts.seeds),
                 "datasets": "one dataset per task, shared by every training seed",
                 "trial_seeds": "the same for every training seed (from --seed); pairs for McNemar within a seed",

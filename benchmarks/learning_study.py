@@ -110,6 +110,10 @@ LEVERS = {lv.name: lv for lv in [
           "executed per call)", of="perturbed8_force_contact", replan_period_s=0.8),
     Lever("contact_replan1.2", "perturbed8_force_contact's policy, a new chunk every 1.2 s (12 of its 24 actions)",
           of="perturbed8_force_contact", replan_period_s=1.2),
+    Lever("contact3_replan0.8", "perturbed_force_contact's policy, a new chunk every 0.8 s",
+          of="perturbed_force_contact", replan_period_s=0.8),
+    Lever("force_replan0.8", "perturbed_force's policy, a new chunk every 0.8 s", of="perturbed_force",
+          replan_period_s=0.8),
     Lever("sample_eta1", "sample-prediction policy, stochastic DDIM (eta 1)", of="sample", sampler={"eta": 1.0}),
     Lever("sample_ddim4", "sample-prediction policy, DDIM 4 steps", of="sample", sampler={"steps": 4}),
 ]}

@@ -399,3 +399,48 @@ def test_redo_changed_retrains_only_the_changed_stage_and_what_it_built(tiny_ben
     # resumed again with the same configs: nothing more is redone
     bench.run(task="battery", preset="tiny", out=out, seed=0, command="pytest", progress=False, redo_changed=True)
     assert Ledger(out).entries == after
+
+
+def test_redo_changed_reevaluates_a_new_replanning_period_and_keeps_every_training(tiny_bench, tmp_path):
+    """A preset change that only affects rollouts (the replanning period) is refused without
+    --redo-changed; with it every evaluation is rolled out again at the new period (the studies'
+    rollout parts not asked for now are dropped) and no dataset or training is touched."""
+    import shutil
+
+    from bridge.errors import ConfigError
+    from bridge.eval import bench_manifest
+
+    src, _ = tiny_bench
+    out = tmp_path / "bench"
+    shutil.copytree(src, out)
+    before = dict(Ledger(out).entries)
+    new = {"replan_period_s": 0.8}
+    with pytest.raises(ConfigError, match=r"replan_period_s.*--redo-changed to redo its evaluations"):
+        bench.run(task="battery", preset="tiny", out=out, seed=0, command="pytest", progress=False,
+                  preset_overrides=new)
+    assert Ledger(out).entries == before
+    with pytest.raises(ConfigError, match=r"started \(batch_size, replan_period_s\); use another --out$"):
+        bench.run(task="battery", preset="tiny", out=out, seed=0, command="pytest", progress=False,
+                  preset_overrides={**new, "batch_size": 4}, redo_changed=True)  # a training field: refused
+    assert Ledger(out).entries == before
+
+    bench.run(task="battery", preset="tiny", out=out, seed=0, command="pytest", progress=False,
+              preset_overrides=new, redo_changed=True)
+    after = Ledger(out).entries
+    rollouts = set(bench_manifest.matching_parts(before, bench_manifest.ROLLOUT_PARTS))
+    assert {"battery/eval/bridge", "battery/eval/base_teleop", "battery/eval/bridge_smooth",
+            "battery/eval/base_teleop_robotB"} <= rollouts
+    kept = set(before) - rollouts
+    assert any(k.startswith("battery/train/") for k in kept) and "battery/data/base" in kept
+    assert {k: after[k]["finished"] for k in kept} == {k: before[k]["finished"] for k in kept}
+    for m in bench.METHODS:  # the bench's own evaluations: rolled out again
+        assert after[f"battery/eval/{m}"]["finished"] > before[f"battery/eval/{m}"]["finished"], m
+    assert not {k for k in rollouts if k.endswith(("_robotB", "_smooth"))} & set(after)
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["redone"][-1]["preset_changed"] == {"replan_period_s": [None, 0.8]}
+    assert set(m["redone"][-1]["parts"]) == rollouts and m["preset"]["replan_period_s"] == 0.8
+    assert json.loads((out / "results.json").read_text())["_meta"]["sizes"]["battery"]["replan_period_s"] == 0.8
+    assert not list(out.rglob("*.redone"))
+    bench.run(task="battery", preset="tiny", out=out, seed=0, command="pytest", progress=False,
+              preset_overrides=new, redo_changed=True)  # the same period again: nothing more is redone
+    assert Ledger(out).entries == after

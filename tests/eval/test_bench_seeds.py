@@ -266,3 +266,34 @@ def test_a_bench_records_its_teleoperated_demos_with_the_presets_perturbation(tm
     assert entry["perturb"] == 0.003 and entry["perturb_until"] == "contact"
     with pytest.raises(ConfigError, match="perturb_until: 'touch'"):
         preset.override({"perturb_until": "touch"})
+
+
+def test_rollout_changes_names_the_tasks_a_rollout_field_reaches():
+    """What `--redo-changed` may re-evaluate instead of refusing: rollout fields only, per task."""
+    from dataclasses import replace
+
+    from bridge.eval.bench_manifest import rollout_changes
+
+    as_json = lambda p: json.loads(json.dumps(p.to_dict()))  # noqa: E731  (as the manifest holds it)
+    cpu = get_preset("cpu")
+    old = as_json(cpu)
+    assert rollout_changes(old, old) == {}
+    assert rollout_changes(old, as_json(cpu.override({"replan_period_s": 0.8}))) == {
+        t: ["replan_period_s"] for t in ("pipe", "battery", "pulley")}
+    pipe_only = as_json(cpu.override({"tasks": {"pipe": {"replan_period_s": 0.8}}}))
+    assert rollout_changes(old, pipe_only) == {"pipe": ["replan_period_s"]}
+    same = as_json(cpu.override({"tasks": {"battery": {"replan_period_s": cpu.replan_period_s}}}))
+    assert rollout_changes(old, same) == {}  # a task entry that repeats the preset's value changes nothing
+    both = as_json(replace(cpu, replan_period_s=0.8, tasks={
+        **cpu.tasks, "pulley": {"replan_period_s": cpu.replan_period_s, "max_fault_retries": 3}}))
+    assert rollout_changes(old, both) == {"pipe": ["replan_period_s"], "battery": ["replan_period_s"],
+                                          "pulley": ["max_fault_retries"]}
+    assert rollout_changes(old, as_json(cpu.override({"replan_period_s": 0.8, "batch_size": 32}))) is None
+    assert rollout_changes(old, as_json(cpu.override({"tasks": {"pipe": {"perturb": 0.003}}}))) is None
+
+
+def test_rollout_parts_are_every_evaluation_and_what_the_takeover_rollouts_made():
+    keys = ["pipe/eval/bridge", "pipe/seed2/eval/base_teleop_robotB", "pipe/data/support_takeover",
+            "pipe/seed1/train/support_takeover", "pipe/train/router_takeover", "pipe/train/support",
+            "pipe/data/support", "pipe/demonstrator", "pipe/analysis", "battery/train/teleop"]
+    assert bench_manifest.matching_parts(dict.fromkeys(keys), bench_manifest.ROLLOUT_PARTS) == sorted(keys[:5])

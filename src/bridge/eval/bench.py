@@ -569,7 +569,8 @@ class Bench:
             own = p.for_task(t)
             sizes[t] = {"base": p.counts(t)[0], "support": p.counts(t)[1], "eval": p.eval_demos,
                         "full_teleop": ledger.entries.get(f"{t}/time_match", {}).get("n_teleop"),
-                        "trials_per_position": p.trials(t), "perturb": own.perturb, "perturb_until": own.perturb_until,
+                        "trials_per_position": p.trials(t), "replan_period_s": own.replan_period_s,
+                        "perturb": own.perturb, "perturb_until": own.perturb_until,
                         **({"steps": dict(own.steps)} if own.steps != p.steps else {})}
         return {"preset": p.name, "seed": self.opts.seed, "train_seeds": list(self.opts.seeds),
                 "datasets": "one dataset per task, shared by every training seed",
@@ -627,7 +628,8 @@ def run(task: str = "all", preset: str = "cpu", out: str | os.PathLike = "runs/b
     ``preset_overrides`` replace fields of the preset (:meth:`Preset.override`; recorded in the
     manifest like the preset itself, so a resume with other ones is refused).  ``redo_changed``: a stage
     whose training config changed since the bench started is retrained, with everything built on it
-    (:data:`bench_manifest.STAGE_PARTS`), instead of the resume being refused."""
+    (:data:`bench_manifest.STAGE_PARTS`), and a change of the preset's rollout fields alone
+    (:data:`bench_manifest.ROLLOUT_FIELDS`) re-runs the evaluations, instead of the resume being refused."""
     tasks = TASKS if task == "all" else (task,)
     bad = [x for x in studies if x not in STUDIES]
     if bad:

@@ -8,7 +8,10 @@ old ones.  So is a resume whose code differs from the code that produced the fin
 ledger entry carries the commit it was made with), unless ``allow_code_change``; ``commits`` then lists
 every commit that contributed.  With ``redo_changed`` a changed stage config is not refused: the
 parts made with the old one, and those built on them (:data:`STAGE_PARTS`), are removed and redone,
-and the manifest's ``redone`` says what, why and when.  Code is compared by the package directory's
+and the manifest's ``redone`` says what, why and when.  So is a change of the preset's rollout fields
+alone (:data:`ROLLOUT_FIELDS`, e.g. the replanning period, for every task or in a task's entry): the
+parts of the tasks it reaches that were made by rolling a policy out (:data:`ROLLOUT_PARTS`) are
+redone and the trainings are kept.  Code is compared by the package directory's
 git tree, so committing results (or anything outside the package) between resumes is not a code change.
 """
 
@@ -45,6 +48,13 @@ STAGE_PARTS: dict[str, tuple[str, ...]] = {
     "base": ("eval/base_handheld*",), "support": ("eval/support_alone*",),
     "router": ("eval/bridge*", "analysis", "data/support_takeover", "train/support_takeover"),
     "teleop": ("eval/base_teleop*",), "mix": ("eval/naive_mix*",)}
+
+# Preset fields that change only how a trained policy is rolled out, never a dataset or a training
+# (max_episode_s also bounds the scripted demonstrators' own runs) ...
+ROLLOUT_FIELDS = ("replan_period_s", "max_fault_retries", "max_episode_s")
+# ... and the parts a rollout makes: every evaluation (the studies' variants included) and the
+# takeover segments the router's rollouts hand over, with what was trained on them
+ROLLOUT_PARTS = ("eval/*", "data/support_takeover*", "train/support_takeover*", "train/router_takeover*")
 
 
 def package_versions() -> dict:
@@ -170,11 +180,15 @@ def check_or_write_manifest(opts: BenchOptions, training_config: dict | None, co
                 for f in dataclasses.fields(type(opts.preset)) if f.default is not dataclasses.MISSING
                 or f.default_factory is not dataclasses.MISSING}
     as_json = lambda d: json.loads(json.dumps(d))  # noqa: E731  (tuples read back as lists)
-    changed = sorted(k for k in new_p if (old_p[k] if k in old_p else as_json(defaults.get(k, new_p[k])))
-                     != new_p[k])
-    if changed:
+    old_full = {k: (old_p[k] if k in old_p else as_json(defaults.get(k, new_p[k]))) for k in new_p}
+    changed = sorted(k for k in new_p if old_full[k] != new_p[k])
+    rollout_tasks = rollout_changes(old_full, new_p) if changed else None
+    redo_rollouts = rollout_tasks is not None and getattr(opts, "redo_changed", False)
+    if changed and not redo_rollouts:
         raise ConfigError(f"{path}: preset {opts.preset.name!r} changed since this bench started "
-                          f"({', '.join(changed)}); use another --out")
+                          f"({', '.join(changed)}); use another --out"
+                          + (", or --redo-changed to redo its evaluations with the new values"
+                             if rollout_tasks is not None else ""))
     from bridge.training.config import ExperimentConfig
 
     default, now = as_json(ExperimentConfig().to_dict()), as_json(new["training_config"] or {})
@@ -185,6 +199,16 @@ def check_or_write_manifest(opts: BenchOptions, training_config: dict | None, co
                           f"({', '.join(drift[:3])}{more}); its finished trainings used the old ones, "
                           f"so use another --out, or --redo-changed to redo what they made")
     check_code(path, Ledger(opts.out).entries, code, getattr(opts, "allow_code_change", False))
+    if redo_rollouts:
+        keys = [k for k in matching_parts(Ledger(opts.out).entries, ROLLOUT_PARTS + ("demonstrator",))
+                if k.split("/", 1)[0] in rollout_tasks
+                and ("max_episode_s" in rollout_tasks[k.split("/", 1)[0]] or not k.endswith("/demonstrator"))]
+        dropped = forget_parts(opts.out, keys, unfinished_names=("support_takeover*", "router_takeover*"),
+                               tasks=rollout_tasks)
+        old.setdefault("redone", []).append({
+            "at": new["created"], "preset_changed": {k: [old_full[k], new_p[k]] for k in changed},
+            "tasks": sorted(rollout_tasks, key=TASKS.index), "parts": dropped, "commit": code.get("commit")})
+        old_p = {**old_p, **{k: new_p[k] for k in changed}}
     if drift:
         stages = sorted({d.split(".", 1)[0] for d in drift})
         dropped = forget_stage_parts(opts.out, stages)
@@ -204,6 +228,37 @@ def check_or_write_manifest(opts: BenchOptions, training_config: dict | None, co
                                           "commit": code.get("commit"), "dirty": code.get("dirty")})
     write_json_atomic(path, old)
     return old
+
+
+def rollout_changes(old: dict, new: dict) -> dict[str, list[str]] | None:
+    """Per task, the :data:`ROLLOUT_FIELDS` whose value for it (its ``tasks`` entry, else the
+    preset's) differs between two presets (``to_dict``), for the tasks where one does; None when a
+    field that is not a rollout field differs too."""
+    strip = lambda d: {k: v for k, v in d.items() if k not in ROLLOUT_FIELDS}  # noqa: E731
+    old_tasks, new_tasks = old.get("tasks") or {}, new.get("tasks") or {}
+    others = lambda tasks: {t: strip(v) for t, v in tasks.items() if strip(v)}  # noqa: E731
+    if strip({**old, "tasks": None}) != strip({**new, "tasks": None}) or others(old_tasks) != others(new_tasks):
+        return None
+    out = {}
+    for t in TASKS:
+        fields = [f for f in ROLLOUT_FIELDS
+                  if old_tasks.get(t, {}).get(f, old.get(f)) != new_tasks.get(t, {}).get(f, new.get(f))]
+        if fields:
+            out[t] = fields
+    return out
+
+
+def matching_parts(entries: dict, patterns) -> list[str]:
+    """The ledger keys whose part below ``<task>/`` and an optional ``seed<k>/`` matches a shell pattern."""
+    import fnmatch
+    import re
+
+    out = []
+    for key in entries:
+        m = re.fullmatch(r"[^/]+/(?:seed\d+/)?(.+)", key)
+        if m and any(fnmatch.fnmatchcase(m.group(1), p) for p in patterns):
+            out.append(key)
+    return sorted(out)
 
 
 def stage_parts(entries: dict, stages) -> list[str]:
@@ -235,14 +290,25 @@ def forget_stage_parts(out: Path, stages) -> list[str]:
     the ledger forgets the keys, then the renamed copies are deleted: a crash at any point leaves
     either the old part, still counted, or nothing at its path.  Unfinished trainings of the stages
     reached (a checkpoint folder without its policy) go too: a resume would continue them."""
+    from bridge.eval.ledger import Ledger
+
+    reached = {r for st in stages for r in STAGE_REACHES.get(st, (st,))}
+    return forget_parts(out, stage_parts(Ledger(Path(out)).entries, stages), reached)
+
+
+def forget_parts(out: Path, keys: list[str], unfinished_stages=(), unfinished_names=(), tasks=None) -> list[str]:
+    """Remove the parts ``keys`` (their outputs, then their ledger entries) so the bench redoes them,
+    with every unfinished training (of ``tasks``, default all) of ``unfinished_stages`` or whose
+    checkpoint folder's name matches a pattern of ``unfinished_names``; see :func:`forget_stage_parts`."""
+    import fnmatch
+
     import yaml
 
     from bridge.eval.ledger import Ledger, remove_path
 
     out = Path(out)
     ledger = Ledger(out)
-    keys = stage_parts(ledger.entries, stages)
-    reached = {r for st in stages for r in STAGE_REACHES.get(st, (st,))}
+    reached = set(unfinished_stages)
     aside = []
     for key in keys:
         rel = ledger.entries[key].get("output")
@@ -259,11 +325,14 @@ def forget_stage_parts(out: Path, stages) -> list[str]:
                 aside.append(trash)
     # an unfinished training of a reached stage (not in the ledger) would be resumed with the new config
     for cfg in [*out.glob("*/ckpt/*/config.yaml"), *out.glob("*/seed*/ckpt/*/config.yaml")]:
+        if tasks is not None and cfg.relative_to(out).parts[0] not in tasks:
+            continue
         try:
             stage = (yaml.safe_load(cfg.read_text()) or {}).get("stage")
         except yaml.YAMLError:
             continue
-        if stage in reached and not (cfg.parent / "policy").exists():
+        named = any(fnmatch.fnmatchcase(cfg.parent.name, p) for p in unfinished_names)
+        if (stage in reached or named) and not (cfg.parent / "policy").exists():
             trash = cfg.parent.with_name(f".{cfg.parent.name}.redone")
             remove_path(trash)
             cfg.parent.rename(trash)

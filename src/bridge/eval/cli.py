@@ -60,7 +60,9 @@ def register(subparsers) -> None:
                    help="resume parts made by another code commit (the manifest lists every commit that contributed)")
     p.add_argument("--redo-changed", action="store_true",
                    help="a stage whose training config changed since the bench started: retrain it and redo "
-                        "what was built on it (e.g. teleop: its training and evaluation), keep the rest "
+                        "what was built on it (e.g. teleop: its training and evaluation), keep the rest; a preset "
+                        "whose rollout fields alone changed (replan_period_s, max_fault_retries, max_episode_s): "
+                        "redo the evaluations of the tasks they reach, keep every training "
                         "(manifest.json's 'redone' lists what was redone and why)")
     p.add_argument("--envs", type=int, default=None, help="sim environments run together per evaluation worker "
                                                           "(default: the evaluator's)")

@@ -5,7 +5,8 @@ the same evaluation resets.
                                               [--ddim-steps N] [--path]
 
 For each trial (the evaluation's trial seed at attempt 0) it rolls the policy out through the
-runtime exactly as ``bridge eval`` does (replan 0.4 s, the task's time limit) and then runs the
+runtime exactly as ``bridge eval`` does (``--replan-period``, default the ``cpu`` preset's; the task's
+time limit) and then runs the
 scripted teleop demonstrator from the same reset, and prints for both: the outcome; when the part
 was lifted, reached the support phase and latched; the lateral offset of its bottom from the
 opening's axis when it first came down through 33 mm and through 8 mm above the rim (battery: 60 and
@@ -97,6 +98,8 @@ def main() -> None:
     ap.add_argument("--trials", default="0,1,2", help="trial indices per position")
     ap.add_argument("--ddim-steps", type=int, default=None, help="sample with this many DDIM steps")
     ap.add_argument("--seed", type=int, default=0, help="the evaluation's seed (bench --seed)")
+    ap.add_argument("--replan-period", type=float, default=None,
+                    help="seconds between policy calls (default: the cpu preset's)")
     ap.add_argument("--path", action="store_true", help="also print the part's path against the opening, each second")
     a = ap.parse_args()
     import torch
@@ -114,7 +117,10 @@ def main() -> None:
     if a.ddim_steps:
         for expert in policy.experts.values():
             expert.head.set_sampler(a.ddim_steps)
-    opts = T.EvalOptions(trials_per_position=1, seed=a.seed, method="trace", replan_period_s=0.4)
+    from bridge.eval.presets import get_preset
+
+    replan = a.replan_period or get_preset("cpu").replan_period_s
+    opts = T.EvalOptions(trials_per_position=1, seed=a.seed, method="trace", replan_period_s=replan)
     backend = T._make_backend(a.task, opts)
     cfg = T._loop_config(backend.env, opts)
     demo_env = make_env(a.task, obs_mode="lowdim", seed=a.seed)

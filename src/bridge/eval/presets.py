@@ -191,11 +191,12 @@ PRESETS: dict[str, Preset] = {
     # (perturb_until="contact", so the support demos, which start over the opening, carry them
     # too): the pipe teleop base then seats 21/30 against 14/30 on the same trials (seed 0; 17/30 at
     # seed 1), where it had stalled 8 mm off the axis above the rim; battery 26/30 either way
-    # (results/learning/contact).  A policy call every 0.8 s (8 of a chunk's 24 actions): at 0.4 s the
-    # experts stall where the demonstrator paused between two moves, since each new chunk starts the
-    # next move's slow min-jerk onset over again; on the same checkpoints and trials the teleop base
-    # seats the pipe in 55/60 at 0.8 s against 38/60 at 0.4 s (19 won, 2 lost), the battery 58/60
-    # against 52/60, and routes the pulley 43/50 against 32/50 (16 won, 5 lost; results/learning/replan)
+    # (results/learning/contact).  A policy call every 0.8 s (8 of a chunk's 24 actions, not 4): every
+    # new chunk is a fresh sample that kinks the command, and at 0.4 s the pipe policy's path over the
+    # opening carries twice as many kinks, arrives off the axis more often and presses on the rim.  On
+    # the same checkpoints and trials the teleop base seats the pipe in 55/60 at 0.8 s against 38/60
+    # at 0.4 s (19 won, 2 lost), the battery in 58/60 against 52/60, and routes the pulley in 43/50
+    # against 32/50 (16 won, 5 lost; results/learning/replan, docs/experiments.md)
     "cpu": Preset("cpu", scale=0.2, min_demos=10, eval_demos=6, max_teleop=40,
                   steps={"base": 5000, "support": 5000, "router": 400, "teleop": 5000, "mix": 5000},
                   trials_per_position=dict(PAPER_TRIALS), max_fault_retries=10, replan_period_s=0.8,

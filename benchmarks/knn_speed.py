@@ -121,6 +121,11 @@ def main() -> None:
         print(json.dumps({"time": dt, "stats": stats}))
         return
 
+    from bridge.precision import cpu_model, native_bf16
+    from bridge.training.knn import faiss_available
+
+    auto = "bf16" if native_bf16() else "faiss" if faiss_available() else "fp32"
+    print(f"cpu: {cpu_model()}; native bf16: {native_bf16()}; precision auto on banks of >= 16384: {auto}")
     print(f"banks: base ({args.n_base}, {args.dim}), support ({args.n_support}, {args.dim}), k={args.k}, "
           f"epsilon={args.epsilon}, threads={args.threads}, load avg {os.getloadavg()[0]:.2f}; "
           "each method in its own process")
@@ -147,8 +152,9 @@ def main() -> None:
     for name, (t, out) in results.items():
         same = all(np.array_equal(a, b) for a, b in zip(out, ref))
         print(f"{name:10s} {t:8.2f} {t / t_ref:15.2f}  {same}")
-    if "faiss" in results and "ours-bf16" in results:
-        print(f"\nours-bf16 is {results['faiss'][0] / results['ours-bf16'][0]:.2f}x faster than faiss IndexFlatIP")
+    for ours in ("ours-auto", "ours-bf16"):
+        if "faiss" in results and ours in results:
+            print(f"\n{ours} is {results['faiss'][0] / results[ours][0]:.2f}x as fast as faiss IndexFlatIP")
 
 
 if __name__ == "__main__":

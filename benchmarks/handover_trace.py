@@ -2,14 +2,15 @@
 
     python benchmarks/handover_trace.py CKPT --task battery [--positions L,C,R] [--trials 0,1,2] [--seed 0]
 
-Rolls a BRIDGE checkpoint out through the runtime exactly as ``bridge eval`` does (replan 0.4 s,
-the task's time limit, the evaluation's trial seeds at attempt 0) and prints, per trial, the
-outcome, when the part was lifted and first entered the support phase, and at every switch of
-the active expert: the time, the phase, and on battery and pipe the lateral offset of the part's
-bottom from the opening's axis and its height above the hole.  A summary compares the offsets at
-the first switch to support with the region the scripted support demos start in
-(``Task.intermediate_start``: within ``start_lateral`` per axis of the axis, 8-20 mm above the
-hole).  A support expert trained only there meets the handovers outside it for the first time.
+Rolls a BRIDGE checkpoint out through the runtime exactly as ``bridge eval`` does
+(``--replan-period``, default the ``cpu`` preset's; the task's time limit, the evaluation's trial
+seeds at attempt 0) and prints, per trial, the outcome, when the part was lifted and first entered
+the support phase, and at every switch of the active expert: the time, the phase, and on battery
+and pipe the lateral offset of the part's bottom from the opening's axis and its height above the
+hole.  A summary compares the offsets at the first switch to support with the region the scripted
+support demos start in (``Task.intermediate_start``: within ``start_lateral`` per axis of the
+axis, 8-20 mm above the hole).  A support expert trained only there meets the handovers outside
+it for the first time.
 Prints what it measures; asserts nothing.
 """
 
@@ -91,6 +92,8 @@ def main() -> None:
     ap.add_argument("--positions", default=None, help="fixture positions (default: the task's)")
     ap.add_argument("--trials", default="0,1,2", help="trial indices per position")
     ap.add_argument("--seed", type=int, default=0, help="the evaluation's seed (bench --seed)")
+    ap.add_argument("--replan-period", type=float, default=None,
+                    help="seconds between policy calls (default: the cpu preset's)")
     a = ap.parse_args()
     import torch
 
@@ -104,7 +107,10 @@ def main() -> None:
     policy = BridgePolicy.from_pretrained(a.ckpt)
     if "support" not in policy.experts or policy.router is None:
         raise SystemExit(f"{a.ckpt}: not a BRIDGE checkpoint (needs a support expert and a router)")
-    opts = T.EvalOptions(trials_per_position=1, seed=a.seed, method="bridge", replan_period_s=0.4)
+    from bridge.eval.presets import get_preset
+
+    replan = a.replan_period or get_preset("cpu").replan_period_s
+    opts = T.EvalOptions(trials_per_position=1, seed=a.seed, method="bridge", replan_period_s=replan)
     backend = T._make_backend(a.task, opts)
     cfg = T._loop_config(backend.env, opts)
     positions = list(backend.env.positions)

@@ -117,7 +117,8 @@ LEVERS = {lv.name: lv for lv in [
     Lever("sample_eta1", "sample-prediction policy, stochastic DDIM (eta 1)", of="sample", sampler={"eta": 1.0}),
     Lever("sample_ddim4", "sample-prediction policy, DDIM 4 steps", of="sample", sampler={"steps": 4}),
 ]}
-REPLAN_S = 0.4  # every study table is evaluated at this period (the cpu preset replans every 0.8 s: results/learning/replan)
+# every study table is evaluated at this period (the cpu preset replans every 0.8 s: results/learning/replan)
+REPLAN_S = 0.4
 
 
 def data_preset(name: str = "cpu", changes: dict | None = None):

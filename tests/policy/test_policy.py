@@ -354,3 +354,20 @@ def test_one_window_check_names_the_key_and_the_shape(kit):
     d["window"]["action_step"] = 0
     with pytest.raises(ConfigError, match="policy.window: window.action_step must be >= 1"):
         PolicyConfig.from_dict(d)
+
+
+def test_call_at_decision_names_when_a_pending_switch_is_decided(kit):
+    """With switching.call_at_decision, the output of a call that starts the debounce says when it
+    ends (so the loop asks again then); once switched, and without the option, it says nothing."""
+    rng = np.random.default_rng(2)
+    for on in (True, False):
+        cfg = kit.tiny_cfg()
+        cfg.switching.call_at_decision = on
+        policy = BridgePolicy(cfg)
+        force_gate(policy, 10.0)
+        policy.reset(seed=0)
+        first = policy.step(kit.make_window(rng, shift=0.0), 1.0)
+        assert first.expert == "base"
+        assert first.decide_by == (pytest.approx(1.0 + cfg.switching.debounce_s) if on else None)
+        second = policy.step(kit.make_window(rng, shift=0.3), 1.0 + cfg.switching.debounce_s)
+        assert second.switched and second.expert == "support" and second.decide_by is None

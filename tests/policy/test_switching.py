@@ -110,3 +110,17 @@ def test_a_pinned_expert_runs_from_the_first_call_whatever_the_gate():
     assert sw.switch_time == 0.0  # the support segment starts where the episode does
     sw = Switcher(SwitchingConfig(pin="base"))
     assert run(sw, high_for(1.0)) == ["base"] * 51
+
+
+def test_decision_time_is_when_the_pending_debounce_would_end():
+    sw = Switcher(SwitchingConfig(debounce_s=0.25, exit_debounce_s=0.5))
+    assert sw.update(0.2, 1.0) == "base" and sw.decision_time() is None  # nothing pending
+    assert sw.update(0.9, 1.1) == "base" and sw.decision_time() == pytest.approx(1.35)
+    assert sw.update(0.9, 1.35) == "support" and sw.decision_time() is None  # decided
+    assert sw.update(0.1, 2.0) == "support" and sw.decision_time() == pytest.approx(2.5)  # exit debounce
+    hyst = Switcher(SwitchingConfig(exit_rule="hysteresis"))
+    run(hyst, high_for(0.26))
+    assert hyst.update(0.1, 2.0) == "base" and hyst.decision_time() is None  # hysteresis leaves at once
+    pinned = Switcher(SwitchingConfig(pin="support"))
+    pinned.update(0.0, 1.0)
+    assert pinned.decision_time() is None

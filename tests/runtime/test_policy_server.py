@@ -273,3 +273,15 @@ def test_reset_message_openpi_style(echo_server):
     c.infer(frame(1))
     assert c.infer({"__ctrl__": "reset"})["reset"] is True
     assert int(c.infer(frame(2))["gate"][0]) == 1
+
+
+def test_decide_by_travels_in_the_reply_map_and_is_absent_otherwise():
+    from bridge.runtime.protocol import output_to_reply, packb, reply_to_output, unpackb
+
+    out = PolicyOutput(np.zeros((4, 7)), np.arange(4) * 0.1, "base", np.full(4, 0.9, np.float32),
+                       np.ones(4, bool), profile("teleop"), decide_by=1.25)
+    back = reply_to_output(unpackb(packb(output_to_reply(out))))
+    assert back.decide_by == pytest.approx(1.25) and back.expert == "base"
+    out.decide_by = None
+    reply = output_to_reply(out)
+    assert "decide_by" not in reply and reply_to_output(unpackb(packb(reply))).decide_by is None

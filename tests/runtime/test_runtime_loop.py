@@ -270,3 +270,29 @@ def test_a_late_or_early_frame_neither_skips_nor_repeats_a_100hz_tick():
     # the one frame that came a whole frame late skips the ticks already past (stale), nothing else
     assert s.stale_ticks == int((gaps - 1).sum()) and 1 <= s.stale_ticks <= 6
     assert (gaps > 1).sum() == 1
+
+
+def test_a_pending_switch_brings_the_next_call_forward():
+    """A policy whose output names when its pending switch is decided (``decide_by``) is called
+    again at the first frame from then, between two replanning periods, and the period counts on
+    from there; without it, only at the period."""
+    class Deciding(ScriptedPolicy):
+        def __init__(self, decide, **kw):
+            super().__init__(**kw)
+            self.decide, self.ts = decide, []
+
+        def step(self, window, t):
+            self.ts.append(t)
+            out = super().step(window, t)
+            out.decide_by = 0.25 if self.decide and t < 0.2 else None  # asked at 0: decided at 0.25 s
+            return out
+
+    backend = KinematicBackend(START)
+    dt = backend.frame_dt
+    first_frame_from = lambda t: np.ceil(t / dt - 1e-9) * dt  # noqa: E731
+    p = Deciding(True, goal=GOAL)
+    run_episode(p, backend, LoopConfig(max_duration_s=1.0, replan_period_s=0.4))
+    assert np.allclose(p.ts, [0.0, first_frame_from(0.25), first_frame_from(0.65)])
+    plain = Deciding(False, goal=GOAL)
+    run_episode(plain, KinematicBackend(START), LoopConfig(max_duration_s=1.0, replan_period_s=0.4))
+    assert np.allclose(plain.ts, [0.0, first_frame_from(0.4), first_frame_from(0.8)])

@@ -378,8 +378,9 @@ class BridgePolicy(nn.Module):
             # the paper's per-step mix
             extra["actions_mixed"] = np.where(mask[:, None], chunks["support"], chunks["base"])
         gains = self.switching.gains(t, {k: ex.gains for k, ex in self.experts.items()})
+        decide_by = self.switching.decision_time() if sw.call_at_decision else None
         return PolicyOutput(actions=actions, timestamps=ts, expert=active, gate=gate, mask=mask, gains=gains,
-                            switched=self.switching.switched, extra=extra)
+                            switched=self.switching.switched, decide_by=decide_by, extra=extra)
 
     def _support_condition(self, window: Mapping[str, np.ndarray], z_vision: torch.Tensor | None) -> torch.Tensor:
         return self._support_condition_rows([self], [window], z_vision)

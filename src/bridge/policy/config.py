@@ -97,6 +97,10 @@ class SwitchingConfig:
     blend_s: float = 0.0                         # smooth option: action blend window at a switch (0 = hard)
     pin: str | None = None                       # "base" | "support": that expert throughout, whatever the
     #                                              gate (evaluating one expert alone, e.g. support from its start)
+    # ask for a new chunk when a pending switch's debounce would end (PolicyOutput.decide_by), not
+    # only at the replanning period: the debounce is judged at policy calls, so at a call every
+    # 0.8 s a switch otherwise waits for the second call after the gate first rose
+    call_at_decision: bool = False
 
     def exit_threshold(self) -> float:
         if self.eta_exit is not None:

@@ -31,6 +31,7 @@ class PolicyOutput:
     mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))        # (H,) m = 1[g > eta]
     gains: Gains | None = None     # stiffness/damping to command with this chunk (None: keep the current)
     switched: bool = False         # the active expert changed at this step
+    decide_by: float | None = None  # observation time to ask again by: a pending switch is decided then
     extra: dict = field(default_factory=dict)  # compute_both: per-expert actions and the per-step mix
 
 

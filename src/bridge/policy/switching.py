@@ -73,6 +73,15 @@ class Switcher:
                 self._pending_since = None
         return self.active
 
+    def decision_time(self) -> float | None:
+        """When the run towards a switch would complete its debounce (None: no switch pending, or a
+        rule that switches at once)."""
+        if self._pending_since is None or self.cfg.pin is not None:
+            return None
+        if self.active == "base":
+            return self._pending_since + self.cfg.debounce_s
+        return self._pending_since + self.cfg.exit_duration()
+
     def _switch(self, to: str, t: float) -> None:
         self.previous, self.active = self.active, to
         self.switch_time = t

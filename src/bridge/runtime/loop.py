@@ -276,6 +276,9 @@ class Episode:
         if out.gains is not None and out.gains != self.gains:
             self.backend.set_impedance(out.gains)
             self.gains = out.gains
+        if out.decide_by is not None:  # a pending switch is decided then: the next call comes no later
+            lag = self.state.t - capture_time(self.state.t, self.cfg.timing)  # state clock - observation clock
+            self.next_replan = min(self.next_replan, float(out.decide_by) + lag)
 
     def _log_frame(self, replanned: bool) -> None:
         state, gains = self.state, self.gains

@@ -101,6 +101,8 @@ def output_to_reply(out: PolicyOutput, infer_ms: float | None = None) -> dict:
     if out.gains is not None:
         reply["stiffness"] = np.asarray(out.gains.stiffness, dtype=np.float64)
         reply["damping"] = np.asarray(out.gains.damping, dtype=np.float64)
+    if out.decide_by is not None:
+        reply["decide_by"] = float(out.decide_by)
     if infer_ms is not None:
         reply["server_timing"] = {"infer_ms": float(infer_ms)}
     return reply
@@ -117,5 +119,7 @@ def reply_to_output(reply: dict) -> PolicyOutput:
                       damping=np.asarray(reply["damping"]).tolist() if "damping" in reply else None)
     actions = np.asarray(reply["actions"], dtype=np.float64)
     ts = np.asarray(reply.get("timestamps", np.zeros(len(actions))), dtype=np.float64)
+    decide = reply.get("decide_by")
     return PolicyOutput(actions, ts, str(reply.get("expert", "base")), np.asarray(reply.get("gate", np.zeros(0))),
-                      np.asarray(reply.get("mask", np.zeros(0)), dtype=bool), gains)
+                        np.asarray(reply.get("mask", np.zeros(0)), dtype=bool), gains,
+                        decide_by=None if decide is None else float(decide))

@@ -298,6 +298,31 @@ def test_eval_cli_from_the_support_start(tiny_bench, tmp_path):
     assert rc == 2 and not (tmp_path / "cd" / "results.json").exists()
 
 
+def test_eval_cli_call_at_decision_reaches_the_evaluated_policy(tiny_bench, tmp_path, monkeypatch):
+    from pathlib import Path
+
+    from bridge.cli import main
+    from bridge.eval import trials as trials_mod
+
+    out, _ = tiny_bench
+    ckpt = out / "battery" / "ckpt" / "router" / "policy"
+    seen = []
+    real = trials_mod.evaluate
+
+    def spy(policy, *a, **kw):
+        seen.append(policy)
+        return real(policy, *a, **kw)
+
+    monkeypatch.setattr(trials_mod, "evaluate", spy)
+    for flag in ([], ["--call-at-decision"]):
+        rc = main(["eval", str(ckpt), "--task", "battery", "--trials", "1", "--positions", "L", "--max-seconds", "1.0",
+                   "--max-retries", "0", "--workers", "1", "--out", str(tmp_path / f"ev{len(flag)}"), *flag])
+        assert rc == 0
+    plain, deciding = seen
+    assert isinstance(plain, (str, Path))  # unchanged: the workers load the folder as saved
+    assert deciding.cfg.switching.call_at_decision is True
+
+
 def test_more_training_seeds_extend_a_finished_bench(tiny_bench, tmp_path):
     """``--seeds 0,1`` on a finished single-seed bench: seed 0's parts are reused where they are, seed 1
     trains and evaluates every method (its baselines in the second process) on the same datasets and

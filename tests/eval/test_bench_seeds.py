@@ -277,18 +277,19 @@ def test_rollout_changes_names_the_tasks_a_rollout_field_reaches():
     as_json = lambda p: json.loads(json.dumps(p.to_dict()))  # noqa: E731  (as the manifest holds it)
     cpu = get_preset("cpu")
     old = as_json(cpu)
+    other = 2 * cpu.replan_period_s
     assert rollout_changes(old, old) == {}
-    assert rollout_changes(old, as_json(cpu.override({"replan_period_s": 0.8}))) == {
+    assert rollout_changes(old, as_json(cpu.override({"replan_period_s": other}))) == {
         t: ["replan_period_s"] for t in ("pipe", "battery", "pulley")}
-    pipe_only = as_json(cpu.override({"tasks": {"pipe": {"replan_period_s": 0.8}}}))
+    pipe_only = as_json(cpu.override({"tasks": {"pipe": {"replan_period_s": other}}}))
     assert rollout_changes(old, pipe_only) == {"pipe": ["replan_period_s"]}
     same = as_json(cpu.override({"tasks": {"battery": {"replan_period_s": cpu.replan_period_s}}}))
     assert rollout_changes(old, same) == {}  # a task entry that repeats the preset's value changes nothing
-    both = as_json(replace(cpu, replan_period_s=0.8, tasks={
+    both = as_json(replace(cpu, replan_period_s=other, tasks={
         **cpu.tasks, "pulley": {"replan_period_s": cpu.replan_period_s, "max_fault_retries": 3}}))
     assert rollout_changes(old, both) == {"pipe": ["replan_period_s"], "battery": ["replan_period_s"],
                                           "pulley": ["max_fault_retries"]}
-    assert rollout_changes(old, as_json(cpu.override({"replan_period_s": 0.8, "batch_size": 32}))) is None
+    assert rollout_changes(old, as_json(cpu.override({"replan_period_s": other, "batch_size": 32}))) is None
     assert rollout_changes(old, as_json(cpu.override({"tasks": {"pipe": {"perturb": 0.003}}}))) is None
 
 

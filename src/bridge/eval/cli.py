@@ -30,7 +30,11 @@ def register(subparsers) -> None:
     p.add_argument("--out", default="runs/eval", help="directory for results.json and report.md")
     p.add_argument("--logs", action="store_true", help="also save a per-step rollout log (.npz) per trial")
     p.add_argument("--replan-period", type=float, default=None,
-                   help="seconds between policy calls (default: the runtime's 0.2; the cpu bench presets use 0.4)")
+                   help="seconds between policy calls (default: the runtime's 0.2; the cpu preset uses 0.8, "
+                        "the demo preset 0.4)")
+    p.add_argument("--call-at-decision", action="store_true",
+                   help="BRIDGE: call the policy again when a pending switch's debounce ends, not only at the "
+                        "replanning period (switching.call_at_decision)")
     p.add_argument("--start", default="initial", choices=("initial", "pre_insert"),
                    help="pre_insert: every trial starts where support demos do (part in hand near the opening), "
                         "to evaluate the contact phase alone")
@@ -167,9 +171,11 @@ def _eval(args: argparse.Namespace) -> int:
     if args.max_retries < 0:
         raise ConfigError(f"bridge eval: --max-retries must be >= 0, got {args.max_retries}")
     policy = BridgePolicy.from_pretrained(args.ckpt)  # a bad checkpoint fails here, before any worker starts
-    if args.sampler is not None or args.ddim_steps is not None:
+    if args.sampler is not None or args.ddim_steps is not None or args.call_at_decision:
         for name in policy.experts:
-            policy.set_sampler(name, kind=args.sampler, num_inference_steps=args.ddim_steps)
+            if args.sampler is not None or args.ddim_steps is not None:
+                policy.set_sampler(name, kind=args.sampler, num_inference_steps=args.ddim_steps)
+        policy.cfg.switching.call_at_decision = policy.cfg.switching.call_at_decision or args.call_at_decision
     else:
         policy = args.ckpt  # the workers load it from its folder
     env = make_env(args.task)

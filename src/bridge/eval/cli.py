@@ -171,11 +171,13 @@ def _eval(args: argparse.Namespace) -> int:
     if args.max_retries < 0:
         raise ConfigError(f"bridge eval: --max-retries must be >= 0, got {args.max_retries}")
     policy = BridgePolicy.from_pretrained(args.ckpt)  # a bad checkpoint fails here, before any worker starts
-    if args.sampler is not None or args.ddim_steps is not None or args.call_at_decision:
-        for name in policy.experts:
-            if args.sampler is not None or args.ddim_steps is not None:
+    sampler = args.sampler is not None or args.ddim_steps is not None
+    if sampler or args.call_at_decision:  # the workers get this policy object, saved with the changes
+        if sampler:
+            for name in policy.experts:
                 policy.set_sampler(name, kind=args.sampler, num_inference_steps=args.ddim_steps)
-        policy.cfg.switching.call_at_decision = policy.cfg.switching.call_at_decision or args.call_at_decision
+        if args.call_at_decision:
+            policy.cfg.switching.call_at_decision = True
     else:
         policy = args.ckpt  # the workers load it from its folder
     env = make_env(args.task)

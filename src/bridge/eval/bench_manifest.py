@@ -248,37 +248,31 @@ def rollout_changes(old: dict, new: dict) -> dict[str, list[str]] | None:
     return out
 
 
-def matching_parts(entries: dict, patterns) -> list[str]:
-    """The ledger keys whose part below ``<task>/`` and an optional ``seed<k>/`` matches a shell pattern."""
-    import fnmatch
+def _part(key: str) -> str | None:
+    """A ledger key's part below ``<task>/`` and an optional ``seed<k>/`` (None for a bench-wide key)."""
     import re
 
-    out = []
-    for key in entries:
-        m = re.fullmatch(r"[^/]+/(?:seed\d+/)?(.+)", key)
-        if m and any(fnmatch.fnmatchcase(m.group(1), p) for p in patterns):
-            out.append(key)
-    return sorted(out)
+    m = re.fullmatch(r"[^/]+/(?:seed\d+/)?(.+)", key)
+    return m.group(1) if m else None
+
+
+def matching_parts(entries: dict, patterns) -> list[str]:
+    """The ledger keys whose :func:`_part` matches a shell pattern."""
+    import fnmatch
+
+    return sorted(k for k in entries if (part := _part(k)) is not None
+                  and any(fnmatch.fnmatchcase(part, p) for p in patterns))
 
 
 def stage_parts(entries: dict, stages) -> list[str]:
     """The ledger keys in ``entries`` made with one of ``stages``' configs or built on what was: the
     trainings of every stage they reach (by the stage each training recorded, else by its name's
     first word) and the parts of :data:`STAGE_PARTS` of those stages."""
-    import fnmatch
-    import re
-
     reached = {r for st in stages for r in STAGE_REACHES.get(st, (st,))}
-    pats = [p for st in reached for p in STAGE_PARTS.get(st, ())]
-    out = []
-    for key, e in entries.items():
-        m = re.fullmatch(r"[^/]+/(?:seed\d+/)?(.+)", key)
-        if not m:
-            continue
-        part = m.group(1)
-        trained = part.startswith("train/") and (e.get("stage") or part[6:].split("_", 1)[0]) in reached
-        if trained or any(fnmatch.fnmatchcase(part, p) for p in pats):
-            out.append(key)
+    out = set(matching_parts(entries, [p for st in reached for p in STAGE_PARTS.get(st, ())]))
+    for key in matching_parts(entries, ("train/*",)):  # trainings by the stage they recorded, else their name
+        if (entries[key].get("stage") or _part(key)[6:].split("_", 1)[0]) in reached:
+            out.add(key)
     return sorted(out)
 
 

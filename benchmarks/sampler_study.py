@@ -9,9 +9,10 @@ trained on.  The script distils the expert's head once (``bridge.training.distil
 ``OUT/distilled``), then evaluates one checkpoint that carries both samplers with DDIM 16 (the
 head as trained), 8, 4 and 2 steps and with the student at 2 and 1 evaluations, under the bench's
 protocol (the bench's trial seeds, ``--trials`` per fixture position, faulted attempts re-run up
-to 10 times, replanning every 0.4 s).  Every variant meets the same trials, so each is compared
-with DDIM 16 by an exact McNemar test; the table also says whether its success lies inside the
-16-step head's Wilson interval.  Each variant's trials are saved as they finish (a rerun resumes).
+to 10 times, a policy call every ``--replan-period`` seconds, by default the ``cpu`` preset's).
+Every variant meets the same trials, so each is compared with DDIM 16 by an exact McNemar test;
+the table also says whether its success lies inside the 16-step head's Wilson interval.  Each
+variant's trials are saved as they finish (a rerun resumes).
 The control step's latency at the paper's head sizes is ``benchmarks/policy_step.py``'s.
 """
 
@@ -38,7 +39,6 @@ sys.path.insert(0, str(ROOT / "src"))
 VARIANTS = {"ddim16": ("ddim", 16), "ddim8": ("ddim", 8), "ddim4": ("ddim", 4), "ddim2": ("ddim", 2),
             "ddim16_eta0": ("ddim", 16, 0.0), "ddim4_eta0": ("ddim", 4, 0.0),
             "consistency2": ("consistency", 2), "consistency1": ("consistency", 1)}
-REPLAN_S = 0.4
 
 
 def commit() -> str | None:
@@ -83,14 +83,18 @@ def main(argv=None) -> int:
                     help="the student's timesteps (default: distill's, 45,21)")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--replan-period", type=float, default=None, metavar="S",
+                    help="seconds between policy calls (default: the cpu preset's)")
     args = ap.parse_args(argv)
 
     from bridge.atomic_io import write_json_atomic
+    from bridge.eval.presets import get_preset
     from bridge.eval.success_stats import TrialResult, paired_comparison, trial_outcomes, wilson
     from bridge.eval.trials import evaluate
     from bridge.policy import BridgePolicy
     from bridge.training.distill import DistillConfig, distill
 
+    replan_s = args.replan_period if args.replan_period is not None else get_preset("cpu").replan_period_s
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cpu = platform.processor() or platform.machine()
@@ -120,10 +124,11 @@ def main(argv=None) -> int:
         done = [TrialResult.from_dict(d) for d in json.loads(partial.read_text())] if partial.is_file() else []
         t0 = time.time()
         res = evaluate(policy, args.task, trials_per_position=args.trials, seed=args.seed, method=name, max_retries=10,
-                       replan_period_s=REPLAN_S, threads=1, workers=args.workers, done=done,
+                       replan_period_s=replan_s, threads=1, workers=args.workers, done=done,
                        on_trial=lambda ts, p=partial: write_json_atomic(p, [t.to_dict() for t in ts]))
         write_json_atomic(final, {"variant": name, "evaluations": evals, "task": args.task,
                                   "checkpoint": str(args.checkpoint), "wall_s": time.time() - t0,
+                                  "replan_period_s": replan_s,
                                   "trials": [t.to_dict() for t in res], "commit": commit(), "cpu": cpu,
                                   "load": os.getloadavg()[0]})
         partial.unlink(missing_ok=True)
@@ -153,11 +158,11 @@ def main(argv=None) -> int:
                      + (f"{vs['b']} won, {vs['c']} lost, p = {vs['p_value']:.2g} | "
                         f"{'yes' if row['inside_ddim16_interval'] else 'no'} |" if vs else "-- | -- |"))
     md = ([f"{args.task}, {args.checkpoint} ({args.expert} expert); {args.trials} trials per position, trial seed "
-           f"{args.seed}; commit {commit()}; cpu {cpu}", "",
+           f"{args.seed}; a policy call every {replan_s} s; commit {commit()}; cpu {cpu}", "",
            "| sampler | network evaluations | success | Wilson 95 % | vs DDIM 16 (exact McNemar) | inside DDIM 16's "
            "interval |", "|---|---|---|---|---|---|"] + table)
     write_json_atomic(out / "results.json", {"task": args.task, "checkpoint": str(args.checkpoint), "rows": rows,
-                                             "commit": commit(), "cpu": cpu})
+                                             "replan_period_s": replan_s, "commit": commit(), "cpu": cpu})
     (out / "table.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
     return 0

@@ -37,7 +37,7 @@ sys.path.insert(0, str(ROOT / "src"))
 # eta the head's own.
 # The student learns the deterministic (eta 0) DDIM path, so the eta-0 teacher is the one it copies.
 VARIANTS = {"ddim16": ("ddim", 16), "ddim8": ("ddim", 8), "ddim4": ("ddim", 4), "ddim2": ("ddim", 2),
-            "ddim16_eta0": ("ddim", 16, 0.0), "ddim4_eta0": ("ddim", 4, 0.0),
+            "ddim50_eta0": ("ddim", 50, 0.0), "ddim16_eta0": ("ddim", 16, 0.0), "ddim4_eta0": ("ddim", 4, 0.0),
             "consistency2": ("consistency", 2), "consistency1": ("consistency", 1)}
 
 

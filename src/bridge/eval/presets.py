@@ -196,13 +196,18 @@ PRESETS: dict[str, Preset] = {
     # opening carries twice as many kinks, arrives off the axis more often and presses on the rim.  On
     # the same checkpoints and trials the teleop base seats the pipe in 55/60 at 0.8 s against 38/60
     # at 0.4 s (19 won, 2 lost), the battery in 58/60 against 52/60, and routes the pulley in 43/50
-    # against 32/50 (16 won, 5 lost; results/learning/replan, docs/experiments.md)
+    # against 32/50 (16 won, 5 lost; results/learning/replan, docs/experiments.md).  Pulley trains
+    # every expert 10000 steps too: at 0.8 s its handheld base (5000 steps) reached the loaded
+    # routing phase in 25/50 trials (two training seeds), below 0.8 of its demonstrator; the seed-0
+    # base trained on to 10000 steps reached it in 23/25 against 14/25 on the same trials (10 won,
+    # 1 lost; results/learning/pulley_steps)
     "cpu": Preset("cpu", scale=0.2, min_demos=10, eval_demos=6, max_teleop=40,
                   steps={"base": 5000, "support": 5000, "router": 400, "teleop": 5000, "mix": 5000},
                   trials_per_position=dict(PAPER_TRIALS), max_fault_retries=10, replan_period_s=0.8,
                   perturb=0.003, perturb_until="contact",
                   tasks={"pipe": {"steps": {"base": 10000, "support": 10000, "teleop": 10000, "mix": 10000},
-                                  "perturb": 0.008}}),
+                                  "perturb": 0.008},
+                         "pulley": {"steps": {"base": 10000, "support": 10000, "teleop": 10000, "mix": 10000}}}),
     # the cpu data and trials with 2x the training steps: what the experts need to be precise enough
     # to succeed on this machine (battery teleop head, 2 x L-C-R: 2000 steps no pick, 4000 steps
     # 3 picks, docs/experiments.md); ~1 h of training per task on one core, so run tasks side by side

@@ -286,7 +286,8 @@ def test_rollout_changes_names_the_tasks_a_rollout_field_reaches():
     same = as_json(cpu.override({"tasks": {"battery": {"replan_period_s": cpu.replan_period_s}}}))
     assert rollout_changes(old, same) == {}  # a task entry that repeats the preset's value changes nothing
     both = as_json(replace(cpu, replan_period_s=other, tasks={
-        **cpu.tasks, "pulley": {"replan_period_s": cpu.replan_period_s, "max_fault_retries": 3}}))
+        **cpu.tasks, "pulley": {**cpu.tasks.get("pulley", {}), "replan_period_s": cpu.replan_period_s,
+                                "max_fault_retries": 3}}))
     assert rollout_changes(old, both) == {"pipe": ["replan_period_s"], "battery": ["replan_period_s"],
                                           "pulley": ["max_fault_retries"]}
     assert rollout_changes(old, as_json(cpu.override({"replan_period_s": other, "batch_size": 32}))) is None

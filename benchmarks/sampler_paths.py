@@ -44,29 +44,26 @@ def main(argv=None) -> int:
     import torch
     from torch.utils.data import DataLoader
 
-    from bridge.policy import BridgePolicy
-    from bridge.training.config import load_config
-    from bridge.training.stages import _dataset, resolve_checkpoint, validate_datasets
+    from bridge.errors import ConfigError
+    from bridge.training.distill import expert_windows
 
     torch.set_num_threads(1)
+    samplers = []
+    for spec in (s for s in args.samplers.split(",") if s):
+        try:
+            samplers.append(None if spec == "student" else tuple(float(v) for v in spec.split(":", 1)))
+        except ValueError:
+            sys.exit(f"--samplers: {spec!r} is not ETA:STEPS or student")
+        if samplers[-1] is not None and (len(samplers[-1]) != 2 or samplers[-1][1] < 1):
+            sys.exit(f"--samplers: {spec!r} is not ETA:STEPS (steps >= 1) or student")
+    if args.windows < 1 or args.draws < 1 or args.prefix < 1:
+        sys.exit("--windows, --draws and --prefix must be >= 1")
     try:
-        samplers = [None if s == "student" else tuple(float(v) for v in s.split(":"))
-                    for s in args.samplers.split(",") if s]
-        assert all(s is None or len(s) == 2 for s in samplers)
-    except (ValueError, AssertionError):
-        sys.exit(f"--samplers: expected ETA:STEPS or student, comma-separated, got {args.samplers!r}")
-    ckpt = resolve_checkpoint(args.checkpoint, "policy")
-    policy = BridgePolicy.from_pretrained(ckpt)
+        ckpt, policy, ds, _ = expert_windows(args.checkpoint, args.data, args.expert)
+    except ConfigError as e:
+        sys.exit(str(e))
     policy.eval().requires_grad_(False)
-    if args.expert not in policy.experts:
-        sys.exit(f"{ckpt}: no expert {args.expert!r} (have {sorted(policy.experts)})")
     ex = policy.experts[args.expert]
-    beside = ckpt.parent / "config.yaml"
-    exp = load_config(str(beside) if beside.is_file() else f"cpu/{'support' if args.expert == 'support' else 'base'}")
-    exp.policy = policy.cfg
-    paths = validate_datasets(args.data, args.expert, need_desired=ex.cfg.target == "desired")
-    ds = _dataset(exp, paths, "auto" if ex.cfg.target == "mixed" else ex.cfg.target, normalizer=ex.normalizer,
-                  expert=args.expert)
     batch = next(iter(DataLoader(ds, batch_size=min(args.windows, len(ds)), shuffle=True,
                                  generator=torch.Generator().manual_seed(args.seed))))
     with torch.no_grad():

@@ -325,20 +325,18 @@ def distill_expert(policy, expert: str, dataset, cfg: DistillConfig, log=print) 
     return {"expert": expert, **report}
 
 
-def distill(checkpoint: str | Path, data, out: str | Path, expert: str = "base", cfg: DistillConfig | None = None,
-            config: str | None = None) -> Path:
-    """``bridge train distill``: load ``checkpoint``, distil one expert on ``data`` (the data it was
-    trained on), write the checkpoint with both samplers to ``out/policy``."""
-    from bridge.atomic_io import write_json_atomic
+def expert_windows(checkpoint: str | Path, data, expert: str = "base", config: str | None = None):
+    """(checkpoint folder, policy, its expert's normalised training windows on ``data``): what a
+    trained head is distilled on, or its samplers compared on (``benchmarks/sampler_paths.py``).
+    The windowing is the training config's beside the checkpoint (else the cpu preset's)."""
     from bridge.policy import BridgePolicy
     from bridge.training.config import load_config
     from bridge.training.stages import _dataset, resolve_checkpoint, validate_datasets
 
-    cfg = cfg or DistillConfig()
     ckpt = resolve_checkpoint(checkpoint, "policy")
     policy = BridgePolicy.from_pretrained(ckpt)
     if expert not in policy.experts:
-        raise ConfigError(f"{ckpt}: no expert {expert!r} to distil (have {sorted(policy.experts)})")
+        raise ConfigError(f"{ckpt}: no expert {expert!r} (have {sorted(policy.experts)})")
     beside = ckpt.parent / "config.yaml"
     preset = f"cpu/{'support' if expert == 'support' else 'base'}"
     exp = load_config(config or (str(beside) if beside.is_file() else preset))
@@ -347,6 +345,17 @@ def distill(checkpoint: str | Path, data, out: str | Path, expert: str = "base",
     paths = validate_datasets(data, expert, need_desired=ex.cfg.target == "desired")
     ds = _dataset(exp, paths, "auto" if ex.cfg.target == "mixed" else ex.cfg.target, normalizer=ex.normalizer,
                   expert=expert)
+    return ckpt, policy, ds, paths
+
+
+def distill(checkpoint: str | Path, data, out: str | Path, expert: str = "base", cfg: DistillConfig | None = None,
+            config: str | None = None) -> Path:
+    """``bridge train distill``: load ``checkpoint``, distil one expert on ``data`` (the data it was
+    trained on), write the checkpoint with both samplers to ``out/policy``."""
+    from bridge.atomic_io import write_json_atomic
+
+    cfg = cfg or DistillConfig()
+    ckpt, policy, ds, paths = expert_windows(checkpoint, data, expert, config)
     torch.manual_seed(cfg.seed)
     report = distill_expert(policy, expert, ds, cfg)
     out = Path(out)

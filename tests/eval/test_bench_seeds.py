@@ -299,3 +299,86 @@ def test_rollout_parts_are_every_evaluation_and_what_the_takeover_rollouts_made(
             "pipe/seed1/train/support_takeover", "pipe/train/router_takeover", "pipe/train/support",
             "pipe/data/support", "pipe/demonstrator", "pipe/analysis", "battery/train/teleop"]
     assert bench_manifest.matching_parts(dict.fromkeys(keys), bench_manifest.ROLLOUT_PARTS) == sorted(keys[:5])
+
+
+# ------------------------------------------------------------------ seeds benched apart, merged
+
+
+class DataFakeBench(FakeBench):
+    """FakeBench on real (synthetic) datasets, so the bench records their digests; ``offset``
+    changes the handheld data, as another dataset would."""
+
+    offset = 0
+    DEMONSTRATOR = {k: {"trials": 6, "successes": 6, "success_rate": 1.0, "ci95": [0.61, 1.0], "faults": 0}
+                    for k in ("handheld", "teleop", "support")}
+    SUPPORT = {0: "111110", 1: "101111"}
+
+    def evaluation(self, task, method, ckpt, tseed=None, **kw):
+        if method != "support_alone":
+            return super().evaluation(task, method, ckpt, tseed=tseed, **kw)
+        return [TrialResult(task, method, "LCR"[j // 2], j % 2, j % 2, RUBRIC_LABELS[o == "0"], float(o == "1"),
+                            o == "1") for j, o in enumerate(self.SUPPORT[self._tseed(tseed)])]
+
+    def demonstrator(self, task):
+        return self.DEMONSTRATOR
+
+    def datasets(self, task):
+        from bridge.data.synthetic import make_buffer
+
+        paths = super().datasets(task)
+        for i, (role, p) in enumerate(sorted(paths.items())):
+            if not p.exists():
+                make_buffer(p, n_episodes=2, seed=i + (self.offset if role == "base" else 0))
+        return paths
+
+
+def _bench_dir(out, seeds, offset=0):
+    from dataclasses import replace
+
+    preset = get_preset("tiny").override({"demonstrator": True})
+    b = DataFakeBench(replace(_opts(out, train_seeds=seeds), preset=preset))
+    b.offset = offset
+    res = b.run_task("battery")
+    report.write({"_meta": {"preset": "tiny", "seed": 0, "train_seeds": list(seeds)}, "battery": res}, out)
+    return res
+
+
+def test_seeds_benched_in_two_directories_merge_as_one_bench(tmp_path, monkeypatch):
+    """--seeds 0 in one place and --seeds 1 in another report what --seeds 0,1 in one directory
+    reports: the same pooled counts, per-seed figures and paired tests; other datasets are refused."""
+    import pytest
+
+    from bridge.cli import main
+    from bridge.errors import BridgeError
+
+    monkeypatch.setattr(bench_manifest, "code_version", lambda: dict(A))
+    whole = _bench_dir(tmp_path / "whole", (0, 1))
+    _bench_dir(tmp_path / "s0", (0,))
+    _bench_dir(tmp_path / "s1", (1,))
+    assert whole["info"]["dataset_digests"].keys() == {"base", "eval", "full_teleop", "support"}
+    assert main(["report", str(tmp_path / "s1"), str(tmp_path / "s0"), "--out", str(tmp_path / "m")]) == 0
+    merged = report.load_results(tmp_path / "m")["battery"]
+    assert merged["info"]["train_seeds"] == [0, 1]
+    assert [s["train_seeds"] for s in merged["info"]["merged_from"]] == [[0], [1]]
+    for m in ("bridge", "base_handheld", "naive_mix", "base_teleop"):
+        for key in ("trials", "successes", "faults", "gave_up", "seeds", "counts"):
+            assert merged[m][key] == whole[m][key], (m, key)
+        assert merged[m]["ci95"] == pytest.approx(whole[m]["ci95"])
+    assert merged["bridge"]["successes"] == 8 and merged["base_handheld"]["gave_up"] == 1
+    assert merged["comparisons"] == whole["comparisons"]
+    assert merged["comparisons"]["bridge_vs_base_handheld"]["b"] == 7
+    assert merged["experts"] == whole["experts"] and merged["experts"]["support_alone"]["successes"] == 10
+    assert merged["experts"]["base_teleop"]["seeds"] == [{"seed": 0, "trials": 6, "successes": 3},
+                                                         {"seed": 1, "trials": 6, "successes": 4}]
+
+    # the same seed twice, or a seed trained on other data, does not merge
+    with pytest.raises(BridgeError, match=r"task 'battery' is also in .* with training seed 0"):
+        report.merge_results([tmp_path / "s0", tmp_path / "whole"])
+    s1 = json.loads((tmp_path / "s1" / "results.json").read_text())
+    s1["battery"]["demonstrator"]["teleop"]["successes"] = 5
+    report.write(s1, tmp_path / "s1b")
+    with pytest.raises(BridgeError, match=r"s1b: task 'battery': the demonstrators' outcomes differ"):
+        report.merge_results([tmp_path / "s0", tmp_path / "s1b"])
+    _bench_dir(tmp_path / "other", (1,), offset=5)
+    with pytest.raises(BridgeError, match=r"other: task 'battery': datasets differ from .*s0 \(base\)"):
+        report.merge_results([tmp_path / "s0", tmp_path / "other"])

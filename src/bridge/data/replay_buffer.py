@@ -381,6 +381,31 @@ class ReplayBuffer:
         self.close()
 
 
+def content_digest(path: str | os.PathLike) -> str:
+    """A fingerprint of a buffer's demonstrations: SHA-256 (first 16 hex digits) over its episode
+    ends, each episode's source and role, and every low-dimensional array (fewer than 4 axes) up to
+    the last episode end, by key, dtype and shape.  Image arrays are left out (they are rendered
+    from the states the low-dim arrays hold, and hashing them would read the whole video).
+
+    Two scripted-demo runs with the same seeds on the same build give the same digest, which is how
+    a bench run seed by seed in several sessions shows that its seeds trained on one dataset."""
+    import hashlib
+    import json
+
+    rb = ReplayBuffer.open(path)
+    h = hashlib.sha256()
+    n = rb.n_frames
+    h.update(rb.episode_ends.astype("<i8").tobytes())
+    h.update(json.dumps([[m.source, m.role] for m in rb.episode_metas()]).encode())
+    for key in rb.keys:
+        a = rb.array(key)
+        h.update(f"{key}|{a.dtype.str}|{a.shape[1:]}".encode())
+        if a.ndim < 4:
+            h.update(np.ascontiguousarray(a[:n]).tobytes())
+    rb.close()
+    return h.hexdigest()[:16]
+
+
 def open_group(path: str | os.PathLike) -> zarr.Group:
     """The raw zarr root of a directory or zip buffer, read-only, without any checks."""
     path = Path(path)

@@ -495,7 +495,8 @@ class Bench:
         env.close()
         res = {"info": {"positions": positions, "rubric": rubric, "trials_per_position": self.preset.trials(task),
                         "train_seeds": list(seeds), "datasets": "shared by every training seed",
-                        "trial_seeds": f"the same for every training seed (bench seed {self.opts.seed})"}}
+                        "trial_seeds": f"the same for every training seed (bench seed {self.opts.seed})",
+                        "dataset_digests": dataset_digests(data)}}
         per_method = {m: {ts: runs[ts][1][m] for ts in seeds} for m in METHODS}
         for m in METHODS:
             res[m] = pooled(per_method[m], positions, rubric)
@@ -584,6 +585,14 @@ class Bench:
                          "Simulated benchmark (bridge.sim), "
                          + (f"{p.image_size}-px wrist-camera images." if p.obs_mode == "rgb"
                             else "low-dim observations."))}
+
+
+def dataset_digests(data: dict[str, Path]) -> dict[str, str]:
+    """Each dataset's :func:`~bridge.data.replay_buffer.content_digest` (those on disk): what lets
+    benches of one task run seed by seed in several places merge (``bridge report``)."""
+    from bridge.data.replay_buffer import content_digest
+
+    return {role: content_digest(p) for role, p in sorted(data.items()) if Path(p).exists()}
 
 
 def _env_kwargs(robot: str, image_size: int | None) -> dict:

@@ -88,17 +88,24 @@ def experts_against_demonstrators(per_seed: dict, demonstrator: dict) -> dict:
         attempts = [t for ts in per_seed[method].values() for t in ts]
         if measure != "success" and not all(measure in t.extra for t in attempts if not t.faulted):
             continue  # evaluated by code that did not record the measure
-        seeds, k_all, n_all = [], 0, 0
+        seeds = []
         for ts in sorted(per_seed[method]):
             outs = trial_outcomes(per_seed[method][ts])
             k = sum(bool(o.success if measure == "success" else o.extra.get(measure, False)) for o in outs)
             seeds.append({"seed": int(ts), "trials": len(outs), "successes": k})
-            k_all, n_all = k_all + k, n_all + len(outs)
-        rate = k_all / n_all if n_all else 0.0
-        demo = float(demonstrator[kind]["success_rate"])
-        ratio = rate / demo if demo > 0 else None
-        out[method] = {"measure": what, "trials": n_all, "successes": k_all, "rate": rate,
-                       "ci95": list(wilson(k_all, n_all)), "seeds": seeds, "demonstrator": kind,
-                       "demonstrator_rate": demo, "ratio": ratio,
-                       "meets_target": ratio is not None and ratio >= TARGET_RATIO}
+        out[method] = expert_entry(what, kind, seeds, demonstrator)
     return out
+
+
+def expert_entry(what: str, kind: str, seeds: Sequence[dict], demonstrator: dict) -> dict:
+    """One expert's entry of :func:`experts_against_demonstrators` from its per-seed counts
+    (``{"seed", "trials", "successes"}``): pooled rate, Wilson ci95, ratio to the demonstrator."""
+    seeds = sorted((dict(s) for s in seeds), key=lambda s: s["seed"])
+    k_all, n_all = sum(int(s["successes"]) for s in seeds), sum(int(s["trials"]) for s in seeds)
+    rate = k_all / n_all if n_all else 0.0
+    demo = float(demonstrator[kind]["success_rate"])
+    ratio = rate / demo if demo > 0 else None
+    return {"measure": what, "trials": n_all, "successes": k_all, "rate": rate,
+            "ci95": list(wilson(k_all, n_all)), "seeds": seeds, "demonstrator": kind,
+            "demonstrator_rate": demo, "ratio": ratio,
+            "meets_target": ratio is not None and ratio >= TARGET_RATIO}

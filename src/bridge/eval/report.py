@@ -88,22 +88,22 @@ def load_results(path: str | os.PathLike) -> dict:
 
 def merge_results(paths) -> dict:
     """The tasks of several result directories in one ``results.json`` (e.g. benches of one preset
-    run task by task, on several machines or sessions).
+    run task by task, or one task's training seeds, on several machines or sessions).
 
-    Each task must come from one directory only, and every directory from the same preset and trial
-    seed (``_meta``), since the report pairs trials and reads sizes from there.  ``_meta.sources``
-    keeps each directory's own meta (its commit, command, seeds); ``code.parts_by_commit`` and
-    ``sizes`` are their union."""
+    A task in several directories must hold other training seeds in each, on the same datasets
+    (:mod:`bridge.eval.seed_merge` pools them); every directory must come from the same preset and
+    trial seed (``_meta``), since the report pairs trials and reads sizes from there.
+    ``_meta.sources`` keeps each directory's own meta (its commit, command, seeds);
+    ``code.parts_by_commit`` and ``sizes`` are their union."""
+    from bridge.eval.seed_merge import merge_task_seeds
+
     merged: dict = {}
     metas: list[tuple[Path, dict]] = []
-    where: dict[str, Path] = {}
+    where: dict[str, list[tuple[Path, dict]]] = {}
     for p in map(Path, paths):
         res = load_results(p)
         for task in tasks_of(res):
-            if task in where:
-                raise BridgeError(f"{p}: task {task!r} is also in {where[task]}; merge each task from one directory")
-            where[task] = p
-            merged[task] = res[task]
+            where.setdefault(task, []).append((p, res[task]))
         metas.append((p, res.get("_meta") or {}))
     first_path, first = metas[0]
     for p, meta in metas[1:]:
@@ -111,6 +111,8 @@ def merge_results(paths) -> dict:
             if meta.get(key) != first.get(key):
                 raise BridgeError(f"{p}: _meta.{key} is {meta.get(key)!r} but {first_path} has {first.get(key)!r}; "
                                   "merge results of one preset and trial seed")
+    for task, sources in where.items():
+        merged[task] = sources[0][1] if len(sources) == 1 else merge_task_seeds(task, sources)
     by_commit: dict[str, list] = {}
     for _, meta in metas:
         for commit, parts in ((meta.get("code") or {}).get("parts_by_commit") or {}).items():
@@ -123,7 +125,8 @@ def merge_results(paths) -> dict:
         "code": {"commits": sorted(by_commit), "parts_by_commit": by_commit},
         "sizes": {t: s for _, m in metas for t, s in (m.get("sizes") or {}).items() if t in merged},
         "note": " ".join(m["note"] for _, m in metas if m.get("note")),
-        "sources": [{"dir": str(p), "tasks": [t for t in tasks_of(merged) if where[t] == p], "meta": m}
+        "sources": [{"dir": str(p), "tasks": [t for t in tasks_of(merged) if any(q == p for q, _ in where[t])],
+                     "meta": m}
                     for p, m in metas],
     }
     return merged

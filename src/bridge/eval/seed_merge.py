@@ -1,0 +1,107 @@
+"""One task's training seeds, benched in several directories, as one task result.
+
+A bench of the ``cpu`` preset trains and evaluates every method once per training seed; three seeds
+of one task can outlast one machine's session.  Benches of the same preset and bench seed run with
+disjoint ``--seeds`` (e.g. ``--seeds 0`` here, ``--seeds 1,2`` elsewhere) give the same datasets
+and the same trial seeds, so their seeds pool exactly as if one bench had run them all: each
+method's trials are re-pooled from ``trials_detail``, the paired comparisons re-counted trial for
+trial within each seed, and each expert's ratio to its demonstrator re-derived from the per-seed
+counts.  That the seeds trained on one dataset is checked, not assumed: every source must record
+the same :func:`~bridge.data.replay_buffer.content_digest` for every dataset, and the same
+demonstrator outcomes on the same resets.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from bridge.errors import BridgeError
+from bridge.eval.success_stats import TrialResult, comparisons, pooled
+
+METHODS = ("base_handheld", "naive_mix", "bridge", "base_teleop")
+SAME_INFO = ("positions", "rubric", "trials_per_position")
+
+
+def _seeds(res: dict) -> list[int]:
+    return [int(s) for s in res.get("info", {}).get("train_seeds") or ()]
+
+
+def _check_sources(task: str, sources: Sequence[tuple[Path, dict]]) -> None:
+    first_path, first = sources[0]
+    seen: dict[int, Path] = {}
+    for path, res in sources:
+        for s in _seeds(res):
+            if s in seen:
+                raise BridgeError(f"{path}: task {task!r} is also in {seen[s]} with training seed {s}; "
+                                  "each training seed of a task merges from one directory")
+            seen[s] = path
+        for key in SAME_INFO:
+            if res["info"].get(key) != first["info"].get(key):
+                raise BridgeError(f"{path}: task {task!r}: info.{key} differs from {first_path}; "
+                                  "merge seeds of one protocol")
+        digests = res["info"].get("dataset_digests")
+        if not digests:
+            raise BridgeError(f"{path}: task {task!r}: info records no dataset_digests, so nothing shows its "
+                              "seeds trained on the same datasets as the others (re-run its bench)")
+        if digests != first["info"].get("dataset_digests"):
+            roles = sorted(r for r in set(digests) | set(first["info"]["dataset_digests"])
+                           if digests.get(r) != first["info"]["dataset_digests"].get(r))
+            raise BridgeError(f"{path}: task {task!r}: datasets differ from {first_path} ({', '.join(roles)}); "
+                              "seeds merge only when trained on the same datasets")
+        demo, demo0 = res.get("demonstrator"), first.get("demonstrator")
+        if (demo is None) != (demo0 is None) or demo and any(
+                (demo.get(k, {}).get("successes"), demo.get(k, {}).get("trials"))
+                != (demo0.get(k, {}).get("successes"), demo0.get(k, {}).get("trials")) for k in set(demo) | set(demo0)):
+            raise BridgeError(f"{path}: task {task!r}: the demonstrators' outcomes differ from {first_path} "
+                              "(other resets or trial counts)")
+
+
+def merge_task_seeds(task: str, sources: Sequence[tuple[Path, dict]]) -> dict:
+    """``sources``: (directory, that directory's result for ``task``); every training seed once.
+
+    The analysis and the studies (which a bench builds on its first training seed) come from the
+    source holding the lowest seed; ``info.merged_from`` names each source and its seeds."""
+    for path, res in sources[1:]:
+        if not _seeds(res) or not _seeds(sources[0][1]):
+            raise BridgeError(f"{path}: task {task!r} is also in {sources[0][0]}, and a result without "
+                              "info.train_seeds cannot merge by seed; merge each task from one directory")
+    sources = sorted(sources, key=lambda pr: min(_seeds(pr[1])))
+    _check_sources(task, sources)
+    first_path, first = sources[0]
+    info = first["info"]
+    positions, rubric = info["positions"], info["rubric"]
+    seeds = sorted(s for _, r in sources for s in _seeds(r))
+    out: dict = {"info": {**info, "train_seeds": seeds,
+                          "merged_from": [{"dir": str(p), "train_seeds": _seeds(r)} for p, r in sources]}}
+    per_method: dict[str, dict[int, list[TrialResult]]] = {}
+    for m in METHODS:
+        if not all(m in r for _, r in sources):
+            continue
+        per_seed: dict[int, list[TrialResult]] = {}
+        detail = []
+        for path, r in sources:
+            if "trials_detail" not in r[m]:
+                raise BridgeError(f"{path}: task {task!r}: {m} has no trials_detail to pool")
+            for d in r[m]["trials_detail"]:
+                if "train_seed" not in d:
+                    raise BridgeError(f"{path}: task {task!r}: a {m} trial has no train_seed")
+                per_seed.setdefault(int(d["train_seed"]), []).append(TrialResult.from_dict(d))
+                detail.append(d)
+        per_method[m] = per_seed
+        out[m] = pooled(per_seed, positions, rubric)
+        out[m]["trials_detail"] = sorted(detail, key=lambda d: int(d["train_seed"]))
+    out["comparisons"] = comparisons(per_method)
+    for key in ("analysis", "studies", "demonstrator"):
+        if key in first:
+            out[key] = first[key]
+    if "demonstrator" in first and all("experts" in r for _, r in sources):
+        from bridge.eval.demonstrator import expert_entry
+
+        out["experts"] = {}
+        for m, e in first["experts"].items():
+            if all(m in r["experts"] for _, r in sources):
+                out["experts"][m] = expert_entry(e["measure"], e["demonstrator"],
+                                                 [s for _, r in sources for s in r["experts"][m]["seeds"]],
+                                                 first["demonstrator"])
+    return out

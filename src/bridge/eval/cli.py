@@ -48,7 +48,8 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("report", help="re-render report.md, CSVs and figures from results.json or a run log")
     p.add_argument("path", metavar="DIR|LOG", nargs="+",
                    help="a bench/eval directory (results.json) or a `bridge run` .npz log; several directories "
-                        "(each with its own tasks, one preset) merge into one report (needs --out)")
+                        "of one preset (each with its own tasks, or its own training seeds of a task on "
+                        "the same datasets) merge into one report (needs --out)")
     p.add_argument("--out", default=None, help="output directory (default: beside the input)")
     p.set_defaults(func=_report)
 
@@ -205,7 +206,8 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _report_merged(paths, out) -> int:
-    """Several result directories' tasks in one report, with every source's manifest beside it."""
+    """Several result directories' tasks (or one task's seeds) in one report, with every source's
+    manifest beside it."""
     import json
     from pathlib import Path
 

@@ -81,6 +81,8 @@ def main(argv=None) -> int:
     ap.add_argument("--distill-tail-weight", type=float, default=0.1)
     ap.add_argument("--distill-timesteps", default=None, metavar="T1,T2",
                     help="the student's timesteps (default: distill's, 45,21)")
+    ap.add_argument("--distill-seed", type=int, default=0,
+                    help="the distillation's seed (teacher pairs, student init, batches): repeats of one recipe")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--replan-period", type=float, default=None, metavar="S",
@@ -106,6 +108,7 @@ def main(argv=None) -> int:
                                   student_prediction=args.student_prediction, lr=args.distill_lr,
                                   teacher_eta=args.teacher_eta, pairs=args.distill_pairs,
                                   prefix_steps=args.distill_prefix_steps, tail_weight=args.distill_tail_weight,
+                                  seed=args.distill_seed,
                                   timesteps=tuple(int(t) for t in args.distill_timesteps.split(","))
                                   if args.distill_timesteps else None))
         print(f"[sampler] distilled in {time.time() - t0:.0f} s", flush=True)

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 from pathlib import Path
 
@@ -45,6 +44,7 @@ def main(argv=None) -> int:
     from torch.utils.data import DataLoader
 
     from bridge.errors import ConfigError
+    from bridge.precision import cpu_model
     from bridge.training.distill import expert_windows
 
     torch.set_num_threads(1)
@@ -71,7 +71,7 @@ def main(argv=None) -> int:
     demo = batch["action"].float()[:, :args.prefix]
     head = ex.head
     print(f"{ckpt} ({args.expert}); {demo.shape[0]} training windows, first {args.prefix} of {head.horizon} steps, "
-          f"{args.draws} draws; cpu {platform.processor() or platform.machine()}")
+          f"{args.draws} draws; cpu {cpu_model()}, load {os.getloadavg()[0]:.1f}")
     print("| sampler | network evaluations | MSE to the demonstrated chunk (mean over draws, min-max) | "
           "clipped at the bound |")
     print("|---|---|---|---|")

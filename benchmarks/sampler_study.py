@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -99,7 +98,9 @@ def main(argv=None) -> int:
     replan_s = args.replan_period if args.replan_period is not None else get_preset("cpu").replan_period_s
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    cpu = platform.processor() or platform.machine()
+    from bridge.precision import cpu_model
+
+    cpu = f"{cpu_model()}, load {os.getloadavg()[0]:.1f}"
     distilled = out / "distilled" / "policy"
     if not (distilled / "config.json").is_file():
         t0 = time.time()

@@ -173,4 +173,10 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from bridge.errors import BridgeError
+
+    try:
+        sys.exit(main())
+    except BridgeError as e:  # bad input: one line naming the file or key, exit 2
+        print(f"sampler_study: {e}", file=sys.stderr)
+        sys.exit(2)

@@ -93,13 +93,12 @@ def main(argv=None) -> int:
     from bridge.eval.success_stats import TrialResult, paired_comparison, trial_outcomes, wilson
     from bridge.eval.trials import evaluate
     from bridge.policy import BridgePolicy
+    from bridge.precision import cpu_model
     from bridge.training.distill import DistillConfig, distill
 
     replan_s = args.replan_period if args.replan_period is not None else get_preset("cpu").replan_period_s
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    from bridge.precision import cpu_model
-
     cpu = f"{cpu_model()}, load {os.getloadavg()[0]:.1f}"
     distilled = out / "distilled" / "policy"
     if not (distilled / "config.json").is_file():

@@ -392,17 +392,16 @@ def content_digest(path: str | os.PathLike) -> str:
     import hashlib
     import json
 
-    rb = ReplayBuffer.open(path)
     h = hashlib.sha256()
-    n = rb.n_frames
-    h.update(rb.episode_ends.astype("<i8").tobytes())
-    h.update(json.dumps([[m.source, m.role] for m in rb.episode_metas()]).encode())
-    for key in rb.keys:
-        a = rb.array(key)
-        h.update(f"{key}|{a.dtype.str}|{a.shape[1:]}".encode())
-        if a.ndim < 4:
-            h.update(np.ascontiguousarray(a[:n]).tobytes())
-    rb.close()
+    with ReplayBuffer.open(path) as rb:
+        n = rb.n_frames
+        h.update(rb.episode_ends.astype("<i8").tobytes())
+        h.update(json.dumps([[m.source, m.role] for m in rb.episode_metas()]).encode())
+        for key in rb.keys:
+            a = rb.array(key)
+            h.update(f"{key}|{a.dtype.str}|{a.shape[1:]}".encode())
+            if a.ndim < 4:
+                h.update(np.ascontiguousarray(a[:n]).tobytes())
     return h.hexdigest()[:16]
 
 

@@ -19,7 +19,6 @@ from pathlib import Path
 from bridge.errors import BridgeError
 from bridge.eval.success_stats import TrialResult, comparisons, pooled
 
-METHODS = ("base_handheld", "naive_mix", "bridge", "base_teleop")
 SAME_INFO = ("positions", "rubric", "trials_per_position")
 
 
@@ -49,12 +48,14 @@ def _check_sources(task: str, sources: Sequence[tuple[Path, dict]]) -> None:
                            if digests.get(r) != first["info"]["dataset_digests"].get(r))
             raise BridgeError(f"{path}: task {task!r}: datasets differ from {first_path} ({', '.join(roles)}); "
                               "seeds merge only when trained on the same datasets")
-        demo, demo0 = res.get("demonstrator"), first.get("demonstrator")
-        if (demo is None) != (demo0 is None) or demo and any(
-                (demo.get(k, {}).get("successes"), demo.get(k, {}).get("trials"))
-                != (demo0.get(k, {}).get("successes"), demo0.get(k, {}).get("trials")) for k in set(demo) | set(demo0)):
+        if _demo_counts(res) != _demo_counts(first):
             raise BridgeError(f"{path}: task {task!r}: the demonstrators' outcomes differ from {first_path} "
                               "(other resets or trial counts)")
+
+
+def _demo_counts(res: dict) -> dict | None:
+    demo = res.get("demonstrator")
+    return None if demo is None else {k: (d.get("successes"), d.get("trials")) for k, d in demo.items()}
 
 
 def merge_task_seeds(task: str, sources: Sequence[tuple[Path, dict]]) -> dict:
@@ -62,9 +63,10 @@ def merge_task_seeds(task: str, sources: Sequence[tuple[Path, dict]]) -> dict:
 
     The analysis and the studies (which a bench builds on its first training seed) come from the
     source holding the lowest seed; ``info.merged_from`` names each source and its seeds."""
-    for path, res in sources[1:]:
-        if not _seeds(res) or not _seeds(sources[0][1]):
-            raise BridgeError(f"{path}: task {task!r} is also in {sources[0][0]}, and a result without "
+    for path, res in sources:
+        if not _seeds(res):
+            other = next(p for p, _ in sources if p != path)
+            raise BridgeError(f"{path}: task {task!r} is also in {other}, and a result without "
                               "info.train_seeds cannot merge by seed; merge each task from one directory")
     sources = sorted(sources, key=lambda pr: min(_seeds(pr[1])))
     _check_sources(task, sources)
@@ -74,6 +76,8 @@ def merge_task_seeds(task: str, sources: Sequence[tuple[Path, dict]]) -> dict:
     seeds = sorted(s for _, r in sources for s in _seeds(r))
     out: dict = {"info": {**info, "train_seeds": seeds,
                           "merged_from": [{"dir": str(p), "train_seeds": _seeds(r)} for p, r in sources]}}
+    from bridge.eval.report import METHODS
+
     per_method: dict[str, dict[int, list[TrialResult]]] = {}
     for m in METHODS:
         if not all(m in r for _, r in sources):

@@ -379,6 +379,16 @@ def test_seeds_benched_in_two_directories_merge_as_one_bench(tmp_path, monkeypat
     report.write(s1, tmp_path / "s1b")
     with pytest.raises(BridgeError, match=r"s1b: task 'battery': the demonstrators' outcomes differ"):
         report.merge_results([tmp_path / "s0", tmp_path / "s1b"])
+    s1 = json.loads((tmp_path / "s1" / "results.json").read_text())
+    del s1["battery"]["naive_mix"]
+    report.write(s1, tmp_path / "s1c")
+    with pytest.raises(BridgeError, match=r"s1c: task 'battery': its methods differ from .*s0's \(naive_mix\)"):
+        report.merge_results([tmp_path / "s0", tmp_path / "s1c"])
+    s1 = json.loads((tmp_path / "s1" / "results.json").read_text())
+    del s1["battery"]["experts"]["support_alone"]
+    report.write(s1, tmp_path / "s1d")
+    with pytest.raises(BridgeError, match=r"s1d: task 'battery': its experts differ .*\(support_alone\)"):
+        report.merge_results([tmp_path / "s1d", tmp_path / "s0"])
     _bench_dir(tmp_path / "other", (1,), offset=5)
     with pytest.raises(BridgeError, match=r"other: task 'battery': datasets differ from .*s0 \(base\)"):
         report.merge_results([tmp_path / "s0", tmp_path / "other"])

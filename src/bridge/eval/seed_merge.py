@@ -53,6 +53,23 @@ def _check_sources(task: str, sources: Sequence[tuple[Path, dict]]) -> None:
                               "(other resets or trial counts)")
 
 
+def _check_same_entries(task: str, sources: Sequence[tuple[Path, dict]], methods: Sequence[str]) -> None:
+    """Every source evaluated the same methods and experts: a seed missing one would otherwise
+    drop out of that row, or the row out of the merge, without a word."""
+    def entries(res: dict) -> tuple[set, set]:
+        return {m for m in methods if m in res}, set(res.get("experts") or ())
+
+    first_path, first = sources[0]
+    want = entries(first)
+    for path, res in sources[1:]:
+        got = entries(res)
+        for kind, a, b in (("methods", want[0], got[0]), ("experts", want[1], got[1])):
+            if a != b:
+                diff = ", ".join(sorted(a ^ b))
+                raise BridgeError(f"{path}: task {task!r}: its {kind} differ from {first_path}'s ({diff}); "
+                                  "seeds merge only when every source evaluated the same")
+
+
 def _demo_counts(res: dict) -> dict | None:
     demo = res.get("demonstrator")
     return None if demo is None else {k: (d.get("successes"), d.get("trials")) for k, d in demo.items()}
@@ -78,9 +95,10 @@ def merge_task_seeds(task: str, sources: Sequence[tuple[Path, dict]]) -> dict:
                           "merged_from": [{"dir": str(p), "train_seeds": _seeds(r)} for p, r in sources]}}
     from bridge.eval.report import METHODS
 
+    _check_same_entries(task, sources, METHODS)
     per_method: dict[str, dict[int, list[TrialResult]]] = {}
     for m in METHODS:
-        if not all(m in r for _, r in sources):
+        if m not in first:
             continue
         per_seed: dict[int, list[TrialResult]] = {}
         detail = []
@@ -99,13 +117,12 @@ def merge_task_seeds(task: str, sources: Sequence[tuple[Path, dict]]) -> dict:
     for key in ("analysis", "studies", "demonstrator"):
         if key in first:
             out[key] = first[key]
-    if "demonstrator" in first and all("experts" in r for _, r in sources):
+    if "demonstrator" in first and "experts" in first:
         from bridge.eval.demonstrator import expert_entry
 
         out["experts"] = {}
         for m, e in first["experts"].items():
-            if all(m in r["experts"] for _, r in sources):
-                out["experts"][m] = expert_entry(e["measure"], e["demonstrator"],
-                                                 [s for _, r in sources for s in r["experts"][m]["seeds"]],
-                                                 first["demonstrator"])
+            out["experts"][m] = expert_entry(e["measure"], e["demonstrator"],
+                                             [s for _, r in sources for s in r["experts"][m]["seeds"]],
+                                             first["demonstrator"])
     return out

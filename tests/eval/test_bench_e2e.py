@@ -47,7 +47,10 @@ def test_tiny_bench_writes_every_table_and_figure(tiny_bench):
         assert (out / "figures" / f"{f}_battery.png").is_file(), f
     # the optional hard-vs-smooth switching study: same checkpoint, same trial seeds
     sw = task["studies"]["switching"]
-    assert set(sw) == {"bridge", "bridge_smooth"}
+    assert {k for k, v in sw.items() if isinstance(v, dict)} == {"bridge", "bridge_smooth"}
+    # its rows keep their trials and seed (so a study of another seed pools with it) and are paired
+    assert sw["_train_seeds"] == [0] and sw["bridge"]["trials_detail"] == task["bridge"]["trials_detail"]
+    assert [(r["method"], r["against"], r["n_pairs"]) for r in sw["_paired"]] == [("bridge_smooth", "bridge", 3)]
     first = lambda trials: {(t["position"], t["trial"]): t["seed"] for t in trials if t["attempt"] == 0}  # noqa: E731
     smooth = json.loads((out / "battery" / "eval" / "bridge_smooth.json").read_text())
     assert first(task["bridge"]["trials_detail"]) == first(smooth) == first(task["base_teleop"]["trials_detail"])

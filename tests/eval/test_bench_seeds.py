@@ -101,6 +101,7 @@ OUTCOMES = {  # (method, training seed) -> L0 L1 C0 C1 R0 R1 (1 success, 0 failu
     ("base_handheld", 0): "100000", ("base_handheld", 1): "0g0000",
     ("naive_mix", 0): "111100", ("naive_mix", 1): "110110",
     ("base_teleop", 0): "011100", ("base_teleop", 1): "110101",
+    ("bridge_smooth", 0): "110100", ("bridge_smooth", 1): "110111",  # the switching study's
 }
 RUBRIC_LABELS = ("full", "missed_pick")
 
@@ -332,11 +333,11 @@ class DataFakeBench(FakeBench):
         return paths
 
 
-def _bench_dir(out, seeds, offset=0):
+def _bench_dir(out, seeds, offset=0, studies=("switching",)):
     from dataclasses import replace
 
     preset = get_preset("tiny").override({"demonstrator": True})
-    b = DataFakeBench(replace(_opts(out, train_seeds=seeds), preset=preset))
+    b = DataFakeBench(replace(_opts(out, train_seeds=seeds, studies=studies), preset=preset))
     b.offset = offset
     res = b.run_task("battery")
     report.write({"_meta": {"preset": "tiny", "seed": 0, "train_seeds": list(seeds)}, "battery": res}, out)
@@ -371,6 +372,24 @@ def test_seeds_benched_in_two_directories_merge_as_one_bench(tmp_path, monkeypat
     assert merged["experts"]["base_teleop"]["seeds"] == [{"seed": 0, "trials": 6, "successes": 3},
                                                          {"seed": 1, "trials": 6, "successes": 4}]
 
+    # each directory studied its own first seed: the study pools over both, its pairs re-counted
+    # within each seed (seed 0: smooth loses C0; seed 1: it wins R1)
+    one = whole["studies"]["switching"]
+    assert one["_train_seeds"] == [0] and one["bridge_smooth"]["successes"] == 3
+    assert (one["_paired"][0]["b"], one["_paired"][0]["c"]) == (0, 1) and one["bridge"]["successes"] == 4
+    st = merged["studies"]["switching"]
+    assert st["_train_seeds"] == [0, 1]
+    assert [(s["seed"], s["successes"]) for s in st["bridge_smooth"]["seeds"]] == [(0, 3), (1, 5)]
+    assert st["bridge"]["successes"] == merged["bridge"]["successes"] == 8
+    assert {k: st["_paired"][0][k] for k in ("method", "against", "b", "c", "n_pairs")} == {
+        "method": "bridge_smooth", "against": "bridge", "b": 1, "c": 1, "n_pairs": 12}
+    assert st["_note"].count("Paired (exact McNemar)") == 1 and "Pooled over training seeds 0, 1" in st["_note"]
+    assert "bridge_smooth vs bridge: 1 won, 1 lost of 12 paired trials, p = 1" in st["_note"]
+    assert "Study: switching" in (tmp_path / "m" / "report.md").read_text()
+    # merged again (a merged result is a source like any other), nothing changes
+    assert main(["report", str(tmp_path / "m"), "--out", str(tmp_path / "m2")]) == 0
+    assert report.load_results(tmp_path / "m2")["battery"]["studies"] == merged["studies"]
+
     # the same seed twice, or a seed trained on other data, does not merge
     with pytest.raises(BridgeError, match=r"task 'battery' is also in .* with training seed 0"):
         report.merge_results([tmp_path / "s0", tmp_path / "whole"])
@@ -389,6 +408,12 @@ def test_seeds_benched_in_two_directories_merge_as_one_bench(tmp_path, monkeypat
     report.write(s1, tmp_path / "s1d")
     with pytest.raises(BridgeError, match=r"s1d: task 'battery': its experts differ .*\(support_alone\)"):
         report.merge_results([tmp_path / "s1d", tmp_path / "s0"])
+    # a study made before studies recorded their seed and trials does not pool
+    s1 = json.loads((tmp_path / "s1" / "results.json").read_text())
+    del s1["battery"]["studies"]["switching"]["_train_seeds"]
+    report.write(s1, tmp_path / "s1e")
+    with pytest.raises(BridgeError, match=r"s1e: task 'battery': study 'switching' records no _train_seeds"):
+        report.merge_results([tmp_path / "s0", tmp_path / "s1e"])
     _bench_dir(tmp_path / "other", (1,), offset=5)
     with pytest.raises(BridgeError, match=r"other: task 'battery': datasets differ from .*s0 \(base\)"):
         report.merge_results([tmp_path / "s0", tmp_path / "other"])

@@ -43,7 +43,7 @@ from bridge.eval.ledger import Ledger, staged_output
 from bridge.eval.presets import TASKS, Preset, get_preset
 from bridge.eval.studies import REGISTRY as STUDY_REGISTRY
 from bridge.eval.studies import STUDIES, TaskRun
-from bridge.eval.success_stats import TrialResult, aggregate, comparisons, pooled
+from bridge.eval.success_stats import TrialResult, comparisons, pooled
 
 METHODS = report_mod.METHODS
 BESIDE_METHODS = ("naive_mix", "base_teleop")  # with jobs=2 trained and evaluated in the second process
@@ -505,8 +505,7 @@ class Bench:
         first = seeds[0]  # the studies and the analysis build on the first training seed's run
         ck = runs[first][0]
         ckpts = {m: ck[CKPT_OF[m]] for m in METHODS}
-        run = TaskRun(task, data, ck, {m: aggregate(per_method[m][first], positions, rubric) for m in METHODS},
-                      positions, rubric)
+        run = TaskRun(task, data, ck, {m: per_method[m][first] for m in METHODS}, positions, rubric, first)
         studies = self.studies(run)
         if studies:
             res["studies"] = studies
@@ -531,7 +530,7 @@ class Bench:
             if run.task not in study.tasks:
                 _say(f"[bench] {run.task}: {name} study skipped (runs on {', '.join(study.tasks)})")
                 continue
-            out[name] = study.run(self, run)
+            out[name] = {**study.run(self, run), "_train_seeds": [run.train_seed]}
         return out
 
     def run(self) -> dict:

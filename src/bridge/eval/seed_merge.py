@@ -78,8 +78,10 @@ def _demo_counts(res: dict) -> dict | None:
 def merge_task_seeds(task: str, sources: Sequence[tuple[Path, dict]]) -> dict:
     """``sources``: (directory, that directory's result for ``task``); every training seed once.
 
-    The analysis and the studies (which a bench builds on its first training seed) come from the
-    source holding the lowest seed; ``info.merged_from`` names each source and its seeds."""
+    The analysis (which a bench builds on its first training seed) comes from the source holding
+    the lowest seed; a study benched in several sources (each on its own first seed) is pooled
+    over them, one held by a single source is taken as it is; ``info.merged_from`` names each
+    source and its seeds."""
     for path, res in sources:
         if not _seeds(res):
             other = next(p for p, _ in sources if p != path)
@@ -114,9 +116,12 @@ def merge_task_seeds(task: str, sources: Sequence[tuple[Path, dict]]) -> dict:
         out[m] = pooled(per_seed, positions, rubric)
         out[m]["trials_detail"] = sorted(detail, key=lambda d: int(d["train_seed"]))
     out["comparisons"] = comparisons(per_method)
-    for key in ("analysis", "studies", "demonstrator"):
+    for key in ("analysis", "demonstrator"):
         if key in first:
             out[key] = first[key]
+    studies = _merge_studies(task, sources, positions, rubric)
+    if studies:
+        out["studies"] = studies
     if "demonstrator" in first and "experts" in first:
         from bridge.eval.demonstrator import expert_entry
 
@@ -125,4 +130,54 @@ def merge_task_seeds(task: str, sources: Sequence[tuple[Path, dict]]) -> dict:
             out["experts"][m] = expert_entry(e["measure"], e["demonstrator"],
                                              [s for _, r in sources for s in r["experts"][m]["seeds"]],
                                              first["demonstrator"])
+    return out
+
+
+def _study_methods(study: dict) -> list[str]:
+    return [k for k, v in study.items() if isinstance(v, dict)]
+
+
+def _merge_studies(task: str, sources: Sequence[tuple[Path, dict]], positions, rubric) -> dict:
+    names: list[str] = []
+    for _, res in sources:
+        names += [n for n in res.get("studies") or {} if n not in names]
+    out = {}
+    for name in names:
+        holders = [(p, r["studies"][name]) for p, r in sources if name in (r.get("studies") or {})]
+        out[name] = holders[0][1] if len(holders) == 1 else _pool_study(task, name, holders, positions, rubric)
+    return out
+
+
+def _pool_study(task: str, name: str, holders: Sequence[tuple[Path, dict]], positions, rubric) -> dict:
+    """One study benched on a different training seed in each of ``holders``, as one study: each
+    row's trials pooled over the seeds, each paired test re-counted trial for trial within each seed."""
+    from bridge.eval.studies import PAIRED_PREFIX, record_paired
+
+    first_path, first = holders[0]
+    methods = _study_methods(first)
+    per_method: dict[str, dict[int, list[TrialResult]]] = {m: {} for m in methods}
+    detail: dict[str, list[dict]] = {m: [] for m in methods}
+    seeds: list[int] = []
+    where = f"task {task!r}: study {name!r}"
+    for path, study in holders:
+        if set(_study_methods(study)) != set(methods):
+            raise BridgeError(f"{path}: {where} evaluates {', '.join(sorted(_study_methods(study)))}, "
+                              f"{first_path} {', '.join(sorted(methods))}; a study pools only over the same methods")
+        if not study.get("_train_seeds"):
+            raise BridgeError(f"{path}: {where} records no _train_seeds, so its trials cannot pool with "
+                              f"{first_path}'s (it predates that record: re-run its bench with the study)")
+        seeds += [int(s) for s in study["_train_seeds"]]
+        for m in methods:
+            if "trials_detail" not in study[m]:
+                raise BridgeError(f"{path}: {where}: {m} has no trials_detail to pool")
+            for d in study[m]["trials_detail"]:
+                per_method[m].setdefault(int(d["train_seed"]), []).append(TrialResult.from_dict(d))
+                detail[m].append(d)
+    out: dict = {m: {**pooled(per_method[m], positions, rubric), "trials_detail": detail[m]} for m in methods}
+    note = first.get("_note", "")
+    note = note[:note.index(PAIRED_PREFIX)] if PAIRED_PREFIX in note else note
+    out["_note"] = (note + f" Pooled over training seeds {', '.join(map(str, sorted(seeds)))}; the counts above "
+                    f"are training seed {min(seeds)}'s.")
+    out["_train_seeds"] = sorted(seeds)
+    record_paired(out, per_method, [(r["method"], r["against"]) for r in first.get("_paired") or ()])
     return out

@@ -3,8 +3,11 @@
 Each study is declared once in :data:`REGISTRY`: its name, the tasks it runs on, the datasets it
 collects (with their seed slots), the checkpoints it trains, the methods it evaluates, and the
 function that runs it on one task of a :class:`~bridge.eval.bench.Bench` after the four main
-methods.  A study returns a comparison table (method -> aggregate, plus a ``_note``) that the
-report renders as "Study: <name>".  Findings and the commands behind them: docs/experiments.md.
+methods.  A study returns a comparison table (method -> aggregate with its trials, plus a
+``_note`` and the paired tests in ``_paired``) that the report renders as "Study: <name>".  The
+bench studies its first training seed; studies of other seeds, benched in other directories, pool
+with it in ``bridge report`` (:mod:`bridge.eval.seed_merge`).  Findings and the commands behind
+them: docs/experiments.md.
 """
 
 from __future__ import annotations
@@ -41,14 +44,24 @@ class TaskRun:
     task: str
     data: dict[str, Path]  # dataset role -> replay buffer
     ckpts: dict[str, Path]  # training name (base, support, router, teleop, mix) -> checkpoint
-    results: dict[str, dict]  # main method -> aggregate (of the first training seed: the one studied)
+    trials: dict[str, list]  # main method -> its attempts at the studied training seed
     positions: list[str]
     rubric: dict[str, float]
+    train_seed: int = 0  # the studied training seed (the bench's first)
 
-    def aggregate(self, trials) -> dict:
+    def row(self, trials) -> dict:
+        """A study's row: the aggregate of ``trials`` and the trials themselves, each with the
+        studied training seed, so that seeds studied in other directories pool with it
+        (:mod:`bridge.eval.seed_merge`)."""
         from bridge.eval.success_stats import aggregate
 
-        return aggregate(trials, self.positions, self.rubric)
+        out = aggregate(trials, self.positions, self.rubric)
+        out["trials_detail"] = [{**t.to_dict(), "train_seed": self.train_seed} for t in trials]
+        return out
+
+    def main(self, method: str) -> dict:
+        """The row of one of the bench's own methods at the studied seed."""
+        return self.row(self.trials[method])
 
 
 @dataclass(frozen=True)
@@ -64,7 +77,11 @@ class Study:
 
 def _switching(b: Bench, run: TaskRun) -> dict:
     smooth = b.evaluation(run.task, "bridge_smooth", run.ckpts["router"], smooth_s=SMOOTH_S)
-    return {"bridge": run.results["bridge"], "bridge_smooth": run.aggregate(smooth)}
+    out = {"bridge": run.main("bridge"), "bridge_smooth": run.row(smooth),
+           "_note": f"BRIDGE with a {SMOOTH_S} s gain ramp and action blend at each switch vs the paper's hard "
+                    "switch; same checkpoint and trial seeds."}
+    _paired(out, run, {"bridge_smooth": smooth, "bridge": run.trials["bridge"]}, (("bridge_smooth", "bridge"),))
+    return out
 
 
 def _data_scaling(b: Bench, run: TaskRun) -> dict:
@@ -78,10 +95,10 @@ def _data_scaling(b: Bench, run: TaskRun) -> dict:
     base, both = [str(data["base"])], [str(data["base"]), str(extra)]
     base_x2 = b.train(task, "base_more", lambda cfg, d: stages.train_base(cfg, both, str(d), resume=True), stage="base")
     bridge_more = b.bridge_on(task, "more", ck["base"], base, [str(more)])
-    out = {"base_handheld": run.results["base_handheld"],
-           "base_handheld_more": run.aggregate(b.evaluation(task, "base_handheld_more", base_x2)),
-           "bridge": run.results["bridge"],
-           "bridge_more_support": run.aggregate(b.evaluation(task, "bridge_more_support", bridge_more))}
+    out = {"base_handheld": run.main("base_handheld"),
+           "base_handheld_more": run.row(b.evaluation(task, "base_handheld_more", base_x2)),
+           "bridge": run.main("bridge"),
+           "bridge_more_support": run.row(b.evaluation(task, "bridge_more_support", bridge_more))}
     out["_note"] = (f"Base on {n_base} vs {n_base * HANDHELD_SCALE} handheld demos; BRIDGE (same {n_base}-demo base) "
                     f"with {n_support} vs {n_more} support demos.")
     return out
@@ -93,9 +110,9 @@ def _cross_robot(b: Bench, run: TaskRun) -> dict:
     n_b = max(b.preset.min_demos, round(n_support * CROSS_ROBOT_SUPPORT))
     sup_b = b.dataset(task, "support_robotB", n_b, kind="support", robot="B")
     adapted = b.bridge_on(task, "robotB", ck["base"], [str(run.data["base"])], [str(sup_b)])
-    on_b = lambda name, path: run.aggregate(b.evaluation(task, name, path, robot="B"))  # noqa: E731
-    out = {"base_teleop": run.results["base_teleop"], "base_teleop_robotB": on_b("base_teleop_robotB", ck["teleop"]),
-           "bridge": run.results["bridge"], "bridge_robotB": on_b("bridge_robotB", ck["router"]),
+    on_b = lambda name, path: run.row(b.evaluation(task, name, path, robot="B"))  # noqa: E731
+    out = {"base_teleop": run.main("base_teleop"), "base_teleop_robotB": on_b("base_teleop_robotB", ck["teleop"]),
+           "bridge": run.main("bridge"), "bridge_robotB": on_b("bridge_robotB", ck["router"]),
            "bridge_adapted_robotB": on_b("bridge_adapted_robotB", adapted)}
     out["_note"] = (f"Trained on robot A; evaluated on robot B; adapted: the robot-A base with {n_b} support "
                     "demos collected on robot B (support expert and router retrained).")
@@ -116,7 +133,7 @@ def _tokens(b: Bench, run: TaskRun) -> dict:
             over["train"] = {"optim": {"encoder_lr": training_config(p, "teleop").train.optim.lr}}
         ck = b.train(task, f"teleop_rgb_{'cls' if cls_only else 'spatial'}", lambda cfg, d: stages.train_teleop(
             cfg, [str(rgb)], str(d), resume=True), stage="teleop", overrides=over)
-        out[name] = run.aggregate(b.evaluation(task, name, ck, image_size=p.image_size))
+        out[name] = run.row(b.evaluation(task, name, ck, image_size=p.image_size))
     enc = {k: v for k, v in p.vision.items() if k != "dino_overrides"}
     out["_note"] = (f"Teleop baseline on {n_tele} full-teleop demos with {p.image_size}-px wrist images, "
                     f"encoder {json.dumps(enc)}" + (" (random-init small ViT: no pretrained weights at this size)"
@@ -130,27 +147,39 @@ def _support_coverage(b: Bench, run: TaskRun) -> dict:
     wide = b.dataset(task, "support_wide", n_support, kind="support",
                      start_options={"start_lateral": SUPPORT_COVERAGE_LATERAL})
     bridge_wide = b.bridge_on(task, "wide", run.ckpts["base"], [str(run.data["base"])], [str(wide)])
-    out = {"base_handheld": run.results["base_handheld"], "bridge": run.results["bridge"],
-           "bridge_wide_support": run.aggregate(b.evaluation(task, "bridge_wide_support", bridge_wide)),
-           "base_teleop": run.results["base_teleop"]}
+    out = {"base_handheld": run.main("base_handheld"), "bridge": run.main("bridge"),
+           "bridge_wide_support": run.row(b.evaluation(task, "bridge_wide_support", bridge_wide)),
+           "base_teleop": run.main("base_teleop")}
     out["_note"] = (f"BRIDGE with {n_support} support demos starting within 3 mm of the opening (the default) vs "
                     f"{n_support} starting within {1e3 * SUPPORT_COVERAGE_LATERAL:.0f} mm (where the base arrives); "
                     "same base, support expert and router retrained.")
     return out
 
 
-def _paired(out: dict, trials: dict[str, list], pairs: tuple[tuple[str, str], ...]) -> None:
-    """Exact McNemar of each (a, b) on the same trials, into ``out["_paired"]`` and the note."""
+PAIRED_PREFIX = " Paired (exact McNemar): "
+
+
+def record_paired(out: dict, per_seed: dict[str, dict[int, list]], pairs) -> None:
+    """Exact McNemar of each (a, b) on the same trials of every training seed in ``per_seed``
+    (method -> seed -> attempts), into ``out["_paired"]`` and the end of ``out["_note"]``."""
     from bridge.eval.success_stats import paired_comparison
 
+    if not pairs:
+        return
     rows, words = [], []
     for a, b in pairs:
-        c = paired_comparison({0: trials[a]}, {0: trials[b]})
+        c = paired_comparison(per_seed[a], per_seed[b])
         rows.append({"method": a, "against": b, **c})
         words.append(f"{a} vs {b}: {c['b']} won, {c['c']} lost of {c['n_pairs']} paired trials, "
                      f"p = {c['p_value']:.2g}" if c["n_pairs"] else f"{a} vs {b}: no paired trials")
     out["_paired"] = rows
-    out["_note"] = out.get("_note", "") + " Paired (exact McNemar): " + "; ".join(words) + "."
+    note = out.get("_note", "")
+    note = note[:note.index(PAIRED_PREFIX)] if PAIRED_PREFIX in note else note
+    out["_note"] = note + PAIRED_PREFIX + "; ".join(words) + "."
+
+
+def _paired(out: dict, run: TaskRun, trials: dict[str, list], pairs: tuple[tuple[str, str], ...]) -> None:
+    record_paired(out, {m: {run.train_seed: t} for m, t in trials.items()}, pairs)
 
 
 def _takeover(b: Bench, run: TaskRun) -> dict:
@@ -161,13 +190,13 @@ def _takeover(b: Bench, run: TaskRun) -> dict:
     rec = b.ledger.get(f"{task}/data/support_takeover")
     trials = {"bridge": b.evaluation(task, "bridge", run.ckpts["router"]),
               "bridge_takeover": b.evaluation(task, "bridge_takeover", bridge_to)}
-    out = {"base_handheld": run.results["base_handheld"], "bridge": run.results["bridge"],
-           "bridge_takeover": run.aggregate(trials["bridge_takeover"]), "base_teleop": run.results["base_teleop"]}
+    out = {"base_handheld": run.main("base_handheld"), "bridge": run.main("bridge"),
+           "bridge_takeover": run.row(trials["bridge_takeover"]), "base_teleop": run.main("base_teleop")}
     out["_note"] = (f"BRIDGE with {n_support} support demos from the operator's own start near the opening (the "
                     f"default) vs {n_support} takeover segments recorded from where BRIDGE's router switched "
                     f"({rec['attempts']} rollouts; handovers {rec['handovers']}); same base, support expert and "
                     "router retrained.")
-    _paired(out, trials, (("bridge_takeover", "bridge"),))
+    _paired(out, run, trials, (("bridge_takeover", "bridge"),))
     return out
 
 
@@ -181,13 +210,13 @@ def _gains(b: Bench, run: TaskRun) -> dict:
                                                        support_gains="base", **alone),
               "bridge": b.evaluation(task, "bridge", ck["router"]),
               "bridge_base_gains": b.evaluation(task, "bridge_base_gains", ck["router"], support_gains="base")}
-    out = {m: run.aggregate(t) for m, t in trials.items()}
+    out = {m: run.row(t) for m, t in trials.items()}
     cfg = json.loads((Path(ck["router"]) / "config.json").read_text())["config"]
     k = {e: cfg[e]["gains"]["stiffness"][:3] for e in ("base", "support")}
     out["_note"] = (f"The support expert at the gains its demos were recorded at (K = {k['support']} N/m) vs at "
                     f"the base's (K = {k['base']} N/m): alone from the support demos' start, and within BRIDGE on "
                     "the full task; same checkpoints, same trial seeds.")
-    _paired(out, trials, ((SUPPORT_ALONE, "support_alone_base_gains"), ("bridge", "bridge_base_gains")))
+    _paired(out, run, trials, ((SUPPORT_ALONE, "support_alone_base_gains"), ("bridge", "bridge_base_gains")))
     return out
 
 
@@ -203,14 +232,14 @@ def _auto_labels(b: Bench, run: TaskRun) -> dict:
     sc = rec.get("score") or {}
     trials = {"bridge_clutch_labels": b.evaluation(task, "bridge_clutch_labels", with_clutch),
               "bridge_gap_labels": b.evaluation(task, "bridge_gap_labels", with_gap)}
-    out = {"base_handheld": run.results["base_handheld"],
-           **{m: run.aggregate(t) for m, t in trials.items()}, "bridge": run.results["bridge"]}
+    out = {"base_handheld": run.main("base_handheld"),
+           **{m: run.row(t) for m, t in trials.items()}, "bridge": run.main("bridge")}
     out["_note"] = (f"Support segments cut from the {rec['episodes']} full-teleop demos by their recorded phase labels "
                     f"(the clutch) vs by the desired-observed gap (`bridge data label-support`, defaults: "
                     f"{rec['segments']} segments; frame precision {sc.get('precision', float('nan')):.2f}, recall "
                     f"{sc.get('recall', float('nan')):.2f} against the phase); same base, support expert and router "
                     "retrained on each.")
-    _paired(out, trials, (("bridge_gap_labels", "bridge_clutch_labels"),))
+    _paired(out, run, trials, (("bridge_gap_labels", "bridge_clutch_labels"),))
     return out
 
 

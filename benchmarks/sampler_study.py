@@ -82,6 +82,8 @@ def main(argv=None) -> int:
                     help="the student's timesteps (default: distill's, 45,21)")
     ap.add_argument("--distill-seed", type=int, default=0,
                     help="the distillation's seed (teacher pairs, student init, batches): repeats of one recipe")
+    ap.add_argument("--distill-ema", action="store_true",
+                    help="the student written is an EMA of its weights, not its last iterate")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--replan-period", type=float, default=None, metavar="S",
@@ -108,7 +110,7 @@ def main(argv=None) -> int:
                                   student_prediction=args.student_prediction, lr=args.distill_lr,
                                   teacher_eta=args.teacher_eta, pairs=args.distill_pairs,
                                   prefix_steps=args.distill_prefix_steps, tail_weight=args.distill_tail_weight,
-                                  seed=args.distill_seed,
+                                  seed=args.distill_seed, ema=args.distill_ema,
                                   timesteps=tuple(int(t) for t in args.distill_timesteps.split(","))
                                   if args.distill_timesteps else None))
         print(f"[sampler] distilled in {time.time() - t0:.0f} s", flush=True)

@@ -263,3 +263,26 @@ def test_sampler_errors_name_the_problem():
         DiffusionHead(A, H, C, HeadConfig(down_dims=[16, 32], step_embed_dim=8, n_groups=4, sampler="lcm"))
     with pytest.raises(ValueError, match="student_prediction"):
         DiffusionHead(A, H, C, HeadConfig(down_dims=[16, 32], step_embed_dim=8, n_groups=4, student_prediction="v"))
+
+
+def test_an_ema_student_is_written_in_place_of_the_last_iterate(trained_teacher):
+    """With ``ema`` the student written is the average of its iterates: other weights than the last
+    iterate of the same run (same seed, so the same iterates), and a student as good."""
+    ref_cond = toy_batch(128, torch.Generator().manual_seed(7))[1]
+    ddim16 = samples(copy.deepcopy(trained_teacher), ref_cond, num_inference_steps=16)
+    ddim1 = samples(copy.deepcopy(trained_teacher), ref_cond, num_inference_steps=1)
+    heads, reports = {}, {}
+    for ema in (False, True):
+        head = copy.deepcopy(trained_teacher)
+        head.set_sampler(num_inference_steps=16)
+        reports[ema] = train_student(head, toy_stream(3), DistillConfig(steps=150, lr=3e-3, timesteps=(45,),
+                                                                        pairs=512, ema=ema, seed=5), log=None)
+        heads[ema] = head
+    assert reports[True]["ema"] and not reports[False]["ema"] and reports[True]["seed"] == 5
+    assert reports[True]["loss"] == pytest.approx(reports[False]["loss"])  # the same iterates
+    last, avg = heads[False].student.state_dict(), heads[True].student.state_dict()
+    assert max(float((last[k] - avg[k]).abs().max()) for k in last if last[k].is_floating_point()) > 1e-4
+    err = err_to(ddim16)
+    for ema, head in heads.items():
+        cd1 = samples(head, ref_cond, kind="consistency", consistency_timesteps=[45])
+        assert err(cd1) < 0.02 * err(ddim1), (ema, err(cd1), err(ddim1))

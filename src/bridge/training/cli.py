@@ -75,6 +75,9 @@ def register(subparsers) -> None:
     d.add_argument("--tail-weight", type=float, default=0.1)
     d.add_argument("--student-prediction", choices=("sample", "epsilon"), default="sample",
                    help="what the student's output is (sample: the clean chunk)")
+    d.add_argument("--ema", action="store_true",
+                   help="write an EMA of the student's weights (the experts' schedule) instead of its last iterate")
+    d.add_argument("--seed", type=int, default=0, help="seed of the minibatches, the noise and the teacher pairs")
     d.add_argument("--config", default=None, help="experiment config for the data sampler (default: the "
                    "checkpoint's config.yaml)")
     d.add_argument("--threads", type=int, default=None)
@@ -129,7 +132,8 @@ def _distill(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     cfg = DistillConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, timesteps=ts, method=args.method,
                         student_prediction=args.student_prediction, teacher_eta=args.teacher_eta,
-                        pairs=args.pairs, prefix_steps=args.prefix_steps, tail_weight=args.tail_weight)
+                        pairs=args.pairs, prefix_steps=args.prefix_steps, tail_weight=args.tail_weight,
+                        ema=args.ema, seed=args.seed)
     path = distill(args.checkpoint, args.data, args.out, expert=args.expert, cfg=cfg, config=args.config)
     print(f"bridge train distill: wrote {path}")
     return 0

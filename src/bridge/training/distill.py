@@ -69,6 +69,9 @@ class DistillConfig:
     # 0.4 s, 4 of the 24), so the student's capacity goes where its output is used.  0: every step alike
     prefix_steps: int = 0
     tail_weight: float = 0.1
+    # the student written is an EMA of its weights (the experts' schedule, training.config.EMAConfig)
+    # instead of its last iterate: a final iterate carries the noise of its last few minibatches
+    ema: bool = False
     seed: int = 0
     log_every: int = 100
 
@@ -264,6 +267,11 @@ def train_student(head, batches, cfg: DistillConfig, log=print, name: str = "hea
     # the consistency method's bootstrap target: an EMA of the student (the direct one needs none)
     target_net = copy.deepcopy(student).requires_grad_(False) if cfg.method == "consistency" else None
     opt = torch.optim.AdamW(student.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    ema = None
+    if cfg.ema:
+        from bridge.training.ema import EMA
+
+        ema = EMA(student)
     gen = torch.Generator().manual_seed(cfg.seed)
     weights = step_weights(head.horizon, cfg.prefix_steps, cfg.tail_weight)
     pair_set = PairSet(head, batches, cfg.pairs, gen, eta=cfg.teacher_eta, log=log) if cfg.pairs else None
@@ -287,15 +295,20 @@ def train_student(head, batches, cfg: DistillConfig, log=print, name: str = "hea
             with torch.no_grad():
                 for pt, ps in zip(target_net.parameters(), student.parameters()):
                     pt.lerp_(ps, 1.0 - cfg.target_ema)
+        if ema is not None:
+            ema.update(student)
         losses.append(loss.item())
         if log is not None and (step % cfg.log_every == 0 or step == cfg.steps):
             log(f"distill {name}: step {step}/{cfg.steps} loss {np.mean(losses[-cfg.log_every:]):.5f} "
                 f"({time.time() - t0:.0f} s)")
         if step >= cfg.steps:
             break
+    if ema is not None:
+        ema.copy_to(student)
     student.eval().requires_grad_(False)
     head.set_sampler(kind="consistency")
     return {"steps": len(losses), "timesteps": timesteps, "method": cfg.method, "teacher_eta": cfg.teacher_eta,
+            "ema": cfg.ema, "seed": cfg.seed,
             "student_prediction": cfg.student_prediction, "pairs": cfg.pairs, "prefix_steps": cfg.prefix_steps,
             "tail_weight": cfg.tail_weight, "loss": losses,
             "seconds": time.time() - t0, "pair_seconds": pair_set.seconds if pair_set is not None else 0.0}

@@ -169,6 +169,8 @@ def test_bad_training_seeds_are_refused(tmp_path, capsys):
     assert e.value.code == 2 and "--seeds: expected comma-separated integers" in capsys.readouterr().err
     with pytest.raises(ConfigError, match="twice"):
         bench.run(task="battery", preset="tiny", out=tmp_path / "b", seeds=(0, 1, 0), progress=False)
+    with pytest.raises(ConfigError, match=r"--study-seeds \[2\]: each must be one of the bench's training seeds"):
+        bench.run(task="battery", preset="tiny", out=tmp_path / "b", seeds=(0, 1), study_seeds=(2,), progress=False)
 
 
 def test_a_preset_field_added_since_counts_as_its_default_on_resume(tmp_path):
@@ -333,11 +335,11 @@ class DataFakeBench(FakeBench):
         return paths
 
 
-def _bench_dir(out, seeds, offset=0, studies=("switching",)):
+def _bench_dir(out, seeds, offset=0, studies=("switching",), study_seeds=()):
     from dataclasses import replace
 
     preset = get_preset("tiny").override({"demonstrator": True})
-    b = DataFakeBench(replace(_opts(out, train_seeds=seeds, studies=studies), preset=preset))
+    b = DataFakeBench(replace(_opts(out, train_seeds=seeds, studies=studies, study_seeds=study_seeds), preset=preset))
     b.offset = offset
     res = b.run_task("battery")
     report.write({"_meta": {"preset": "tiny", "seed": 0, "train_seeds": list(seeds)}, "battery": res}, out)
@@ -386,6 +388,14 @@ def test_seeds_benched_in_two_directories_merge_as_one_bench(tmp_path, monkeypat
     assert st["_note"].count("Paired (exact McNemar)") == 1 and "Pooled over training seeds 0, 1" in st["_note"]
     assert "bridge_smooth vs bridge: 1 won, 1 lost of 12 paired trials, p = 1" in st["_note"]
     assert "Study: switching" in (tmp_path / "m" / "report.md").read_text()
+    # one directory studying both seeds (--study-seeds 0,1) gives the same pooled study, each seed
+    # on its own checkpoints
+    both = _bench_dir(tmp_path / "both", (0, 1), study_seeds=(0, 1))["studies"]["switching"]
+    for key in ("_train_seeds", "_paired", "_note"):
+        assert both[key] == st[key], key
+    for m in ("bridge", "bridge_smooth"):
+        assert {k: both[m][k] for k in ("successes", "trials", "seeds")} == {k: st[m][k] for k in
+                                                                            ("successes", "trials", "seeds")}
     # merged again (a merged result is a source like any other), nothing changes
     assert main(["report", str(tmp_path / "m"), "--out", str(tmp_path / "m2")]) == 0
     assert report.load_results(tmp_path / "m2")["battery"]["studies"] == merged["studies"]

@@ -76,6 +76,7 @@ class BenchOptions:
     overrides: dict = field(default_factory=dict)  # e.g. {"max_teleop": 5} for tests
     jobs: int = 1  # 2: the baselines' trainings and evaluations run in a second process beside BRIDGE's
     train_seeds: tuple[int, ...] = ()  # every method is trained once per training seed; () = (seed,)
+    study_seeds: tuple[int, ...] = ()  # the training seeds the studies run on, pooled; () = the first
     allow_code_change: bool = False  # resume parts that another code version produced (bench_manifest)
     redo_changed: bool = False  # redo the parts made with a stage config that changed (bench_manifest)
     envs: int | None = None  # evaluate's batched environments (None: evaluate's default; not passed)
@@ -85,6 +86,11 @@ class BenchOptions:
     def seeds(self) -> tuple[int, ...]:
         """The training seeds, in the order given (the first one is the studies' and the analysis')."""
         return tuple(self.train_seeds) or (int(self.seed),)
+
+    @property
+    def studied_seeds(self) -> tuple[int, ...]:
+        """The training seeds the studies run on (each on its own checkpoints), the first by default."""
+        return tuple(self.study_seeds) or self.seeds[:1]
 
 
 # ------------------------------------------------------------------------------- parts (lazy)
@@ -166,6 +172,7 @@ class Bench:
         self.preset = opts.preset
         self.timings: dict[str, float] = {}
         self.code = bench_manifest.code_version()  # recorded with every finished part (ledger)
+        self._studying: int | None = None  # the training seed a study is running on
 
     def for_task(self, task: str) -> Bench:
         """Run what follows with ``task``'s own preset (:meth:`Preset.for_task`): its steps, perturbation, ..."""
@@ -198,7 +205,10 @@ class Bench:
         return "" if tseed is None or int(tseed) == int(self.opts.seed) else f"seed{int(tseed)}/"
 
     def _tseed(self, tseed: int | None) -> int:
-        return int(self.opts.seeds[0] if tseed is None else tseed)
+        """``tseed``, else the seed a study is running on, else the bench's first."""
+        if tseed is not None:
+            return int(tseed)
+        return int(self.opts.seeds[0] if self._studying is None else self._studying)
 
     def seed_for(self, task: str, what: str) -> int:
         return self.opts.seed * 100_000 + TASKS.index(task) * 1000 + DATASET_SEEDS.get(what, 0) * 10
@@ -249,7 +259,8 @@ class Bench:
         router's switch for a BRIDGE)."""
         from bridge.runtime.takeover import generate_takeover
 
-        final = self.task_dir(task) / "data" / f"{role}.zarr"
+        part = self.seed_part(self._tseed(None))  # recorded by this training seed's policy: its own
+        final = self.task_dir(task) / part / "data" / f"{role}.zarr"
         seed = self.seed_for(task, role)
 
         def make():
@@ -264,7 +275,7 @@ class Bench:
                            "handover": handover, "attempts": rep.attempts, "handovers": rep.handovers,
                            "outcomes": rep.outcomes, "wall_s": rep.wall_s}
 
-        self._step(f"{task}/data/{role}", make, f"{task}: record {n} takeover segments ({role})")
+        self._step(f"{task}/{part}data/{role}", make, f"{task}: record {n} takeover segments ({role})")
         return final
 
     def segments_dataset(self, task: str, role: str, src: Path, labels: str) -> Path:
@@ -502,11 +513,9 @@ class Bench:
             res[m] = pooled(per_method[m], positions, rubric)
             res[m]["trials_detail"] = [{**t.to_dict(), "train_seed": ts} for ts in seeds for t in per_method[m][ts]]
         res["comparisons"] = comparisons(per_method)
-        first = seeds[0]  # the studies and the analysis build on the first training seed's run
-        ck = runs[first][0]
-        ckpts = {m: ck[CKPT_OF[m]] for m in METHODS}
-        run = TaskRun(task, data, ck, {m: per_method[m][first] for m in METHODS}, positions, rubric, first)
-        studies = self.studies(run)
+        first = seeds[0]  # the analysis builds on the first training seed's run
+        ckpts = {m: runs[first][0][CKPT_OF[m]] for m in METHODS}
+        studies = self.studies_over_seeds(task, data, runs, per_method, positions, rubric)
         if studies:
             res["studies"] = studies
         res["analysis"] = self.analysis(task, data, ckpts["bridge"])
@@ -521,6 +530,25 @@ class Bench:
         return res
 
     # -- 5. optional studies (appendix)
+    def studies_over_seeds(self, task, data, runs, per_method, positions, rubric) -> dict:
+        """The studies on each of :attr:`BenchOptions.studied_seeds`, every one on that seed's
+        checkpoints and trials, pooled over them as ``bridge report`` pools directories."""
+        from bridge.eval.seed_merge import pool_study
+
+        by_seed = []
+        for ts in self.opts.studied_seeds:
+            run = TaskRun(task, data, runs[ts][0], {m: per_method[m][ts] for m in METHODS}, positions, rubric, ts)
+            self._studying = ts
+            try:
+                by_seed.append((ts, self.studies(run)))
+            finally:
+                self._studying = None
+        out = {}
+        for name in by_seed[0][1]:
+            held = [(f"training seed {ts}", st[name]) for ts, st in by_seed]
+            out[name] = held[0][1] if len(held) == 1 else pool_study(task, name, held, positions, rubric)
+        return out
+
     def studies(self, run: TaskRun) -> dict:
         """The requested studies that run on this task, in the registry's order."""
         out = {}
@@ -626,7 +654,7 @@ def episode_durations(path) -> np.ndarray:
 
 def run(task: str = "all", preset: str = "cpu", out: str | os.PathLike = "runs/bench", seed: int = 0,
         studies=(), command: str = "", progress: bool = True, threads: int | None = 1, jobs: int = 1,
-        seeds=(), allow_code_change: bool = False, redo_changed: bool = False, envs: int | None = None,
+        seeds=(), study_seeds=(), allow_code_change: bool = False, redo_changed: bool = False, envs: int | None = None,
         workers: int | None = None,
         preset_overrides: dict | None = None, **overrides) -> dict:
     """Run (or resume) a bench; returns the results dict also written to ``out/results.json``.
@@ -648,10 +676,15 @@ def run(task: str = "all", preset: str = "cpu", out: str | os.PathLike = "runs/b
     opts = BenchOptions(out=Path(out), tasks=tuple(tasks), preset=get_preset(preset).override(preset_overrides),
                         seed=seed, command=command, studies=tuple(studies), progress=progress, threads=threads,
                         overrides=overrides, jobs=int(jobs), train_seeds=tuple(int(x) for x in seeds),
+                        study_seeds=tuple(int(x) for x in study_seeds),
                         allow_code_change=bool(allow_code_change), redo_changed=bool(redo_changed),
                         envs=envs, workers=workers)
     if len(set(opts.seeds)) != len(opts.seeds):
         raise ConfigError(f"--seeds lists a training seed twice: {list(opts.seeds)}")
+    off = [s for s in opts.study_seeds if s not in opts.seeds]
+    if off or len(set(opts.study_seeds)) != len(opts.study_seeds):
+        raise ConfigError(f"--study-seeds {list(opts.study_seeds)}: each must be one of the bench's training seeds "
+                          f"{list(opts.seeds)}, once")
     if opts.jobs < 1:
         raise ConfigError(f"--jobs must be >= 1, got {jobs}")
     if not os.access(opts.out.parent if opts.out.parent.exists() else Path.cwd(), os.W_OK):

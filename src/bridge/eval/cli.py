@@ -86,6 +86,9 @@ def register(subparsers) -> None:
     p.add_argument("--study", action="append", default=[], choices=STUDIES,
                    help="optional studies (repeatable): "
                         + ", ".join(f"{s.name} ({s.help})" for s in STUDY_REGISTRY.values()))
+    p.add_argument("--study-seeds", type=_seed_list, default=(), metavar="SEEDS",
+                   help="training seeds the studies run on, each on its own checkpoints, pooled with paired "
+                        "tests within each seed (default: the first of --seeds)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads for data and training (default 1: on a loaded 2-core machine a second "
@@ -272,7 +275,8 @@ def _bench(args: argparse.Namespace) -> int:
 
     results = bench.run(task=args.task, preset=args.preset, out=args.out, seed=args.seed, studies=args.study,
                         command=_command(), progress=not args.no_progress, threads=args.threads or None,
-                        jobs=args.jobs, seeds=args.seeds, allow_code_change=args.allow_code_change,
+                        jobs=args.jobs, seeds=args.seeds, study_seeds=args.study_seeds,
+                        allow_code_change=args.allow_code_change,
                         redo_changed=args.redo_changed, envs=args.envs, workers=args.workers,
                         preset_overrides=preset_changes(args))
     print(report.results_table_text(results))

@@ -144,11 +144,11 @@ def _merge_studies(task: str, sources: Sequence[tuple[Path, dict]], positions, r
     out = {}
     for name in names:
         holders = [(p, r["studies"][name]) for p, r in sources if name in (r.get("studies") or {})]
-        out[name] = holders[0][1] if len(holders) == 1 else _pool_study(task, name, holders, positions, rubric)
+        out[name] = holders[0][1] if len(holders) == 1 else pool_study(task, name, holders, positions, rubric)
     return out
 
 
-def _pool_study(task: str, name: str, holders: Sequence[tuple[Path, dict]], positions, rubric) -> dict:
+def pool_study(task: str, name: str, holders: Sequence[tuple[Path, dict]], positions, rubric) -> dict:
     """One study benched on a different training seed in each of ``holders``, as one study: each
     row's trials pooled over the seeds, each paired test re-counted trial for trial within each seed."""
     from bridge.eval.studies import PAIRED_PREFIX, record_paired

@@ -187,7 +187,7 @@ def _takeover(b: Bench, run: TaskRun) -> dict:
     n_support = b.preset.counts(task)[1]
     taken = b.takeover_dataset(task, "support_takeover", n_support, run.ckpts["router"], handover="router")
     bridge_to = b.bridge_on(task, "takeover", run.ckpts["base"], [str(run.data["base"])], [str(taken)])
-    rec = b.ledger.get(f"{task}/data/support_takeover")
+    rec = b.ledger.get(f"{task}/{b.seed_part(run.train_seed)}data/support_takeover")
     trials = {"bridge": b.evaluation(task, "bridge", run.ckpts["router"]),
               "bridge_takeover": b.evaluation(task, "bridge_takeover", bridge_to)}
     out = {"base_handheld": run.main("base_handheld"), "bridge": run.main("bridge"),

@@ -387,6 +387,9 @@ def test_seeds_benched_in_two_directories_merge_as_one_bench(tmp_path, monkeypat
         "method": "bridge_smooth", "against": "bridge", "b": 1, "c": 1, "n_pairs": 12}
     assert st["_note"].count("Paired (exact McNemar)") == 1 and "Pooled over training seeds 0, 1" in st["_note"]
     assert "bridge_smooth vs bridge: 1 won, 1 lost of 12 paired trials, p = 1" in st["_note"]
+    from bridge.eval.studies import note_of_one_seed  # a pooled note pooled again keeps one of each
+
+    assert note_of_one_seed(st["_note"]) == note_of_one_seed(one["_note"]) and "Pooled" not in one["_note"]
     assert "Study: switching" in (tmp_path / "m" / "report.md").read_text()
     # one directory studying both seeds (--study-seeds 0,1) gives the same pooled study, each seed
     # on its own checkpoints

@@ -100,21 +100,8 @@ def merge_task_seeds(task: str, sources: Sequence[tuple[Path, dict]]) -> dict:
     _check_same_entries(task, sources, METHODS)
     per_method: dict[str, dict[int, list[TrialResult]]] = {}
     for m in METHODS:
-        if m not in first:
-            continue
-        per_seed: dict[int, list[TrialResult]] = {}
-        detail = []
-        for path, r in sources:
-            if "trials_detail" not in r[m]:
-                raise BridgeError(f"{path}: task {task!r}: {m} has no trials_detail to pool")
-            for d in r[m]["trials_detail"]:
-                if "train_seed" not in d:
-                    raise BridgeError(f"{path}: task {task!r}: a {m} trial has no train_seed")
-                per_seed.setdefault(int(d["train_seed"]), []).append(TrialResult.from_dict(d))
-                detail.append(d)
-        per_method[m] = per_seed
-        out[m] = pooled(per_seed, positions, rubric)
-        out[m]["trials_detail"] = sorted(detail, key=lambda d: int(d["train_seed"]))
+        if m in first:
+            per_method[m], out[m] = pool_rows(f"task {task!r}", m, [(p, r[m]) for p, r in sources], positions, rubric)
     out["comparisons"] = comparisons(per_method)
     for key in ("analysis", "demonstrator"):
         if key in first:
@@ -131,6 +118,24 @@ def merge_task_seeds(task: str, sources: Sequence[tuple[Path, dict]]) -> dict:
                                              [s for _, r in sources for s in r["experts"][m]["seeds"]],
                                              first["demonstrator"])
     return out
+
+
+def pool_rows(where: str, method: str, rows: Sequence[tuple[Path | str, dict]], positions, rubric):
+    """One method's rows from several sources (each with ``trials_detail``, every trial naming its
+    training seed) as (seed -> attempts, the pooled row with all the trials)."""
+    per_seed: dict[int, list[TrialResult]] = {}
+    detail = []
+    for path, row in rows:
+        if "trials_detail" not in row:
+            raise BridgeError(f"{path}: {where}: {method} has no trials_detail to pool")
+        for d in row["trials_detail"]:
+            if "train_seed" not in d:
+                raise BridgeError(f"{path}: {where}: a {method} trial has no train_seed")
+            per_seed.setdefault(int(d["train_seed"]), []).append(TrialResult.from_dict(d))
+            detail.append(d)
+    out = pooled(per_seed, positions, rubric)
+    out["trials_detail"] = sorted(detail, key=lambda d: int(d["train_seed"]))
+    return per_seed, out
 
 
 def _study_methods(study: dict) -> list[str]:
@@ -151,12 +156,10 @@ def _merge_studies(task: str, sources: Sequence[tuple[Path, dict]], positions, r
 def pool_study(task: str, name: str, holders: Sequence[tuple[Path, dict]], positions, rubric) -> dict:
     """One study benched on a different training seed in each of ``holders``, as one study: each
     row's trials pooled over the seeds, each paired test re-counted trial for trial within each seed."""
-    from bridge.eval.studies import PAIRED_PREFIX, record_paired
+    from bridge.eval.studies import POOLED_PREFIX, note_of_one_seed, record_paired
 
     first_path, first = holders[0]
     methods = _study_methods(first)
-    per_method: dict[str, dict[int, list[TrialResult]]] = {m: {} for m in methods}
-    detail: dict[str, list[dict]] = {m: [] for m in methods}
     seeds: list[int] = []
     where = f"task {task!r}: study {name!r}"
     for path, study in holders:
@@ -167,17 +170,12 @@ def pool_study(task: str, name: str, holders: Sequence[tuple[Path, dict]], posit
             raise BridgeError(f"{path}: {where} records no _train_seeds, so its trials cannot pool with "
                               f"{first_path}'s (it predates that record: re-run its bench with the study)")
         seeds += [int(s) for s in study["_train_seeds"]]
-        for m in methods:
-            if "trials_detail" not in study[m]:
-                raise BridgeError(f"{path}: {where}: {m} has no trials_detail to pool")
-            for d in study[m]["trials_detail"]:
-                per_method[m].setdefault(int(d["train_seed"]), []).append(TrialResult.from_dict(d))
-                detail[m].append(d)
-    out: dict = {m: {**pooled(per_method[m], positions, rubric), "trials_detail": detail[m]} for m in methods}
-    note = first.get("_note", "")
-    note = note[:note.index(PAIRED_PREFIX)] if PAIRED_PREFIX in note else note
-    out["_note"] = (note + f" Pooled over training seeds {', '.join(map(str, sorted(seeds)))}; the counts above "
-                    f"are training seed {min(seeds)}'s.")
+    out: dict = {}
+    per_method: dict[str, dict[int, list[TrialResult]]] = {}
+    for m in methods:
+        per_method[m], out[m] = pool_rows(where, m, [(p, st[m]) for p, st in holders], positions, rubric)
+    out["_note"] = (note_of_one_seed(first.get("_note", "")) + POOLED_PREFIX
+                    + f"{', '.join(map(str, sorted(seeds)))}; the counts above are training seed {min(seeds)}'s.")
     out["_train_seeds"] = sorted(seeds)
     record_paired(out, per_method, [(r["method"], r["against"]) for r in first.get("_paired") or ()])
     return out

@@ -157,6 +157,15 @@ def _support_coverage(b: Bench, run: TaskRun) -> dict:
 
 
 PAIRED_PREFIX = " Paired (exact McNemar): "
+POOLED_PREFIX = " Pooled over training seeds "
+
+
+def note_of_one_seed(note: str) -> str:
+    """A study's note without the paired tests and the pooling that follow it (both re-counted
+    whenever seeds are pooled)."""
+    for marker in (POOLED_PREFIX, PAIRED_PREFIX):
+        note = note.split(marker, 1)[0]
+    return note
 
 
 def record_paired(out: dict, per_seed: dict[str, dict[int, list]], pairs) -> None:
@@ -173,8 +182,7 @@ def record_paired(out: dict, per_seed: dict[str, dict[int, list]], pairs) -> Non
         words.append(f"{a} vs {b}: {c['b']} won, {c['c']} lost of {c['n_pairs']} paired trials, "
                      f"p = {c['p_value']:.2g}" if c["n_pairs"] else f"{a} vs {b}: no paired trials")
     out["_paired"] = rows
-    note = out.get("_note", "")
-    note = note[:note.index(PAIRED_PREFIX)] if PAIRED_PREFIX in note else note
+    note = out.get("_note", "").split(PAIRED_PREFIX, 1)[0]
     out["_note"] = note + PAIRED_PREFIX + "; ".join(words) + "."
 
 
@@ -188,8 +196,7 @@ def _takeover(b: Bench, run: TaskRun) -> dict:
     taken = b.takeover_dataset(task, "support_takeover", n_support, run.ckpts["router"], handover="router")
     bridge_to = b.bridge_on(task, "takeover", run.ckpts["base"], [str(run.data["base"])], [str(taken)])
     rec = b.ledger.get(f"{task}/{b.seed_part(run.train_seed)}data/support_takeover")
-    trials = {"bridge": b.evaluation(task, "bridge", run.ckpts["router"]),
-              "bridge_takeover": b.evaluation(task, "bridge_takeover", bridge_to)}
+    trials = {"bridge": run.trials["bridge"], "bridge_takeover": b.evaluation(task, "bridge_takeover", bridge_to)}
     out = {"base_handheld": run.main("base_handheld"), "bridge": run.main("bridge"),
            "bridge_takeover": run.row(trials["bridge_takeover"]), "base_teleop": run.main("base_teleop")}
     out["_note"] = (f"BRIDGE with {n_support} support demos from the operator's own start near the opening (the "
@@ -208,7 +215,7 @@ def _gains(b: Bench, run: TaskRun) -> dict:
     trials = {SUPPORT_ALONE: b.evaluation(task, SUPPORT_ALONE, ck["support"], **alone),
               "support_alone_base_gains": b.evaluation(task, "support_alone_base_gains", ck["support"],
                                                        support_gains="base", **alone),
-              "bridge": b.evaluation(task, "bridge", ck["router"]),
+              "bridge": run.trials["bridge"],
               "bridge_base_gains": b.evaluation(task, "bridge_base_gains", ck["router"], support_gains="base")}
     out = {m: run.row(t) for m, t in trials.items()}
     cfg = json.loads((Path(ck["router"]) / "config.json").read_text())["config"]

@@ -73,6 +73,8 @@ def main(argv=None) -> int:
     ap.add_argument("--student-prediction", choices=("sample", "epsilon"), default="sample")
     ap.add_argument("--distill-lr", type=float, default=1e-4)
     ap.add_argument("--teacher-eta", type=float, default=0.0, help="direct method: the teacher's DDIM eta")
+    ap.add_argument("--teacher-samples", type=int, default=1, metavar="K",
+                    help="direct method at --teacher-eta > 0: the target is the mean of K teacher paths")
     ap.add_argument("--distill-pairs", type=int, default=0,
                     help="direct method: teacher paths made once and trained on (0: fresh paths)")
     ap.add_argument("--distill-prefix-steps", type=int, default=0,
@@ -108,7 +110,8 @@ def main(argv=None) -> int:
         distill(args.checkpoint, args.data, out / "distilled", expert=args.expert,
                 cfg=DistillConfig(steps=args.distill_steps, method=args.distill_method,
                                   student_prediction=args.student_prediction, lr=args.distill_lr,
-                                  teacher_eta=args.teacher_eta, pairs=args.distill_pairs,
+                                  teacher_eta=args.teacher_eta, teacher_samples=args.teacher_samples,
+                                  pairs=args.distill_pairs,
                                   prefix_steps=args.distill_prefix_steps, tail_weight=args.distill_tail_weight,
                                   seed=args.distill_seed, ema=args.distill_ema,
                                   timesteps=tuple(int(t) for t in args.distill_timesteps.split(","))

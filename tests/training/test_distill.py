@@ -286,3 +286,33 @@ def test_an_ema_student_is_written_in_place_of_the_last_iterate(trained_teacher)
     for ema, head in heads.items():
         cd1 = samples(head, ref_cond, kind="consistency", consistency_timesteps=[45])
         assert err(cd1) < 0.02 * err(ddim1), (ema, err(cd1), err(ddim1))
+
+
+def test_k_stochastic_teacher_paths_average_into_a_target_with_k_fold_less_noise(trained_teacher):
+    """At eta 1 one teacher path from x is a noisy draw around the mean the student regresses; the
+    mean of K paths from the same x has about K-fold less variance (across the injected noise)
+    and the same centre.  At eta 0 the path is deterministic and K changes nothing."""
+    head = copy.deepcopy(trained_teacher)
+    head.set_sampler(num_inference_steps=16)
+    cond = toy_batch(4, torch.Generator().manual_seed(9))[1]
+    x = torch.randn((4, H, A), generator=torch.Generator().manual_seed(10))
+    start = torch.zeros(4, dtype=torch.long)
+
+    def draws(k, eta=1.0, n=48):
+        return torch.stack([teacher_endpoint(head, x, start, cond, eta=eta, samples=k,
+                                             generator=torch.Generator().manual_seed(100 + i)) for i in range(n)])
+
+    one, eight = draws(1), draws(8)
+    var1, var8 = float(one.var(0).mean()), float(eight.var(0).mean())
+    assert var1 > 1e-4  # the stochastic teacher's end does move with its noise
+    assert 4.0 < var1 / var8 < 16.0, (var1, var8)
+    # the same centre: the two means differ by about their standard errors, not by the spread
+    assert float((one.mean(0) - eight.mean(0)).pow(2).mean()) < 0.25 * var1
+    det = teacher_endpoint(head, x, start, cond, eta=0.0, samples=8)
+    torch.testing.assert_close(det, teacher_endpoint(head, x, start, cond, eta=0.0))
+    with pytest.raises(ConfigError, match="teacher samples"):
+        train_student(copy.deepcopy(trained_teacher), toy_stream(0), DistillConfig(steps=1, teacher_samples=4),
+                      log=None)
+    report = train_student(copy.deepcopy(trained_teacher), toy_stream(0),
+                           DistillConfig(steps=2, teacher_eta=1.0, teacher_samples=2, pairs=128), log=None)
+    assert report["teacher_samples"] == 2

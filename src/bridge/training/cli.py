@@ -66,6 +66,9 @@ def register(subparsers) -> None:
     d.add_argument("--teacher-eta", type=float, default=0.0,
                    help="direct method: the teacher's DDIM eta along its path (1: its stochastic sampler; the "
                         "student then learns the mean of its samples)")
+    d.add_argument("--teacher-samples", type=int, default=1, metavar="K",
+                   help="direct method at --teacher-eta > 0: the target is the mean of K teacher paths from the "
+                        "same noise (K-fold less target noise for K times the teacher's cost)")
     d.add_argument("--pairs", type=int, default=0, metavar="N",
                    help="direct method: make N teacher paths once and train on them (0: a fresh path per "
                         "sample); the teacher's cost stops growing with --steps")
@@ -132,7 +135,8 @@ def _distill(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     cfg = DistillConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, timesteps=ts, method=args.method,
                         student_prediction=args.student_prediction, teacher_eta=args.teacher_eta,
-                        pairs=args.pairs, prefix_steps=args.prefix_steps, tail_weight=args.tail_weight,
+                        teacher_samples=args.teacher_samples, pairs=args.pairs, prefix_steps=args.prefix_steps,
+                        tail_weight=args.tail_weight,
                         ema=args.ema, seed=args.seed)
     path = distill(args.checkpoint, args.data, args.out, expert=args.expert, cfg=cfg, config=args.config)
     print(f"bridge train distill: wrote {path}")

@@ -15,6 +15,7 @@ DDIM path through it.  Two ways to get that target (``DistillConfig.method``):
   target (knowledge distillation, Luhman & Luhman 2021).  Up to 16 teacher evaluations per
   sample, no bootstrapping.  With ``teacher_eta`` 1 the teacher's path is its stochastic sampler
   (the one the cpu heads run) and the student regresses the mean of its samples given x_t.
+  ``teacher_samples`` K > 1 averages K such samples from the same x_t into the target.
   With ``pairs`` > 0 the teacher's paths are made once, that many, and the student trains on
   them pass after pass (Luhman & Luhman's dataset of teacher samples): the teacher's cost is
   fixed instead of growing with the steps.
@@ -60,6 +61,11 @@ class DistillConfig:
     # sample from x_t; 1: a stochastic sample (the sampler the cpu heads run), so the student learns
     # the mean of the teacher's samples given x_t
     teacher_eta: float = 0.0
+    # direct method at teacher_eta > 0: the target is the mean of this many teacher paths from the
+    # same x_t, each with its own injected noise.  One path is an unbiased but noisy target for the
+    # mean the student regresses, and on a fixed set of pairs, seen pass after pass, the student can
+    # fit that noise; K paths cut the target's variance K-fold for K times the teacher's cost
+    teacher_samples: int = 1
     # direct method: make this many teacher paths once and train on them (0: a fresh path for
     # every sample).  The teacher's cost then no longer grows with the steps; each path is seen
     # steps * batch_size / pairs times
@@ -143,10 +149,16 @@ def step_weights(horizon: int, prefix_steps: int, tail_weight: float) -> torch.T
 
 @torch.no_grad()
 def teacher_endpoint(head, x: torch.Tensor, start: torch.Tensor, cond: torch.Tensor, eta: float = 0.0,
-                     generator: torch.Generator | None = None) -> torch.Tensor:
+                     generator: torch.Generator | None = None, samples: int = 1) -> torch.Tensor:
     """The clean end of the teacher's DDIM path (at ``eta``) from ``x`` (B, H, A), row i entering
     the grid at index ``start[i]`` (its x is at timestep ``grid[start[i]]``); each grid step runs the
-    teacher on the rows already on the path only."""
+    teacher on the rows already on the path only.  At ``eta`` > 0, the mean of the ends of
+    ``samples`` paths from each row, each with its own injected noise."""
+    if samples > 1 and eta:
+        B = x.shape[0]  # the K paths of row i are rows i, i + B, ..., i + (K-1) B of one batch
+        ends = teacher_endpoint(head, x.repeat((samples,) + (1,) * (x.dim() - 1)), start.repeat(samples),
+                                cond.repeat((samples,) + (1,) * (cond.dim() - 1)), eta=eta, generator=generator)
+        return ends.view(samples, B, *x.shape[1:]).mean(0)
     g = grid(head).to(x.device)
     x = x.float().clone()
     for k in range(int(start.min()), len(g)):
@@ -160,10 +172,11 @@ def teacher_endpoint(head, x: torch.Tensor, start: torch.Tensor, cond: torch.Ten
 
 
 def direct_pairs(head, a0: torch.Tensor, cond: torch.Tensor, generator: torch.Generator | None = None,
-                 eta: float = 0.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                 eta: float = 0.0, samples: int = 1) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(x_t, t, target) of one batch for the ``direct`` method: each row at one of the student's
     timesteps, the first from pure noise (what the sampler starts from), the others from a0 noised
-    to that level; the target is the teacher's endpoint from there (see the module docstring)."""
+    to that level; the target is the teacher's endpoint from there (see the module docstring), at
+    ``eta`` > 0 the mean of ``samples`` endpoints."""
     g = grid(head).tolist()
     ts = list(head.cfg.consistency_timesteps)
     B = a0.shape[0]
@@ -173,7 +186,7 @@ def direct_pairs(head, a0: torch.Tensor, cond: torch.Tensor, generator: torch.Ge
     noise = torch.randn(a0.shape, generator=generator, device=a0.device)
     ab = head.alpha_bar(t).view(-1, 1, 1)
     x_t = torch.where((k == 0).view(-1, 1, 1), noise, ab.sqrt() * a0 + (1 - ab).sqrt() * noise)
-    return x_t, t, teacher_endpoint(head, x_t, start, cond, eta=eta, generator=generator)
+    return x_t, t, teacher_endpoint(head, x_t, start, cond, eta=eta, generator=generator, samples=samples)
 
 
 def student_loss(head, x_t: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, target: torch.Tensor,
@@ -184,9 +197,9 @@ def student_loss(head, x_t: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, t
 
 def direct_loss(head, a0: torch.Tensor, cond: torch.Tensor, pad: torch.Tensor | None,
                 generator: torch.Generator | None = None, eta: float = 0.0,
-                weights: torch.Tensor | None = None) -> torch.Tensor:
+                weights: torch.Tensor | None = None, samples: int = 1) -> torch.Tensor:
     """The ``direct`` method's loss of one batch, on fresh teacher paths."""
-    x_t, t, target = direct_pairs(head, a0, cond, generator, eta)
+    x_t, t, target = direct_pairs(head, a0, cond, generator, eta, samples)
     return student_loss(head, x_t, t, cond, target, pad, weights)
 
 
@@ -196,11 +209,12 @@ class PairSet:
     network evaluations and a student step one forward and backward, so when a path is reused r
     times the distillation's teacher cost falls r-fold."""
 
-    def __init__(self, head, batches, n: int, generator: torch.Generator, eta: float = 0.0, log=None):
+    def __init__(self, head, batches, n: int, generator: torch.Generator, eta: float = 0.0, log=None,
+                 samples: int = 1):
         parts: dict[str, list[torch.Tensor]] = {k: [] for k in ("x", "t", "cond", "target", "pad")}
         have, t0 = 0, time.time()
         for a0, cond, pad in batches:
-            x_t, t, target = direct_pairs(head, a0, cond, generator, eta)
+            x_t, t, target = direct_pairs(head, a0, cond, generator, eta, samples)
             keep = min(len(a0), n - have)
             for k, v in zip(("x", "t", "cond", "target"), (x_t, t, cond, target)):
                 parts[k].append(v[:keep].detach())
@@ -247,6 +261,9 @@ def train_student(head, batches, cfg: DistillConfig, log=print, name: str = "hea
     if cfg.pairs and cfg.method != "direct":
         raise ConfigError("distill: precomputed teacher pairs apply to the direct method only "
                           "(the consistency method's target moves with the student)")
+    if cfg.teacher_samples < 1 or (cfg.teacher_samples > 1 and not (cfg.method == "direct" and cfg.teacher_eta)):
+        raise ConfigError(f"distill: teacher samples must be >= 1, and more than 1 only for the direct method at a "
+                          f"teacher eta > 0 (a deterministic path has one endpoint), got {cfg.teacher_samples}")
     if cfg.pairs < 0:
         raise ConfigError(f"distill: pairs must be >= 0, got {cfg.pairs}")
     if not 0 <= cfg.prefix_steps <= head.horizon or not 0 <= cfg.tail_weight <= 1:
@@ -274,7 +291,8 @@ def train_student(head, batches, cfg: DistillConfig, log=print, name: str = "hea
         ema = EMA(student)
     gen = torch.Generator().manual_seed(cfg.seed)
     weights = step_weights(head.horizon, cfg.prefix_steps, cfg.tail_weight)
-    pair_set = PairSet(head, batches, cfg.pairs, gen, eta=cfg.teacher_eta, log=log) if cfg.pairs else None
+    pair_set = PairSet(head, batches, cfg.pairs, gen, eta=cfg.teacher_eta, log=log,
+                       samples=cfg.teacher_samples) if cfg.pairs else None
     losses, t0 = [], time.time()
 
     def losses_of_steps():
@@ -283,7 +301,8 @@ def train_student(head, batches, cfg: DistillConfig, log=print, name: str = "hea
                 yield student_loss(head, x_t, t, cond, target, pad, weights)
             return
         for a0, cond, pad in batches:
-            yield (direct_loss(head, a0, cond, pad, gen, eta=cfg.teacher_eta, weights=weights)
+            yield (direct_loss(head, a0, cond, pad, gen, eta=cfg.teacher_eta, weights=weights,
+                               samples=cfg.teacher_samples)
                    if cfg.method == "direct" else consistency_loss(head, target_net, a0, cond, pad, gen, weights))
 
     for step, loss in enumerate(losses_of_steps(), start=1):
@@ -308,6 +327,7 @@ def train_student(head, batches, cfg: DistillConfig, log=print, name: str = "hea
     student.eval().requires_grad_(False)
     head.set_sampler(kind="consistency")
     return {"steps": len(losses), "timesteps": timesteps, "method": cfg.method, "teacher_eta": cfg.teacher_eta,
+            "teacher_samples": cfg.teacher_samples,
             "ema": cfg.ema, "seed": cfg.seed,
             "student_prediction": cfg.student_prediction, "pairs": cfg.pairs, "prefix_steps": cfg.prefix_steps,
             "tail_weight": cfg.tail_weight, "loss": losses,

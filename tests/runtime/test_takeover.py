@@ -75,6 +75,21 @@ def test_takeover_segment_starts_at_the_base_state_and_carries_desired_actions(o
     env.close()
 
 
+@pytest.mark.parametrize("task", ["pipe", "pulley"])
+def test_the_operator_takes_over_off_its_path_on_pipe_and_pulley(task):
+    """The scripted operator completes the task from a handover 4 mm off its own path (the base's
+    states are never on it): the segment starts at that state, at the task's support gains."""
+    env = make_env(task, obs_mode="lowdim", seed=0)
+    backend = SimBackend(env, reset_seed=3, reset_options={"device": "robot"})
+    policy = OperatorPolicy(env, (0.004, 0.0, 0.0))
+    policy.reset(3)
+    frames, meta, h, info = sim_takeover(backend, policy, phase_reached, 3, CFG)
+    assert h.reason == "phase" and info["success"], (h.reason, info.get("outcome"))
+    np.testing.assert_allclose(frames["robot0_eef_pos"][0], h.state.pose[:3], atol=1e-6)
+    assert meta["stiffness"] == gains_for(env.task.spec, "support").stiffness
+    env.close()
+
+
 def test_generate_takeover_counts_rollouts_without_a_handover(tmp_path):
     class Still(OperatorPolicy):  # never moves: the sim truncates at its time limit, no handover
         def step(self, window, t):

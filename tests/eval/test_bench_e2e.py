@@ -40,6 +40,11 @@ def test_tiny_bench_writes_every_table_and_figure(tiny_bench):
     an = task["analysis"]
     assert an["dataset"]["base"] == 3 and an["dataset"]["support"] == 3
     assert an["router"]["n"] > 0 and len(an["eta_sweep"]) == 5 and len(an["epsilon_sweep"]) == 6
+    # the per-seed router summary is the analysis' router for the seed the analysis is built on
+    from bridge.eval.analysis import ROUTER_SUMMARY
+
+    assert list(an["router_by_seed"]) == ["0"]
+    assert an["router_by_seed"]["0"] == pytest.approx({k: an["router"][k] for k in ROUTER_SUMMARY}, nan_ok=True)
     for f in ("results.json", "report.md", "table_battery.csv", "dataset_stats.csv", "collection_time.csv",
               "epsilon_sweep.csv", "eta_sweep.csv", "manifest.json", "ledger.json"):
         assert (out / f).is_file(), f
@@ -342,12 +347,13 @@ def test_more_training_seeds_extend_a_finished_bench(tiny_bench, tmp_path):
     assert {k: after[k]["finished"] for k in before} == {k: v["finished"] for k, v in before.items()}
     new = sorted(set(after) - set(before))
     assert new == sorted(f"battery/seed1/{k}" for k in ("train/base", "train/support", "train/router", "train/teleop",
-                                                         "train/mix", *(f"eval/{m}" for m in bench.METHODS)))
+                                                         "train/mix", "router", *(f"eval/{m}" for m in bench.METHODS)))
     assert after["battery/seed1/train/base"]["train_seed"] == 1
     assert after["battery/seed1/eval/naive_mix"]["pid"] != after["battery/seed1/eval/bridge"]["pid"]
     assert not any(k.startswith("battery/seed1/data") for k in after)  # datasets are shared
     task = res["battery"]
     assert task["info"]["train_seeds"] == [0, 1]
+    assert list(task["analysis"]["router_by_seed"]) == ["0", "1"]
     for m in bench.METHODS:
         r = task[m]
         assert [s["seed"] for s in r["seeds"]] == [0, 1]

@@ -131,6 +131,11 @@ class FakeBench(Bench):
     def analysis(self, task, data, bridge_ckpt):
         return {}
 
+    def router_of_seed(self, task, data, bridge_ckpt, tseed):
+        assert Path(bridge_ckpt) == self.out / task / self.seed_part(tseed) / "ckpt" / "router"
+        return {"n": 50, "eta": 0.5, "positives": 10, "accuracy": 0.9, "precision": 0.75 + 0.05 * tseed,
+                "recall": 1.0, "average_precision": 0.95}
+
 
 def test_two_training_seeds_pool_pair_and_report(tmp_path, monkeypatch):
     monkeypatch.setattr(bench_manifest, "code_version", lambda: dict(A))
@@ -370,6 +375,11 @@ def test_seeds_benched_in_two_directories_merge_as_one_bench(tmp_path, monkeypat
     assert merged["bridge"]["successes"] == 8 and merged["base_handheld"]["gave_up"] == 1
     assert merged["comparisons"] == whole["comparisons"]
     assert merged["comparisons"]["bridge_vs_base_handheld"]["b"] == 7
+    # each training seed's router, from whichever directory trained it
+    assert merged["analysis"]["router_by_seed"] == whole["analysis"]["router_by_seed"]
+    assert {k: v["precision"] for k, v in merged["analysis"]["router_by_seed"].items()} == {"0": 0.75, "1": 0.8}
+    assert ("By training seed (each seed's own router, the same frames): seed 0: precision 75.0%"
+            in (tmp_path / "m" / "report.md").read_text())
     assert merged["experts"] == whole["experts"] and merged["experts"]["support_alone"]["successes"] == 10
     assert merged["experts"]["base_teleop"]["seeds"] == [{"seed": 0, "trials": 6, "successes": 3},
                                                          {"seed": 1, "trials": 6, "successes": 4}]

@@ -132,6 +132,21 @@ def router_study(bridge_ckpt, base_path, support_path, eval_path, seed: int = 0)
     return out
 
 
+ROUTER_SUMMARY = ("n", "eta", "positives", "accuracy", "precision", "recall", "average_precision")
+
+
+def router_summary(bridge_ckpt, eval_path) -> dict:
+    """The router's held-out metrics alone (no curves, t-SNE or sweeps): what a bench records for
+    every training seed, so the report can show how much the router moves between trainings."""
+    from bridge.policy import BridgePolicy
+
+    policy = BridgePolicy.from_pretrained(str(bridge_ckpt))
+    _, gate, truth = latents_and_gates(policy, eval_path)
+    keep = truth >= 0
+    m = router_analysis.router_metrics(gate[keep], truth[keep].astype(bool), eta=float(policy.cfg.switching.eta))
+    return _jsonable({k: m[k] for k in ROUTER_SUMMARY})
+
+
 def latents_and_gates(policy, path, with_gate: bool = True, batch_size: int = 256):
     """Base latents, router gate (first action step) and ground-truth label for every frame of ``path``."""
     import torch

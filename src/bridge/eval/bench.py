@@ -456,6 +456,21 @@ class Bench:
         entry = self._step(f"{task}/analysis", run, f"{task}: router analysis, dataset statistics, figures data")
         return json.loads((self.out / entry["output"]).read_text())
 
+    def router_of_seed(self, task: str, data: dict[str, Path], bridge_ckpt: Path, tseed: int) -> dict:
+        """Training seed ``tseed``'s router on the held-out frames (``analysis.router_summary``)."""
+        part = self.seed_part(tseed)
+        final = self.task_dir(task) / part / "router.json"
+
+        def run():
+            from bridge.eval.analysis import router_summary
+
+            write_json_atomic(final, router_summary(bridge_ckpt, data["eval"]))
+            return final, {}
+
+        entry = self._step(f"{task}/{part}router", run,
+                           f"{task}: the router on held-out frames, training seed {self._tseed(tseed)}")
+        return json.loads((self.out / entry["output"]).read_text())
+
     def demonstrator(self, task: str) -> dict:
         """The scripted demonstrators' success from this bench's evaluation resets (the experts' ceiling)."""
         final = self.task_dir(task) / "demonstrator.json"
@@ -489,6 +504,7 @@ class Bench:
                 self.demonstrator(task)
             if tseed == self.opts.seeds[0]:
                 self.analysis(task, data, ck[CKPT_OF["bridge"]])
+            self.router_of_seed(task, data, ck[CKPT_OF["bridge"]], tseed)
         ck.update(self.baseline_trainings(task, data, tseed))  # with jobs=2 done beside: the ledger skips them
         for m in METHODS:
             if m not in done:  # jobs=2: read back
@@ -520,6 +536,8 @@ class Bench:
             res["studies"] = studies
         res["analysis"] = self.analysis(task, data, ckpts["bridge"])
         res["analysis"]["time_match"] = self.ledger.get(f"{task}/time_match")
+        res["analysis"]["router_by_seed"] = {str(ts): self.router_of_seed(task, data, runs[ts][0][CKPT_OF["bridge"]],
+                                                                          ts) for ts in seeds}
         if self.preset.demonstrator:
             from bridge.eval.demonstrator import experts_against_demonstrators
 

@@ -506,6 +506,11 @@ def _task_markdown(task: str, tr: dict, figures: set[str]) -> list[str]:
             f"{fmt_num(router.get('average_precision'))}.",
             "",
         ]
+    by_seed = an.get("router_by_seed") or {}
+    if len(by_seed) > 1:
+        md += ["By training seed (each seed's own router, the same frames): " + "; ".join(
+            f"seed {s}: precision {fmt_pct(r.get('precision'))}, recall {fmt_pct(r.get('recall'))}, "
+            f"average precision {fmt_num(r.get('average_precision'))}" for s, r in by_seed.items()) + ".", ""]
     if {"pr", "tsne"} <= figures:
         md += [f"![PR {task}](figures/pr_{task}.png) ![t-SNE {task}](figures/tsne_{task}.png)", ""]
     for study, sres in (tr.get("studies") or {}).items():

@@ -106,6 +106,9 @@ def merge_task_seeds(task: str, sources: Sequence[tuple[Path, dict]]) -> dict:
     for key in ("analysis", "demonstrator"):
         if key in first:
             out[key] = first[key]
+    by_seed = router_by_seed(sources)
+    if by_seed:
+        out["analysis"] = {**out.get("analysis", {}), "router_by_seed": by_seed}
     studies = _merge_studies(task, sources, positions, rubric)
     if studies:
         out["studies"] = studies
@@ -118,6 +121,21 @@ def merge_task_seeds(task: str, sources: Sequence[tuple[Path, dict]]) -> dict:
                                              [s for _, r in sources for s in r["experts"][m]["seeds"]],
                                              first["demonstrator"])
     return out
+
+
+def router_by_seed(sources: Sequence[tuple[Path, dict]]) -> dict:
+    """Every source's router metrics per training seed: its ``analysis.router_by_seed``, or, from a
+    bench that did not record it, its analysis' router, which is its first seed's."""
+    from bridge.eval.analysis import ROUTER_SUMMARY
+
+    out: dict = {}
+    for _, res in sources:
+        an = res.get("analysis") or {}
+        own = an.get("router_by_seed")
+        if own is None and an.get("router"):
+            own = {str(min(_seeds(res))): {k: an["router"].get(k) for k in ROUTER_SUMMARY}}
+        out.update(own or {})
+    return dict(sorted(out.items(), key=lambda kv: int(kv[0])))
 
 
 def pool_rows(where: str, method: str, rows: Sequence[tuple[Path | str, dict]], positions, rubric):

@@ -209,25 +209,40 @@ def test_unknown_study_is_refused(tmp_path):
 
 
 def test_two_jobs_run_the_baselines_beside_and_give_the_same_results(tiny_bench, tmp_path):
-    """``jobs=2``: teleop/mix trainings and their evaluations run in a second process, and every
-    checkpoint and trial is what the one-process bench produced (same seeds, one thread each)."""
+    """``jobs=2``: teleop/mix trainings and their evaluations run in a second process, and so does
+    one side of the studies; every checkpoint and trial is what the one-process bench produced
+    (same seeds, one thread each)."""
     from safetensors.torch import load_file
 
+    key = lambda r: [(t["position"], t["trial"], t["attempt"], t["seed"], t["label"], t["score"], t["faulted"])  # noqa: E731
+                     for t in r["trials_detail"]]
     out1, res1 = tiny_bench
     out2 = tmp_path / "bench2"
-    res2 = bench.run(task="battery", preset="tiny", out=out2, seed=0, command="pytest", progress=False, jobs=2)
+    two = ("gains", "auto_labels")
+    assert bench.split_studies(list(two)) == (["auto_labels"], ["gains"])
+    res2 = bench.run(task="battery", preset="tiny", out=out2, seed=0, command="pytest", progress=False, jobs=2,
+                     studies=two)
     entries = Ledger(out2).entries
     main_pid = entries["battery/train/base"]["pid"]
     for k in ("train/teleop", "train/mix", "eval/naive_mix", "eval/base_teleop"):
         assert entries[f"battery/{k}"]["pid"] != main_pid, k
     for k in ("train/support", "train/router", "eval/base_handheld", "eval/bridge"):
         assert entries[f"battery/{k}"]["pid"] == main_pid, k
+    # the studies: auto_labels here, gains beside, each study's results as the one process made them
+    for k in ("train/support_gap", "train/router_clutch", "eval/bridge_gap_labels"):
+        assert entries[f"battery/{k}"]["pid"] == main_pid, k
+    studies_pid = entries["battery/eval/support_alone_base_gains"]["pid"]
+    assert studies_pid not in (main_pid, entries["battery/train/teleop"]["pid"])
+    assert entries["battery/eval/bridge_base_gains"]["pid"] == studies_pid
+    for name in two:
+        a, b = res1["battery"]["studies"][name], res2["battery"]["studies"][name]
+        assert {m: key(b[m]) for m in b if isinstance(b[m], dict)} == {m: key(a[m]) for m in a
+                                                                      if isinstance(a[m], dict)}, name
+        assert b["_note"] == a["_note"] and b["_paired"] == a["_paired"], name
     for name in ("teleop", "mix", "router"):
         for f in sorted((out1 / "battery" / "ckpt" / name / "policy").glob("*.safetensors")):
             a, b = load_file(str(f)), load_file(str(out2 / "battery" / "ckpt" / name / "policy" / f.name))
             assert a.keys() == b.keys() and all((a[k] == b[k]).all() for k in a), (name, f.name)
-    key = lambda r: [(t["position"], t["trial"], t["attempt"], t["seed"], t["label"], t["score"], t["faulted"])  # noqa: E731
-                     for t in r["trials_detail"]]
     for m in bench.METHODS:
         assert key(res2["battery"][m]) == key(res1["battery"][m]), m
 

@@ -556,8 +556,14 @@ class Bench:
         by_seed = []
         for ts in self.opts.studied_seeds:
             run = TaskRun(task, data, runs[ts][0], {m: per_method[m][ts] for m in METHODS}, positions, rubric, ts)
+            here, there = split_studies(self.studies_of(task)) if self.opts.jobs >= 2 else (self.studies_of(task), [])
+            part = self.seed_part(ts)
+            keys = tuple(f"{part}eval/{m}" for n in there for m in STUDY_REGISTRY[n].evaluates)
             self._studying = ts
             try:
+                with beside(self, task, "studies_beside", ts, tuple(there), keys=keys):
+                    self.studies(run, here)
+                # what ran beside is in the ledger now: this reads it back
                 by_seed.append((ts, self.studies(run)))
             finally:
                 self._studying = None
@@ -567,17 +573,36 @@ class Bench:
             out[name] = held[0][1] if len(held) == 1 else pool_study(task, name, held, positions, rubric)
         return out
 
-    def studies(self, run: TaskRun) -> dict:
-        """The requested studies that run on this task, in the registry's order."""
+    def studies_of(self, task: str) -> list[str]:
+        """The requested studies that run on ``task``, in the registry's order."""
+        return [n for n, st in STUDY_REGISTRY.items() if n in self.opts.studies and task in st.tasks]
+
+    def studies(self, run: TaskRun, names: list[str] | None = None) -> dict:
+        """The requested studies (or ``names`` of them) that run on this task, in the registry's order."""
         out = {}
         for name, study in STUDY_REGISTRY.items():
-            if name not in self.opts.studies:
+            if name not in self.opts.studies or (names is not None and name not in names):
                 continue
             if run.task not in study.tasks:
                 _say(f"[bench] {run.task}: {name} study skipped (runs on {', '.join(study.tasks)})")
                 continue
             out[name] = {**study.run(self, run), "_train_seeds": [run.train_seed]}
         return out
+
+    def studies_beside(self, task: str, tseed: int, names: tuple[str, ...]) -> None:
+        """The second process's share of a training seed's studies (``--jobs 2``): the main
+        methods' checkpoints and trials come back from the ledger, the studies record their parts
+        into it, and the main process then reads them back."""
+        from bridge.sim import make_env
+
+        data = self.datasets(task)
+        ck, done = self.seed_run(task, data, tseed)
+        env = make_env(task)
+        positions, rubric = list(env.positions), dict(env.rubric)
+        env.close()
+        run = TaskRun(task, data, ck, {m: done[m] for m in METHODS}, positions, rubric, tseed)
+        self._studying = tseed
+        self.studies(run, list(names))
 
     def run(self) -> dict:
         import torch
@@ -645,6 +670,27 @@ def _env_kwargs(robot: str, image_size: int | None) -> dict:
     if image_size:
         kw.update(obs_mode="rgb", image_size=int(image_size))
     return kw
+
+
+def split_studies(names: list[str]) -> tuple[list[str], list[str]]:
+    """Studies for two processes, each a whole study (their parts are disjoint by declaration):
+    the costliest first onto the lighter side, a training costing more than a dataset and a
+    dataset more than an evaluation.  (here, beside); nothing beside with fewer than two."""
+    if len(names) < 2:
+        return list(names), []
+
+    def cost(n):
+        st = STUDY_REGISTRY[n]
+        return 4 * len(st.trains) + 2 * len(st.datasets) + len(st.evaluates)
+
+    sides: tuple[list[str], list[str]] = ([], [])
+    load = [0, 0]
+    for n in sorted(names, key=cost, reverse=True):
+        i = int(load[1] < load[0])
+        sides[i].append(n)
+        load[i] += cost(n)
+    order = {n: i for i, n in enumerate(names)}
+    return sorted(sides[0], key=order.get), sorted(sides[1], key=order.get)
 
 
 def _load_trials(path: Path) -> list[TrialResult]:

@@ -94,8 +94,8 @@ def register(subparsers) -> None:
                    help="torch threads for data and training (default 1: on a loaded 2-core machine a second "
                         "thread was 6-9x slower; 0 = torch default); rollouts always use 1")
     p.add_argument("--jobs", type=int, default=1, choices=(1, 2),
-                   help="2: train and evaluate the two baselines in a second process beside BRIDGE's stages "
-                        "(one core each; about halves the wall time on 2 cores)")
+                   help="2: train and evaluate the two baselines in a second process beside BRIDGE's stages, "
+                        "and run the studies on two sides (one core each; about halves the wall time on 2 cores)")
     p.set_defaults(func=_bench)
 
     p = subparsers.add_parser("demo", help="the main job: a reduced bench on the battery task (~15 min on 2 cores)")

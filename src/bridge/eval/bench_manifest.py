@@ -42,11 +42,11 @@ STAGE_REACHES: dict[str, tuple[str, ...]] = {
     "teleop": ("teleop",), "mix": ("mix",)}
 # ... and every part built on a checkpoint of those stages, as ledger keys below ``<task>/`` and an
 # optional ``seed<k>/`` (shell patterns; the studies' variants share the prefix): evaluations, and
-# for the router also its analysis, the takeover segments its switch hands over and the support
-# expert trained on them.
+# for the router also its analysis, its held-out metrics, the takeover segments its switch hands
+# over and the support expert trained on them.
 STAGE_PARTS: dict[str, tuple[str, ...]] = {
     "base": ("eval/base_handheld*",), "support": ("eval/support_alone*",),
-    "router": ("eval/bridge*", "analysis", "data/support_takeover", "train/support_takeover"),
+    "router": ("eval/bridge*", "analysis", "router", "data/support_takeover", "train/support_takeover"),
     "teleop": ("eval/base_teleop*",), "mix": ("eval/naive_mix*",)}
 
 # Preset fields that change only how a trained policy is rolled out, never a dataset or a training

@@ -9,7 +9,9 @@ distilled student of a ``bridge train distill`` checkpoint at all its timesteps)
 ``--draws`` times with different noise, and the script prints the mean squared error, in the
 expert's normalised action units, between the chunk's first ``--prefix`` steps (the actions a call
 executes: 8 at the ``cpu`` preset's 0.8 s) and the demonstrated ones, with the spread over draws,
-and the share of values the sampler clipped at the normalised range's bound.  A sampler whose
+the spread of its chunks over the draws (the standard deviation across draws of the same window,
+averaged: how much the sampler's output depends on its noise; 0 for a deterministic map), and the
+share of values the sampler clipped at the normalised range's bound.  A sampler whose
 closed-loop success lags (``benchmarks/sampler_study.py``) and whose chunks also lie further from
 the demonstrations here is off the data already in free sampling, before any rollout.
 """
@@ -73,8 +75,8 @@ def main(argv=None) -> int:
     print(f"{ckpt} ({args.expert}); {demo.shape[0]} training windows, first {args.prefix} of {head.horizon} steps, "
           f"{args.draws} draws; cpu {cpu_model()}, load {os.getloadavg()[0]:.1f}")
     print("| sampler | network evaluations | MSE to the demonstrated chunk (mean over draws, min-max) | "
-          "clipped at the bound |")
-    print("|---|---|---|---|")
+          "spread over draws | clipped at the bound |")
+    print("|---|---|---|---|---|")
     for spec in samplers:
         if spec is None:
             if head.cfg.consistency_timesteps is None:
@@ -84,14 +86,16 @@ def main(argv=None) -> int:
         else:
             head.set_sampler(num_inference_steps=int(spec[1]), eta=spec[0], kind="ddim")
             name = f"DDIM, eta {spec[0]:g}"
-        errs, clipped = [], []
+        errs, clipped, draws = [], [], []
         for d in range(args.draws):
             with torch.no_grad():
                 x = head.sample(cond, generator=torch.Generator().manual_seed(1000 + d))[:, :args.prefix]
             errs.append(((x - demo) ** 2).mean().item())
             clipped.append((x.abs() >= 0.999).float().mean().item())
+            draws.append(x)
+        spread = torch.stack(draws).std(0).mean().item() if len(draws) > 1 else float("nan")
         print(f"| {name} | {head.evaluations} | {sum(errs) / len(errs):.4f} ({min(errs):.4f}-{max(errs):.4f}) | "
-              f"{100 * sum(clipped) / len(clipped):.2f} % |")
+              f"{spread:.4f} | {100 * sum(clipped) / len(clipped):.2f} % |")
     return 0
 
 

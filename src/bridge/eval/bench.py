@@ -561,9 +561,10 @@ class Bench:
             keys = tuple(f"{part}eval/{m}" for n in there for m in STUDY_REGISTRY[n].evaluates)
             self._studying = ts
             try:
-                with beside(self, task, "studies_beside", ts, tuple(there), keys=keys):
-                    self.studies(run, here)
-                # what ran beside is in the ledger now: this reads it back
+                if there:
+                    with beside(self, task, "studies_beside", ts, tuple(there), keys=keys):
+                        self.studies(run, here)
+                # every study, in the registry's order: what ran beside is read back from the ledger
                 by_seed.append((ts, self.studies(run)))
             finally:
                 self._studying = None

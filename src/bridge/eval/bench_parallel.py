@@ -1,8 +1,10 @@
-"""``bridge bench --jobs 2``: the two baselines trained and evaluated in a second process.
+"""``bridge bench --jobs 2``: the two baselines trained and evaluated in a second process, and
+one side of a training seed's studies.
 
-The baselines need nothing from BRIDGE's stages, so on two cores they run beside them.  Both
-processes work on the same bench directory and record into its (locked, merged) ledger, so
-afterwards the main process finds the work done beside and skips it.
+The baselines need nothing from BRIDGE's stages, so on two cores they run beside them; studies
+build only on the finished main methods and on parts of their own, so whole studies can run on two
+sides.  Both processes work on the same bench directory and record into its (locked, merged)
+ledger, so afterwards the main process finds the work done beside and skips it.
 """
 
 from __future__ import annotations

@@ -515,11 +515,7 @@ class Bench:
         data = self.datasets(task)  # one dataset per task, shared by every training seed
         seeds = self.opts.seeds
         runs = {ts: self.seed_run(task, data, ts) for ts in seeds}
-        from bridge.sim import make_env
-
-        env = make_env(task)
-        positions, rubric = list(env.positions), dict(env.rubric)
-        env.close()
+        positions, rubric = _task_layout(task)
         res = {"info": {"positions": positions, "rubric": rubric, "trials_per_position": self.preset.trials(task),
                         "train_seeds": list(seeds), "datasets": "shared by every training seed",
                         "trial_seeds": f"the same for every training seed (bench seed {self.opts.seed})",
@@ -561,13 +557,13 @@ class Bench:
             keys = tuple(f"{part}eval/{m}" for n in there for m in STUDY_REGISTRY[n].evaluates)
             self._studying = ts
             try:
-                if there:
-                    with beside(self, task, "studies_beside", ts, tuple(there), keys=keys):
-                        self.studies(run, here)
-                # every study, in the registry's order: what ran beside is read back from the ledger
-                by_seed.append((ts, self.studies(run)))
+                with beside(self, task, "studies_beside", ts, tuple(there), keys=keys):
+                    got = self.studies(run, here if there else None)
+                if there:  # what ran beside, read back from the ledger
+                    got.update(self.studies(run, there))
             finally:
                 self._studying = None
+            by_seed.append((ts, {n: got[n] for n in STUDY_REGISTRY if n in got}))
         out = {}
         for name in by_seed[0][1]:
             held = [(f"training seed {ts}", st[name]) for ts, st in by_seed]
@@ -594,13 +590,9 @@ class Bench:
         """The second process's share of a training seed's studies (``--jobs 2``): the main
         methods' checkpoints and trials come back from the ledger, the studies record their parts
         into it, and the main process then reads them back."""
-        from bridge.sim import make_env
-
         data = self.datasets(task)
         ck, done = self.seed_run(task, data, tseed)
-        env = make_env(task)
-        positions, rubric = list(env.positions), dict(env.rubric)
-        env.close()
+        positions, rubric = _task_layout(task)
         run = TaskRun(task, data, ck, {m: done[m] for m in METHODS}, positions, rubric, tseed)
         self._studying = tseed
         self.studies(run, list(names))
@@ -671,6 +663,17 @@ def _env_kwargs(robot: str, image_size: int | None) -> dict:
     if image_size:
         kw.update(obs_mode="rgb", image_size=int(image_size))
     return kw
+
+
+def _task_layout(task: str) -> tuple[list[str], dict]:
+    """A task's fixture positions and rubric (from its env)."""
+    from bridge.sim import make_env
+
+    env = make_env(task)
+    try:
+        return list(env.positions), dict(env.rubric)
+    finally:
+        env.close()
 
 
 def split_studies(names: list[str]) -> tuple[list[str], list[str]]:
